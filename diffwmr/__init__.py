@@ -1,0 +1,24 @@
+"""diffwmr: differentiable, jitted, vmapped wheeled-mobile-robot simulation and control
+(*Wheeled Mobile Robotics*, Klančar et al., 2017, chapter 3)."""
+
+from diffwmr import controllers, references
+from diffwmr._math import wrap_angle
+from diffwmr.actuators import Actuator
+from diffwmr.controllers import REGISTRY, Controller
+from diffwmr.models import Ackermann, DiffDrive
+from diffwmr.simulate import Noise, Rollout, simulate
+
+__all__ = [
+    "REGISTRY",
+    "Ackermann",
+    "Actuator",
+    "Controller",
+    "DiffDrive",
+    "Noise",
+    "Rollout",
+    "controllers",
+    "references",
+    "simulate",
+    "wrap_angle",
+]
+__version__ = "0.1.0"

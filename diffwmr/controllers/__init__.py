@@ -1,0 +1,17 @@
+"""Control laws of the book's chapter 3; each a factory returning a :class:`Controller`.
+
+``REGISTRY`` maps a law's name to its factory; ``make(name, **config)`` builds one.
+"""
+
+from diffwmr.controllers import feedforward as _feedforward  # noqa: F401  (registers)
+from diffwmr.controllers import orientation as _orientation  # noqa: F401  (registers)
+from diffwmr.controllers.base import (
+    REGISTRY,
+    Controller,
+    NoState,
+    make,
+    register,
+    robot_frame_error,
+)
+
+__all__ = ["REGISTRY", "Controller", "NoState", "make", "register", "robot_frame_error"]

@@ -1,0 +1,220 @@
+"""The rollout: one ``lax.scan`` of measure → control → actuate → integrate (DESIGN.md contract)."""
+
+from __future__ import annotations
+
+import math
+import numbers
+from functools import partial
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from diffwmr import actuators
+from diffwmr._math import wrap_angle
+from diffwmr.controllers.base import Controller
+from diffwmr.integrators import INTEGRATORS, get_integrator
+
+
+class Rollout(NamedTuple):
+    """A simulated run.
+
+    Attributes:
+        t: (steps+1,) sample times ``k·dt`` (s).
+        q: (steps+1, 3) poses; ``q[k]`` is the pose at ``t[k]``.
+        u: (steps, 2) commands the plant applied over ``[t[k], t[k+1])``: ``(v, ω)`` for a
+            differential drive, ``(v, α)`` for an Ackermann drive.
+    """
+
+    t: Any
+    q: Any
+    u: Any
+
+
+class Noise(NamedTuple):
+    """Disturbances, each ``None`` (absent) or an array of standard deviations.
+
+    Attributes:
+        measurement: (3,) additive Gaussian noise on the measured pose (m, m, rad).
+        slip: (2,) relative (multiplicative) Gaussian noise on the applied command, e.g. wheel
+            slip: the plant moves with ``u (1 + slip ξ)``, ``ξ ~ N(0, 1)``.
+    """
+
+    measurement: Any = None
+    slip: Any = None
+
+
+def _is_concrete(x):
+    return not any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree_util.tree_leaves(x))
+
+
+def _check_args(model, controller, gains, q0, dt, steps, integrator, noise, key):
+    if not isinstance(controller, Controller):
+        raise TypeError(f"controller must be a diffwmr Controller, got {type(controller).__name__}")
+    get_integrator(integrator)
+    if isinstance(steps, bool) or not isinstance(steps, numbers.Integral) or steps < 1:
+        raise ValueError(f"steps must be a positive integer, got {steps!r}")
+    if _is_concrete(dt):
+        dt_value = np.asarray(dt)
+        if dt_value.shape != () or not np.isfinite(dt_value) or dt_value <= 0:
+            raise ValueError(f"dt must be a positive, finite scalar (s), got {dt!r}")
+        if controller.dt is not None and not math.isclose(float(dt_value), controller.dt):
+            raise ValueError(
+                f"dt={float(dt_value)} differs from the sampling time dt={controller.dt} "
+                "the controller was built for"
+            )
+    if _is_concrete(q0):
+        q0_value = np.asarray(q0)
+        if q0_value.ndim < 1 or q0_value.shape[-1] != 3:
+            raise ValueError(f"q0 must have shape (3,) or (..., 3), got {q0_value.shape}")
+        if not np.all(np.isfinite(q0_value)):
+            raise ValueError(f"q0 must be finite, got {q0_value}")
+    if _is_concrete(gains):
+        for path, leaf in jax.tree_util.tree_leaves_with_path(gains):
+            if not np.all(np.isfinite(np.asarray(leaf, dtype=float))):
+                name = jax.tree_util.keystr(path)
+                raise ValueError(f"gains{name} must be finite, got {leaf!r}")
+        if controller.check is not None:
+            controller.check(gains)
+    if _is_concrete(model):
+        for path, leaf in jax.tree_util.tree_leaves_with_path(model):
+            if not np.all(np.isfinite(np.asarray(leaf, dtype=float))):
+                raise ValueError(f"model{jax.tree_util.keystr(path)} must be finite, got {leaf!r}")
+    needs_key = noise is not None and any(x is not None for x in noise)
+    if needs_key and key is None:
+        raise ValueError("noise needs a PRNG key: pass key=jax.random.key(seed)")
+    if controller.command == "ackermann" and model.command != "ackermann":
+        raise ValueError(
+            "this controller commands a steering angle (v, α): the plant must be an Ackermann model"
+        )
+
+
+def _plant_command(command, controller_model, u):
+    """Turn the controller's command into the plant's (book: structural equivalence)."""
+    if command == "unicycle":
+        return controller_model.from_unicycle(u)
+    return u
+
+
+@partial(
+    jax.jit,
+    static_argnames=("init", "step", "command", "steps", "integrator", "wrap_heading"),
+)
+def _rollout(
+    model,
+    controller_model,
+    gains,
+    q0,
+    reference,
+    actuator,
+    noise,
+    key,
+    dt,
+    *,
+    init,
+    step,
+    command,
+    steps,
+    integrator,
+    wrap_heading,
+):
+    integrate = INTEGRATORS[integrator]
+    q0 = jnp.asarray(q0, dtype=jnp.result_type(float))
+    dtype = q0.dtype
+    zeros2 = jnp.zeros(2, dtype)
+    carry0 = (q0, init(gains, q0, reference), actuators.init(actuator, zeros2))
+
+    def body(carry, k):
+        q, ctrl_state, act_state = carry
+        t = k.astype(dtype) * dt
+        q_meas = q
+        slip = None
+        if noise is not None:
+            step_key = jax.random.fold_in(key, k)
+            meas_key, slip_key = jax.random.split(step_key)
+            if noise.measurement is not None:
+                q_meas = q + jnp.asarray(noise.measurement) * jax.random.normal(
+                    meas_key, (3,), dtype
+                )
+            if noise.slip is not None:
+                slip = 1.0 + jnp.asarray(noise.slip) * jax.random.normal(slip_key, (2,), dtype)
+        u, ctrl_state = step(gains, ctrl_state, q_meas, reference, t)
+        u = _plant_command(command, controller_model, jnp.asarray(u, dtype))
+        u, act_state = actuators.apply(actuator, act_state, u, dt)
+        u = model.limit(u)
+        q_next = integrate(model.derivative, q, u if slip is None else u * slip, dt)
+        if wrap_heading:
+            q_next = q_next.at[2].set(wrap_angle(q_next[2]))
+        return (q_next, ctrl_state, act_state), (q_next, u)
+
+    _, (qs, us) = jax.lax.scan(body, carry0, jnp.arange(steps))
+    t = jnp.arange(steps + 1, dtype=dtype) * dt
+    return Rollout(t, jnp.concatenate([q0[None], qs]), us)
+
+
+def simulate(
+    model,
+    controller,
+    gains,
+    q0,
+    reference,
+    *,
+    dt,
+    steps,
+    integrator="euler",
+    actuator=None,
+    controller_model=None,
+    noise=None,
+    key=None,
+    wrap_heading=True,
+):
+    """Simulate one robot under one controller (book: Euler at ``Ts``, heading wrapped).
+
+    Each step ``k``: measure ``q[k]`` (plus measurement noise), compute the command at
+    ``t[k] = k dt``, convert it to the plant's input, pass it through the actuator and the
+    plant's limits, and integrate over ``[t[k], t[k+1])`` with the command held.
+
+    Args:
+        model: the plant, :class:`~diffwmr.DiffDrive` or :class:`~diffwmr.Ackermann`.
+        controller: a :class:`~diffwmr.controllers.Controller`.
+        gains: the controller's gains pytree (e.g. ``controller.default_gains``).
+        q0: (3,) initial pose ``(x, y, φ)`` (m, m, rad); (..., 3) simulates a batch.
+        reference: a reference pytree with ``sample(t)`` (see :mod:`diffwmr.references`).
+        dt: sampling time (s), positive.
+        steps: number of control steps, a positive integer.
+        integrator: ``"euler"`` (the book's) or ``"rk4"``.
+        actuator: optional :class:`~diffwmr.actuators.Actuator` (filter, rate limit, saturation).
+        controller_model: the model the controller believes in, used to turn a ``(v, ω)``
+            command into ``(v, α)`` for an Ackermann plant; defaults to ``model``.
+        noise: optional :class:`Noise`; needs ``key``.
+        key: a JAX PRNG key for the noise; step ``k`` uses ``fold_in(key, k)``.
+        wrap_heading: wrap the robot's heading to ``[-π, π)`` after every step.
+
+    Returns:
+        :class:`Rollout` with ``t`` (steps+1,), ``q`` (steps+1, 3), ``u`` (steps, 2); batched
+        ``q0`` adds its leading axes to ``q`` and ``u``.
+    """
+    _check_args(model, controller, gains, q0, dt, steps, integrator, noise, key)
+    run = partial(
+        _rollout,
+        model,
+        model if controller_model is None else controller_model,
+        gains,
+        reference=reference,
+        actuator=actuator,
+        noise=noise,
+        key=key,
+        dt=dt,
+        init=controller.init,
+        step=controller.step,
+        command=controller.command,
+        steps=int(steps),
+        integrator=integrator,
+        wrap_heading=bool(wrap_heading),
+    )
+    q0 = jnp.asarray(q0)
+    batch_dims = q0.ndim - 1
+    for _ in range(batch_dims):
+        run = jax.vmap(run, out_axes=Rollout(None, 0, 0))
+    return run(q0)

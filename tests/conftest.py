@@ -1,0 +1,32 @@
+import jax
+import pytest
+
+jax.config.update("jax_enable_x64", True)
+
+
+@pytest.fixture
+def fd():
+    """Central finite difference of a scalar function along every leaf element."""
+    import jax.numpy as jnp
+    import numpy as np
+
+    def grad_fd(f, x, h=1e-6):
+        leaves, treedef = jax.tree_util.tree_flatten(x)
+        grads = []
+        for i, leaf in enumerate(leaves):
+            leaf = np.asarray(leaf, dtype=float)
+            g = np.zeros_like(leaf)
+            for j in np.ndindex(leaf.shape):
+
+                def shifted(delta):
+                    moved = leaf.copy()
+                    moved[j] += delta
+                    new = list(leaves)
+                    new[i] = jnp.asarray(moved)
+                    return float(f(jax.tree_util.tree_unflatten(treedef, new)))
+
+                g[j] = (shifted(h) - shifted(-h)) / (2 * h)
+            grads.append(g)
+        return jax.tree_util.tree_unflatten(treedef, grads)
+
+    return grad_fd

@@ -1,0 +1,94 @@
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import diffwmr as dw
+from diffwmr.controllers import make
+from diffwmr.references import Pose
+
+
+def circle_end(q0, v, w, T):
+    x0, y0, p0 = q0
+    return np.array(
+        [
+            x0 + v / w * (np.sin(p0 + w * T) - np.sin(p0)),
+            y0 - v / w * (np.cos(p0 + w * T) - np.cos(p0)),
+        ]
+    )
+
+
+def run_constant(model, gains, q0, T, dt, integrator):
+    steps = int(round(T / dt))
+    ctrl = make("constant")
+    return dw.simulate(model, ctrl, gains, q0, Pose(), dt=dt, steps=steps, integrator=integrator)
+
+
+def test_constant_command_drives_a_circle_of_radius_v_over_omega():
+    gains = make("constant").default_gains._replace(v=0.3, omega=0.6)
+    q = run_constant(dw.DiffDrive(), gains, jnp.array([0.5, -0.2, 0.4]), 10.0, 1e-3, "rk4").q
+    centre = np.array([0.5, -0.2]) + 0.5 * np.array([-np.sin(0.4), np.cos(0.4)])
+    radius = np.hypot(q[:, 0] - centre[0], q[:, 1] - centre[1])
+    assert np.allclose(radius, 0.3 / 0.6, atol=1e-10)
+
+
+@pytest.mark.parametrize("integrator, order", [("euler", 1.0), ("rk4", 4.0)])
+def test_integrator_convergence_order(integrator, order):
+    q0 = np.array([0.0, 0.0, 0.3])
+    gains = make("constant").default_gains._replace(v=1.0, omega=0.8)
+    dts = np.array([0.2, 0.1, 0.05, 0.025])
+    errs = []
+    for dt in dts:
+        q = run_constant(dw.DiffDrive(), gains, jnp.asarray(q0), 4.0, dt, integrator).q[-1]
+        errs.append(np.linalg.norm(np.asarray(q[:2]) - circle_end(q0, 1.0, 0.8, 4.0)))
+    slope = np.polyfit(np.log(dts), np.log(errs), 1)[0]
+    assert abs(slope - order) < 0.15, (slope, errs)
+
+
+def test_wheel_speeds_round_trip():
+    m = dw.DiffDrive(L=0.25)
+    vr, vl = m.wheel_speeds(0.4, 1.2)
+    assert np.isclose(vr, 0.4 + 0.15) and np.isclose(vl, 0.4 - 0.15)
+    v, w = m.from_wheel_speeds(vr, vl)
+    assert np.isclose(v, 0.4) and np.isclose(w, 1.2)
+
+
+def test_structural_equivalence_same_path_for_both_drives():
+    gains = make("constant").default_gains._replace(v=0.3, omega=0.9)
+    q0 = jnp.array([1.0, 2.0, -0.5])
+    diff = run_constant(dw.DiffDrive(), gains, q0, 5.0, 0.01, "euler")
+    car = run_constant(dw.Ackermann(d=0.2, alpha_max=1.4), gains, q0, 5.0, 0.01, "euler")
+    assert np.allclose(diff.q, car.q, atol=1e-12)
+    assert np.allclose(car.u[:, 1], np.arctan(0.2 * 0.9 / 0.3))
+    assert np.allclose(dw.Ackermann(d=0.2).yaw_rate(0.3, car.u[0, 1]), 0.9)
+
+
+def test_batch_of_wheelbases_in_one_vmapped_call():
+    gains = make("constant").default_gains._replace(v=0.3, omega=0.3)
+    wheelbases = jnp.array([0.1, 0.2, 0.3])
+
+    def final(d):
+        model = dw.Ackermann(d=d, alpha_max=1.5)
+        car_steer = dw.controllers.make("constant")
+        r = dw.simulate(
+            model,
+            car_steer,
+            gains,
+            jnp.zeros(3),
+            Pose(),
+            dt=0.01,
+            steps=100,
+            controller_model=dw.Ackermann(d=0.2, alpha_max=1.5),
+        )
+        return r.q[-1, 2]
+
+    headings = jax.vmap(final)(wheelbases)
+    # The controller assumes d = 0.2: a shorter plant turns faster, a longer one slower.
+    assert headings[0] > headings[1] > headings[2]
+    assert np.isclose(headings[1], 0.3)
+
+
+def test_ackermann_steering_is_finite_with_finite_gradient_at_standstill():
+    car = dw.Ackermann()
+    g = jax.grad(lambda v, w: car.steering(v, w), argnums=(0, 1))(0.0, 1.0)
+    assert np.isfinite(car.steering(0.0, 1.0)) and all(np.isfinite(x) for x in g)
