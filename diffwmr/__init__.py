@@ -6,7 +6,7 @@ from diffwmr._math import wrap_angle
 from diffwmr.actuators import Actuator
 from diffwmr.controllers import REGISTRY, Controller
 from diffwmr.models import Ackermann, DiffDrive
-from diffwmr.simulate import Noise, Rollout, simulate
+from diffwmr.simulate import Noise, Rollout, Setup, simulate
 
 __all__ = [
     "REGISTRY",
@@ -16,6 +16,7 @@ __all__ = [
     "DiffDrive",
     "Noise",
     "Rollout",
+    "Setup",
     "controllers",
     "references",
     "simulate",

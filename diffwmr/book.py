@@ -9,42 +9,10 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from typing import Any, NamedTuple
 
-from diffwmr.simulate import simulate
+from diffwmr.simulate import Setup
 
-
-class Setup(NamedTuple):
-    """Everything one rollout needs; ``run()`` simulates it.
-
-    ``options`` holds the further keyword arguments of :func:`diffwmr.simulate`
-    (``integrator``, ``actuator``, ``controller_model``, ``wrap_heading`` …).
-    """
-
-    name: str
-    title: str
-    model: Any
-    controller: Any
-    gains: Any
-    q0: Any
-    reference: Any
-    dt: float
-    steps: int
-    options: dict
-
-    def run(self, gains=None, q0=None, **overrides):
-        """Simulate the set-up (optionally with other gains, start or simulate options)."""
-        options = {**self.options, **overrides}
-        return simulate(
-            options.pop("model", self.model),
-            self.controller,
-            self.gains if gains is None else gains,
-            self.q0 if q0 is None else q0,
-            options.pop("reference", self.reference),
-            dt=self.dt,
-            steps=self.steps,
-            **options,
-        )
+__all__ = ["EXAMPLES", "Setup", "book_steps", "example"]
 
 
 def book_steps(T, Ts):
@@ -75,3 +43,6 @@ def example(num) -> Setup:
 
 def _order(num):
     return tuple(int(p) for p in num.split("."))
+
+
+# Worked examples are registered below, one section of the book after another.

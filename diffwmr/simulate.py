@@ -218,3 +218,36 @@ def simulate(
     for _ in range(batch_dims):
         run = jax.vmap(run, out_axes=Rollout(None, 0, 0))
     return run(q0)
+
+
+class Setup(NamedTuple):
+    """Everything one rollout needs; ``run()`` simulates it.
+
+    ``options`` holds the further keyword arguments of :func:`diffwmr.simulate`
+    (``integrator``, ``actuator``, ``controller_model``, ``wrap_heading`` …).
+    """
+
+    name: str
+    title: str
+    model: Any
+    controller: Any
+    gains: Any
+    q0: Any
+    reference: Any
+    dt: float
+    steps: int
+    options: dict
+
+    def run(self, gains=None, q0=None, **overrides):
+        """Simulate the set-up (optionally with other gains, start or simulate options)."""
+        options = {**self.options, **overrides}
+        return simulate(
+            options.pop("model", self.model),
+            self.controller,
+            self.gains if gains is None else gains,
+            self.q0 if q0 is None else q0,
+            options.pop("reference", self.reference),
+            dt=self.dt,
+            steps=self.steps,
+            **options,
+        )
