@@ -99,7 +99,15 @@ def _plant_command(command, controller_model, u):
 
 @partial(
     jax.jit,
-    static_argnames=("init", "step", "command", "steps", "integrator", "wrap_heading"),
+    static_argnames=(
+        "init",
+        "step",
+        "command",
+        "steps",
+        "integrator",
+        "wrap_heading",
+        "checkpoint_every",
+    ),
 )
 def _rollout(
     model,
@@ -118,6 +126,7 @@ def _rollout(
     steps,
     integrator,
     wrap_heading,
+    checkpoint_every,
 ):
     integrate = INTEGRATORS[integrator]
     q0 = jnp.asarray(q0, dtype=jnp.result_type(float))
@@ -148,9 +157,33 @@ def _rollout(
             q_next = q_next.at[2].set(wrap_angle(q_next[2]))
         return (q_next, ctrl_state, act_state), (q_next, u)
 
-    _, (qs, us) = jax.lax.scan(body, carry0, jnp.arange(steps))
+    qs, us = _scan(body, carry0, steps, checkpoint_every)
     t = jnp.arange(steps + 1, dtype=dtype) * dt
     return Rollout(t, jnp.concatenate([q0[None], qs]), us)
+
+
+def _scan(body, carry, steps, block):
+    """``lax.scan`` of ``body`` over ``k = 0 … steps−1``, returning the stacked outputs.
+
+    With ``block`` set, the steps run as an outer scan over blocks of ``block`` steps whose
+    inner scans are rematerialised (``jax.checkpoint``): reverse-mode memory falls from
+    O(steps) step residuals to O(steps/block) carries plus O(block) residuals.
+    """
+    if block is None or block >= steps:
+        return jax.lax.scan(body, carry, jnp.arange(steps))[1]
+    n_blocks, tail = divmod(steps, block)
+
+    @jax.checkpoint
+    def run_block(carry, ks):
+        return jax.lax.scan(body, carry, ks)
+
+    ks = jnp.arange(n_blocks * block).reshape(n_blocks, block)
+    carry, ys = jax.lax.scan(run_block, carry, ks)
+    ys = jax.tree_util.tree_map(lambda y: y.reshape(n_blocks * block, *y.shape[2:]), ys)
+    if tail:
+        _, ys_tail = jax.lax.scan(body, carry, jnp.arange(n_blocks * block, steps))
+        ys = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b]), ys, ys_tail)
+    return ys
 
 
 def simulate(
@@ -168,6 +201,7 @@ def simulate(
     noise=None,
     key=None,
     wrap_heading=True,
+    checkpoint_every=None,
 ):
     """Simulate one robot under one controller (book: Euler at ``Ts``, heading wrapped).
 
@@ -190,12 +224,22 @@ def simulate(
         noise: optional :class:`Noise`; needs ``key``.
         key: a JAX PRNG key for the noise; step ``k`` uses ``fold_in(key, k)``.
         wrap_heading: wrap the robot's heading to ``[-π, π)`` after every step.
+        checkpoint_every: if set, rematerialise the rollout in blocks of this many steps
+            for reverse-mode gradients of long horizons (memory O(steps/block + block)).
 
     Returns:
         :class:`Rollout` with ``t`` (steps+1,), ``q`` (steps+1, 3), ``u`` (steps, 2); batched
         ``q0`` adds its leading axes to ``q`` and ``u``.
     """
     _check_args(model, controller, gains, q0, dt, steps, integrator, noise, key)
+    if checkpoint_every is not None and (
+        isinstance(checkpoint_every, bool)
+        or not isinstance(checkpoint_every, numbers.Integral)
+        or checkpoint_every < 1
+    ):
+        raise ValueError(
+            f"checkpoint_every must be None or a positive integer, got {checkpoint_every!r}"
+        )
     run = partial(
         _rollout,
         model,
@@ -212,6 +256,7 @@ def simulate(
         steps=int(steps),
         integrator=integrator,
         wrap_heading=bool(wrap_heading),
+        checkpoint_every=None if checkpoint_every is None else int(checkpoint_every),
     )
     q0 = jnp.asarray(q0)
     batch_dims = q0.ndim - 1

@@ -205,3 +205,22 @@ def test_sampled_controller_refuses_another_dt():
     pi = make("orientation_pi", dt=0.03)
     with pytest.raises(ValueError, match="differs from the sampling time"):
         dw.simulate(dw.DiffDrive(), pi, pi.default_gains, Q0, Pose(), dt=0.01, steps=10)
+
+
+def test_checkpointed_rollout_equals_plain_in_value_and_gradient():
+    ctrl = make("orientation", drive="ackermann")
+
+    def cost(gains, block):
+        r = dw.simulate(
+            MODEL, ctrl, gains, Q0, FigureEight(), dt=0.03, steps=103, checkpoint_every=block
+        )
+        return jnp.sum(r.q**2) + jnp.sum(r.u**2), r
+
+    (plain, r_plain), g_plain = jax.value_and_grad(cost, has_aux=True)(GAINS, None)
+    (blocked, r_blocked), g_blocked = jax.value_and_grad(cost, has_aux=True)(GAINS, 10)
+    assert r_blocked.q.shape == r_plain.q.shape and r_blocked.u.shape == r_plain.u.shape
+    assert np.allclose(r_plain.q, r_blocked.q, atol=1e-13) and np.isclose(plain, blocked)
+    for a, b in zip(jax.tree_util.tree_leaves(g_plain), jax.tree_util.tree_leaves(g_blocked)):
+        assert np.allclose(a, b, rtol=1e-10)
+    with pytest.raises(ValueError, match="checkpoint_every must be None or a positive integer"):
+        cost(GAINS, 0)
