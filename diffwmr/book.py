@@ -46,3 +46,40 @@ def _order(num):
 
 
 # Worked examples are registered below, one section of the book after another.
+
+
+# --- 3.3 Trajectory tracking (Examples 3.7–3.12) ------------------------------------------
+
+
+def _tracking_setup(name, title, controller, gains, q0, **options):
+    """A figure-eight tracking set-up at the book's ``Ts = 0.033`` for 30 s (910 steps)."""
+    from diffwmr.models import DiffDrive
+    from diffwmr.references import FigureEight
+
+    return Setup(
+        name=name,
+        title=title,
+        model=options.pop("model", DiffDrive()),
+        controller=controller,
+        gains=gains,
+        q0=q0,
+        reference=FigureEight(),
+        dt=0.033,
+        steps=book_steps(30.0, 0.033),
+        options=options,
+    )
+
+
+@book_example("3.9")
+def _example_3_9():
+    """Linear tracking law, scheduled gains ``ζ = 0.9``, ``g = 85``, start ``(1.1, 0.8, 0)``."""
+    from diffwmr.controllers import make
+    from diffwmr.controllers.tracking import TrackingGains
+
+    return _tracking_setup(
+        "3.9",
+        "linear tracking law (ζ = 0.9, g = 85)",
+        make("linear_tracking"),
+        TrackingGains(zeta=0.9, g=85.0),
+        (1.1, 0.8, 0.0),
+    )
