@@ -39,10 +39,13 @@ class Noise(NamedTuple):
         measurement: (3,) additive Gaussian noise on the measured pose (m, m, rad).
         slip: (2,) relative (multiplicative) Gaussian noise on the applied command, e.g. wheel
             slip: the plant moves with ``u (1 + slip ξ)``, ``ξ ~ N(0, 1)``.
+        process: (3,) intensity of an additive Brownian disturbance of the pose (m/√s, m/√s,
+            rad/√s): each step adds ``process √dt ξ``, so its effect does not depend on ``dt``.
     """
 
     measurement: Any = None
     slip: Any = None
+    process: Any = None
 
 
 def _is_concrete(x):
@@ -153,6 +156,11 @@ def _rollout(
         u, act_state = actuators.apply(actuator, act_state, u, dt)
         u = model.limit(u)
         q_next = integrate(model.derivative, q, u if slip is None else u * slip, dt)
+        if noise is not None and noise.process is not None:
+            process_key = jax.random.fold_in(step_key, 2)  # keeps the other draws unchanged
+            q_next = q_next + jnp.asarray(noise.process) * jnp.sqrt(dt) * jax.random.normal(
+                process_key, (3,), dtype
+            )
         if wrap_heading:
             q_next = q_next.at[2].set(wrap_angle(q_next[2]))
         return (q_next, ctrl_state, act_state), (q_next, u)
@@ -218,7 +226,8 @@ def simulate(
         dt: sampling time (s), positive.
         steps: number of control steps, a positive integer.
         integrator: ``"euler"`` (the book's) or ``"rk4"``.
-        actuator: optional :class:`~diffwmr.actuators.Actuator` (filter, rate limit, saturation).
+        actuator: optional :class:`~diffwmr.actuators.Actuator` (delay, filter, rate limit,
+            saturation).
         controller_model: the model the controller believes in, used to turn a ``(v, ω)``
             command into ``(v, α)`` for an Ackermann plant; defaults to ``model``.
         noise: optional :class:`Noise`; needs ``key``.
@@ -246,7 +255,7 @@ def simulate(
         model if controller_model is None else controller_model,
         gains,
         reference=reference,
-        actuator=actuator,
+        actuator=actuators.resolve(actuator),
         noise=noise,
         key=key,
         dt=dt,
