@@ -1,0 +1,221 @@
+"""Scenario-batched tuning objectives: tracking costs, penalties, risk-aware aggregation.
+
+The cost of gains ``k`` in one scenario is a weighted sum of :mod:`diffwmr.metrics` terms
+
+    ``J = w_ise ISE_pos + w_iseφ ISE_φ + w_itae ITAE_pos + w_itaeφ ITAE_φ
+    + w_fp |e_pos(T)| + w_fφ |e_φ(T)| + w_u effort + w_du smoothness + w_lim violation``,
+
+``violation = ∫ Σ max(|u_i| − u_max_i, 0)² dt`` (commands beyond the allowed limits). A scenario
+*diverges* when its rollout is non-finite or its position error ever exceeds ``bound``; its
+cost is then the finite ``divergence_cost`` and its gradient exactly zero (never NaN), so a
+divergent scenario is never averaged away and never poisons a gradient. Scenario costs are
+aggregated by their mean, their CVaR at level ``alpha`` (mean of the worst ``1 − alpha``
+fraction) or the worst case.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from diffwmr import metrics, scenarios
+
+AGGREGATES = ("mean", "cvar", "worst")
+
+
+class Objective(NamedTuple):
+    """Weights of the cost terms and how scenarios are aggregated (static configuration).
+
+    Attributes:
+        ise_position: weight of ``∫ e_pos² dt`` (m²·s).
+        ise_heading: weight of ``∫ e_φ² dt`` (rad²·s).
+        itae_position: weight of ``∫ t |e_pos| dt`` (m·s²).
+        itae_heading: weight of ``∫ t |e_φ| dt`` (rad·s²).
+        final_position: weight of the final position error (m) — pose laws.
+        final_heading: weight of the final heading error (rad) — pose laws.
+        effort: weight of ``∫ (v² + ω²) dt``.
+        smoothness: weight of ``∫ |u̇|² dt``.
+        limit: weight of the limit violation ``∫ Σ max(|u_i| − u_max_i, 0)² dt``.
+        u_max: (2,) allowed command magnitudes for ``limit`` (e.g. ``(v_max, ω_max)``).
+        aggregate: ``"mean"``, ``"cvar"`` or ``"worst"``.
+        alpha: CVaR level in ``[0, 1)``: the mean of the worst ``1 − alpha`` of the scenarios.
+        bound: a position error above this (m) counts as divergence.
+        divergence_cost: the finite cost of a divergent scenario.
+    """
+
+    ise_position: float = 1.0
+    ise_heading: float = 0.0
+    itae_position: float = 0.0
+    itae_heading: float = 0.0
+    final_position: float = 0.0
+    final_heading: float = 0.0
+    effort: float = 0.0
+    smoothness: float = 0.0
+    limit: float = 0.0
+    u_max: Any = None
+    aggregate: str = "mean"
+    alpha: float = 0.9
+    bound: float = 5.0
+    divergence_cost: float = 1e3
+
+
+def check_objective(objective):
+    """Raise ValueError for an inconsistent :class:`Objective`, naming the field."""
+    if objective.aggregate not in AGGREGATES:
+        raise ValueError(f"aggregate must be one of {AGGREGATES}, got {objective.aggregate!r}")
+    if not 0.0 <= objective.alpha < 1.0:
+        raise ValueError(f"alpha must lie in [0, 1), got {objective.alpha}")
+    if not objective.bound > 0:
+        raise ValueError(f"bound must be > 0 (m), got {objective.bound}")
+    if not (math.isfinite(objective.divergence_cost) and objective.divergence_cost > 0):
+        raise ValueError(f"divergence_cost must be finite and > 0, got {objective.divergence_cost}")
+    for name in Objective._fields[:9]:
+        value = getattr(objective, name)
+        if not (math.isfinite(value) and value >= 0):
+            raise ValueError(f"weight {name} must be finite and >= 0, got {value}")
+    if objective.limit > 0 and objective.u_max is None:
+        raise ValueError("the limit penalty needs u_max (2,), the allowed command magnitudes")
+    if objective.u_max is not None and np.shape(objective.u_max) != (2,):
+        raise ValueError(f"u_max must have 2 entries, got {objective.u_max!r}")
+
+
+def violation(rollout, u_max):
+    """``∫ Σ max(|u_i| − u_max_i, 0)² dt``: how far the commands exceed ``u_max`` (2,)."""
+    excess = jnp.maximum(jnp.abs(rollout.u) - jnp.asarray(u_max, rollout.u.dtype), 0.0)
+    return jnp.sum(excess**2) * (rollout.t[1] - rollout.t[0])
+
+
+def terms(objective, rollout, reference):
+    """The weighted cost of one rollout (scalar) and whether it diverged (bool).
+
+    The integrals are the rectangle sums of :mod:`diffwmr.metrics`.
+    """
+    o = objective
+    e = metrics.errors(rollout, reference)
+    dt = rollout.t[1] - rollout.t[0]
+    abs_heading = jnp.abs(e.heading)
+    cost = (
+        o.ise_position * jnp.sum(e.position**2) * dt
+        + o.ise_heading * jnp.sum(e.heading**2) * dt
+        + o.itae_position * jnp.sum(rollout.t * e.position) * dt
+        + o.itae_heading * jnp.sum(rollout.t * abs_heading) * dt
+        + o.final_position * e.position[-1]
+        + o.final_heading * abs_heading[-1]
+    )
+    if o.effort:
+        cost += o.effort * metrics.effort(rollout)
+    if o.smoothness:
+        cost += o.smoothness * metrics.smoothness(rollout)
+    if o.limit:
+        cost += o.limit * violation(rollout, o.u_max)
+    finite = jnp.all(jnp.isfinite(rollout.q)) & jnp.all(jnp.isfinite(rollout.u))
+    escaped = jnp.max(e.position) > o.bound
+    return cost, ~finite | escaped | ~jnp.isfinite(cost)
+
+
+def scenario_cost(setup, objective):
+    """``cost(gains, scenario) -> scalar``: the guarded cost of ``setup`` in one scenario.
+
+    Divergent scenarios cost ``objective.divergence_cost`` with an exactly zero gradient;
+    the gradient of a regular one is the plain gradient (non-finite entries set to 0).
+    """
+    check_objective(objective)
+
+    def raw(gains, scenario):
+        rollout = scenarios.simulate_scenario(setup, gains, scenario)
+        return terms(objective, rollout, setup.reference)
+
+    @jax.custom_vjp
+    def cost(gains, scenario):
+        value, diverged = raw(gains, scenario)
+        return jnp.where(diverged, objective.divergence_cost, value)
+
+    def fwd(gains, scenario):
+        (value, diverged), grads = jax.value_and_grad(raw, has_aux=True)(gains, scenario)
+        # select, not multiply: a NaN or inf gradient of a divergent run becomes exactly 0
+        grads = jax.tree_util.tree_map(
+            lambda g: jnp.where(diverged | ~jnp.isfinite(g), 0.0, g), grads
+        )
+        return jnp.where(diverged, objective.divergence_cost, value), (grads, scenario)
+
+    def bwd(residual, ct):
+        grads, scenario = residual
+        return jax.tree_util.tree_map(lambda g: ct * g, grads), _zero_cotangent(scenario)
+
+    cost.defvjp(fwd, bwd)
+    return cost
+
+
+def _zero_cotangent(tree):
+    def zero(x):
+        x = jnp.asarray(x) if not hasattr(x, "dtype") else x
+        if jnp.issubdtype(x.dtype, jnp.inexact):
+            return jnp.zeros_like(x)
+        return np.zeros(x.shape, dtype=jax.dtypes.float0)
+
+    return jax.tree_util.tree_map(zero, tree)
+
+
+def aggregate(costs, how="mean", alpha=0.9):
+    """Aggregate scenario costs (n,): ``"mean"``, ``"cvar"`` (mean of the worst
+    ``⌈(1 − alpha) n⌉``) or ``"worst"`` (the maximum)."""
+    if how == "mean":
+        return jnp.mean(costs)
+    if how == "worst":
+        return jnp.max(costs)
+    if how == "cvar":
+        k = max(1, math.ceil((1.0 - alpha) * costs.shape[-1] - 1e-9))
+        return jnp.mean(jax.lax.top_k(costs, k)[0], axis=-1)
+    raise ValueError(f"aggregate must be one of {AGGREGATES}, got {how!r}")
+
+
+def batch_costs(setup, objective):
+    """``costs(gains, batch) -> (n,)``: the guarded cost of every scenario of a batch."""
+    cost = scenario_cost(setup, objective)
+    return jax.vmap(cost, in_axes=(None, 0))
+
+
+def objective_fn(setup, objective, batch):
+    """``J(gains) -> scalar``: the aggregated cost of ``gains`` over the scenario ``batch``."""
+    costs = batch_costs(setup, objective)
+
+    def J(gains):
+        return aggregate(costs(gains, batch), objective.aggregate, objective.alpha)
+
+    return J
+
+
+class ScenarioSets(NamedTuple):
+    """Training and validation scenarios (batched :class:`~diffwmr.scenarios.Scenario`)."""
+
+    train: Any
+    validation: Any
+
+
+def split(spec, setup, seed, n_train, n_validation):
+    """Scenario sets of the study ``(spec, setup, seed)``: scenarios ``0 … n_train−1`` train,
+    the next ``n_validation`` validate — disjoint, and fixed by ``seed``."""
+    if n_train < 1 or n_validation < 1:
+        raise ValueError(f"need n_train >= 1 and n_validation >= 1, got {n_train}, {n_validation}")
+    return ScenarioSets(
+        train=scenarios.sample(spec, setup, seed, n_train),
+        validation=scenarios.sample(spec, setup, seed, n_validation, start=n_train),
+    )
+
+
+def summary(setup, objective, gains, batch):
+    """Statistics of ``gains`` over ``batch``: the objective's aggregate and mean, CVaR,
+    worst case and fraction of divergent scenarios (floats)."""
+    costs = np.asarray(jax.jit(batch_costs(setup, objective))(gains, batch))
+    jc = jnp.asarray(costs)
+    return {
+        "cost": float(aggregate(jc, objective.aggregate, objective.alpha)),
+        "mean": float(np.mean(costs)),
+        "cvar": float(aggregate(jc, "cvar", objective.alpha)),
+        "worst": float(np.max(costs)),
+        "diverged": float(np.mean(costs >= objective.divergence_cost)),
+    }

@@ -1,0 +1,287 @@
+"""Gains as points of a search space: which fields are free, their bounds and their scale.
+
+Two coordinate systems describe the same free gains:
+
+- ``theta`` (unconstrained, for gradient descent): a bounded field is
+  ``g = lo + (hi − lo) σ(θ)`` (on a log scale ``log g = log lo + (log hi − log lo) σ(θ)``), a
+  field bounded below only is ``g = lo + softplus(θ)`` (log scale: ``g = lo + exp(θ)``), an
+  unbounded field is ``g = θ``. Every ``θ ∈ ℝⁿ`` gives admissible gains.
+- ``box`` (for the swarm): ``b = g`` (linear) or ``b = log g`` (log scale) inside the box
+  ``[box_lower, box_upper]``; needs finite bounds.
+
+Both are flat (n,) vectors: field after field, each flattened.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+SCALES = ("linear", "log")
+_EDGE = 1e-6  # σ(θ) is kept in [ε, 1−ε] when a gain on a bound is mapped back to θ
+
+
+class Free(NamedTuple):
+    """A free gain: bounds ``lo ≤ g ≤ hi`` (``None`` = unbounded) and its ``scale``.
+
+    ``"log"`` suits positive gains that may span decades (search and steps in ``log g``).
+    """
+
+    lo: float | None = None
+    hi: float | None = None
+    scale: str = "linear"
+
+
+class Field(NamedTuple):
+    name: str
+    shape: tuple
+    lo: float
+    hi: float
+    scale: str
+
+
+class Parametrization(NamedTuple):
+    """The free fields of a gains NamedTuple and the maps between gains, ``theta`` and ``box``.
+
+    Attributes:
+        template: the gains whose free fields are replaced; the other fields stay fixed.
+        fields: one :class:`Field` per free gain, in search-vector order.
+        build: optional ``design -> gains`` map when the search is over design parameters
+            (e.g. pole locations) rather than the gains themselves; see :func:`poles`.
+    """
+
+    template: Any
+    fields: tuple
+    build: Any = None
+
+    @property
+    def names(self):
+        """Names of the free fields."""
+        return tuple(f.name for f in self.fields)
+
+    @property
+    def size(self):
+        """Length of the search vector."""
+        return sum(math.prod(f.shape) for f in self.fields)
+
+    def _split(self, vector):
+        out, i = [], 0
+        for f in self.fields:
+            n = math.prod(f.shape)
+            out.append(jnp.reshape(vector[i : i + n], f.shape))
+            i += n
+        return out
+
+    def _assemble(self, values):
+        design = self.template._replace(**dict(zip(self.names, values)))
+        return design if self.build is None else self.build(design)
+
+    def design(self, theta):
+        """The template with its free fields set from ``theta`` (n,) (before ``build``)."""
+        values = [_from_theta(f, x) for f, x in zip(self.fields, self._split(jnp.asarray(theta)))]
+        return self.template._replace(**dict(zip(self.names, values)))
+
+    def gains(self, theta):
+        """Gains of the unconstrained vector ``theta`` (n,); differentiable."""
+        theta = jnp.asarray(theta)
+        return self._assemble([_from_theta(f, x) for f, x in zip(self.fields, self._split(theta))])
+
+    def theta(self, design):
+        """``theta`` (n,) of a design (the template type); values on a bound are nudged inside."""
+        parts = [_to_theta(f, jnp.asarray(getattr(design, f.name))) for f in self.fields]
+        return jnp.concatenate([jnp.ravel(p) for p in parts])
+
+    def gains_from_box(self, box):
+        """Gains of a box point ``box`` (n,) (``g`` or ``log g`` per field)."""
+        box = jnp.asarray(box)
+        return self._assemble([_from_box(f, b) for f, b in zip(self.fields, self._split(box))])
+
+    def box(self, design):
+        """Box coordinates (n,) of a design (the template type)."""
+        parts = [_to_box(f, jnp.asarray(getattr(design, f.name))) for f in self.fields]
+        return jnp.concatenate([jnp.ravel(p) for p in parts])
+
+    def box_of_theta(self, theta):
+        """Box coordinates (n,) of ``theta`` (n,)."""
+        values = [_from_theta(f, x) for f, x in zip(self.fields, self._split(jnp.asarray(theta)))]
+        return jnp.concatenate([jnp.ravel(_to_box(f, v)) for f, v in zip(self.fields, values)])
+
+    def theta_of_box(self, box):
+        """``theta`` (n,) of box coordinates ``box`` (n,)."""
+        values = [_from_box(f, b) for f, b in zip(self.fields, self._split(jnp.asarray(box)))]
+        return jnp.concatenate([jnp.ravel(_to_theta(f, v)) for f, v in zip(self.fields, values)])
+
+    @property
+    def box_bounds(self):
+        """``(lower, upper)`` (n,) NumPy arrays of the box; ValueError if a bound is infinite."""
+        lower, upper = [], []
+        for f in self.fields:
+            if not (math.isfinite(f.lo) and math.isfinite(f.hi)):
+                raise ValueError(
+                    f"gain {f.name} needs finite bounds lo and hi for the swarm, "
+                    f"got lo={f.lo}, hi={f.hi}"
+                )
+            n = math.prod(f.shape)
+            lo, hi = (math.log(f.lo), math.log(f.hi)) if f.scale == "log" else (f.lo, f.hi)
+            lower += [lo] * n
+            upper += [hi] * n
+        return np.asarray(lower, float), np.asarray(upper, float)
+
+    def free_values(self, design):
+        """Field → value (float or list) of the free fields of ``design``, for reports."""
+        return {f.name: np.asarray(getattr(design, f.name)).tolist() for f in self.fields}
+
+
+def parametrize(template, free, build=None):
+    """Choose the free fields of the gains ``template`` (a NamedTuple) and their bounds.
+
+    Args:
+        template: gains NamedTuple (e.g. ``controller.default_gains``); fields not in ``free``
+            keep their template value.
+        free: field name → :class:`Free`, a ``(lo, hi)`` or ``(lo, hi, scale)`` tuple, or a dict
+            with ``lo``/``hi``/``scale``; ``None`` for an unbounded field.
+        build: optional ``design -> gains`` (see :func:`poles`).
+
+    Returns:
+        A :class:`Parametrization`.
+
+    Raises:
+        ValueError: an unknown field, inverted bounds, a log scale without ``lo > 0``, or a
+            free field outside its bounds in the template.
+    """
+    allowed = getattr(template, "_fields", None)
+    if allowed is None:
+        raise TypeError(f"gains must be a NamedTuple, got {type(template).__name__}")
+    if not free:
+        raise ValueError(f"choose at least one free gain among {list(allowed)}")
+    fields = []
+    for name, spec in free.items():
+        if name not in allowed:
+            raise ValueError(
+                f"gain {name!r} is not a field of {type(template).__name__}: {list(allowed)}"
+            )
+        spec = _as_free(name, spec)
+        lo = -math.inf if spec.lo is None else float(spec.lo)
+        hi = math.inf if spec.hi is None else float(spec.hi)
+        if spec.scale not in SCALES:
+            raise ValueError(f"gain {name}: scale must be one of {SCALES}, got {spec.scale!r}")
+        if not lo < hi:
+            raise ValueError(f"gain {name}: need lo < hi, got lo={lo}, hi={hi}")
+        if spec.scale == "log" and not lo > 0:
+            raise ValueError(f"gain {name}: a log scale needs lo > 0, got lo={lo}")
+        value = np.asarray(getattr(template, name), dtype=float)
+        if np.any(value < lo) or np.any(value > hi):
+            raise ValueError(f"gain {name}={value.tolist()} lies outside its bounds [{lo}, {hi}]")
+        fields.append(Field(name, value.shape, lo, hi, spec.scale))
+    return Parametrization(template, tuple(fields), build)
+
+
+def _as_free(name, spec):
+    if spec is None:
+        return Free()
+    if isinstance(spec, Free):
+        return spec
+    if isinstance(spec, dict):
+        unknown = set(spec) - set(Free._fields)
+        if unknown:
+            raise ValueError(
+                f"gain {name}: unknown keys {sorted(unknown)}; allowed: {list(Free._fields)}"
+            )
+        return Free(**spec)
+    if isinstance(spec, (tuple, list)) and len(spec) in (2, 3):
+        return Free(*spec)
+    raise ValueError(f"gain {name}: bounds must be (lo, hi), (lo, hi, scale), a dict or Free, got {spec!r}")
+
+
+def _sigmoid_inverse(p):
+    p = jnp.clip(p, _EDGE, 1.0 - _EDGE)
+    return jnp.log(p) - jnp.log1p(-p)
+
+
+def _softplus_inverse(y):
+    y = jnp.maximum(y, _EDGE)
+    return y + jnp.log(-jnp.expm1(-y))
+
+
+def _from_theta(f, x):
+    lo_ok, hi_ok = math.isfinite(f.lo), math.isfinite(f.hi)
+    if lo_ok and hi_ok:
+        s = jax.nn.sigmoid(x)
+        if f.scale == "log":
+            return jnp.exp(math.log(f.lo) + (math.log(f.hi) - math.log(f.lo)) * s)
+        return f.lo + (f.hi - f.lo) * s
+    if lo_ok:
+        return f.lo + (jnp.exp(x) if f.scale == "log" else jax.nn.softplus(x))
+    if hi_ok:
+        return f.hi - jax.nn.softplus(-x)
+    return x
+
+
+def _to_theta(f, g):
+    lo_ok, hi_ok = math.isfinite(f.lo), math.isfinite(f.hi)
+    if lo_ok and hi_ok:
+        if f.scale == "log":
+            p = (jnp.log(g) - math.log(f.lo)) / (math.log(f.hi) - math.log(f.lo))
+        else:
+            p = (g - f.lo) / (f.hi - f.lo)
+        return _sigmoid_inverse(p)
+    if lo_ok:
+        y = g - f.lo
+        return jnp.log(jnp.maximum(y, _EDGE)) if f.scale == "log" else _softplus_inverse(y)
+    if hi_ok:
+        return -_softplus_inverse(f.hi - g)
+    return g
+
+
+def _from_box(f, b):
+    return jnp.exp(b) if f.scale == "log" else b
+
+
+def _to_box(f, g):
+    return jnp.log(g) if f.scale == "log" else g
+
+
+class PoleDesign(NamedTuple):
+    """Pole placement of two decoupled double integrators (book 3.24–3.34):
+    ``s² + k2 s + k1`` has natural frequency ``wn_x`` (rad/s) and damping ``zeta_x``, and
+    likewise ``s² + k4 s + k3`` on the y axis."""
+
+    wn_x: Any = math.sqrt(5.0)
+    zeta_x: Any = 2.0 / math.sqrt(5.0)
+    wn_y: Any = math.sqrt(5.0)
+    zeta_y: Any = 2.0 / math.sqrt(5.0)
+
+
+def poles(gains_type, wn=(0.2, 10.0), zeta=(0.2, 3.0), design=None):
+    """Tune a feedback-linearisation law by ``(ω_n, ζ)`` per axis instead of ``k1 … k4``.
+
+    ``k1 = ω_x²``, ``k2 = 2 ζ_x ω_x``, ``k3 = ω_y²``, ``k4 = 2 ζ_y ω_y`` (poles
+    ``−ζω_n ± ω_n √(ζ² − 1)``); the book's poles ``−2 ± i`` are ``ω_n = √5``, ``ζ = 2/√5``.
+
+    Args:
+        gains_type: the law's gains NamedTuple class with fields ``k1 … k4``.
+        wn, zeta: ``(lo, hi)`` bounds of the natural frequencies (rad/s) and dampings.
+        design: the starting :class:`PoleDesign` (default: the book's poles).
+    """
+    missing = {"k1", "k2", "k3", "k4"} - set(getattr(gains_type, "_fields", ()))
+    if missing:
+        raise ValueError(
+            f"pole placement needs gains k1…k4; {gains_type.__name__} lacks {sorted(missing)}"
+        )
+
+    def build(d):
+        return gains_type(
+            k1=d.wn_x**2, k2=2.0 * d.zeta_x * d.wn_x, k3=d.wn_y**2, k4=2.0 * d.zeta_y * d.wn_y
+        )
+
+    free = {
+        "wn_x": Free(*wn, "log"),
+        "zeta_x": Free(*zeta, "log"),
+        "wn_y": Free(*wn, "log"),
+        "zeta_y": Free(*zeta, "log"),
+    }
+    return parametrize(PoleDesign() if design is None else design, free, build)
