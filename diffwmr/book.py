@@ -83,3 +83,207 @@ def _example_3_9():
         TrackingGains(zeta=0.9, g=85.0),
         (1.1, 0.8, 0.0),
     )
+
+
+@book_example("3.7")
+def _example_3_7():
+    """Ackermann car chasing the moving reference point: ``Ts = 0.03``, 30 s, ``d = 0.1``."""
+    from diffwmr.controllers import make
+    from diffwmr.controllers.tracking import MovingPointGains
+    from diffwmr.models import Ackermann
+    from diffwmr.references import FigureEight
+
+    return Setup(
+        name="3.7",
+        title="moving reference point, Ackermann (v = 5D, α = 2 arctan(tan e))",
+        model=Ackermann(d=0.1, alpha_max=math.pi / 4),
+        controller=make("moving_point", drive="ackermann", v_max=0.8),
+        gains=MovingPointGains(K_v=5.0, K_phi=2.0),
+        q0=(1.1, 0.8, 0.0),
+        reference=FigureEight(),
+        dt=0.03,
+        steps=book_steps(30.0, 0.03),
+        options={},
+    )
+
+
+@book_example("3.8")
+def _example_3_8():
+    """Feedback linearisation, poles ``−2 ± i`` on both axes, start ``(x_r(0) + 0.05,
+    y_r(0) − 0.1, 0)``; the ``v`` integrator starts at ``v_ref(0)`` (the controller's init)."""
+    from diffwmr.controllers import make
+    from diffwmr.controllers.tracking import feedback_linearization_gains
+    from diffwmr.poles import conjugate_pair
+    from diffwmr.references import FigureEight
+
+    ref0 = FigureEight().sample(0.0)
+    return _tracking_setup(
+        "3.8",
+        "feedback linearisation (poles −2 ± i)",
+        make("feedback_linearization", dt=0.033),
+        feedback_linearization_gains(conjugate_pair(-2.0, 1.0)),
+        (float(ref0.x) + 0.05, float(ref0.y) - 0.1, 0.0),
+    )
+
+
+@book_example("3.10")
+def _example_3_10():
+    """Nonlinear tracking law, ``ζ = 0.9``, ``g = 85``, start ``(1.1, 0.8, 0)``."""
+    from diffwmr.controllers import make
+    from diffwmr.controllers.tracking import TrackingGains
+
+    return _tracking_setup(
+        "3.10",
+        "nonlinear tracking law (ζ = 0.9, g = 85)",
+        make("nonlinear_tracking"),
+        TrackingGains(zeta=0.9, g=85.0),
+        (1.1, 0.8, 0.0),
+    )
+
+
+@book_example("3.11")
+def _example_3_11():
+    """Periodic tracking law, ``ζ = 0.9``, ``g = 85``, start ``(1.1, 0.8, 0)``."""
+    from diffwmr.controllers import make
+    from diffwmr.controllers.tracking import TrackingGains
+
+    return _tracking_setup(
+        "3.11",
+        "periodic tracking law (ζ = 0.9, g = 85)",
+        make("periodic_tracking"),
+        TrackingGains(zeta=0.9, g=85.0),
+        (1.1, 0.8, 0.0),
+    )
+
+
+@book_example("3.12")
+def _example_3_12():
+    """Four-state tracking law, ``ζ = 0.9``, ``g = 85``, ``a = 10``, ``n = 2``."""
+    from diffwmr.controllers import make
+    from diffwmr.controllers.tracking import FourStateGains
+
+    return _tracking_setup(
+        "3.12",
+        "four-state tracking law (ζ = 0.9, g = 85, a = 10, n = 2)",
+        make("four_state_tracking"),
+        FourStateGains(zeta=0.9, g=85.0, a=10.0, n=2.0),
+        (1.1, 0.8, 0.0),
+    )
+
+
+# --- 3.2 Control to a reference pose and along a path (Examples 3.1, 3.3–3.6) ---------------
+
+_START_3_3 = (1.0, 0.0, 100.0 * math.pi / 180.0)  # (1, 0, 100°) of Examples 3.3–3.5
+
+
+def _pose_setup(name, title, controller, gains, q0, reference, T, model=None, **options):
+    """A set-up of section 3.2: forward Euler at ``Ts = 0.03`` for ``T`` seconds."""
+    from diffwmr.models import DiffDrive
+
+    return Setup(
+        name=name,
+        title=title,
+        model=DiffDrive() if model is None else model,
+        controller=controller,
+        gains=gains,
+        q0=q0,
+        reference=reference,
+        dt=0.03,
+        steps=book_steps(T, 0.03),
+        options=options,
+    )
+
+
+@book_example("3.1")
+def _example_3_1():
+    """Ackermann car to the point (4, 4) from (1, 0, −π): ``v = 0.3 D`` (``|v| ≤ 0.8``),
+    ``α = 0.2 (φ_r − φ)`` (``|α| ≤ π/4``), error and heading not wrapped, ``d = 0.1``, 30 s.
+    """
+    from diffwmr.controllers.pose import ReferencePositionGains, reference_position
+    from diffwmr.models import Ackermann
+    from diffwmr.references import Pose
+
+    return _pose_setup(
+        "3.1",
+        "Ackermann drive to a reference point",
+        reference_position(drive="ackermann", wrap_error=False, v_max=0.8),
+        ReferencePositionGains(K1=0.2, K2=0.3, D_stop=0.0),
+        (1.0, 0.0, -math.pi),
+        Pose(4.0, 4.0, 0.0),
+        30.0,
+        model=Ackermann(d=0.1, alpha_max=math.pi / 4),
+        wrap_heading=False,
+    )
+
+
+@book_example("3.3")
+def _example_3_3():
+    """Via an intermediate point: ``r = 0.5``, ``d_tol = 0.05``, ``v = 0.8 D``, ``ω = 5 e_φ``."""
+    from diffwmr.controllers.pose import IntermediatePointGains, intermediate_point
+    from diffwmr.references import Pose
+
+    return _pose_setup(
+        "3.3",
+        "reference pose via an intermediate point",
+        intermediate_point(),
+        IntermediatePointGains(Kv=0.8, Kw=5.0, r=0.5, d_tol=0.05),
+        _START_3_3,
+        Pose(4.0, 4.0, 0.0),
+        15.0,
+    )
+
+
+@book_example("3.4")
+def _example_3_4():
+    """Via an intermediate direction: ``r = 0.2``, ``v = 0.8 D``, ``ω = 5 e_φ``, no stop rule."""
+    from diffwmr.controllers.pose import IntermediateDirectionGains, intermediate_direction
+    from diffwmr.references import Pose
+
+    return _pose_setup(
+        "3.4",
+        "reference pose via an intermediate direction",
+        intermediate_direction(),
+        IntermediateDirectionGains(Kv=0.8, Kw=5.0, r=0.2),
+        _START_3_3,
+        Pose(4.0, 4.0, 0.0),
+        15.0,
+    )
+
+
+@book_example("3.5")
+def _example_3_5():
+    """Along a line and a circle: ``a_max = 5``, ``v_max = 0.4``, accuracy ``v_max Ts``,
+    curve zone 0.6, ``R = 0.297`` (the book gives no heading gain: ``K = 5`` as in Ex. 3.3).
+    """
+    from diffwmr.controllers.pose import LineCircleGains, line_circle
+    from diffwmr.references import Pose
+
+    return _pose_setup(
+        "3.5",
+        "reference pose along a line and a circular arc",
+        line_circle(dt=0.03),
+        LineCircleGains(K=5.0, R=0.297, curve_zone=0.6, v_max=0.4, a_max=5.0),
+        _START_3_3,
+        Pose(4.0, 4.0, 0.0),
+        15.0,
+    )
+
+
+@book_example("3.6")
+def _example_3_6():
+    """Line segments through (3,0) (6,4) (3,4) (3,1) (0,3) from (5, 1, 0.6π):
+    ``K1 = 5``, ``K2 = 3``, ``V0 = 0.4``, 30 s.
+    """
+    from diffwmr.controllers.path import LineSegmentsGains, line_segments
+    from diffwmr.references import Waypoints
+
+    points = ((3.0, 0.0), (6.0, 4.0), (3.0, 4.0), (3.0, 1.0), (0.0, 3.0))
+    return _pose_setup(
+        "3.6",
+        "following line segments",
+        line_segments(),
+        LineSegmentsGains(K1=5.0, K2=3.0, V0=0.4),
+        (5.0, 1.0, 0.6 * math.pi),
+        Waypoints(points),
+        30.0,
+    )

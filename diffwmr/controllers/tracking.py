@@ -1,5 +1,9 @@
-"""Trajectory tracking (book 3.3): the Lyapunov-based laws of Examples 3.9–3.12.
+"""Trajectory tracking (book 3.3): a moving reference point (Example 3.7), feedback
+linearisation with pole placement (3.24–3.34, Example 3.8) and the Lyapunov-based laws of
+Examples 3.9–3.12.
 
+Lyapunov-based laws
+-------------------
 Every law works on the tracking error in the robot frame
 ``e = (e_x, e_y, e_φ)`` (:func:`~diffwmr.controllers.base.robot_frame_error`) against the
 reference pose ``(x_r, y_r, φ_ref)`` and commands
@@ -24,8 +28,10 @@ from __future__ import annotations
 from typing import Any, NamedTuple
 
 import jax.numpy as jnp
+import numpy as np
 
-from diffwmr._math import safe_norm
+from diffwmr import poles as _poles
+from diffwmr._math import fold_half, safe_atan2, safe_norm, sinc, wrap_angle
 from diffwmr.controllers.base import (
     Controller,
     check_positive,
@@ -70,17 +76,23 @@ def gain_schedule(zeta, g, v_ref, omega_ref):
     return Schedule(K, g * v_ref, K)
 
 
-def _schedule_of(schedule):
+def _constant(gains, ref):
+    del ref
+    return Schedule(gains.Kx, gains.Ky, gains.Kphi)
+
+
+def _scheduled(gains, ref):
+    return gain_schedule(gains.zeta, gains.g, ref.v, ref.omega)
+
+
+def _lyapunov_law(feedback, schedule, defaults, checks, constant=_constant):
+    """A tracking law ``v = v_ref cos e_φ + K_x e_x``, ``ω = ω_ref + feedback(gains, e, K)``.
+
+    ``constant(gains, ref) -> Schedule`` reads the gains of ``schedule="constant"``.
+    """
     if schedule not in SCHEDULES:
         raise ValueError(f"schedule must be one of {SCHEDULES}, got {schedule!r}")
-    if schedule == "scheduled":
-        return lambda gains, ref: gain_schedule(gains.zeta, gains.g, ref.v, ref.omega)
-    return lambda gains, ref: Schedule(gains.Kx, gains.Ky, gains.Kphi)
-
-
-def _lyapunov_law(feedback, schedule, defaults, check):
-    """A tracking law ``v = v_ref cos e_φ + K_x e_x``, ``ω = ω_ref + feedback(gains, e, K)``."""
-    gains_at = _schedule_of(schedule)
+    gains_at = _scheduled if schedule == "scheduled" else constant
 
     def step(gains, state, q, reference, t):
         ref = reference.sample(t)
@@ -90,7 +102,7 @@ def _lyapunov_law(feedback, schedule, defaults, check):
         omega = ref.omega + feedback(gains, e, K)
         return jnp.stack([v, omega]), state
 
-    return Controller(stateless_init, step, defaults[schedule], check=check[schedule])
+    return Controller(stateless_init, step, defaults[schedule], check=checks[schedule])
 
 
 def _check_scheduled(gains):
@@ -117,3 +129,285 @@ def linear_tracking(schedule="scheduled"):
     ``−2ζa`` and ``−ζa ± a√(ζ² − 1)``, ``a = √(ω_ref² + g v_ref²)``.
     """
     return _lyapunov_law(_linear_feedback, schedule, _DEFAULTS, _CHECKS)
+
+
+def _position_part(g, e):
+    return 0.5 * g * (e[0] ** 2 + e[1] ** 2)
+
+
+def lyapunov_nonlinear(gains, e):
+    """Lyapunov function of the nonlinear law (book Example 3.10):
+    ``V = (g/2)(e_x² + e_y²) + e_φ²/2``, with ``V̇ = −g K_x e_x² − K_φ e_φ² ≤ 0``.
+
+    Args:
+        gains: :class:`TrackingGains` (only ``g`` is used).
+        e: (3,) robot-frame error ``(e_x, e_y, e_φ)``.
+    """
+    return _position_part(gains.g, e) + 0.5 * e[2] ** 2
+
+
+def _nonlinear_feedback(gains, e, K):
+    return K.Ky * sinc(e[2]) * e[1] + K.Kphi * e[2]
+
+
+@register("nonlinear_tracking")
+def nonlinear_tracking(schedule="scheduled"):
+    """Nonlinear tracking law (book Example 3.10):
+    ``ω = ω_ref + g v_ref (sin e_φ / e_φ) e_y + K_φ e_φ``.
+
+    Globally stable by :func:`lyapunov_nonlinear` (scheduled gains); ``sin e_φ/e_φ`` is
+    :func:`~diffwmr._math.sinc`, smooth at ``e_φ = 0``.
+    """
+    return _lyapunov_law(_nonlinear_feedback, schedule, _DEFAULTS, _CHECKS)
+
+
+def lyapunov_periodic(gains, e):
+    """Lyapunov function of the periodic law (Example 3.11), derived here:
+    ``V = (g/2)(e_x² + e_y²) + 2 tan²(e_φ/2)``, with
+    ``V̇ = −g K_x e_x² − 4 K_φ tan²(e_φ/2) ≤ 0`` for ``|e_φ| < π``.
+
+    The book's ``e_φ²/2`` is its second-order approximation: with the ``cos⁴(e_φ/2)`` factor
+    of the law, ``V̇`` of ``(g/2)(e_x² + e_y²) + e_φ²/2`` keeps the indefinite cross term
+    ``g v_ref e_y (sin e_φ − e_φ cos⁴(e_φ/2))``, while the heading term ``W`` here solves
+    ``W'(e_φ) cos⁴(e_φ/2) = sin e_φ`` and cancels it.
+
+    Args:
+        gains: :class:`TrackingGains` (only ``g`` is used).
+        e: (3,) robot-frame error ``(e_x, e_y, e_φ)``.
+    """
+    return _position_part(gains.g, e) + 2.0 * jnp.tan(0.5 * e[2]) ** 2
+
+
+def _periodic_feedback(gains, e, K):
+    return K.Ky * jnp.cos(0.5 * e[2]) ** 4 * e[1] + K.Kphi * jnp.sin(e[2])
+
+
+@register("periodic_tracking")
+def periodic_tracking(schedule="scheduled"):
+    """Periodic tracking law (book Example 3.11):
+    ``ω = ω_ref + g v_ref cos⁴(e_φ/2) e_y + K_φ sin e_φ``.
+
+    ``2π``-periodic in ``e_φ``; stable by :func:`lyapunov_periodic` (scheduled gains).
+    """
+    return _lyapunov_law(_periodic_feedback, schedule, _DEFAULTS, _CHECKS)
+
+
+class FourStateGains(NamedTuple):
+    """Design parameters of the four-state law (Example 3.12): ``zeta``, ``g`` as in
+    :class:`TrackingGains`, ``a > 2`` (-) and the positive integer ``n`` (-)."""
+
+    zeta: Any = 0.9
+    g: Any = 85.0
+    a: Any = 10.0
+    n: Any = 2.0
+
+
+class FourStateConstantGains(NamedTuple):
+    """Constant gains of the four-state law: ``Kx`` (= ``K_s``, 1/s), ``Ky`` (1/(m·s)),
+    ``a > 2`` and the positive integer ``n``."""
+
+    Kx: Any = 3.0
+    Ky: Any = 30.0
+    a: Any = 10.0
+    n: Any = 2.0
+
+
+def _check_a_n(gains):
+    a, n = gains.a, gains.n
+    try:
+        a_bad = bool(np.any(np.asarray(a) <= 2))
+    except Exception:  # a tracer: checked where it is concrete
+        a_bad = False
+    if a_bad:
+        raise ValueError(f"gain a must be > 2, got {a!r}")
+    try:
+        n_value = np.asarray(n, dtype=float)
+    except Exception:
+        return
+    if np.any(n_value < 1) or np.any(n_value != np.round(n_value)):
+        raise ValueError(f"gain n must be a positive integer (1, 2, …), got {n!r}")
+
+
+def _check_four_state_scheduled(gains):
+    _check_scheduled(gains)
+    _check_a_n(gains)
+
+
+def _check_four_state_constant(gains):
+    check_positive(gains, "Kx", "Ky")
+    _check_a_n(gains)
+
+
+def lyapunov_four_state(gains, e):
+    """Lyapunov function of the four-state law (Example 3.12), derived here:
+    ``V = (g/2)(e_x² + e_y²) − a e_c / (a + e_c)``, ``e_c = cos e_φ − 1``, with
+    ``V̇ = −g K_x e_x² − K_s e_s² (1 + e_c/a)^{2n−2} ≤ 0`` (``a > 2`` keeps ``1 + e_c/a > 0``).
+
+    The heading term solves ``W'(e_φ) (1 + e_c/a)² = sin e_φ``; it equals ``e_φ²/2`` to second
+    order, the book's ``V``.
+
+    Args:
+        gains: :class:`FourStateGains` (``g`` and ``a`` are used).
+        e: (3,) robot-frame error ``(e_x, e_y, e_φ)``.
+    """
+    e_c = jnp.cos(e[2]) - 1.0
+    return _position_part(gains.g, e) - gains.a * e_c / (gains.a + e_c)
+
+
+def _four_state_feedback(gains, e, K):
+    e_s, e_c = jnp.sin(e[2]), jnp.cos(e[2]) - 1.0
+    shape = 1.0 + e_c / gains.a
+    return K.Ky * e[1] * shape**2 + K.Kphi * e_s * shape ** (2 * gains.n)
+
+
+@register("four_state_tracking")
+def four_state_tracking(schedule="scheduled"):
+    """Four-state tracking law (book Example 3.12): with ``e_s = sin e_φ``,
+    ``e_c = cos e_φ − 1``: ``ω = ω_ref + g v_ref e_y (1 + e_c/a)² + K_s e_s (1 + e_c/a)^{2n}``,
+    ``K_s = K_x``.
+
+    Stable by :func:`lyapunov_four_state` (scheduled gains). With ``schedule="constant"``
+    the gains are :class:`FourStateConstantGains` (``K_s = K_x``, ``g v_ref → K_y``).
+    """
+    defaults = {"scheduled": FourStateGains(), "constant": FourStateConstantGains()}
+    checks = {"scheduled": _check_four_state_scheduled, "constant": _check_four_state_constant}
+    return _lyapunov_law(_four_state_feedback, schedule, defaults, checks, _four_state_constant)
+
+
+def _four_state_constant(gains, ref):
+    del ref
+    return Schedule(gains.Kx, gains.Ky, gains.Kx)  # K_s = K_x in the place of K_φ
+
+
+# --- Moving reference point (Example 3.7) -------------------------------------------------
+
+
+class MovingPointGains(NamedTuple):
+    """Reference-position law aimed at the moving point: speed gain ``K_v`` (1/s) in
+    ``v = K_v D sgn(cos e)``; turn gain ``K_phi`` in ``α = K_phi arctan(tan e)`` (-) or
+    ``ω = K_phi arctan(tan e)`` (1/s)."""
+
+    K_v: Any = 5.0
+    K_phi: Any = 2.0
+
+
+def _check_moving_point(gains):
+    check_positive(gains, "K_v", "K_phi")
+
+
+@register("moving_point")
+def moving_point(drive="ackermann", v_max=0.8):
+    """Chase the moving reference point ``(x_r(t), y_r(t))`` (book Example 3.7, law 3.13).
+
+    ``e = wrap(atan2(y_r − y, x_r − x) − φ)``, ``v = K_v D sgn(cos e)`` clipped to
+    ``|v| ≤ v_max`` (m/s), and ``α = K_phi arctan(tan e)`` (``drive="ackermann"``, the book's;
+    the plant clips ``|α| ≤ alpha_max``) or ``ω = K_phi arctan(tan e)`` (``drive="diff"``).
+    Without feedforward it lags the reference: at steady speed ``D ≈ v_ref / K_v``.
+    """
+    if drive not in ("diff", "ackermann"):
+        raise ValueError(f"drive must be one of ('diff', 'ackermann'), got {drive!r}")
+    if not v_max > 0:
+        raise ValueError(f"v_max must be > 0 (m/s), got {v_max!r}")
+
+    def step(gains, state, q, reference, t):
+        ref = reference.sample(t)
+        dx, dy = ref.x - q[0], ref.y - q[1]
+        e = wrap_angle(safe_atan2(dy, dx) - q[2])
+        v = gains.K_v * safe_norm(dx, dy) * jnp.sign(jnp.cos(e))
+        turn = gains.K_phi * fold_half(e)
+        return jnp.stack([jnp.clip(v, -v_max, v_max), turn]), state
+
+    command = "ackermann" if drive == "ackermann" else "unicycle"
+    return Controller(stateless_init, step, MovingPointGains(), command, check=_check_moving_point)
+
+
+# --- Feedback linearisation (3.24–3.34, Example 3.8) --------------------------------------
+
+
+class FeedbackLinearizationGains(NamedTuple):
+    """State-feedback gains of the two double integrators (book 3.34): ``k1, k3`` (1/s²) on
+    the position errors, ``k2, k4`` (1/s) on the velocity errors; the book's poles ``−2 ± i``
+    on both axes give ``k1 = k3 = 5``, ``k2 = k4 = 4``."""
+
+    k1: Any = 5.0
+    k2: Any = 4.0
+    k3: Any = 5.0
+    k4: Any = 4.0
+
+
+def feedback_linearization_gains(poles_x, poles_y=None):
+    """Gains placing the poles of ``s² + k2 s + k1`` (x axis) and ``s² + k4 s + k3`` (y axis).
+
+    Differentiable in the poles (see :mod:`diffwmr.poles` for complex poles).
+
+    Args:
+        poles_x: (2,) poles of the x-axis error (1/s), real or a conjugate pair.
+        poles_y: (2,) poles of the y-axis error; ``None`` uses ``poles_x``.
+    Returns:
+        :class:`FeedbackLinearizationGains`.
+    """
+    k1, k2 = _poles.double_integrator_gains(poles_x)
+    k3, k4 = _poles.double_integrator_gains(poles_x if poles_y is None else poles_y)
+    return FeedbackLinearizationGains(k1, k2, k3, k4)
+
+
+class SpeedState(NamedTuple):
+    """The state of the ``v̇`` integrator: the speed ``v`` applied at the last step (m/s)."""
+
+    v: Any
+
+
+def _check_feedback_linearization(gains):
+    check_positive(gains, "k1", "k2", "k3", "k4")
+
+
+@register("feedback_linearization")
+def feedback_linearization(dt, v_min=1e-3):
+    """Feedback linearisation with pole placement (book 3.24–3.34, Example 3.8).
+
+    With ``F = [[cos φ, −v sin φ], [sin φ, v cos φ]]``, ``[ẍ; ÿ] = F [v̇; ω]``. The new inputs
+    ``u1 = ẍ_r + k1 (x_r − x) + k2 (ẋ_r − ẋ)``, ``u2 = ÿ_r + k3 (y_r − y) + k4 (ẏ_r − ẏ)``, with
+    ``ẋ = v cos φ``, ``ẏ = v sin φ`` from the measured heading and the integrator's ``v``, give
+    ``[v̇; ω] = F⁻¹ u``: ``v̇ = cos φ u1 + sin φ u2``, ``ω = (−sin φ u1 + cos φ u2)/v``. Each
+    step first updates the integrator, ``v ← v + dt v̇``, then applies ``(v, ω)``. Every error
+    axis then obeys ``ë + k2 ė + k1 e = 0`` (resp. ``k4, k3``). The integrator starts at
+    ``v_ref(0)`` (Example 3.8).
+
+    ``F`` is singular at ``v = 0``: where ``|v| < v_min`` (m/s) the division in ``ω`` uses
+    ``±v_min`` (the sign of ``v``, ``+`` at 0), so ``ω`` stays bounded, finite in value and
+    gradient, while ``v̇`` is unaffected and drives the speed away from 0.
+
+    Args:
+        dt: the sampling time of the ``v`` integrator (s).
+        v_min: speed below which ``F⁻¹`` is regularised (m/s), > 0.
+    """
+    if not dt > 0:
+        raise ValueError(f"dt must be > 0 (s), got {dt!r}")
+    if not v_min > 0:
+        raise ValueError(f"v_min must be > 0 (m/s), got {v_min!r}")
+
+    def init(gains, q0, reference):
+        del gains
+        q0 = jnp.asarray(q0)
+        return SpeedState(jnp.asarray(reference.sample(jnp.zeros((), q0.dtype)).v, q0.dtype))
+
+    def step(gains, state, q, reference, t):
+        ref = reference.sample(t)
+        c, s = jnp.cos(q[2]), jnp.sin(q[2])
+        v = state.v
+        u1 = ref.ddx + gains.k1 * (ref.x - q[0]) + gains.k2 * (ref.dx - v * c)
+        u2 = ref.ddy + gains.k3 * (ref.y - q[1]) + gains.k4 * (ref.dy - v * s)
+        v_dot = c * u1 + s * u2
+        slow = jnp.abs(v) < v_min
+        v_div = jnp.where(slow, jnp.where(v < 0, -v_min, v_min), v)
+        omega = (c * u2 - s * u1) / v_div
+        v = v + dt * v_dot
+        return jnp.stack([v, omega]), SpeedState(v)
+
+    return Controller(
+        init,
+        step,
+        FeedbackLinearizationGains(),
+        dt=dt,
+        check=_check_feedback_linearization,
+    )
