@@ -60,3 +60,13 @@ def smooth_clip(x, lo, hi, sharpness=50.0):
 def smooth_step(x, temperature):
     """Sigmoid ``σ(x / temperature)``: the smooth stand-in for ``x > 0`` used by switching laws."""
     return 0.5 * (1.0 + jnp.tanh(0.5 * x / temperature))
+
+
+def switch(x, temperature=None):
+    """The weight of a switching law: ``[x > 0]`` (0. or 1.) when ``temperature`` is None,
+    else :func:`smooth_step` — the hard law is the limit ``temperature → 0``.
+    """
+    if temperature is None:
+        x = jnp.asarray(x)
+        return (x > 0).astype(jnp.result_type(x.dtype, float))
+    return smooth_step(x, temperature)

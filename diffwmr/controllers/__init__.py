@@ -5,6 +5,8 @@
 
 from diffwmr.controllers import feedforward as _feedforward  # noqa: F401  (registers)
 from diffwmr.controllers import orientation as _orientation  # noqa: F401  (registers)
+from diffwmr.controllers import path as _path  # noqa: F401  (registers)
+from diffwmr.controllers import pose as _pose  # noqa: F401  (registers)
 from diffwmr.controllers import tracking as _tracking  # noqa: F401  (registers)
 from diffwmr.controllers.base import (
     REGISTRY,

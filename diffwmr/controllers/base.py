@@ -91,6 +91,18 @@ def check_positive(gains, *fields):
             raise ValueError(f"gain {field} must be > 0, got {value!r}")
 
 
+def check_nonnegative(gains, *fields):
+    """Raise ValueError unless every named gain field is >= 0 (concrete values only)."""
+    for field in fields:
+        value = getattr(gains, field)
+        try:
+            bad = bool(jnp.any(jnp.asarray(value) < 0))
+        except Exception:  # a tracer: checked where it is concrete
+            continue
+        if bad:
+            raise ValueError(f"gain {field} must be >= 0, got {value!r}")
+
+
 def robot_frame_error(q, q_ref):
     """Tracking error in the robot frame (book 3.3):
     ``e = [[cos φ, sin φ, 0], [−sin φ, cos φ, 0], [0, 0, 1]] (q_ref − q)`` with ``e_φ`` wrapped.
