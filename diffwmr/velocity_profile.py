@@ -1,0 +1,277 @@
+"""The optimal velocity profile along a path (book 3.4, Example 3.17).
+
+A path ``u ↦ (x(u), y(u))`` is driven with ``v = √(x'² + y'²) u̇``; its curvature is
+``κ = (x'y'' − y'x'')/(x'² + y'²)^{3/2}``, the radial acceleration ``a_r = v² κ`` and the
+tangential ``a_t = (x'x'' + y'y'')/√(x'² + y'²) u̇² + √(x'² + y'²) ü``. The profile keeps
+
+    ``(a_t/a_t,max)² + (a_r/a_r,max)² ≤ 1``,
+
+and optionally ``|v| ≤ v_max``, the wheel speeds of a differential drive
+``|v| (1 + |κ| L/2) ≤ v_wheel,max``, and given start/end speeds. At each turn point (a local
+maximum of ``|κ|``) the speed is the limit ``√(a_r,max/|κ|)`` (or the lower speed limit there);
+from every turn point the largest tangential acceleration the ellipse leaves,
+
+    ``ü = ±a_t,max √(1/(x'² + y'²) − (x'² + y'²) κ² u̇⁴/a_r,max²) − (x'x'' + y'y'')/(x'² + y'²) u̇²``,
+
+is integrated forward (+) and backward (−) until the speed limit binds (the piece reaches the
+maximum-speed curve where that curve falls in the direction of integration); the profile is
+the pointwise minimum of all pieces and of the maximum-speed curve, and ``t(u)`` follows.
+
+This is a planning tool, not a controller: it runs once, in NumPy (float64), by forward Euler
+in ``u`` on ``w = u̇²`` (``dw/du = 2ü``) with the step of the book's example. The result is a
+:class:`VelocityProfile`, a time-parametrised reference (a pytree with ``sample(t)`` like
+:mod:`diffwmr.references`), so every tracking controller can follow it.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from diffwmr.references import flat_sample
+
+
+@jax.tree_util.register_pytree_node_class
+class VelocityProfile:
+    """A path driven along its optimal velocity profile; a reference (``sample(t)``).
+
+    Between grid points ``u_k`` the path parameter has the constant ``ü_k`` that joins
+    ``u̇_k`` to ``u̇_{k+1}`` (``u(t)`` is C¹, ``v(t)`` continuous); before ``t = 0`` and after
+    ``total_time`` it moves on with the end values of ``u̇``.
+
+    Attributes:
+        path: the path function ``u -> (x, y)`` or ``(u, params) -> (x, y)`` (static).
+        params: its parameters (a pytree or ``None``).
+        u: (n,) the grid of the path parameter. u_dot: (n,) ``u̇`` on it (1/s).
+        t: (n,) the time at each grid point (s), ``t[0] = 0``.
+        curvature: (n,) ``κ(u)`` (1/m). speed: (n,) ``v(u)`` (m/s).
+        turn_index: (m,) grid indices of the turn points.
+        pieces: (p, n) ``u̇(u)`` of every integrated piece (NaN outside it): for each turn
+            point its forward then its backward piece, then the start and end pieces if given.
+    """
+
+    def __init__(self, path, params, u, u_dot, t, curvature, speed, turn_index, pieces):
+        self.path = path
+        self.params = params
+        self.u, self.u_dot, self.t = u, u_dot, t
+        self.curvature, self.speed = curvature, speed
+        self.turn_index, self.pieces = turn_index, pieces
+
+    @property
+    def total_time(self):
+        """The time to drive the whole path (s)."""
+        return self.t[-1]
+
+    def _point(self, u):
+        return self.path(u) if self.params is None else self.path(u, self.params)
+
+    def parameter(self, t):
+        """The path parameter ``u(t)`` (scalar ``t`` in s); differentiable in ``t``."""
+        u, ud, tk = (jnp.asarray(a) for a in (self.u, self.u_dot, self.t))
+        k = jnp.clip(jnp.searchsorted(tk, t, side="right") - 1, 0, u.shape[0] - 2)
+        tau = t - tk[k]
+        udd = (ud[k + 1] ** 2 - ud[k] ** 2) / (2.0 * (u[k + 1] - u[k]))
+        inside = u[k] + ud[k] * tau + 0.5 * udd * tau**2
+        before = u[0] + ud[0] * t
+        after = u[-1] + ud[-1] * (t - tk[-1])
+        return jnp.where(t < 0, before, jnp.where(t > tk[-1], after, inside))
+
+    def position(self, t):
+        """``(x, y)`` at time ``t`` (s)."""
+        return self._point(self.parameter(t))
+
+    def sample(self, t):
+        """The reference at ``t``: pose, ``v_ref``, ``ω_ref`` by flatness (book 3.16–3.23)."""
+        return flat_sample(self.position, t)
+
+    def tree_flatten(self):
+        children = (self.params, self.u, self.u_dot, self.t, self.curvature, self.speed)
+        return children + (self.turn_index, self.pieces), self.path
+
+    @classmethod
+    def tree_unflatten(cls, path, children):
+        return cls(path, *children)
+
+    def __repr__(self):
+        return (
+            f"VelocityProfile({getattr(self.path, '__name__', self.path)}, "
+            f"{len(self.u)} points, total_time={float(self.total_time):.4f} s)"
+        )
+
+
+def path_geometry(path, u, params=None):
+    """``x', y', x'', y''`` of a path on a grid by automatic differentiation.
+
+    Args:
+        path: ``u -> (x, y)`` or ``(u, params) -> (x, y)``, written with ``jax.numpy``.
+        u: (n,) grid of the path parameter.
+    Returns:
+        Four (n,) NumPy arrays ``(x', y', x'', y'')``.
+    """
+    position = path if params is None else (lambda s: path(s, params))
+    ref = jax.vmap(lambda s: flat_sample(position, s))(jnp.asarray(u, dtype=jnp.float64))
+    return tuple(np.asarray(a, dtype=float) for a in (ref.dx, ref.dy, ref.ddx, ref.ddy))
+
+
+def _turn_points(abs_kappa, rtol=1e-9):
+    """Indices of the local maxima of ``|κ|`` (ends included when not below their neighbour).
+
+    A plateau (equal within ``rtol``, e.g. a circular arc) counts by its two ends, so a circle
+    gives two turn points, not thousands.
+    """
+    k = abs_kappa
+    tol = rtol * k.max()
+    left = np.concatenate([[True], k[1:] >= k[:-1] - tol])
+    right = np.concatenate([k[:-1] >= k[1:] - tol, [True]])
+    peak = left & right & (k > 0)
+    inner = peak.copy()
+    inner[1:-1] = peak[:-2] & peak[1:-1] & peak[2:]
+    inner[[0, -1]] = False
+    return np.flatnonzero(peak & ~inner)
+
+
+def _integrate(w0, starts, direction, geom, w_cap, du, a_r_max, a_t_max):
+    """Pieces ``w = u̇²`` (one per start index, all at once) in ``direction`` (+1 forward:
+    accelerating; −1 backward: decelerating when seen forward in time); NaN where undefined.
+
+    Args:
+        w0: (m,) initial ``u̇²`` (clipped to the limit); starts: (m,) grid indices.
+    Returns:
+        (m, n) pieces.
+    """
+    s2, dot, kappa = geom
+    n, m = len(s2), len(starts)
+    out = np.full((m, n), np.nan)
+    w = np.full(m, np.nan)
+    order = range(n) if direction > 0 else range(n - 1, -1, -1)
+    for k in order:
+        begin = starts == k
+        w[begin] = np.minimum(w0[begin], w_cap[k])
+        out[:, k] = w
+        nxt = k + direction
+        if not 0 <= nxt < n:
+            break
+        radial = s2[k] * kappa[k] * w / a_r_max
+        a_t = a_t_max * np.sqrt(np.maximum(0.0, 1.0 - radial * radial) / s2[k])
+        udd = direction * a_t - dot[k] / s2[k] * w
+        w = np.maximum(0.0, w + 2.0 * direction * du * udd)
+        on_limit = w >= w_cap[nxt]
+        w = np.where(on_limit, w_cap[nxt], w)
+        # the limit falls faster than an accelerating piece may follow: it binds, the piece ends
+        bound = on_limit & (w_cap[nxt] < w_cap[k])
+        out[bound, nxt] = w[bound]
+        w[bound] = np.nan
+    return out
+
+
+def optimal_velocity_profile(
+    path: Callable,
+    u_start: float,
+    u_end: float,
+    *,
+    a_r_max: float,
+    a_t_max: float,
+    step: float = 1e-3,
+    v_max: float | None = None,
+    v_start: float | None = None,
+    v_end: float | None = None,
+    wheel_speed_max: float | None = None,
+    track_width: float | None = None,
+    params: Any = None,
+) -> VelocityProfile:
+    """The fastest speed profile along a path within the acceleration ellipse (book 3.4).
+
+    Args:
+        path: ``u -> (x, y)`` (or ``(u, params) -> (x, y)``) in ``jax.numpy``, smooth, regular
+            (``x'² + y'² > 0``) on ``[u_start, u_end]``.
+        u_start, u_end: the path parameter's range.
+        a_r_max, a_t_max: radial and tangential acceleration limits (m/s²), > 0.
+        step: the integration step in ``u`` (Example 3.17: 0.001); the grid is
+            ``linspace(u_start, u_end, round((u_end − u_start)/step) + 1)``.
+        v_max: optional speed limit (m/s).
+        v_start, v_end: optional speeds at the ends (m/s); otherwise the ends are free.
+        wheel_speed_max: optional rim-speed limit of a differential drive (m/s), with
+            ``track_width`` its ``L`` (m): ``|v| (1 + |κ| L/2) ≤ wheel_speed_max``.
+        params: parameters passed to ``path``.
+    Returns:
+        :class:`VelocityProfile`.
+    Raises:
+        ValueError: bad limits, a singular path, or a profile unbounded somewhere (a straight
+            stretch with no speed limit to bound it).
+    """
+    for name, value in (("a_r_max", a_r_max), ("a_t_max", a_t_max), ("step", step)):
+        if not value > 0:
+            raise ValueError(f"{name} must be > 0, got {value!r}")
+    if not u_end > u_start:
+        raise ValueError(f"u_end must exceed u_start, got {u_start!r}, {u_end!r}")
+    for name, value in (("v_max", v_max), ("wheel_speed_max", wheel_speed_max)):
+        if value is not None and not value > 0:
+            raise ValueError(f"{name} must be > 0 (m/s), got {value!r}")
+    for name, value in (("v_start", v_start), ("v_end", v_end)):
+        if value is not None and not value >= 0:
+            raise ValueError(f"{name} must be >= 0 (m/s), got {value!r}")
+    if (wheel_speed_max is None) != (track_width is None):
+        raise ValueError("wheel_speed_max and track_width (L, m) must be given together")
+    if track_width is not None and not track_width > 0:
+        raise ValueError(f"track_width must be > 0 (m), got {track_width!r}")
+
+    n = max(int(round((u_end - u_start) / step)) + 1, 2)
+    u = np.linspace(u_start, u_end, n)
+    du = u[1] - u[0]
+    dx, dy, ddx, ddy = path_geometry(path, u, params)
+    s2 = dx * dx + dy * dy
+    if not np.all(s2 > 1e-18):
+        raise ValueError("the path must be regular: x'² + y'² > 0 everywhere")
+    kappa = (dx * ddy - dy * ddx) / s2**1.5
+    abs_k = np.abs(kappa)
+    with np.errstate(divide="ignore"):
+        v_cap = np.sqrt(a_r_max / abs_k)
+    if v_max is not None:
+        v_cap = np.minimum(v_cap, v_max)
+    if wheel_speed_max is not None:
+        v_cap = np.minimum(v_cap, wheel_speed_max / (1.0 + 0.5 * abs_k * track_width))
+    w_cap = v_cap**2 / s2
+    geom = (s2, dx * ddx + dy * ddy, kappa)
+
+    turns = _turn_points(abs_k)
+    args = (geom, w_cap, du, a_r_max, a_t_max)
+    pieces = []
+    for direction, extra in ((1, v_start), (-1, v_end)):
+        starts = turns if extra is None else np.append(turns, 0 if direction > 0 else n - 1)
+        w0 = w_cap[starts]
+        if extra is not None:
+            w0[-1] = extra**2 / s2[starts[-1]]
+        pieces.append(_integrate(w0, starts, direction, *args))
+    # rows: forward and backward piece of each turn point, then the start and end pieces
+    forward, backward = pieces
+    m = len(turns)
+    paired = np.stack([forward[:m], backward[:m]], axis=1).reshape(2 * m, n)
+    pieces = np.concatenate([paired, forward[m:], backward[m:]])
+    w = np.minimum(
+        w_cap, np.nanmin(np.where(np.isnan(pieces), np.inf, pieces), axis=0, initial=np.inf)
+    )
+    if not np.all(np.isfinite(w)):
+        raise ValueError(
+            "the speed is unbounded somewhere on the path (no curvature, no speed limit): "
+            "give v_max or end speeds"
+        )
+    u_dot = np.sqrt(w)
+    mean = u_dot[:-1] + u_dot[1:]
+    if np.any(mean <= 0):
+        raise ValueError("the profile stands still on a stretch of the path")
+    t = np.concatenate([[0.0], np.cumsum(2.0 * du / mean)])
+    return VelocityProfile(
+        path,
+        params,
+        u,
+        u_dot,
+        t,
+        kappa,
+        u_dot * np.sqrt(s2),
+        turns,
+        np.sqrt(pieces),
+    )
