@@ -63,6 +63,83 @@ def run_example(args):
 run_example.configure = _example_configure
 
 
+def _montecarlo_configure(p):
+    from diffwmr.montecarlo import PRESETS
+
+    source = p.add_mutually_exclusive_group()
+    source.add_argument(
+        "--config", help="TOML study config (sections study, scenarios, actuator, criteria)"
+    )
+    source.add_argument(
+        "--preset",
+        choices=sorted(PRESETS),
+        help="a built-in study (default: 'default', 100 000 scenarios of Example 3.9)",
+    )
+    p.add_argument("--gains", help='tuning result JSON {"controller": name, "gains": {...}}')
+    p.add_argument("--n", type=int, help="number of scenarios (overrides the config)")
+    p.add_argument("--seed", type=int, help="seed (overrides the config)")
+    p.add_argument("--out", default="out/montecarlo", help="output directory")
+    p.add_argument("--no-plots", action="store_true", help="skip fan.png and metrics.png")
+
+
+@command("montecarlo", "Monte Carlo robustness study: summary.json, metrics.npz, plots")
+def run_montecarlo(args):
+    import json
+
+    import jax
+    import numpy as np
+
+    from diffwmr import montecarlo as mc
+
+    config = mc.load_config(args.config) if args.config else mc.PRESETS[args.preset or "default"]
+    study = mc.study_from_config(config)
+    for flag in ("n", "seed"):
+        if getattr(args, flag) is not None:
+            study = study._replace(**{flag: getattr(args, flag)})
+    gains = mc.load_gains(args.gains, study) if args.gains else study.setup.gains
+    result = mc.run(
+        study.setup,
+        study.spec,
+        n=study.n,
+        seed=study.seed,
+        gains=gains,
+        criteria=study.criteria,
+        chunk_size=study.chunk_size,
+        progress=True,
+    )
+    if jax.process_index() != 0:
+        return
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    summary = {
+        "setup": study.setup.name,
+        "controller": study.controller_name,
+        "gains": {k: float(v) for k, v in gains._asdict().items()},
+        "devices": jax.device_count(),
+        "seconds": result.seconds,
+    } | result.summary()
+    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    np.savez(
+        out / "metrics.npz",
+        index=np.arange(result.n_scenarios),
+        success=result.success,
+        diverged=result.diverged,
+        **result.metrics,
+    )
+    if not args.no_plots:
+        mc.plot_study(result, study.setup, study.spec, out, gains=gains)
+    lo, hi = summary["success_ci"]
+    print(
+        f"{result.n_scenarios} scenarios of {study.setup.name} ({study.controller_name}) in "
+        f"{result.seconds:.1f} s on {jax.device_count()} device(s): success "
+        f"{summary['success_rate']:.2%} [{lo:.2%}, {hi:.2%}], {summary['n_failures']} failures "
+        f"({summary['n_diverged']} diverged); wrote {out}"
+    )
+
+
+run_montecarlo.configure = _montecarlo_configure
+
+
 def build_parser():
     parser = argparse.ArgumentParser(
         prog="diffwmr",

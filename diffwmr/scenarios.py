@@ -1,29 +1,54 @@
-"""Scenario distributions around a nominal set-up: bad starts, noise, plant/model mismatch.
+"""Scenario distributions around a nominal set-up: bad starts, noise, plant/model mismatch,
+actuator delay and limits, reference perturbation.
 
-Scenario ``i`` of a study with seed ``s`` draws everything from
-``fold_in(key(s), i)``, so a scenario is the same whatever the batch or chunk it is run in.
+A :class:`ScenarioSpec` declares the distribution; :func:`sample_one` draws scenario
+``index`` of the study ``(spec, setup, seed)`` from ``fold_in(key(seed), index)`` alone, so a
+scenario is the same whatever the batch, chunk or device it is run on.
+
+Example:
+    >>> spec = ScenarioSpec(q0_box=(0.1, 0.1, 0.3), measurement_std=(0.01, 0.01, 0.02),
+    ...                     mismatch={"L": 0.1, "r": 0.05}, delay=(0, 3))
+    >>> batch = sample(spec, setup, seed=0, n=1000)          # Scenario with leading axis 1000
+    >>> rollouts = jax.vmap(lambda s: simulate_scenario(setup, setup.gains, s))(batch)
 """
 
 from __future__ import annotations
 
+import numbers
 from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
+from diffwmr.actuators import Actuator, Delay
+from diffwmr.models import DiffDrive
 from diffwmr.simulate import Noise
 
 
 class ScenarioSpec(NamedTuple):
-    """How scenarios vary about the nominal set-up (all spreads default to none).
+    """How scenarios vary about the nominal set-up (every spread defaults to none).
 
     Attributes:
         q0_box: (3,) half-widths of a uniform box about the nominal start (m, m, rad).
-        q0_std: (3,) standard deviations of a Gaussian about the nominal start.
+        q0_std: (3,) standard deviations of a Gaussian about the nominal start (m, m, rad).
         measurement_std: (3,) measurement noise σ per pose component, or ``None``.
-        slip_std: (2,) relative wheel-slip σ on the applied command, or ``None``.
-        mismatch: relative ± half-width of a uniform perturbation of every plant parameter
-            (e.g. 0.1 for ±10 % wheelbase); the controller keeps the nominal model.
+        slip_std: (2,) relative wheel-slip σ on the applied ``(v, ω)``, or ``None``.
+        mismatch: plant parameters off the controller's nominal model, each by a uniform
+            relative factor ``1 ± h``: a float ``h`` for every parameter, or a dict
+            ``{parameter: h}`` such as ``{"L": 0.1, "r": 0.05}`` (±10 % track width, ±5 %
+            wheel radius of a :class:`~diffwmr.DiffDrive`) or ``{"d": 0.1}`` (wheelbase of an
+            :class:`~diffwmr.Ackermann`). The controller keeps the nominal model; a
+            differential drive's commands reach the plant through its wheels
+            (:class:`WheelMismatch`).
+        process_std: (3,) intensity of the Brownian pose disturbance (m/√s, m/√s, rad/√s;
+            :class:`~diffwmr.Noise` ``process``), or ``None``.
+        delay: ``(lo, hi)`` actuator delay in control steps, uniform over the integers
+            ``lo … hi``, or ``None``.
+        actuator: an :class:`~diffwmr.Actuator` (saturation, rate limit, command filter) for
+            every scenario, replacing the set-up's; ``None`` keeps the set-up's.
+        reference: ``{field: h}`` uniform absolute offsets ``± h`` of the reference's fields,
+            e.g. ``{"x0": 0.05, "ax": 0.1}`` for a :class:`~diffwmr.references.FigureEight`.
     """
 
     q0_box: Any = (0.0, 0.0, 0.0)
@@ -31,47 +56,194 @@ class ScenarioSpec(NamedTuple):
     measurement_std: Any = None
     slip_std: Any = None
     mismatch: Any = 0.0
+    process_std: Any = None
+    delay: Any = None
+    actuator: Any = None
+    reference: Any = None
 
 
 class Scenario(NamedTuple):
-    """One scenario: start ``q0`` (3,), the plant ``model``, its ``noise`` and noise ``key``."""
+    """One scenario: start ``q0`` (3,), the plant ``model``, its ``noise`` and noise ``key``,
+    the ``reference`` and ``actuator`` (``None``: the set-up's)."""
 
     q0: Any
     model: Any
     noise: Noise
     key: Any
+    reference: Any = None
+    actuator: Any = None
+
+
+class WheelMismatch(NamedTuple):
+    """A differential drive built differently from the controller's model (book 2.2).
+
+    The command ``(v, ω)`` is turned into wheel rates with the ``nominal`` track width and
+    radius, and the ``plant``'s wheels turn that into its motion:
+    ``v_{R,L} = (r_p / r_n)(v ± ω L_n/2)``, ``(v_p, ω_p) = ((v_R + v_L)/2, (v_R − v_L)/L_p)``.
+    """
+
+    nominal: DiffDrive
+    plant: DiffDrive
+
+    command = "unicycle"
+
+    def derivative(self, q, u):
+        """Pose derivative of the plant for the commanded ``u`` (2,) ``(v, ω)``."""
+        scale = self.plant.r / self.nominal.r
+        v_right, v_left = self.nominal.wheel_speeds(u[0], u[1])
+        v, omega = self.plant.from_wheel_speeds(scale * v_right, scale * v_left)
+        return self.plant.derivative(q, jnp.stack([v, omega]))
+
+    def from_unicycle(self, u):
+        return u
+
+    def limit(self, u):
+        return self.plant.limit(u)
+
+
+def _vector(name, value, n):
+    value = np.asarray(value, dtype=float)
+    if value.shape != (n,) or not np.all(np.isfinite(value)) or np.any(value < 0):
+        raise ValueError(f"{name} must be {n} finite numbers ≥ 0, got {value.tolist()!r}")
+    return value
+
+
+def _fields_of(tree, what):
+    fields = getattr(tree, "_fields", None)
+    if fields is None:
+        raise ValueError(f"{what} must be a NamedTuple to perturb its fields by name")
+    return fields
+
+
+def _mismatch(spec, model):
+    """``{field: h}`` of the plant parameters to perturb (validated)."""
+    fields = _fields_of(model, "the model")
+    if isinstance(spec.mismatch, numbers.Real):
+        spreads = dict.fromkeys(fields, float(spec.mismatch))
+    elif isinstance(spec.mismatch, dict):
+        spreads = dict(spec.mismatch)
+    else:
+        raise ValueError(f"mismatch must be a number or a dict, got {spec.mismatch!r}")
+    for name, h in spreads.items():
+        if name not in fields:
+            raise ValueError(f"mismatch parameter {name!r} is not one of {list(fields)}")
+        if not isinstance(h, numbers.Real) or not 0 <= h < 1:
+            raise ValueError(f"mismatch[{name!r}] must be in [0, 1), got {h!r}")
+    return {name: h for name, h in spreads.items() if h > 0}
+
+
+def _reference_offsets(spec, reference):
+    if not spec.reference:
+        return {}
+    fields = _fields_of(reference, "the reference")
+    for name, h in spec.reference.items():
+        if name not in fields or isinstance(getattr(reference, name), bool):
+            numeric = [f for f in fields if not isinstance(getattr(reference, f), bool)]
+            raise ValueError(f"reference field {name!r} is not one of {numeric}")
+        if not isinstance(h, numbers.Real) or h < 0:
+            raise ValueError(f"reference[{name!r}] must be a number ≥ 0, got {h!r}")
+    return dict(spec.reference)
+
+
+def _delay_range(spec):
+    if spec.delay is None:
+        return None
+    lo, hi = spec.delay
+    if not all(isinstance(x, numbers.Integral) for x in (lo, hi)) or not 0 <= lo <= hi:
+        raise ValueError(f"delay must be (lo, hi) integers with 0 ≤ lo ≤ hi, got {spec.delay!r}")
+    return int(lo), int(hi)
+
+
+def check(spec, setup):
+    """Raise ValueError naming the first entry of ``spec`` that ``setup`` cannot take."""
+    _vector("q0_box", spec.q0_box, 3)
+    _vector("q0_std", spec.q0_std, 3)
+    for name, n in (("measurement_std", 3), ("slip_std", 2), ("process_std", 3)):
+        if getattr(spec, name) is not None:
+            _vector(name, getattr(spec, name), n)
+    _mismatch(spec, setup.model)
+    _reference_offsets(spec, setup.reference)
+    _delay_range(spec)
+    if spec.actuator is not None and not isinstance(spec.actuator, Actuator):
+        raise ValueError(f"actuator must be a diffwmr.Actuator, got {spec.actuator!r}")
 
 
 def sample_one(spec, setup, seed, index):
-    """Scenario number ``index`` of the study ``(spec, setup, seed)``."""
+    """Scenario number ``index`` of the study ``(spec, setup, seed)``.
+
+    Args:
+        spec: a :class:`ScenarioSpec` (concrete: it shapes the computation).
+        setup: the nominal :class:`~diffwmr.Setup`.
+        seed: integer seed of the study.
+        index: scenario index (an integer, may be traced).
+    """
     key = jax.random.fold_in(jax.random.key(seed), index)
-    k_box, k_gauss, k_model, k_noise = jax.random.split(key, 4)
-    q0 = jnp.asarray(setup.q0, dtype=jnp.result_type(float))
-    box = jnp.asarray(spec.q0_box, q0.dtype)
-    q0 = q0 + box * jax.random.uniform(k_box, (3,), q0.dtype, -1.0, 1.0)
-    q0 = q0 + jnp.asarray(spec.q0_std, q0.dtype) * jax.random.normal(k_gauss, (3,), q0.dtype)
-    leaves, treedef = jax.tree_util.tree_flatten(setup.model)
-    factors = 1.0 + spec.mismatch * jax.random.uniform(k_model, (len(leaves),), q0.dtype, -1.0, 1.0)
-    model = jax.tree_util.tree_unflatten(
-        treedef, [jnp.asarray(leaf, q0.dtype) * f for leaf, f in zip(leaves, factors)]
-    )
+    k_box, k_gauss, k_model, k_noise, k_delay, k_ref = jax.random.split(key, 6)
+    dtype = jnp.result_type(float)
+    q0 = jnp.asarray(setup.q0, dtype)
+    q0 = q0 + jnp.asarray(spec.q0_box, dtype) * jax.random.uniform(k_box, (3,), dtype, -1.0, 1.0)
+    q0 = q0 + jnp.asarray(spec.q0_std, dtype) * jax.random.normal(k_gauss, (3,), dtype)
+
+    nominal = setup.model
+    spreads = _mismatch(spec, nominal)
+    model = nominal
+    if spreads:
+        draws = jax.random.uniform(k_model, (len(nominal._fields),), dtype, -1.0, 1.0)
+        model = type(nominal)(
+            *(
+                jnp.asarray(getattr(nominal, f), dtype) * (1.0 + spreads.get(f, 0.0) * draw)
+                for f, draw in zip(nominal._fields, draws)
+            )
+        )
+        if isinstance(nominal, DiffDrive):
+            model = WheelMismatch(nominal, model)
+
+    reference = None
+    offsets = _reference_offsets(spec, setup.reference)
+    if offsets:
+        fields = setup.reference._fields
+        draws = jax.random.uniform(k_ref, (len(fields),), dtype, -1.0, 1.0)
+        reference = setup.reference._replace(
+            **{
+                f: getattr(setup.reference, f) + h * draws[fields.index(f)]
+                for f, h in offsets.items()
+            }
+        )
+
+    actuator = spec.actuator
+    if actuator is not None:
+        actuator = Actuator(*(None if x is None else jnp.asarray(x, dtype) for x in actuator[:3]))
+    delays = _delay_range(spec)
+    if delays is not None:
+        base = actuator or setup.options.get("actuator") or Actuator()
+        steps = jax.random.randint(k_delay, (), delays[0], delays[1] + 1)
+        actuator = base._replace(delay=Delay(steps, delays[1]))
+
+    as_array = lambda x: None if x is None else jnp.asarray(x, dtype)
     noise = Noise(
-        measurement=None if spec.measurement_std is None else jnp.asarray(spec.measurement_std),
-        slip=None if spec.slip_std is None else jnp.asarray(spec.slip_std),
+        measurement=as_array(spec.measurement_std),
+        slip=as_array(spec.slip_std),
+        process=as_array(spec.process_std),
     )
-    return Scenario(q0=q0, model=model, noise=noise, key=k_noise)
+    return Scenario(q0, model, noise, k_noise, reference, actuator)
 
 
 def sample(spec, setup, seed, n, start=0):
     """Scenarios ``start … start+n−1`` as one batched :class:`Scenario` (leading axis n)."""
+    check(spec, setup)
     indices = jnp.arange(start, start + n)
-    return jax.vmap(lambda i: sample_one(spec, setup, seed, i))(indices)
+    return jax.jit(jax.vmap(lambda i: sample_one(spec, setup, seed, i)))(indices)
 
 
 def simulate_scenario(setup, gains, scenario):
     """Run ``setup`` with ``gains`` in one scenario: the plant is the scenario's model, the
     controller keeps the set-up's nominal model. Vmap over ``scenario`` for a batch."""
     has_noise = any(x is not None for x in scenario.noise)
+    overrides = {}
+    if scenario.reference is not None:
+        overrides["reference"] = scenario.reference
+    if scenario.actuator is not None:
+        overrides["actuator"] = scenario.actuator
     return setup.run(
         gains=gains,
         q0=scenario.q0,
@@ -79,4 +251,5 @@ def simulate_scenario(setup, gains, scenario):
         controller_model=setup.options.get("controller_model", setup.model),
         noise=scenario.noise if has_noise else None,
         key=scenario.key if has_noise else None,
+        **overrides,
     )
