@@ -15,7 +15,7 @@ from typing import Any, NamedTuple
 
 import jax.numpy as jnp
 
-from diffwmr._math import fold_half, safe_atan2, safe_norm, switch, wrap_angle
+from diffwmr._math import fold_half, safe_atan2, safe_div, safe_norm, switch, wrap_angle
 from diffwmr.controllers.base import (
     Controller,
     check_nonnegative,
@@ -259,7 +259,8 @@ class LineCircleGains(NamedTuple):
     """Parameters of the line + circle law (book 3.2.3, Fig. 3.10, Example 3.5).
 
     Attributes:
-        K: heading feedback gain (1/s). The book gives none for Example 3.5; 5 is Example 3.3's.
+        K: heading feedback gain (1/s). The book gives none for Example 3.5; see
+            :func:`line_circle` for why 20.
         R: arc radius (m), e.g. the car's minimum turning radius.
         curve_zone: diameter (m) of the disc about the circle centre inside which the robot
             drives on the arc (must exceed ``2R``).
@@ -267,7 +268,7 @@ class LineCircleGains(NamedTuple):
         a_max: acceleration and braking (m/s²).
     """
 
-    K: Any = 5.0
+    K: Any = 20.0
     R: Any = 0.297
     curve_zone: Any = 0.6
     v_max: Any = 0.4
@@ -282,13 +283,15 @@ class LineCircleState(NamedTuple):
 
 
 class LineCircleGeometry(NamedTuple):
-    """The line + circle path from the robot to a goal pose (scalars, m and rad).
+    """The line + circle path from the robot to a goal pose (scalars, m, rad and 1/m).
 
     Attributes:
-        cx, cy: circle centre; side: +1 (arc driven counter-clockwise) or −1 (clockwise).
+        cx, cy: centre of the circle of radius ``R``; side: +1 (arc driven counter-clockwise)
+            or −1 (clockwise).
         distance: robot–centre distance ``l``.
         xt, yt: tangent point; phi_t: direction of the tangent line from the robot to it.
-        phi_tang: direction of the arc (in driving direction) at the robot's angle.
+        phi_tang: heading, at the robot, of the arc recomputed through the robot.
+        curvature: signed curvature of that arc (+ counter-clockwise); ``1/R`` on the circle.
     """
 
     cx: Any
@@ -299,6 +302,7 @@ class LineCircleGeometry(NamedTuple):
     yt: Any
     phi_t: Any
     phi_tang: Any
+    curvature: Any
 
 
 def line_circle_geometry(q, goal, R):
@@ -313,25 +317,33 @@ def line_circle_geometry(q, goal, R):
     ``ψ`` the bearing of the centre and ``α = arcsin(R/l)``). Inside the circle (``l ≤ R``) the
     tangent degenerates to the bearing ``ψ ∓ π/2``, finite in value and gradient.
 
+    The arc, recomputed through the robot's position (book: "the robot is always on the
+    reference straight line or on the reference circle"), is the circle through the robot and
+    the goal tangent to the goal heading: with ``θ_c`` the bearing of the goal and ``D`` its
+    distance, its heading at the robot is ``φ_tang = 2 θ_c − φ_ref`` (a chord makes equal
+    angles with the arc at both ends) and its curvature ``2 sin(φ_ref − θ_c)/D``; on the
+    circle of radius ``R`` these are the circle's tangent and ``±1/R``.
+
     Args:
         q: (3,) robot pose; goal: ``(x, y, φ)`` of the goal pose; R: radius (m).
     """
     gx, gy, gphi = goal
     fx, fy = jnp.cos(gphi), jnp.sin(gphi)
-    cross = fx * (q[1] - gy) - fy * (q[0] - gx)
-    side = jnp.where(cross >= 0, 1.0, -1.0)
+    wx, wy = gx - q[0], gy - q[1]
+    side = jnp.where(fy * wx - fx * wy >= 0, 1.0, -1.0)
     cx, cy = gx - side * R * fy, gy + side * R * fx
     ux, uy = cx - q[0], cy - q[1]
     distance = safe_norm(ux, uy)
     h2 = distance * distance - R * R
     outside = h2 > 0
     tangent_length = jnp.where(outside, jnp.sqrt(jnp.where(outside, h2, 1.0)), 0.0)
-    psi = safe_atan2(uy, ux)
-    phi_t = wrap_angle(psi - side * jnp.arctan2(R, tangent_length))
+    phi_t = wrap_angle(safe_atan2(uy, ux) - side * jnp.arctan2(R, tangent_length))
     xt = q[0] + tangent_length * jnp.cos(phi_t)
     yt = q[1] + tangent_length * jnp.sin(phi_t)
-    phi_tang = wrap_angle(psi + jnp.pi + side * 0.5 * jnp.pi)
-    return LineCircleGeometry(cx, cy, side, distance, xt, yt, phi_t, phi_tang)
+    theta_c = safe_atan2(wy, wx)
+    phi_tang = wrap_angle(2.0 * theta_c - gphi)
+    curvature = safe_div(2.0 * jnp.sin(gphi - theta_c), safe_norm(wx, wy))
+    return LineCircleGeometry(cx, cy, side, distance, xt, yt, phi_t, phi_tang, curvature)
 
 
 def _check_line_circle(gains):
@@ -353,8 +365,15 @@ def line_circle(dt, temperature=None):
 
     The path (:func:`line_circle_geometry`) is recomputed every step from the current pose, so
     the robot is always on its reference line or circle. Phase 1 (on the line) drives to the
-    tangent point, ``ω = K wrap(φ_t − φ)``. Phase 2 (on the arc) adds the feedforward of the
-    arc, ``ω = ±v/R + K wrap(φ_tang − φ)`` (+ counter-clockwise, − clockwise).
+    tangent point, ``ω = K wrap(φ_t − φ)``. Phase 2 (on the arc) adds the arc's feedforward,
+    ``ω = v/R + K wrap(φ_tang − φ)``, where ``1/R`` and ``φ_tang`` are the signed curvature
+    and the heading at the robot of the arc recomputed through the robot (equal to ``±1/R``
+    and the circle's tangent on the designed circle). Recomputing the arc through the robot
+    keeps it aimed at the goal: on the fixed circle the Euler steps (each chord leaves the
+    circle outward) push the robot off the arc, it misses the goal by more than the accuracy
+    and goes round again. Following the recomputed arc, the heading error ``e`` obeys
+    ``ė = (2v/s − K) e`` at the distance ``s`` to go, so ``K`` must be large: the default
+    ``K = 20`` keeps it stable down to ``s = 2 v_max/K = 4 cm`` (the book gives no gain).
 
     Curve zone (our reading of Example 3.5, "curve zone 0.6", ``R = 0.297``): the phase is
     decided every step from the recomputed path — phase 2 while the robot is within
@@ -392,7 +411,7 @@ def line_circle(dt, temperature=None):
         )
         on_arc = switch(0.5 * gains.curve_zone - geo.distance, temperature)
         omega_line = gains.K * wrap_angle(geo.phi_t - q[2])
-        omega_arc = geo.side * v / gains.R + gains.K * wrap_angle(geo.phi_tang - q[2])
+        omega_arc = v * geo.curvature + gains.K * wrap_angle(geo.phi_tang - q[2])
         omega = (1.0 - braking) * _blend(on_arc, omega_arc, omega_line)
         return jnp.stack([v, omega]), LineCircleState(v, braking)
 
