@@ -1,0 +1,84 @@
+"""Per-scenario metrics: closed forms on hand-made rollouts."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from diffwmr import metrics
+from diffwmr.metrics import Criteria
+from diffwmr.references import Pose
+from diffwmr.simulate import Rollout
+
+GOAL = Pose(0.0, 0.0, 0.0)
+DT = 0.5
+
+
+def _rollout(x, heading=None, u=None):
+    """A rollout along the x axis with position error |x| to the goal at the origin."""
+    x = jnp.asarray(x, float)
+    n = x.shape[0]
+    heading = jnp.zeros(n) if heading is None else jnp.asarray(heading, float)
+    q = jnp.stack([x, jnp.zeros(n), heading], axis=-1)
+    u = jnp.zeros((n - 1, 2)) if u is None else jnp.asarray(u, float)
+    return Rollout(jnp.arange(n) * DT, q, u)
+
+
+def test_errors_rms_max_final_closed_form():
+    r = _rollout([3.0, -4.0, 0.0, 1.0], heading=[0.0, 0.0, 0.0, -0.25])
+    np.testing.assert_allclose(metrics.rms_error(r, GOAL), np.sqrt((9 + 16 + 0 + 1) / 4))
+    np.testing.assert_allclose(metrics.max_error(r, GOAL), 4.0)
+    pos, head = metrics.final_pose_error(r, GOAL)
+    np.testing.assert_allclose([pos, head], [1.0, 0.25])
+
+
+@pytest.mark.parametrize(
+    "x, expected",
+    [
+        ([0.5, 0.3, 0.01, 0.2, 0.01, 0.0], 4 * DT),  # last excursion at k = 3
+        ([0.01, 0.0, 0.02], 0.0),  # always inside
+        ([0.5, 0.0, 0.0, 0.3], np.inf),  # outside at the end: never settled
+        ([0.5, np.nan, 0.0], 2 * DT),  # a non-finite error counts as outside
+    ],
+)
+def test_settling_time(x, expected):
+    assert float(metrics.settling_time(_rollout(x), GOAL, 0.05)) == expected
+
+
+def test_saturation_time_counts_steps_with_any_channel_at_its_limit():
+    u = [[1.0, 0.0], [0.5, -2.0], [0.2, 0.1], [-1.0, 2.0], [0.3, 1.99]]
+    r = _rollout(np.zeros(6), u=u)
+    assert float(metrics.saturation_time(r, (1.0, 2.0))) == 3 * DT
+    assert float(metrics.saturation_time(r, (np.inf, 2.0))) == 2 * DT
+
+
+def test_success_needs_the_tolerance_from_the_settle_time_on():
+    r = _rollout([0.5, 0.3, 0.04, 0.01, 0.03], heading=[0, 0, 0, 0, 0.2])
+    at = lambda **kw: bool(metrics.scenario_metrics(r, GOAL, Criteria(**kw)).success)
+    assert at(tolerance=0.05, settle_time=2 * DT)
+    assert not at(tolerance=0.05, settle_time=1 * DT)
+    assert not at(tolerance=0.035, settle_time=2 * DT)
+    assert not at(tolerance=0.05, settle_time=2 * DT, heading_tolerance=0.1)
+    assert at(tolerance=0.05, settle_time=2 * DT, heading_tolerance=0.3)
+
+
+def test_divergence_is_a_failure():
+    crit = Criteria(tolerance=0.1, settle_time=0.0, bound=2.0)
+    ok = metrics.scenario_metrics(_rollout([0.05, 0.0, 0.01]), GOAL, crit)
+    assert bool(ok.success) and not bool(ok.diverged)
+    for x in ([0.05, 2.5, 0.01], [0.05, np.nan, 0.01], [0.05, np.inf, 0.0]):
+        m = metrics.scenario_metrics(_rollout(x), GOAL, crit)
+        assert bool(m.diverged) and not bool(m.success)
+    nan_u = _rollout([0.0, 0.0, 0.0], u=[[0.0, 0.0], [np.nan, 0.0]])
+    assert bool(metrics.scenario_metrics(nan_u, GOAL, crit).diverged)
+
+
+def test_scenario_metrics_vmaps_like_a_loop():
+    xs = jnp.array([[0.5, 0.1, 0.0], [0.2, 0.04, 0.0], [0.0, 3.0, 0.0]])
+    crit = Criteria(tolerance=0.05, settle_time=DT, bound=2.0, u_max=(1.0, 1.0))
+    batched = jax.vmap(lambda x: metrics.scenario_metrics(_rollout(x), GOAL, crit))(xs)
+    for i, x in enumerate(xs):
+        one = metrics.scenario_metrics(_rollout(x), GOAL, crit)
+        for a, b in zip(batched, one):
+            np.testing.assert_array_equal(a[i], b)
+    np.testing.assert_array_equal(batched.success, [False, True, False])
