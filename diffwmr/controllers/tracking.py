@@ -52,7 +52,7 @@ class TrackingGains(NamedTuple):
 
 
 class ConstantTrackingGains(NamedTuple):
-    """Constant gains (the book's alternative): ``Kx`` (1/s), ``Ky`` (1/m·s), ``Kphi`` (1/s)."""
+    """Constant gains (the book's alternative): ``Kx`` (1/s), ``Ky`` (1/(m·s)), ``Kphi`` (1/s)."""
 
     Kx: Any = 3.0
     Ky: Any = 30.0
@@ -71,6 +71,12 @@ def gain_schedule(zeta, g, v_ref, omega_ref):
     """The book's schedule: ``K_x = K_φ = 2ζ√(ω_ref² + g v_ref²)``, ``K_y = g v_ref``.
 
     Finite in value and gradient where the reference stands still (``v_ref = ω_ref = 0``).
+
+    Args:
+        zeta: damping (-), > 0; g: (1/m²), > 0.
+        v_ref: reference speed (m/s); omega_ref: reference yaw rate (rad/s).
+    Returns:
+        :class:`Schedule` ``(Kx, Ky, Kphi)``.
     """
     K = 2.0 * zeta * safe_norm(omega_ref, jnp.sqrt(g) * v_ref)
     return Schedule(K, g * v_ref, K)
@@ -194,7 +200,8 @@ def periodic_tracking(schedule="scheduled"):
 
 class FourStateGains(NamedTuple):
     """Design parameters of the four-state law (Example 3.12): ``zeta``, ``g`` as in
-    :class:`TrackingGains`, ``a > 2`` (-) and the positive integer ``n`` (-)."""
+    :class:`TrackingGains`, ``a > 2`` (-) and the positive integer ``n`` (-), held as an
+    integer-valued float so the gains stay one differentiable pytree."""
 
     zeta: Any = 0.9
     g: Any = 85.0
@@ -257,6 +264,7 @@ def lyapunov_four_state(gains, e):
 def _four_state_feedback(gains, e, K):
     e_s, e_c = jnp.sin(e[2]), jnp.cos(e[2]) - 1.0
     shape = 1.0 + e_c / gains.a
+    # K.Kphi is K_s = K_x under both schedules
     return K.Ky * e[1] * shape**2 + K.Kphi * e_s * shape ** (2 * gains.n)
 
 
@@ -303,6 +311,9 @@ def moving_point(drive="ackermann", v_max=0.8):
     ``|v| ≤ v_max`` (m/s), and ``α = K_phi arctan(tan e)`` (``drive="ackermann"``, the book's;
     the plant clips ``|α| ≤ alpha_max``) or ``ω = K_phi arctan(tan e)`` (``drive="diff"``).
     Without feedforward it lags the reference: at steady speed ``D ≈ v_ref / K_v``.
+
+    Unlike ``reference_position(upgraded=True, drive="ackermann")`` the steering is not
+    flipped while reversing: this is the book's Example 3.7 law as written.
     """
     if drive not in ("diff", "ackermann"):
         raise ValueError(f"drive must be one of ('diff', 'ackermann'), got {drive!r}")
