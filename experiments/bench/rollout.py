@@ -1,0 +1,309 @@
+"""Rollout benchmarks (issue 8): forward speed, gradient cost, long-horizon memory, compile
+time and the fraction of the machine's peak, for the book's Example 3.9 law (linear tracking
+on the figure eight), float32.
+
+Every speed is reported as a ratio against a baseline run in this same process: the same law
+NumPy-vectorised over the batch, and a plain-Python loop. Run:
+
+    python -m experiments.bench.rollout [--quick]
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import diffwmr as dw
+from diffwmr.references import FigureEight
+
+STEPS, DT = 1000, 0.033
+ZETA, G = 0.9, 85.0
+
+
+def _best_time(fn, repeats=3):
+    best = math.inf
+    for _ in range(repeats):
+        start = time.perf_counter()
+        jax.block_until_ready(fn())
+        best = min(best, time.perf_counter() - start)
+    return best
+
+
+def starts(n, seed=0):
+    rng = np.random.default_rng(seed)
+    q0 = np.array([1.1, 0.8, 0.0]) + rng.uniform(-1, 1, (n, 3)) * np.array([0.2, 0.2, 0.5])
+    return q0.astype(np.float32)
+
+
+# --- baselines: the same law, written without diffwmr -----------------------------------
+
+
+def figure_eight_numpy(t):
+    w = 2 * np.pi / 30
+    x, y = 1.1 + 0.7 * np.sin(w * t), 0.9 + 0.7 * np.sin(2 * w * t)
+    dx, dy = 0.7 * w * np.cos(w * t), 1.4 * w * np.cos(2 * w * t)
+    ddx, ddy = -0.7 * w**2 * np.sin(w * t), -2.8 * w**2 * np.sin(2 * w * t)
+    v = np.hypot(dx, dy)
+    return x, y, np.arctan2(dy, dx), v, (dx * ddy - dy * ddx) / v**2
+
+
+def rollout_numpy(q0, steps=STEPS, dt=DT, dtype=np.float32):
+    """Book 3.9 law vectorised over the batch with NumPy (float32)."""
+    x, y, phi = (q0[:, i].astype(dtype) for i in range(3))
+    for k in range(steps):
+        xr, yr, pr, vr, wr = (dtype(c) for c in figure_eight_numpy(k * dt))
+        c, s = np.cos(phi), np.sin(phi)
+        ex = c * (xr - x) + s * (yr - y)
+        ey = -s * (xr - x) + c * (yr - y)
+        ep = (pr - phi + np.pi) % (2 * np.pi) - np.pi
+        gain = dtype(2 * ZETA) * np.sqrt(wr * wr + dtype(G) * vr * vr)
+        v = vr * np.cos(ep) + gain * ex
+        w = wr + dtype(G) * vr * ey + gain * ep
+        x, y = x + dt * v * c, y + dt * v * s
+        phi = (phi + dt * w + np.pi) % (2 * np.pi) - np.pi
+    return np.stack([x, y, phi], axis=-1)
+
+
+def rollout_python(q0, steps=STEPS, dt=DT):
+    """Book 3.9 law in plain Python, one scenario after another."""
+    out = []
+    for x, y, phi in q0.tolist():
+        for k in range(steps):
+            xr, yr, pr, vr, wr = (float(c) for c in figure_eight_python(k * dt))
+            c, s = math.cos(phi), math.sin(phi)
+            ex = c * (xr - x) + s * (yr - y)
+            ey = -s * (xr - x) + c * (yr - y)
+            ep = (pr - phi + math.pi) % (2 * math.pi) - math.pi
+            gain = 2 * ZETA * math.sqrt(wr * wr + G * vr * vr)
+            v = vr * math.cos(ep) + gain * ex
+            w = wr + G * vr * ey + gain * ep
+            x, y = x + dt * v * c, y + dt * v * s
+            phi = (phi + dt * w + math.pi) % (2 * math.pi) - math.pi
+        out.append((x, y, phi))
+    return np.array(out)
+
+
+def figure_eight_python(t):
+    w = 2 * math.pi / 30
+    dx, dy = 0.7 * w * math.cos(w * t), 1.4 * w * math.cos(2 * w * t)
+    ddx, ddy = -0.7 * w**2 * math.sin(w * t), -2.8 * w**2 * math.sin(2 * w * t)
+    v = math.hypot(dx, dy)
+    return (
+        1.1 + 0.7 * math.sin(w * t),
+        0.9 + 0.7 * math.sin(2 * w * t),
+        math.atan2(dy, dx),
+        v,
+        (dx * ddy - dy * ddx) / v**2,
+    )
+
+
+# --- diffwmr ----------------------------------------------------------------------------
+
+
+def law():
+    ctrl = dw.controllers.make("linear_tracking")
+    return ctrl, ctrl.default_gains._replace(zeta=jnp.float32(ZETA), g=jnp.float32(G))
+
+
+def diffwmr_final_poses(steps=STEPS, **options):
+    ctrl, _ = law()
+    return jax.jit(
+        lambda gains, q0: dw.simulate(
+            dw.DiffDrive(), ctrl, gains, q0, FigureEight(), dt=DT, steps=steps, **options
+        ).q[..., -1, :]
+    )
+
+
+def tracking_cost(steps=STEPS, **options):
+    ctrl, _ = law()
+
+    def cost(gains, q0):
+        r = dw.simulate(
+            dw.DiffDrive(), ctrl, gains, q0, FigureEight(), dt=DT, steps=steps, **options
+        )
+        ref = jax.vmap(FigureEight().sample)(r.t)
+        return jnp.mean((r.q[..., 0] - ref.x) ** 2 + (r.q[..., 1] - ref.y) ** 2)
+
+    return cost
+
+
+def bench_forward(batches, python_batch):
+    _, gains = law()
+    run = diffwmr_final_poses()
+    rows = []
+    for n in batches:
+        q0 = jnp.asarray(starts(n))
+        run(gains, q0).block_until_ready()
+        t_jax = _best_time(lambda: run(gains, q0))
+        rate = n * STEPS / t_jax
+        q0_np = starts(n)
+        t_np = _best_time(lambda: rollout_numpy(q0_np), repeats=1 if n > 4096 else 3)
+        rows.append((n, rate, n * STEPS / t_np))
+    q0_py = starts(python_batch)
+    t_py = _best_time(lambda: rollout_python(q0_py), repeats=1)
+    py_rate = python_batch * STEPS / t_py
+    # Same law, same numbers: the baselines are checks as well as timings.
+    agree = np.abs(np.asarray(run(gains, jnp.asarray(q0_py))) - rollout_numpy(q0_py)).max()
+    return rows, py_rate, agree
+
+
+def bench_gradient(n):
+    _, gains = law()
+    q0 = jnp.asarray(starts(n))
+    cost = tracking_cost()
+    forward = jax.jit(cost)
+    reverse = jax.jit(jax.value_and_grad(cost))
+    fwd_mode = jax.jit(jax.jacfwd(cost))
+    for f in (forward, reverse, fwd_mode):
+        jax.block_until_ready(f(gains, q0))
+    t_f = _best_time(lambda: forward(gains, q0))
+    t_r = _best_time(lambda: reverse(gains, q0))
+    t_fm = _best_time(lambda: fwd_mode(gains, q0))
+    return t_f, t_r, t_fm
+
+
+def compiled_memory(fn, *args):
+    analysis = jax.jit(fn).lower(*args).compile().memory_analysis()
+    return analysis.temp_size_in_bytes + analysis.output_size_in_bytes
+
+
+def bench_long_horizon(n, steps, block):
+    _, gains = law()
+    q0 = jnp.asarray(starts(n))
+    plain = jax.value_and_grad(tracking_cost(steps=steps))
+    blocked = jax.value_and_grad(tracking_cost(steps=steps, checkpoint_every=block))
+    mem_plain = compiled_memory(plain, gains, q0)
+    mem_blocked = compiled_memory(blocked, gains, q0)
+    run = jax.jit(blocked)
+    jax.block_until_ready(run(gains, q0))
+    return mem_plain, mem_blocked, _best_time(lambda: run(gains, q0), repeats=1)
+
+
+def bench_compile():
+    from diffwmr import book
+
+    jax.clear_caches()
+    setup = book.example("3.9")
+    start = time.perf_counter()
+    jax.block_until_ready(setup.run().q)
+    first = time.perf_counter() - start
+    start = time.perf_counter()
+    jax.block_until_ready(setup.run(gains=setup.gains._replace(g=jnp.asarray(60.0))).q)
+    return first, time.perf_counter() - start
+
+
+def bench_flops(n):
+    """XLA's operation count of one scenario-step (one step of the batched rollout body)."""
+    ctrl, gains = law()
+    model, ref = dw.DiffDrive(), FigureEight()
+
+    def one_step(q, t):
+        u, _ = ctrl.step(gains, ctrl.init(gains, q, ref), q, ref, t)
+        q = q + DT * model.derivative(q, u)
+        return q.at[2].set(dw.wrap_angle(q[2]))
+
+    q0 = jnp.asarray(starts(n))
+    compiled = jax.jit(jax.vmap(one_step, in_axes=(0, None))).lower(q0, 1.0).compile()
+    cost = compiled.cost_analysis()
+    cost = cost[0] if isinstance(cost, list) else cost
+    run = diffwmr_final_poses()
+    run(gains, q0).block_until_ready()
+    seconds = _best_time(lambda: run(gains, q0))
+    return cost.get("flops", 0.0) / n, cost.get("transcendentals", 0.0) / n, n * STEPS / seconds
+
+
+def peak_flops():
+    """Peak float32 FLOP/s of this CPU: cores × clock × AVX-512 lanes × 2 FMA ports × 2."""
+    cores = os.cpu_count() or 1
+    ghz = 2.6
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("cpu MHz"):
+                    ghz = float(line.split(":")[1]) / 1000
+                    break
+            f.seek(0)
+            lanes = 16 if "avx512f" in f.read() else 8
+    except OSError:
+        lanes = 8
+    return cores * ghz * 1e9 * lanes * 2 * 2, cores, ghz, lanes
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="small batches (smoke test)")
+    parser.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "rollout.md"))
+    args = parser.parse_args(argv)
+    batches = (1, 256, 2048) if args.quick else (1, 1024, 65536)
+    python_batch = 4 if args.quick else 32
+    grad_batch = 256 if args.quick else 1024
+    long_n, long_steps = (256, 2000) if args.quick else (4096, 10000)
+
+    lines = [
+        f"Device: {jax.devices()[0].device_kind} ({jax.default_backend()}), "
+        f"{os.cpu_count()} cores; float32; {STEPS} steps of {DT} s (book Example 3.9 law)",
+        "",
+    ]
+    rows, py_rate, agree = bench_forward(batches, python_batch)
+    lines += [
+        "| batch | diffwmr scenario-steps/s | NumPy-vectorised | × NumPy | × plain Python |",
+        "|---:|---:|---:|---:|---:|",
+    ]
+    for n, rate, np_rate in rows:
+        lines.append(
+            f"| {n} | {rate:.3g} | {np_rate:.3g} | {rate / np_rate:.1f} | {rate / py_rate:.0f} |"
+        )
+    lines += [
+        "",
+        f"Plain Python: {py_rate:.3g} scenario-steps/s ({python_batch} scenarios); "
+        f"max |diffwmr − NumPy| final pose = {agree:.2e} (float32).",
+        "",
+    ]
+
+    t_f, t_r, t_fm = bench_gradient(grad_batch)
+    lines += [
+        f"Gradient ({grad_batch} scenarios × {STEPS} steps, 2 gains): forward {t_f:.3f} s, "
+        f"value_and_grad (reverse) {t_r:.3f} s = {t_r / t_f:.2f}× forward, "
+        f"jacfwd (forward mode) {t_fm:.3f} s = {t_fm / t_f:.2f}× forward.",
+        "",
+    ]
+
+    mem_plain, mem_blocked, t_long = bench_long_horizon(long_n, long_steps, block=100)
+    lines += [
+        f"Long horizon ({long_n} scenarios × {long_steps} steps), value_and_grad memory "
+        f"(XLA buffer assignment): plain scan {mem_plain / 2**30:.2f} GiB, "
+        f"checkpoint_every=100 {mem_blocked / 2**30:.3f} GiB; run {t_long:.2f} s.",
+        "",
+    ]
+
+    first, second = bench_compile()
+    lines += [
+        f"Compile: first `book.example('3.9').run()` {first:.2f} s (trace + compile + run); "
+        f"with new gains {second * 1e3:.1f} ms (no recompile).",
+        "",
+    ]
+
+    flops, trans, rate = bench_flops(batches[-1])
+    peak, cores, ghz, lanes = peak_flops()
+    achieved = flops * rate
+    lines += [
+        f"Work per scenario-step (XLA cost analysis): {flops:.0f} flops + {trans:.0f} "
+        f"transcendentals; at {rate:.3g} scenario-steps/s that is {achieved / 1e9:.2f} "
+        f"GFLOP/s of a {peak / 1e9:.0f} GFLOP/s peak ({cores} cores × {ghz:.1f} GHz × "
+        f"{lanes} lanes × 2 FMA × 2) = {100 * achieved / peak:.1f} % (counting each "
+        "transcendental as one flop understates the work: they cost ~10–20 flops each)."
+    ]
+    text = "\n".join(lines)
+    print(text)
+    with open(args.out, "w") as f:
+        f.write(text + "\n")
+
+
+if __name__ == "__main__":
+    main()
