@@ -140,6 +140,46 @@ def run_montecarlo(args):
 run_montecarlo.configure = _montecarlo_configure
 
 
+def _tune_configure(p):
+    source = p.add_mutually_exclusive_group()
+    source.add_argument("--config", help="TOML config file (see tuning.run)")
+    source.add_argument("--preset", help="built-in config: default (about a minute) or quick")
+    p.add_argument("--out", required=True, help="results directory")
+    p.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue from DIR/checkpoint.npz (with no --config/--preset: DIR/config.json)",
+    )
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+@command("tune", "tune a controller's gains over many scenarios: swarm and/or gradient")
+def run_tune(args):
+    import json
+
+    from tuning import run  # lazily: diffwmr never imports tuning at module level
+
+    saved = Path(args.out) / "config.json"
+    if args.resume and args.config is None and args.preset is None and saved.exists():
+        config = run.resolve(json.loads(saved.read_text()))
+    else:
+        config = run.load_config(args.config, args.preset)
+    try:
+        result = run.tune(config, args.out, resume=args.resume, progress=not args.no_progress)
+    except KeyboardInterrupt:
+        print(
+            f"interrupted: checkpoint saved in {args.out}; continue with --resume",
+            file=sys.stderr,
+        )
+        raise SystemExit(130) from None
+    print(f"{result['controller']} on example {result['example']} ({result['method']}):")
+    print(run.format_table(result))
+    print(f"wrote {args.out}/result.json, convergence.png and trajectories.png")
+
+
+run_tune.configure = _tune_configure
+
+
 def build_parser():
     parser = argparse.ArgumentParser(
         prog="diffwmr",

@@ -38,7 +38,8 @@ class GradientSettings(NamedTuple):
 
 class GradientState(NamedTuple):
     """``theta`` (d,) and the optimizer state; the best training ``theta``/loss seen; the
-    best validation ``theta``/loss; chunks without validation progress; steps done."""
+    best validation ``theta``/loss and the last validation loss measured; chunks without
+    validation progress; steps done."""
 
     theta: Any
     opt_state: Any
@@ -46,6 +47,7 @@ class GradientState(NamedTuple):
     best_loss: Any
     val_theta: Any
     val_loss: Any
+    val_last: Any
     stall: Any
     step: Any
 
@@ -89,14 +91,18 @@ def gradient_tuner(loss, settings=None, validation_loss=None, opt=None):
     _check(settings)
     opt = optimizer(settings) if opt is None else opt
     value_and_grad = jax.value_and_grad(loss)
-    validation = jax.jit(validation_loss) if validation_loss is not None else None
+    validation = validation_loss
 
-    def init(theta0):
+    @jax.jit
+    def _init(theta0):
         theta0 = jnp.asarray(theta0, dtype=jnp.result_type(float))
         inf = jnp.asarray(jnp.inf, theta0.dtype)
         zero = jnp.asarray(0, jnp.int32)
-        state = GradientState(theta0, opt.init(theta0), theta0, inf, theta0, inf, zero, zero)
-        return validate(state) if validation is not None else state
+        state = GradientState(theta0, opt.init(theta0), theta0, inf, theta0, inf, inf, zero, zero)
+        return _validate(state) if validation is not None else state
+
+    def init(theta0):
+        return _init(jnp.asarray(theta0))
 
     def step(state, _):
         value, grad = value_and_grad(state.theta)
@@ -113,25 +119,29 @@ def gradient_tuner(loss, settings=None, validation_loss=None, opt=None):
 
     run = jax.jit(lambda state, n: jax.lax.scan(step, state, None, length=n), static_argnums=1)
 
-    def validate(state):
+    def _validate(state):
         value = validation(state.theta)
         better = value < state.val_loss
         return state._replace(
             val_theta=jnp.where(better, state.theta, state.val_theta),
             val_loss=jnp.where(better, value, state.val_loss),
+            val_last=value,
             stall=jnp.where(better, 0, state.stall + 1).astype(jnp.int32),
         )
+
+    validate = jax.jit(_validate)
 
     def done(state):
         if int(state.step) >= settings.steps:
             return True
         return validation is not None and 0 < settings.patience <= int(state.stall)
 
+    @jax.jit
     def result(state):
         if validation is not None:
             return state.val_theta, state.val_loss
         # the loss at the final theta has not been evaluated yet
-        value = jax.jit(loss)(state.theta)
+        value = loss(state.theta)
         better = value < state.best_loss
         return (
             jnp.where(better, state.theta, state.best_theta),

@@ -201,16 +201,17 @@ def split(spec, setup, seed, n_train, n_validation):
     the next ``n_validation`` validate — disjoint, and fixed by ``seed``."""
     if n_train < 1 or n_validation < 1:
         raise ValueError(f"need n_train >= 1 and n_validation >= 1, got {n_train}, {n_validation}")
+    # one compiled program per set instead of an eager dispatch per operation
     return ScenarioSets(
-        train=scenarios.sample(spec, setup, seed, n_train),
-        validation=scenarios.sample(spec, setup, seed, n_validation, start=n_train),
+        train=jax.jit(lambda: scenarios.sample(spec, setup, seed, n_train))(),
+        validation=jax.jit(lambda: scenarios.sample(spec, setup, seed, n_validation, n_train))(),
     )
 
 
-def summary(setup, objective, gains, batch):
-    """Statistics of ``gains`` over ``batch``: the objective's aggregate and mean, CVaR,
+def summary(costs, objective):
+    """Statistics of the scenario costs (n,): the objective's aggregate and the mean, CVaR,
     worst case and fraction of divergent scenarios (floats)."""
-    costs = np.asarray(jax.jit(batch_costs(setup, objective))(gains, batch))
+    costs = np.asarray(costs)
     jc = jnp.asarray(costs)
     return {
         "cost": float(aggregate(jc, objective.aggregate, objective.alpha)),

@@ -77,7 +77,10 @@ class Parametrization(NamedTuple):
         return out
 
     def _assemble(self, values):
-        design = self.template._replace(**dict(zip(self.names, values)))
+        return self.gains_of(self.template._replace(**dict(zip(self.names, values))))
+
+    def gains_of(self, design):
+        """The gains of a design (the template type): ``build(design)``, or ``design``."""
         return design if self.build is None else self.build(design)
 
     def design(self, theta):
@@ -99,6 +102,11 @@ class Parametrization(NamedTuple):
         """Gains of a box point ``box`` (n,) (``g`` or ``log g`` per field)."""
         box = jnp.asarray(box)
         return self._assemble([_from_box(f, b) for f, b in zip(self.fields, self._split(box))])
+
+    def design_from_box(self, box):
+        """The template with its free fields set from the box point ``box`` (n,)."""
+        values = [_from_box(f, b) for f, b in zip(self.fields, self._split(jnp.asarray(box)))]
+        return self.template._replace(**dict(zip(self.names, values)))
 
     def box(self, design):
         """Box coordinates (n,) of a design (the template type)."""
@@ -194,7 +202,9 @@ def _as_free(name, spec):
         return Free(**spec)
     if isinstance(spec, (tuple, list)) and len(spec) in (2, 3):
         return Free(*spec)
-    raise ValueError(f"gain {name}: bounds must be (lo, hi), (lo, hi, scale), a dict or Free, got {spec!r}")
+    raise ValueError(
+        f"gain {name}: bounds must be (lo, hi), (lo, hi, scale), a dict or Free, got {spec!r}"
+    )
 
 
 def _sigmoid_inverse(p):

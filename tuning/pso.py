@@ -127,6 +127,17 @@ def pso(num_particles, lower, upper, boundary="reflect"):
     return PSO(init, ask, tell, n, lower, upper)
 
 
+def place(state, positions):
+    """Put the first ``k`` particles at ``positions`` (k, d) (e.g. the current gains), so the
+    swarm's result is never worse than them. Call before the first ``ask``."""
+    positions = jnp.asarray(positions, state.position.dtype)
+    k = positions.shape[0]
+    return state._replace(
+        position=state.position.at[:k].set(positions),
+        best_position=state.best_position.at[:k].set(positions),
+    )
+
+
 def _enforce(boundary, x, v, lower, upper):
     """Bring ``x`` back into ``[lower, upper]``; returns the position and the velocity."""
     if boundary == "clip":

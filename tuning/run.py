@@ -1,0 +1,708 @@
+"""A tuning run: a TOML config → a results directory, with checkpoints, resume and progress.
+
+Config (every key optional; the defaults are the ``default`` preset)::
+
+    seed = 0
+    controller = "linear_tracking"      # a name in diffwmr.controllers.REGISTRY
+    example = "3.9"                     # the book's set-up used as the nominal scenario
+    [controller_options]                # keyword arguments of the controller's factory
+    [gains]                             # the free gains; the others keep the book's values
+    zeta = { lo = 0.1, hi = 10.0, scale = "log" }
+    g = { lo = 1.0, hi = 1000.0, scale = "log" }
+    [scenarios]                         # n_train, n_validation + diffwmr.scenarios.ScenarioSpec
+    n_train = 1000
+    n_validation = 500
+    q0_box = [0.3, 0.3, 0.6]
+    [objective]                         # tuning.objectives.Objective
+    ise_position = 1.0
+    aggregate = "mean"
+    [tuner]
+    method = "hybrid"                   # "pso", "gradient" or "hybrid" (swarm, then gradient)
+    checkpoint_every = 10               # iterations (generations or steps); 0: phase ends only
+    [tuner.pso]
+    particles = 24
+    generations = 20
+    [tuner.gradient]
+    steps = 100
+    learning_rate = 0.05
+
+The results directory receives ``result.json``, ``convergence.png``, ``trajectories.png``,
+``config.json`` (the resolved config) and ``checkpoint.npz``. A run resumed from its
+checkpoint ends bit for bit where the uninterrupted run ends: every chunk of iterations is a
+pure function of the state saved before it, and the chunk boundaries do not move.
+"""
+
+from __future__ import annotations
+
+import copy
+import hashlib
+import inspect
+import io
+import json
+import os
+import time
+import tomllib
+import zipfile
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from diffwmr import book, scenarios
+from diffwmr.actuators import Actuator
+from diffwmr.controllers import REGISTRY, make
+from tuning import gradient, objectives, parametrize, pso
+
+METHODS = ("pso", "gradient", "hybrid")
+FORMAT = 1  # checkpoint format version
+
+# Free gains when the config names none, per controller.
+DEFAULT_FREE = {
+    "linear_tracking": {
+        "zeta": {"lo": 0.1, "hi": 10.0, "scale": "log"},
+        "g": {"lo": 1.0, "hi": 1000.0, "scale": "log"},
+    },
+}
+
+
+class _Leaf(NamedTuple):
+    kind: str  # int | float | str | vector | table | number_or_table | any
+    default: Any
+    choices: tuple = ()
+    length: int | None = None
+
+
+def _objective_schema():
+    kinds = {"u_max": _Leaf("vector", None, length=2), "aggregate": _Leaf("str", "mean")}
+    defaults = objectives.Objective()._replace(ise_heading=0.01, smoothness=1e-6)
+    schema = {}
+    for name in objectives.Objective._fields:
+        schema[name] = kinds.get(name, _Leaf("float", getattr(defaults, name)))
+    schema["aggregate"] = _Leaf("str", "mean", objectives.AGGREGATES)
+    return schema
+
+
+_SCENARIO_KINDS = {
+    "q0_box": _Leaf("vector", [0.3, 0.3, 0.6], length=3),
+    "q0_std": _Leaf("vector", None, length=3),
+    "measurement_std": _Leaf("vector", None, length=3),
+    "slip_std": _Leaf("vector", None, length=2),
+    "process_std": _Leaf("vector", None, length=3),
+    "mismatch": _Leaf("number_or_table", None),
+    "delay": _Leaf("vector", None, length=2),
+    "reference": _Leaf("table", None),
+    "actuator": _Leaf("table", None),
+}
+
+SCHEMA = {
+    "seed": _Leaf("int", 0),
+    "controller": _Leaf("str", "linear_tracking"),
+    "example": _Leaf("str", "3.9"),
+    "controller_options": _Leaf("table", {}),
+    "gains": _Leaf("table", None),
+    "scenarios": {
+        "n_train": _Leaf("int", 1000),
+        "n_validation": _Leaf("int", 500),
+        **{
+            name: _SCENARIO_KINDS.get(name, _Leaf("any", None))
+            for name in scenarios.ScenarioSpec._fields
+        },
+    },
+    "objective": _objective_schema(),
+    "tuner": {
+        "method": _Leaf("str", "hybrid", METHODS),
+        "checkpoint_every": _Leaf("int", 10),
+        "pso": {
+            "particles": _Leaf("int", 24),
+            "generations": _Leaf("int", 20),
+            "chunk": _Leaf("int", 5),
+            "inertia": _Leaf("float", pso.PSOParams().inertia),
+            "cognitive": _Leaf("float", pso.PSOParams().cognitive),
+            "social": _Leaf("float", pso.PSOParams().social),
+            "max_speed": _Leaf("float", pso.PSOParams().max_speed),
+            "boundary": _Leaf("str", "reflect", pso.BOUNDARIES),
+        },
+        "gradient": {
+            name: _Leaf("int" if isinstance(value, int) else "float", value)
+            for name, value in gradient.GradientSettings()._asdict().items()
+        },
+    },
+}
+
+PRESETS = {
+    "default": {},
+    "quick": {
+        "scenarios": {"n_train": 48, "n_validation": 48},
+        "tuner": {
+            "checkpoint_every": 5,
+            "pso": {"particles": 8, "generations": 6, "chunk": 3},
+            "gradient": {"steps": 20, "chunk": 5, "learning_rate": 0.1},
+        },
+    },
+}
+
+
+def resolve(config, schema=SCHEMA, where=""):
+    """Check ``config`` (a dict, e.g. parsed TOML) against the schema and fill in defaults.
+
+    Raises:
+        ValueError: an unknown key (naming the allowed ones) or a value of the wrong type.
+    """
+    if not isinstance(config, dict):
+        raise ValueError(f"[{where.rstrip('.')}] must be a table, got {config!r}")
+    unknown = sorted(set(config) - set(schema))
+    if unknown:
+        table = f" in [{where.rstrip('.')}]" if where else ""
+        raise ValueError(
+            f"unknown config key {where}{unknown[0]}; allowed keys{table}: {', '.join(schema)}"
+        )
+    out = {}
+    for key, spec in schema.items():
+        name = where + key
+        if isinstance(spec, dict):
+            out[key] = resolve(config.get(key, {}), spec, name + ".")
+        else:
+            out[key] = _check_leaf(name, spec, config.get(key, copy.deepcopy(spec.default)))
+    return out
+
+
+def _is_number(x):
+    return isinstance(x, (int, float)) and not isinstance(x, bool)
+
+
+def _check_leaf(name, spec, value):
+    if value is None:
+        return None
+    kind = spec.kind
+    if kind == "int":
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ValueError(f"config key {name} must be an integer, got {value!r}")
+    elif kind == "float":
+        if not _is_number(value):
+            raise ValueError(f"config key {name} must be a number, got {value!r}")
+        value = float(value)
+    elif kind == "str":
+        if not isinstance(value, str):
+            raise ValueError(f"config key {name} must be a string, got {value!r}")
+        if spec.choices and value not in spec.choices:
+            raise ValueError(
+                f"config key {name} must be one of {list(spec.choices)}, got {value!r}"
+            )
+    elif kind == "vector":
+        if not isinstance(value, list) or not all(_is_number(v) for v in value):
+            raise ValueError(f"config key {name} must be a list of numbers, got {value!r}")
+        if spec.length is not None and len(value) != spec.length:
+            raise ValueError(f"config key {name} must have {spec.length} entries, got {value!r}")
+    elif kind == "table":
+        if not isinstance(value, dict):
+            raise ValueError(f"config key {name} must be a table, got {value!r}")
+    elif kind == "number_or_table":
+        if not (_is_number(value) or isinstance(value, dict)):
+            raise ValueError(f"config key {name} must be a number or a table, got {value!r}")
+    return value
+
+
+def load_config(path=None, preset=None):
+    """The resolved config of a TOML file, of a preset (``default``, ``quick``), or the default.
+
+    Raises:
+        ValueError: unknown preset, unreadable TOML, unknown keys or wrong types.
+    """
+    if path is not None and preset is not None:
+        raise ValueError("give either a config file or a preset, not both")
+    if path is not None:
+        try:
+            with open(path, "rb") as f:
+                raw = tomllib.load(f)
+        except tomllib.TOMLDecodeError as err:
+            raise ValueError(f"{path}: invalid TOML: {err}") from None
+        return resolve(raw)
+    preset = "default" if preset is None else preset
+    if preset not in PRESETS:
+        raise ValueError(f"preset must be one of {sorted(PRESETS)}, got {preset!r}")
+    return resolve(copy.deepcopy(PRESETS[preset]))
+
+
+def config_hash(config):
+    """A digest of the resolved config and the float precision (checkpoints must match it)."""
+    text = json.dumps({"config": config, "dtype": str(jnp.result_type(float))}, sort_keys=True)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+class Problem(NamedTuple):
+    """What a config describes: the nominal ``setup`` (with the book's gains), the free-gain
+    ``param``, the ``objective``, the scenario ``sets``, the two batched loss functions and
+    the jitted ``costs(gains, batch) -> (n,)`` of every scenario."""
+
+    setup: Any
+    param: Any
+    objective: Any
+    sets: Any
+    train: Any
+    validation: Any
+    costs: Any
+
+
+def build(config):
+    """The :class:`Problem` of a resolved config."""
+    setup = book.example(config["example"])
+    name = config["controller"]
+    if name not in REGISTRY:
+        raise ValueError(f"config key controller must be one of {sorted(REGISTRY)}, got {name!r}")
+    options = dict(config["controller_options"])
+    accepted = inspect.signature(REGISTRY[name]).parameters
+    unknown = sorted(set(options) - set(accepted))
+    if unknown:
+        raise ValueError(
+            f"unknown config key controller_options.{unknown[0]}; "
+            f"{name} accepts: {', '.join(accepted) or 'nothing'}"
+        )
+    if "dt" in accepted and "dt" not in options:
+        options["dt"] = setup.dt
+    controller = make(name, **options)
+    if controller != setup.controller:
+        setup = setup._replace(controller=controller, gains=controller.default_gains)
+    free = config["gains"] if config["gains"] is not None else DEFAULT_FREE.get(name)
+    if not free:
+        raise ValueError(
+            f"config table [gains] must name the free gains of {name} among "
+            f"{list(setup.gains._fields)}"
+        )
+    for key, bounds in free.items():
+        if not isinstance(bounds, dict):
+            raise ValueError(f"config key gains.{key} must be a table {{lo, hi, scale}}")
+        for field in ("lo", "hi"):
+            if field in bounds and not _is_number(bounds[field]):
+                raise ValueError(f"config key gains.{key}.{field} must be a number")
+    param = parametrize.parametrize(setup.gains, free)
+    objective = objectives.Objective(**config["objective"])
+    objectives.check_objective(objective)
+    sets = objectives.split(
+        _spec(config["scenarios"]),
+        setup,
+        config["seed"],
+        config["scenarios"]["n_train"],
+        config["scenarios"]["n_validation"],
+    )
+    train = objectives.objective_fn(setup, objective, sets.train)
+    validation = objectives.objective_fn(setup, objective, sets.validation)
+    costs = jax.jit(objectives.batch_costs(setup, objective))
+    return Problem(setup, param, objective, sets, train, validation, costs)
+
+
+def _spec(table):
+    fields = {}
+    for name in scenarios.ScenarioSpec._fields:
+        value = table.get(name)
+        if value is None:
+            continue
+        if name == "actuator":
+            value = Actuator(**{k: None if v is None else tuple(v) for k, v in value.items()})
+        elif isinstance(value, list):
+            value = tuple(value)
+        fields[name] = value
+    return scenarios.ScenarioSpec(**fields)
+
+
+# --- checkpoints ----------------------------------------------------------------------------
+
+
+def _save(path, meta, trees):
+    """Write ``meta`` (JSON) and the pytrees' leaves to ``path`` atomically."""
+    arrays = {"meta": np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)}
+    for label, tree in trees.items():
+        for i, leaf in enumerate(jax.tree_util.tree_leaves(tree)):
+            arrays[f"{label}/{i}"] = np.asarray(leaf)
+    buffer = io.BytesIO()
+    np.savez(buffer, **arrays)
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as f:
+        f.write(buffer.getvalue())
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def _load_meta(path, digest):
+    try:
+        with np.load(path) as data:
+            meta = json.loads(bytes(data["meta"]).decode())
+            arrays = {k: data[k] for k in data.files if k != "meta"}
+    except (OSError, ValueError, KeyError, zipfile.BadZipFile, UnicodeDecodeError) as err:
+        raise ValueError(
+            f"checkpoint {path} is corrupt or unreadable ({err}); delete it or run without --resume"
+        ) from None
+    if meta.get("format") != FORMAT:
+        raise ValueError(f"checkpoint {path} has format {meta.get('format')}, expected {FORMAT}")
+    if meta.get("config_hash") != digest:
+        raise ValueError(
+            f"checkpoint {path} was written for another config (hash {meta.get('config_hash')}, "
+            f"this config {digest}); resume with the same config and precision, or use a new --out"
+        )
+    return meta, arrays
+
+
+def _restore(path, arrays, label, template):
+    leaves, treedef = jax.tree_util.tree_flatten(template)
+    restored = []
+    for i, leaf in enumerate(leaves):
+        key = f"{label}/{i}"
+        leaf = np.asarray(leaf)
+        if key not in arrays or arrays[key].shape != leaf.shape or arrays[key].dtype != leaf.dtype:
+            raise ValueError(
+                f"checkpoint {path} does not match this run ({label} state leaf {i}); "
+                "resume with the same config, or use a new --out"
+            )
+        restored.append(jnp.asarray(arrays[key]))
+    if f"{label}/{len(leaves)}" in arrays:
+        raise ValueError(
+            f"checkpoint {path} does not match this run ({label} state has more leaves)"
+        )
+    return jax.tree_util.tree_unflatten(treedef, restored)
+
+
+# --- the run --------------------------------------------------------------------------------
+
+
+class _Progress:
+    def __init__(self, total, initial, enabled):
+        self.bar = None
+        if enabled:
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=total, initial=initial, unit="it", dynamic_ncols=True)
+
+    def update(self, n, phase, cost):
+        if self.bar is not None:
+            self.bar.set_description(phase)
+            self.bar.set_postfix(cost=f"{cost:.6g}")
+            self.bar.update(n)
+
+    def close(self):
+        if self.bar is not None:
+            self.bar.close()
+
+
+class _Run(NamedTuple):
+    problem: Problem
+    ckpt: Path
+    meta: dict  # format, config hash, phase, history (mutated as the run goes)
+    every: int
+    bar: _Progress
+    callback: Any
+
+
+def tune(config, out, resume=False, progress=True, callback=None):
+    """Run the tuning described by a resolved ``config`` and write the results to ``out``.
+
+    Args:
+        config: a resolved config (:func:`load_config` / :func:`resolve`).
+        out: results directory (created).
+        resume: continue from ``out/checkpoint.npz``; refuses a corrupt or foreign checkpoint.
+        progress: show a tqdm progress bar with the current cost.
+        callback: ``callback(phase, iteration)`` after every chunk (e.g. to stop a run).
+
+    Returns:
+        The result dict that is written to ``out/result.json``.
+
+    Raises:
+        KeyboardInterrupt: after saving a checkpoint, when interrupted (Ctrl-C).
+    """
+    out = Path(out)
+    ckpt = out / "checkpoint.npz"
+    digest = config_hash(config)
+    arrays = {}
+    if resume:
+        if not ckpt.exists():
+            raise FileNotFoundError(f"no checkpoint {ckpt} to resume; run without --resume")
+        meta, arrays = _load_meta(ckpt, digest)
+    problem = build(config)
+    tuner = config["tuner"]
+    for section, key in (("pso", "generations"), ("gradient", "steps")):
+        if tuner[section][key] < 1 or tuner[section]["chunk"] < 1:
+            raise ValueError(f"config keys tuner.{section}.{key} and .chunk must be >= 1")
+    if tuner["checkpoint_every"] < 0:
+        raise ValueError(
+            f"config key tuner.checkpoint_every must be >= 0, got {tuner['checkpoint_every']}"
+        )
+    phases = {"pso": ["pso"], "gradient": ["gradient"], "hybrid": ["pso", "gradient"]}
+    phases = phases[tuner["method"]]
+    if not resume:
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "config.json").write_text(json.dumps(config, indent=2))
+        meta = {"format": FORMAT, "config_hash": digest, "phase": phases[0], "result": None}
+        meta["history"] = {"phase": [], "cost": [], "validation": []}
+    total = sum(
+        tuner["pso"]["generations"] if p == "pso" else tuner["gradient"]["steps"] for p in phases
+    )
+    bar = _Progress(total, len(meta["history"]["cost"]), progress)
+    run = _Run(problem, ckpt, meta, tuner["checkpoint_every"], bar, callback)
+    key = jax.random.fold_in(jax.random.key(config["seed"]), 7)
+    start = time.perf_counter()
+    try:
+        if meta["phase"] == "pso":
+            best = _run_pso(run, tuner["pso"], key, arrays)
+            meta["result"] = "box"
+            meta["phase"] = "gradient" if "gradient" in phases else "done"
+            _save(ckpt, meta, {"result": best})
+            arrays = {}
+        elif meta["result"] is not None:
+            best = _restore(ckpt, arrays, "result", jnp.zeros(problem.param.size))
+        else:
+            best = problem.param.theta(problem.setup.gains)
+        if meta["phase"] == "gradient":
+            convert = jax.jit(problem.param.theta_of_box)
+            theta0 = convert(best) if meta["result"] == "box" else best
+            best = _run_gradient(run, tuner["gradient"], theta0, best, arrays)
+            meta["result"] = "theta"
+            meta["phase"] = "done"
+            _save(ckpt, meta, {"result": best})
+    finally:
+        bar.close()
+    param = problem.param
+    design = param.design_from_box(best) if meta["result"] == "box" else param.design(best)
+    result = _report(config, problem, design, meta["history"], time.perf_counter() - start)
+    (out / "result.json").write_text(json.dumps(result, indent=2))
+    _plots(out, problem, param.gains_of(design), meta["history"])
+    return result
+
+
+def _due(done, saved, total, every):
+    """Checkpoint now? At the end of a phase, and on crossing a multiple of ``every``."""
+    return done >= total or (every > 0 and done // every > saved // every)
+
+
+def _truncate(history, iterations, validations):
+    """Keep the history consistent with a state that completed ``iterations`` in all."""
+    del history["phase"][iterations:], history["cost"][iterations:]
+    del history["validation"][validations:]
+
+
+def _run_pso(run, cfg, key, arrays):
+    """The swarm phase; returns the best box point (d,)."""
+    param, meta = run.problem.param, run.meta
+    lower, upper = param.box_bounds
+    swarm = pso.pso(cfg["particles"], lower, upper, cfg["boundary"])
+    params = pso.PSOParams(cfg["inertia"], cfg["cognitive"], cfg["social"], cfg["max_speed"])
+    k_init, k_run = jax.random.split(key)
+
+    @jax.jit
+    def init():
+        # the book's gains are particle 0: the swarm never ends worse than them
+        start = jnp.clip(param.box(param.template), swarm.lower, swarm.upper)
+        return pso.place(swarm.init(k_init, params), start[None])
+
+    state = init()
+    if arrays:
+        state = _restore(run.ckpt, arrays, "pso", state)
+    fitness = jax.vmap(lambda b: run.problem.train(param.gains_from_box(b)))
+    advance = jax.jit(lambda s, n: pso.run(swarm, params, fitness, k_run, s, n), static_argnums=1)
+    history, total = meta["history"], cfg["generations"]
+    saved = int(state.generation)
+    try:
+        while int(state.generation) < total:
+            n = min(cfg["chunk"], total - int(state.generation))
+            new, (best, _) = advance(state, n)
+            best = np.asarray(best).tolist()  # blocks until the chunk is complete
+            state = new
+            history["phase"] += ["pso"] * n
+            history["cost"] += best
+            done = int(state.generation)
+            run.bar.update(n, "swarm", best[-1])
+            if _due(done, saved, total, run.every):
+                _save(run.ckpt, meta, {"pso": state})
+                saved = done
+            if run.callback is not None:
+                run.callback("pso", done)
+    except KeyboardInterrupt:
+        _truncate(history, int(state.generation), len(history["validation"]))
+        _save(run.ckpt, meta, {"pso": state})
+        raise
+    return state.global_position
+
+
+def _run_gradient(run, cfg, theta0, start, arrays):
+    """The gradient phase from ``theta0``; returns the selected ``theta`` (d,).
+
+    ``start`` (the previous phase's result) is saved with every checkpoint."""
+    param, meta, problem = run.problem.param, run.meta, run.problem
+    settings = gradient.GradientSettings(**cfg)
+    tuner = gradient.gradient_tuner(
+        lambda th: problem.train(param.gains(th)),
+        settings,
+        lambda th: problem.validation(param.gains(th)),
+    )
+    state = tuner.init(theta0)
+    if any(k.startswith("gradient/") for k in arrays):
+        state = _restore(run.ckpt, arrays, "gradient", state)
+    history = meta["history"]
+    offset = len(history["cost"]) - int(state.step)
+    n_val = len(history["validation"])
+    saved = int(state.step)
+    if n_val == 0:
+        history["validation"].append([offset, float(state.val_last)])
+        n_val = 1
+    try:
+        while not tuner.done(state):
+            n = min(settings.chunk, settings.steps - int(state.step))
+            new, losses = tuner.run(state, n)
+            new = tuner.validate(new)
+            losses = np.asarray(losses).tolist()  # blocks until the chunk is complete
+            val = float(new.val_last)
+            state = new
+            done = int(state.step)
+            history["phase"] += ["gradient"] * n
+            history["cost"] += losses
+            history["validation"].append([offset + done, val])
+            n_val = len(history["validation"])
+            run.bar.update(n, "gradient", losses[-1])
+            if _due(done, saved, settings.steps, run.every) or tuner.done(state):
+                _save(run.ckpt, meta, {"result": start, "gradient": state})
+                saved = done
+            if run.callback is not None:
+                run.callback("gradient", done)
+    except KeyboardInterrupt:
+        _truncate(history, offset + int(state.step), n_val)
+        _save(run.ckpt, meta, {"result": start, "gradient": state})
+        raise
+    return tuner.result(state)[0]
+
+
+def _report(config, problem, design, history, wall):
+    param, setup, objective, sets = problem.param, problem.setup, problem.objective, problem.sets
+    tuned = param.gains_of(design)
+    book_gains = setup.gains
+    stats = {
+        name: objectives.summary(problem.costs(gains, batch), objective)
+        for name, gains, batch in (
+            ("train_book", book_gains, sets.train),
+            ("train_tuned", tuned, sets.train),
+            ("validation_book", book_gains, sets.validation),
+            ("validation_tuned", tuned, sets.validation),
+        )
+    }
+    return {
+        "controller": config["controller"],
+        "example": config["example"],
+        "method": config["tuner"]["method"],
+        "free": list(param.names),
+        "gains": param.free_values(design),
+        "book_gains": param.free_values(param.template),
+        "all_gains": {k: np.asarray(v).tolist() for k, v in tuned._asdict().items()},
+        "initial_cost": stats["train_book"]["cost"],
+        "final_cost": stats["train_tuned"]["cost"],
+        "train": {"book": stats["train_book"], "tuned": stats["train_tuned"]},
+        "validation": {"book": stats["validation_book"], "tuned": stats["validation_tuned"]},
+        "n_train": int(config["scenarios"]["n_train"]),
+        "n_validation": int(config["scenarios"]["n_validation"]),
+        "history": history,
+        "wall_time_s": wall,
+        "config": config,
+    }
+
+
+def _plots(out, problem, tuned, history):
+    """``convergence.png`` (cost per iteration) and ``trajectories.png`` (book vs tuned)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from diffwmr.metrics import errors
+
+    cost = np.asarray(history["cost"], float)
+    phase = np.asarray(history["phase"])
+    fig, ax = plt.subplots(figsize=(7, 4))
+    it = np.arange(1, len(cost) + 1)
+    for name, label, color in (
+        ("pso", "swarm: global best", "C1"),
+        ("gradient", "gradient: train", "C0"),
+    ):
+        mask = phase == name
+        if mask.any():
+            ax.plot(it[mask], cost[mask], color=color, label=label)
+    if history["validation"]:
+        v = np.asarray(history["validation"], float)
+        ax.plot(v[:, 0], v[:, 1], "o", ms=3, color="C2", label="gradient: validation")
+    ax.set(xlabel="iteration (generation or step)", ylabel="cost", yscale="log")
+    ax.set_title("tuning convergence")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(out / "convergence.png", dpi=110)
+    plt.close(fig)
+
+    setup, batch = problem.setup, problem.sets.validation
+    costs = np.asarray(problem.costs(setup.gains, batch))
+    picks = np.argsort(costs)[-3:][::-1]  # the book gains' three worst validation scenarios
+    chosen = jax.tree_util.tree_map(lambda x: x[picks], batch)
+
+    @jax.jit
+    def rollouts(gains):
+        def one(scenario):
+            r = scenarios.simulate_scenario(setup, gains, scenario)
+            return r.q, errors(r, setup.reference).position
+
+        return jax.vmap(one)(chosen)
+
+    runs = {"book": rollouts(setup.gains), "tuned": rollouts(tuned)}
+    fig, (ax_path, ax_err) = plt.subplots(1, 2, figsize=(13, 5))
+    t = np.arange(setup.steps + 1) * setup.dt
+    ref = jax.jit(jax.vmap(setup.reference.sample))(t)
+    ref = np.stack([np.asarray(ref.x), np.asarray(ref.y)], axis=-1)
+    ax_path.plot(ref[:, 0], ref[:, 1], "k--", lw=1, label="reference")
+    for j, i in enumerate(picks):
+        for who, style in (("book", ":"), ("tuned", "-")):
+            q, e = (np.asarray(a[j]) for a in runs[who])
+            label = f"{who}, validation scenario {i}"
+            ax_path.plot(q[:, 0], q[:, 1], style, color=f"C{j}", lw=1.3, label=label)
+            ax_err.plot(t, e, style, color=f"C{j}", lw=1.3, label=label)
+        ax_path.plot(q[0, 0], q[0, 1], "o", color=f"C{j}")
+    ax_path.set(
+        xlabel="x [m]", ylabel="y [m]", aspect="equal", title="paths: book (dotted) vs tuned"
+    )
+    ax_path.legend(fontsize=7)
+    ax_path.grid(alpha=0.3)
+    ax_err.set(xlabel="t [s]", ylabel="position error [m]", yscale="log", title="position error")
+    ax_err.grid(alpha=0.3, which="both")
+    fig.suptitle(f"{setup.title}: the book's gains' three worst validation scenarios")
+    fig.tight_layout()
+    fig.savefig(out / "trajectories.png", dpi=110)
+    plt.close(fig)
+
+
+def format_table(result):
+    """A plain-text table: book vs tuned gains, and train/validation costs."""
+    rows = [("", "book", "tuned")]
+    for name in result["free"]:
+        rows.append((name, _fmt(result["book_gains"][name]), _fmt(result["gains"][name])))
+    rows.append(("train cost", _fmt(result["initial_cost"]), _fmt(result["final_cost"])))
+    rows.append(
+        (
+            "validation cost",
+            _fmt(result["validation"]["book"]["cost"]),
+            _fmt(result["validation"]["tuned"]["cost"]),
+        )
+    )
+    rows.append(
+        (
+            "validation diverged",
+            f"{100 * result['validation']['book']['diverged']:.1f} %",
+            f"{100 * result['validation']['tuned']['diverged']:.1f} %",
+        )
+    )
+    widths = [max(len(r[k]) for r in rows) for k in range(3)]
+    lines = [
+        "  ".join(c.rjust(w) if k else c.ljust(w) for k, (c, w) in enumerate(zip(r, widths)))
+        for r in rows
+    ]
+    lines.insert(1, "  ".join("-" * w for w in widths))
+    return "\n".join(lines)
+
+
+def _fmt(value):
+    if isinstance(value, list):
+        return "[" + ", ".join(_fmt(v) for v in value) + "]"
+    return f"{value:.6g}"
