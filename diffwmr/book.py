@@ -253,7 +253,8 @@ def _example_3_4():
 @book_example("3.5")
 def _example_3_5():
     """Along a line and a circle: ``a_max = 5``, ``v_max = 0.4``, accuracy ``v_max Ts``,
-    curve zone 0.6, ``R = 0.297`` (the book gives no heading gain: ``K = 5`` as in Ex. 3.3).
+    curve zone 0.6, ``R = 0.297`` (the book gives no heading gain: ``K = 20``, see
+    :func:`diffwmr.controllers.pose.line_circle`).
     """
     from diffwmr.controllers.pose import LineCircleGains, line_circle
     from diffwmr.references import Pose
@@ -262,7 +263,7 @@ def _example_3_5():
         "3.5",
         "reference pose along a line and a circular arc",
         line_circle(dt=0.03),
-        LineCircleGains(K=5.0, R=0.297, curve_zone=0.6, v_max=0.4, a_max=5.0),
+        LineCircleGains(K=20.0, R=0.297, curve_zone=0.6, v_max=0.4, a_max=5.0),
         _START_3_3,
         Pose(4.0, 4.0, 0.0),
         15.0,
