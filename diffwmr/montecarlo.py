@@ -318,7 +318,7 @@ def paired_comparison(a, b, confidence=0.95):
         metrics[f] = {
             "mean_a": float(a.metrics[f][both].mean()) if both.any() else None,
             "mean_b": float(b.metrics[f][both].mean()) if both.any() else None,
-        } | _paired(b.metrics[f] - a.metrics[f], z)
+        } | _paired(b.metrics[f][both] - a.metrics[f][both], z)
     return {"confidence": confidence, "success": success, "metrics": metrics}
 
 
