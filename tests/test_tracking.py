@@ -273,6 +273,10 @@ def test_moving_point_commands_the_book_law():
     e = math.atan2(0.1, -1.0)
     assert float(u[0]) == pytest.approx(-min(5 * math.hypot(1.0, 0.1), 0.8))
     assert float(u[1]) == pytest.approx(2 * math.atan(math.tan(e)))
+    # abeam (the book's start): forward, steering toward the point, whichever way it rounds
+    for phi in (0.0, 1e-15, -1e-15):
+        u, _ = ctrl.step(ctrl.default_gains, None, jnp.array([0.0, 0.0, phi]), Pose(0, 1), 0.0)
+        np.testing.assert_allclose(u, [0.8, math.pi], rtol=1e-12)
     diff = make("moving_point", drive="diff")
     assert diff.command == "unicycle" and ctrl.command == "ackermann"
 

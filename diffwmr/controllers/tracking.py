@@ -290,6 +290,9 @@ def _four_state_constant(gains, ref):
 # --- Moving reference point (Example 3.7) -------------------------------------------------
 
 
+_ABEAM = 1e-9  # |cos e| below which the moving point counts as abeam (a tie)
+
+
 class MovingPointGains(NamedTuple):
     """Reference-position law aimed at the moving point: speed gain ``K_v`` (1/s) in
     ``v = K_v D sgn(cos e)``; turn gain ``K_phi`` in ``α = K_phi arctan(tan e)`` (-) or
@@ -310,6 +313,8 @@ def moving_point(drive="ackermann", v_max=0.8):
     ``e = wrap(atan2(y_r − y, x_r − x) − φ)``, ``v = K_v D sgn(cos e)`` clipped to
     ``|v| ≤ v_max`` (m/s), and ``α = K_phi arctan(tan e)`` (``drive="ackermann"``, the book's;
     the plant clips ``|α| ≤ alpha_max``) or ``ω = K_phi arctan(tan e)`` (``drive="diff"``).
+    With the point abeam (``|cos e| < 1e-9``) it drives forward and steers by ``e``, as the
+    book's MATLAB does at its start (``cos(π/2) > 0`` in floating point).
     Without feedforward it lags the reference: at steady speed ``D ≈ v_ref / K_v``.
 
     Unlike ``reference_position(upgraded=True, drive="ackermann")`` the steering is not
@@ -324,8 +329,14 @@ def moving_point(drive="ackermann", v_max=0.8):
         ref = reference.sample(t)
         dx, dy = ref.x - q[0], ref.y - q[1]
         e = wrap_angle(safe_atan2(dy, dx) - q[2])
-        v = gains.K_v * safe_norm(dx, dy) * jnp.sign(jnp.cos(e))
-        turn = gains.K_phi * fold_half(e)
+        # At the book's start the point lies exactly abeam (e = π/2, where MATLAB's
+        # cos(π/2) = 6e-17 > 0 drives forward and steers toward it): break that tie the same
+        # way, so rounding cannot reverse the car or flip its steering.
+        cos_e = jnp.cos(e)
+        abeam = jnp.abs(cos_e) < _ABEAM
+        direction = jnp.where(abeam | (cos_e > 0), 1.0, -1.0)
+        v = gains.K_v * safe_norm(dx, dy) * direction
+        turn = gains.K_phi * jnp.where(abeam, e, fold_half(e))
         return jnp.stack([jnp.clip(v, -v_max, v_max), turn]), state
 
     command = "ackermann" if drive == "ackermann" else "unicycle"
