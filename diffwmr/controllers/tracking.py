@@ -161,7 +161,7 @@ def nonlinear_tracking(schedule="scheduled"):
     """Nonlinear tracking law (book Example 3.10):
     ``ω = ω_ref + g v_ref (sin e_φ / e_φ) e_y + K_φ e_φ``.
 
-    Globally stable by :func:`lyapunov_nonlinear` (scheduled gains); ``sin e_φ/e_φ`` is
+    ``V̇ ≤ 0`` for :func:`lyapunov_nonlinear` (scheduled gains); ``sin e_φ/e_φ`` is
     :func:`~diffwmr._math.sinc`, smooth at ``e_φ = 0``.
     """
     return _lyapunov_law(_nonlinear_feedback, schedule, _DEFAULTS, _CHECKS)
@@ -193,7 +193,7 @@ def periodic_tracking(schedule="scheduled"):
     """Periodic tracking law (book Example 3.11):
     ``ω = ω_ref + g v_ref cos⁴(e_φ/2) e_y + K_φ sin e_φ``.
 
-    ``2π``-periodic in ``e_φ``; stable by :func:`lyapunov_periodic` (scheduled gains).
+    ``2π``-periodic in ``e_φ``; ``V̇ ≤ 0`` for :func:`lyapunov_periodic` (scheduled gains).
     """
     return _lyapunov_law(_periodic_feedback, schedule, _DEFAULTS, _CHECKS)
 
@@ -274,7 +274,7 @@ def four_state_tracking(schedule="scheduled"):
     ``e_c = cos e_φ − 1``: ``ω = ω_ref + g v_ref e_y (1 + e_c/a)² + K_s e_s (1 + e_c/a)^{2n}``,
     ``K_s = K_x``.
 
-    Stable by :func:`lyapunov_four_state` (scheduled gains). With ``schedule="constant"``
+    ``V̇ ≤ 0`` for :func:`lyapunov_four_state` (scheduled gains). With ``schedule="constant"``
     the gains are :class:`FourStateConstantGains` (``K_s = K_x``, ``g v_ref → K_y``).
     """
     defaults = {"scheduled": FourStateGains(), "constant": FourStateConstantGains()}
