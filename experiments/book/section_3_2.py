@@ -1,0 +1,172 @@
+"""Book-style figures for control to a reference pose and along a path (book 3.2,
+Examples 3.1 and 3.3–3.6).
+
+For every example: the robot's path with its start, the goal and the law's construction (the
+intermediate point, the circle and tangent line, the line segments), and the commands over
+time. Then, for each pose law, paths from eight starts around the goal (as the book's
+multi-start figures).
+
+Usage:
+    python -m experiments.book.section_3_2 --out out/section_3_2
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+from pathlib import Path
+
+import jax
+import matplotlib
+import numpy as np
+
+import diffwmr as dw
+from diffwmr import book
+from diffwmr.controllers.pose import intermediate_target, line_circle_geometry
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402  (after choosing the backend)
+
+EXAMPLES = ("3.1", "3.3", "3.4", "3.5", "3.6")
+
+
+def _pose_arrow(ax, q, color, scale=0.25, **kw):
+    ax.arrow(
+        q[0],
+        q[1],
+        scale * math.cos(q[2]),
+        scale * math.sin(q[2]),
+        head_width=0.08,
+        color=color,
+        **kw,
+    )
+
+
+def _construction(ax, setup, q0):
+    """Draw what the law builds: intermediate point, circle and tangent, segments."""
+    name = setup.name
+    if name == "3.6":
+        p = np.asarray(setup.reference.points)
+        ax.plot(p[:, 0], p[:, 1], "k--", lw=1, label="segments")
+        for i, (x, y) in enumerate(p, 1):
+            ax.annotate(f"$T_{i}$", (x, y), textcoords="offset points", xytext=(4, 4))
+        return
+    goal = setup.reference
+    ax.plot(goal.x, goal.y, "kx", ms=10, mew=2, label="goal")
+    if name in ("3.3", "3.4", "3.5"):
+        _pose_arrow(ax, (goal.x, goal.y, goal.phi), "k")
+    if name == "3.3":
+        xt, yt = intermediate_target(goal.sample(0.0), setup.gains.r)
+        ax.plot(float(xt), float(yt), "^", color="C1", label="intermediate point")
+    if name == "3.5":
+        geo = line_circle_geometry(jax.numpy.asarray(q0), (goal.x, goal.y, goal.phi), setup.gains.R)
+        a = np.linspace(0, 2 * np.pi, 200)
+        R = setup.gains.R
+        ax.plot(
+            float(geo.cx) + R * np.cos(a),
+            float(geo.cy) + R * np.sin(a),
+            "C1:",
+            lw=1,
+            label="circle",
+        )
+        zone = setup.gains.curve_zone / 2
+        ax.plot(
+            float(geo.cx) + zone * np.cos(a),
+            float(geo.cy) + zone * np.sin(a),
+            "C1",
+            lw=0.5,
+            alpha=0.5,
+            label="curve zone",
+        )
+        ax.plot(
+            [q0[0], float(geo.xt)], [q0[1], float(geo.yt)], "C1--", lw=1, label="tangent at start"
+        )
+
+
+def example_figure(num, path):
+    """Path with the law's construction and the commands of the book's example ``num``."""
+    setup = book.example(num)
+    r = setup.run()
+    t, q, u = (np.asarray(a) for a in r)
+    fig, (ax, ax_v, ax_w) = plt.subplots(
+        1, 3, figsize=(14, 4.3), gridspec_kw={"width_ratios": [1.3, 1, 1]}
+    )
+    _construction(ax, setup, np.asarray(setup.q0))
+    ax.plot(q[:, 0], q[:, 1], "C0", lw=1.5, label="robot")
+    ax.plot(q[0, 0], q[0, 1], "o", color="C2", label="start")
+    _pose_arrow(ax, q[0], "C2")
+    _pose_arrow(ax, q[-1], "C3")
+    ax.set(xlabel="x [m]", ylabel="y [m]", aspect="equal", title="path")
+    ax.legend(fontsize=7)
+    turn = "α [rad]" if setup.model.command == "ackermann" else "ω [rad/s]"
+    for a, k, label in ((ax_v, 0, "v [m/s]"), (ax_w, 1, turn)):
+        a.step(t[:-1], u[:, k], where="post", lw=1.1)
+        a.set(xlabel="t [s]", ylabel=label)
+    for a in (ax, ax_v, ax_w):
+        a.grid(alpha=0.3)
+    fig.suptitle(f"Example {num}: {setup.title}")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return r
+
+
+def many_starts_figure(num, path, n=8, radius=2.5):
+    """Paths of example ``num``'s law from ``n`` starts on a circle about the goal, each
+    heading towards the goal's side of the circle (as the book's multi-start figures)."""
+    setup = book.example(num)
+    goal = setup.reference
+    angles = 2 * np.pi * np.arange(n) / n
+    q0 = np.stack(
+        [goal.x + radius * np.cos(angles), goal.y + radius * np.sin(angles), angles + np.pi / 2], -1
+    )
+    r = setup.run(q0=q0)
+    fig, ax = plt.subplots(figsize=(6, 6))
+    for k in range(n):
+        q = np.asarray(r.q[k])
+        ax.plot(q[:, 0], q[:, 1], lw=1.1, color=f"C{k % 10}")
+        _pose_arrow(ax, q0[k], f"C{k % 10}", scale=0.3)
+    ax.plot(goal.x, goal.y, "kx", ms=10, mew=2)
+    _pose_arrow(ax, (goal.x, goal.y, goal.phi), "k", scale=0.4)
+    lim = radius + 1.0  # a start the law loses (Example 3.3's phase 1 missing the goal) leaves
+    ax.set(
+        xlabel="x [m]",
+        ylabel="y [m]",
+        aspect="equal",
+        xlim=(goal.x - lim, goal.x + lim),
+        ylim=(goal.y - lim, goal.y + lim),
+        title=f"Example {num}'s law from {n} starts",
+    )
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return r
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--out", default="out/section_3_2", help="output directory")
+    args = parser.parse_args(argv)
+    jax.config.update("jax_enable_x64", True)  # the book's double precision near the goal
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    for num in EXAMPLES:
+        r = example_figure(num, out / f"example_{num}.png")
+        q = np.asarray(r.q[-1])
+        print(f"Example {num}: final pose ({q[0]:.4f}, {q[1]:.4f}, {q[2]:.4f})")
+    for num in ("3.3", "3.4", "3.5"):
+        r = many_starts_figure(num, out / f"example_{num}_starts.png")
+        goal = book.example(num).reference
+        q = np.asarray(r.q[:, -1])
+        D = np.hypot(q[:, 0] - goal.x, q[:, 1] - goal.y)
+        e = np.abs(dw.wrap_angle(goal.phi - q[:, 2]))
+        print(
+            f"Example {num}'s law from 8 starts: final D ≤ {D.max():.4f} m, "
+            f"|e_φ| ≤ {e.max():.4f} rad"
+        )
+    print(f"wrote the figures to {out}")
+
+
+if __name__ == "__main__":
+    main()
