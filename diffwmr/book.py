@@ -288,3 +288,96 @@ def _example_3_6():
         Waypoints(points),
         30.0,
     )
+
+
+# --- 3.3 Predictive, PSO-based and visual control; 3.4 velocity profile (Examples 3.13–3.17)
+
+
+@book_example("3.13")
+def _example_3_13():
+    """Model predictive tracking: ``h = 4``, ``Q = diag(1, 40, 0.1)``, ``R = diag(1e-3, 1e-3)``,
+    ``a_r = 0.65``, ``|v| ≤ 1``, ``|ω| ≤ 15``, start ``(1.1, 0.8, 0)``."""
+    from diffwmr.controllers import make
+    from diffwmr.controllers.mpc import MPCGains
+
+    return _tracking_setup(
+        "3.13",
+        "model predictive tracking (h = 4, a_r = 0.65)",
+        make("mpc_tracking", dt=0.033, horizon=4, v_max=1.0, omega_max=15.0),
+        MPCGains(Q=(1.0, 40.0, 0.1), R=(1e-3, 1e-3), a_r=0.65),
+        (1.1, 0.8, 0.0),
+    )
+
+
+def _pso_setup(num, horizon):
+    from diffwmr.controllers import make
+    from diffwmr.controllers.pso_control import PSOGains
+
+    return _tracking_setup(
+        num,
+        f"PSO tracking ({'one-step' if horizon == 1 else f'H = {horizon}'} prediction, seed 0)",
+        make("pso_tracking", dt=0.033, horizon=horizon, seed=0),
+        PSOGains(Q=(4.0, 80.0, 0.1), R=(1e-4, 1e-4)),
+        (1.1, 0.8, 0.0),
+    )
+
+
+@book_example("3.14")
+def _example_3_14():
+    """PSO tracking, one-step prediction: 25 particles, 20 iterations, ``Q = diag(4, 80, 0.1)``,
+    ``R = 1e-4 I``, ``|v| ≤ 1``, ``|ω| ≤ 15``; stochastic (seed 0)."""
+    return _pso_setup("3.14", 1)
+
+
+@book_example("3.15")
+def _example_3_15():
+    """PSO tracking as 3.14 with an ``H = 3`` step, input-held prediction (seed 0)."""
+    return _pso_setup("3.15", 3)
+
+
+@book_example("3.16")
+def _example_3_16():
+    """Visual servoing to the floor point ``(4, 4)``: ``Ts = 0.03``, 15 s, start
+    ``(1, 0, 100°)``, ``αf = 300``, 1024×768 image, camera 0.5 m high tilted 45° down."""
+    from diffwmr.controllers import make
+    from diffwmr.controllers.visual import Camera, VisualGains
+    from diffwmr.models import DiffDrive
+    from diffwmr.references import Pose
+
+    return Setup(
+        name="3.16",
+        title="image-based visual servoing to the point (4, 4)",
+        model=DiffDrive(),
+        controller=make("visual_servoing", tolerance=1.0),
+        gains=VisualGains(k_v=0.002, k_omega=0.005, camera=Camera()),
+        q0=(1.0, 0.0, math.radians(100.0)),
+        reference=Pose(4.0, 4.0, 0.0),
+        dt=0.03,
+        steps=book_steps(15.0, 0.03),
+        options={},
+    )
+
+
+def _figure_eight_path(u):
+    import jax.numpy as jnp
+
+    return jnp.cos(u), jnp.sin(2.0 * u)
+
+
+@book_example("3.17")
+def _example_3_17():
+    """Optimal velocity profile on ``x = cos u``, ``y = sin 2u``, ``u ∈ [0, 2π]``:
+    ``a_r,max = 4``, ``a_t,max = 2``, no speed limits, step 0.001. ``run()`` returns the
+    :class:`~diffwmr.velocity_profile.VelocityProfile` (``total_time``), not a Rollout."""
+    from diffwmr.velocity_profile import ProfileProblem
+
+    return ProfileProblem(
+        name="3.17",
+        title="optimal velocity profile (a_r,max = 4, a_t,max = 2)",
+        path=_figure_eight_path,
+        u_start=0.0,
+        u_end=2.0 * math.pi,
+        a_r_max=4.0,
+        a_t_max=2.0,
+        step=1e-3,
+    )

@@ -30,12 +30,23 @@ def run_example(args):
 
     from diffwmr import book
     from diffwmr.plot import plot_rollout
+    from diffwmr.simulate import Rollout
 
     setup = book.example(args.num)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     rollout = setup.run()
     stem = f"example_{args.num}"
+    if not isinstance(rollout, Rollout):  # a planning example (3.17): a velocity profile
+        from diffwmr.velocity_profile import save_profile
+
+        npz, png = save_profile(rollout, out, stem, title=f"Example {args.num}: {setup.title}")
+        print(
+            f"Example {args.num} ({setup.title}): {len(rollout.u)} points, "
+            f"total time {float(rollout.total_time):.4f} s"
+        )
+        print(f"wrote {npz} and {png}")
+        return
     np.savez(
         out / f"{stem}.npz",
         t=np.asarray(rollout.t),

@@ -26,7 +26,7 @@ in ``u`` on ``w = u̇²`` (``dw/du = 2ü``) with the step of the book's example.
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -110,11 +110,13 @@ def path_geometry(path, u, params=None):
         path: ``u -> (x, y)`` or ``(u, params) -> (x, y)``, written with ``jax.numpy``.
         u: (n,) grid of the path parameter.
     Returns:
-        Four (n,) NumPy arrays ``(x', y', x'', y'')``.
+        Four (n,) float64 NumPy arrays ``(x', y', x'', y'')`` (computed in float64 even when
+        JAX runs in float32).
     """
     position = path if params is None else (lambda s: path(s, params))
-    ref = jax.vmap(lambda s: flat_sample(position, s))(jnp.asarray(u, dtype=jnp.float64))
-    return tuple(np.asarray(a, dtype=float) for a in (ref.dx, ref.dy, ref.ddx, ref.ddy))
+    with jax.enable_x64(True):  # planning is float64 whatever the global setting
+        ref = jax.vmap(lambda s: flat_sample(position, s))(jnp.asarray(u, dtype=jnp.float64))
+        return tuple(np.asarray(a, dtype=float) for a in (ref.dx, ref.dy, ref.ddx, ref.ddy))
 
 
 def _turn_points(abs_kappa, rtol=1e-9):
@@ -275,3 +277,95 @@ def optimal_velocity_profile(
         turns,
         np.sqrt(pieces),
     )
+
+
+class ProfileProblem(NamedTuple):
+    """A velocity-profile planning set-up (e.g. the book's Example 3.17); ``run()`` solves it.
+
+    Attributes mirror :func:`optimal_velocity_profile`; ``name`` and ``title`` label it.
+    """
+
+    name: str
+    title: str
+    path: Callable
+    u_start: float
+    u_end: float
+    a_r_max: float
+    a_t_max: float
+    step: float = 1e-3
+    options: dict = {}
+
+    def run(self, **overrides):
+        """The :class:`VelocityProfile` (``overrides``: further keyword arguments)."""
+        return optimal_velocity_profile(
+            self.path,
+            self.u_start,
+            self.u_end,
+            a_r_max=self.a_r_max,
+            a_t_max=self.a_t_max,
+            step=self.step,
+            **{**self.options, **overrides},
+        )
+
+
+def plot_velocity_profile(profile, title=None, path=None):
+    """Book-style figure of a profile: the path coloured by speed, ``u̇(u)`` with every piece
+    and the turn points, and ``v(t)``, ``ω(t)``.
+
+    Returns:
+        The matplotlib figure (written to ``path`` if given).
+    """
+    from diffwmr.plot import _pyplot
+
+    plt = _pyplot()
+    p = profile
+    u = np.asarray(p.u)
+    xy = np.asarray(jax.vmap(lambda s: jnp.stack(p._point(s)))(jnp.asarray(u)))
+    fig, axes = plt.subplots(2, 2, figsize=(11, 8))
+    ax = axes[0, 0]
+    dots = ax.scatter(xy[:, 0], xy[:, 1], c=p.speed, s=2, cmap="viridis")
+    turns = np.asarray(p.turn_index, dtype=int)
+    ax.plot(xy[turns, 0], xy[turns, 1], "rx", ms=8, label="turn points")
+    fig.colorbar(dots, ax=ax, label="v [m/s]")
+    ax.set(xlabel="x [m]", ylabel="y [m]", aspect="equal", title="path")
+    ax.legend(fontsize=8)
+    ax = axes[0, 1]
+    for j, piece in enumerate(np.asarray(p.pieces)):
+        ax.plot(u, piece, lw=0.8, color=f"C{j // 2 % 10}", ls="-" if j % 2 == 0 else "--")
+    ax.plot(u, p.u_dot, "k", lw=1.8, label="profile (pointwise minimum)")
+    ax.plot(u[turns], np.asarray(p.u_dot)[turns], "rx", ms=8)
+    ax.set(xlabel="u", ylabel="u̇ [1/s]", title="pieces: forward (—) and backward (--)")
+    ax.set_ylim(0, 1.5 * np.max(p.u_dot))
+    ax.legend(fontsize=8)
+    ts = np.linspace(0.0, float(p.total_time), 2001)
+    ref = jax.vmap(p.sample)(jnp.asarray(ts))
+    axes[1, 0].plot(ts, np.asarray(ref.v))
+    axes[1, 0].set(xlabel="t [s]", ylabel="v [m/s]")
+    axes[1, 1].plot(ts, np.asarray(ref.omega))
+    axes[1, 1].set(xlabel="t [s]", ylabel="ω [rad/s]")
+    for ax in axes.flat:
+        ax.grid(alpha=0.3)
+    fig.suptitle(title or f"optimal velocity profile, total time {float(p.total_time):.3f} s")
+    fig.tight_layout()
+    if path is not None:
+        fig.savefig(path, dpi=110)
+        plt.close(fig)
+    return fig
+
+
+def save_profile(profile, out, stem, title=None):
+    """Write ``stem.npz`` (u, u_dot, t, speed, curvature, turn_index, pieces) and ``stem.png``
+    to the folder ``out``; returns their paths."""
+    from pathlib import Path
+
+    out = Path(out)
+    npz, png = out / f"{stem}.npz", out / f"{stem}.png"
+    np.savez(
+        npz,
+        **{
+            name: np.asarray(getattr(profile, name))
+            for name in ("u", "u_dot", "t", "speed", "curvature", "turn_index", "pieces")
+        },
+    )
+    plot_velocity_profile(profile, title=title, path=png)
+    return npz, png
