@@ -98,11 +98,11 @@ def gradient_tuner(loss, settings=None, validation_loss=None, opt=None):
         theta0 = jnp.asarray(theta0, dtype=jnp.result_type(float))
         inf = jnp.asarray(jnp.inf, theta0.dtype)
         zero = jnp.asarray(0, jnp.int32)
-        state = GradientState(theta0, opt.init(theta0), theta0, inf, theta0, inf, inf, zero, zero)
-        return _validate(state) if validation is not None else state
+        return GradientState(theta0, opt.init(theta0), theta0, inf, theta0, inf, inf, zero, zero)
 
     def init(theta0):
-        return _init(jnp.asarray(theta0))
+        state = _init(jnp.asarray(theta0))
+        return validate(state) if validation is not None else state
 
     def step(state, _):
         value, grad = value_and_grad(state.theta)
@@ -137,9 +137,7 @@ def gradient_tuner(loss, settings=None, validation_loss=None, opt=None):
         return validation is not None and 0 < settings.patience <= int(state.stall)
 
     @jax.jit
-    def result(state):
-        if validation is not None:
-            return state.val_theta, state.val_loss
+    def _final(state):
         # the loss at the final theta has not been evaluated yet
         value = loss(state.theta)
         better = value < state.best_loss
@@ -147,6 +145,11 @@ def gradient_tuner(loss, settings=None, validation_loss=None, opt=None):
             jnp.where(better, state.theta, state.best_theta),
             jnp.where(better, value, state.best_loss),
         )
+
+    def result(state):
+        if validation is not None:
+            return state.val_theta, state.val_loss
+        return _final(state)
 
     return GradientTuner(init, run, validate, done, result)
 

@@ -168,9 +168,13 @@ def aggregate(costs, how="mean", alpha=0.9):
     if how == "worst":
         return jnp.max(costs)
     if how == "cvar":
-        k = max(1, math.ceil((1.0 - alpha) * costs.shape[-1] - 1e-9))
-        return jnp.mean(jax.lax.top_k(costs, k)[0], axis=-1)
+        return jnp.mean(jax.lax.top_k(costs, _tail(costs.shape[-1], alpha))[0], axis=-1)
     raise ValueError(f"aggregate must be one of {AGGREGATES}, got {how!r}")
+
+
+def _tail(n, alpha):
+    """How many of ``n`` scenarios the CVaR at level ``alpha`` averages: ``⌈(1 − alpha) n⌉``."""
+    return max(1, math.ceil((1.0 - alpha) * n - 1e-9))
 
 
 def batch_costs(setup, objective):
@@ -201,22 +205,22 @@ def split(spec, setup, seed, n_train, n_validation):
     the next ``n_validation`` validate — disjoint, and fixed by ``seed``."""
     if n_train < 1 or n_validation < 1:
         raise ValueError(f"need n_train >= 1 and n_validation >= 1, got {n_train}, {n_validation}")
-    # one compiled program per set instead of an eager dispatch per operation
+    # scenario i depends on (spec, setup, seed, i) alone: one batch, sliced
+    both = scenarios.sample(spec, setup, seed, n_train + n_validation)
     return ScenarioSets(
-        train=jax.jit(lambda: scenarios.sample(spec, setup, seed, n_train))(),
-        validation=jax.jit(lambda: scenarios.sample(spec, setup, seed, n_validation, n_train))(),
+        train=jax.tree_util.tree_map(lambda x: x[:n_train], both),
+        validation=jax.tree_util.tree_map(lambda x: x[n_train:], both),
     )
 
 
 def summary(costs, objective):
     """Statistics of the scenario costs (n,): the objective's aggregate and the mean, CVaR,
-    worst case and fraction of divergent scenarios (floats)."""
-    costs = np.asarray(costs)
-    jc = jnp.asarray(costs)
-    return {
-        "cost": float(aggregate(jc, objective.aggregate, objective.alpha)),
+    worst case and fraction of divergent scenarios (floats; computed in NumPy)."""
+    costs = np.asarray(costs, dtype=float)
+    stats = {
         "mean": float(np.mean(costs)),
-        "cvar": float(aggregate(jc, "cvar", objective.alpha)),
+        "cvar": float(np.mean(np.sort(costs)[::-1][: _tail(costs.size, objective.alpha)])),
         "worst": float(np.max(costs)),
         "diverged": float(np.mean(costs >= objective.divergence_cost)),
     }
+    return {"cost": stats[objective.aggregate], **stats}

@@ -222,8 +222,10 @@ def _from_theta(f, x):
     if lo_ok and hi_ok:
         s = jax.nn.sigmoid(x)
         if f.scale == "log":
-            return jnp.exp(math.log(f.lo) + (math.log(f.hi) - math.log(f.lo)) * s)
-        return f.lo + (f.hi - f.lo) * s
+            g = jnp.exp(math.log(f.lo) + (math.log(f.hi) - math.log(f.lo)) * s)
+        else:
+            g = f.lo + (f.hi - f.lo) * s
+        return jnp.clip(g, f.lo, f.hi)  # exp∘log may round a hair outside a bound
     if lo_ok:
         return f.lo + (jnp.exp(x) if f.scale == "log" else jax.nn.softplus(x))
     if hi_ok:
@@ -256,9 +258,9 @@ def _to_box(f, g):
 
 
 class PoleDesign(NamedTuple):
-    """Pole placement of two decoupled double integrators (book 3.24–3.34):
-    ``s² + k2 s + k1`` has natural frequency ``wn_x`` (rad/s) and damping ``zeta_x``, and
-    likewise ``s² + k4 s + k3`` on the y axis."""
+    """Pole placement of the two double integrators of feedback linearisation (book
+    3.24–3.34) by natural frequency and damping: ``s² + k2 s + k1 = s² + 2ζ_x ω_x s + ω_x²``
+    (x axis), likewise ``k3, k4`` (y axis). The defaults are the book's poles ``−2 ± i``."""
 
     wn_x: Any = math.sqrt(5.0)
     zeta_x: Any = 2.0 / math.sqrt(5.0)
@@ -266,32 +268,64 @@ class PoleDesign(NamedTuple):
     zeta_y: Any = 2.0 / math.sqrt(5.0)
 
 
-def poles(gains_type, wn=(0.2, 10.0), zeta=(0.2, 3.0), design=None):
-    """Tune a feedback-linearisation law by ``(ω_n, ζ)`` per axis instead of ``k1 … k4``.
+class PolePairDesign(NamedTuple):
+    """Pole placement by pole locations: the conjugate pairs ``re_x ± i im_x`` and
+    ``re_y ± i im_y`` (1/s). The defaults are the book's poles ``−2 ± i``."""
 
-    ``k1 = ω_x²``, ``k2 = 2 ζ_x ω_x``, ``k3 = ω_y²``, ``k4 = 2 ζ_y ω_y`` (poles
-    ``−ζω_n ± ω_n √(ζ² − 1)``); the book's poles ``−2 ± i`` are ``ω_n = √5``, ``ζ = 2/√5``.
+    re_x: Any = -2.0
+    im_x: Any = 1.0
+    re_y: Any = -2.0
+    im_y: Any = 1.0
+
+
+POLE_DESIGNS = ("wn_zeta", "locations")
+
+
+def poles(gains_type, by="wn_zeta", bounds=None, design=None):
+    """Tune a feedback-linearisation law (gains ``k1 … k4``) by its poles.
+
+    ``by="wn_zeta"`` (:class:`PoleDesign`): ``k1 = ω_x²``, ``k2 = 2 ζ_x ω_x``, ``k3 = ω_y²``,
+    ``k4 = 2 ζ_y ω_y``, ``ω`` and ``ζ`` on log scales (default bounds ``ω ∈ [0.2, 10]`` rad/s,
+    ``ζ ∈ [0.2, 3]``). ``by="locations"`` (:class:`PolePairDesign`): the poles
+    ``re ± i im`` through :func:`diffwmr.poles.double_integrator_gains` (default bounds
+    ``re ∈ [−10, −0.1]``, ``im ∈ [0, 5]``). Every design is stable.
 
     Args:
-        gains_type: the law's gains NamedTuple class with fields ``k1 … k4``.
-        wn, zeta: ``(lo, hi)`` bounds of the natural frequencies (rad/s) and dampings.
-        design: the starting :class:`PoleDesign` (default: the book's poles).
+        gains_type: the law's gains NamedTuple class, with fields ``k1 … k4``.
+        by: ``"wn_zeta"`` or ``"locations"``.
+        bounds: field → ``(lo, hi)`` overriding the default bounds.
+        design: the starting design (default: the book's poles ``−2 ± i``).
     """
     missing = {"k1", "k2", "k3", "k4"} - set(getattr(gains_type, "_fields", ()))
     if missing:
-        raise ValueError(
-            f"pole placement needs gains k1…k4; {gains_type.__name__} lacks {sorted(missing)}"
-        )
+        name = getattr(gains_type, "__name__", gains_type)
+        raise ValueError(f"pole placement needs gains k1…k4; {name} lacks {sorted(missing)}")
+    if by == "wn_zeta":
+        template = PoleDesign() if design is None else design
+        free = {"wn_x": (0.2, 10.0, "log"), "zeta_x": (0.2, 3.0, "log")}
+        free.update({"wn_y": free["wn_x"], "zeta_y": free["zeta_x"]})
 
-    def build(d):
-        return gains_type(
-            k1=d.wn_x**2, k2=2.0 * d.zeta_x * d.wn_x, k3=d.wn_y**2, k4=2.0 * d.zeta_y * d.wn_y
-        )
+        def build(d):
+            k1, k2 = d.wn_x**2, 2.0 * d.zeta_x * d.wn_x
+            k3, k4 = d.wn_y**2, 2.0 * d.zeta_y * d.wn_y
+            return gains_type(k1=k1, k2=k2, k3=k3, k4=k4)
 
-    free = {
-        "wn_x": Free(*wn, "log"),
-        "zeta_x": Free(*zeta, "log"),
-        "wn_y": Free(*wn, "log"),
-        "zeta_y": Free(*zeta, "log"),
-    }
-    return parametrize(PoleDesign() if design is None else design, free, build)
+    elif by == "locations":
+        from diffwmr.poles import conjugate_pair, double_integrator_gains
+
+        template = PolePairDesign() if design is None else design
+        free = {"re_x": (-10.0, -0.1), "im_x": (0.0, 5.0)}
+        free.update({"re_y": free["re_x"], "im_y": free["im_x"]})
+
+        def build(d):
+            k1, k2 = double_integrator_gains(conjugate_pair(d.re_x, d.im_x))
+            k3, k4 = double_integrator_gains(conjugate_pair(d.re_y, d.im_y))
+            return gains_type(k1=k1, k2=k2, k3=k3, k4=k4)
+
+    else:
+        raise ValueError(f"by must be one of {POLE_DESIGNS}, got {by!r}")
+    for name, value in (bounds or {}).items():
+        if name not in free:
+            raise ValueError(f"pole design field {name!r} is not one of {list(free)}")
+        free[name] = value
+    return parametrize(template, free, build)

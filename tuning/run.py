@@ -34,6 +34,7 @@ pure function of the state saved before it, and the chunk boundaries do not move
 
 from __future__ import annotations
 
+import collections
 import copy
 import hashlib
 import inspect
@@ -102,6 +103,7 @@ SCHEMA = {
     "example": _Leaf("str", "3.9"),
     "controller_options": _Leaf("table", {}),
     "gains": _Leaf("table", None),
+    "pole_design": _Leaf("str", "none", ("none",) + parametrize.POLE_DESIGNS),
     "scenarios": {
         "n_train": _Leaf("int", 1000),
         "n_validation": _Leaf("int", 500),
@@ -264,19 +266,16 @@ def build(config):
     controller = make(name, **options)
     if controller != setup.controller:
         setup = setup._replace(controller=controller, gains=controller.default_gains)
-    free = config["gains"] if config["gains"] is not None else DEFAULT_FREE.get(name)
-    if not free:
-        raise ValueError(
-            f"config table [gains] must name the free gains of {name} among "
-            f"{list(setup.gains._fields)}"
-        )
-    for key, bounds in free.items():
-        if not isinstance(bounds, dict):
-            raise ValueError(f"config key gains.{key} must be a table {{lo, hi, scale}}")
-        for field in ("lo", "hi"):
-            if field in bounds and not _is_number(bounds[field]):
-                raise ValueError(f"config key gains.{key}.{field} must be a number")
-    param = parametrize.parametrize(setup.gains, free)
+    # arrays of one dtype, so that the book's and the tuned gains share compiled functions
+    dtype = jnp.result_type(float)
+    setup = setup._replace(
+        gains=jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), setup.gains)
+    )
+    if config["pole_design"] != "none":
+        _check_gain_tables(config["gains"] or {})
+        param = parametrize.poles(type(setup.gains), config["pole_design"], config["gains"])
+    else:
+        param = _free_gains(config, name, setup.gains)
     objective = objectives.Objective(**config["objective"])
     objectives.check_objective(objective)
     sets = objectives.split(
@@ -292,6 +291,25 @@ def build(config):
     return Problem(setup, param, objective, sets, train, validation, costs)
 
 
+def _free_gains(config, name, gains):
+    free = config["gains"] if config["gains"] is not None else DEFAULT_FREE.get(name)
+    if not free:
+        raise ValueError(
+            f"config table [gains] must name the free gains of {name} among {list(gains._fields)}"
+        )
+    _check_gain_tables(free)
+    return parametrize.parametrize(gains, free)
+
+
+def _check_gain_tables(free):
+    for key, bounds in free.items():
+        if not isinstance(bounds, dict):
+            raise ValueError(f"config key gains.{key} must be a table {{lo, hi, scale}}")
+        for field in ("lo", "hi"):
+            if field in bounds and not _is_number(bounds[field]):
+                raise ValueError(f"config key gains.{key}.{field} must be a number")
+
+
 def _spec(table):
     fields = {}
     for name in scenarios.ScenarioSpec._fields:
@@ -304,6 +322,22 @@ def _spec(table):
             value = tuple(value)
         fields[name] = value
     return scenarios.ScenarioSpec(**fields)
+
+
+# Compiled pieces of recent configs, so that running (or resuming) the same config again in
+# one process reuses them instead of recompiling.
+_CACHE: collections.OrderedDict = collections.OrderedDict()
+_CACHE_SIZE = 4
+
+
+def _cached(digest, name, make):
+    store = _CACHE.setdefault(digest, {})
+    _CACHE.move_to_end(digest)
+    while len(_CACHE) > _CACHE_SIZE:
+        _CACHE.popitem(last=False)
+    if name not in store:
+        store[name] = make()
+    return store[name]
 
 
 # --- checkpoints ----------------------------------------------------------------------------
@@ -387,6 +421,7 @@ class _Progress:
 
 class _Run(NamedTuple):
     problem: Problem
+    digest: str
     ckpt: Path
     meta: dict  # format, config hash, phase, history (mutated as the run goes)
     every: int
@@ -418,7 +453,7 @@ def tune(config, out, resume=False, progress=True, callback=None):
         if not ckpt.exists():
             raise FileNotFoundError(f"no checkpoint {ckpt} to resume; run without --resume")
         meta, arrays = _load_meta(ckpt, digest)
-    problem = build(config)
+    problem = _cached(digest, "problem", lambda: build(config))
     tuner = config["tuner"]
     for section, key in (("pso", "generations"), ("gradient", "steps")):
         if tuner[section][key] < 1 or tuner[section]["chunk"] < 1:
@@ -438,7 +473,7 @@ def tune(config, out, resume=False, progress=True, callback=None):
         tuner["pso"]["generations"] if p == "pso" else tuner["gradient"]["steps"] for p in phases
     )
     bar = _Progress(total, len(meta["history"]["cost"]), progress)
-    run = _Run(problem, ckpt, meta, tuner["checkpoint_every"], bar, callback)
+    run = _Run(problem, digest, ckpt, meta, tuner["checkpoint_every"], bar, callback)
     key = jax.random.fold_in(jax.random.key(config["seed"]), 7)
     start = time.perf_counter()
     try:
@@ -449,11 +484,13 @@ def tune(config, out, resume=False, progress=True, callback=None):
             _save(ckpt, meta, {"result": best})
             arrays = {}
         elif meta["result"] is not None:
-            best = _restore(ckpt, arrays, "result", jnp.zeros(problem.param.size))
+            best = _restore(ckpt, arrays, "result", np.zeros(problem.param.size))
         else:
-            best = problem.param.theta(problem.setup.gains)
+            best = _cached(digest, "theta", lambda: jax.jit(problem.param.theta))(
+                problem.setup.gains
+            )
         if meta["phase"] == "gradient":
-            convert = jax.jit(problem.param.theta_of_box)
+            convert = _cached(digest, "theta_of_box", lambda: jax.jit(problem.param.theta_of_box))
             theta0 = convert(best) if meta["result"] == "box" else best
             best = _run_gradient(run, tuner["gradient"], theta0, best, arrays)
             meta["result"] = "theta"
@@ -462,10 +499,11 @@ def tune(config, out, resume=False, progress=True, callback=None):
     finally:
         bar.close()
     param = problem.param
-    design = param.design_from_box(best) if meta["result"] == "box" else param.design(best)
+    to_design = param.design_from_box if meta["result"] == "box" else param.design
+    design = _cached(digest, "design_" + meta["result"], lambda: jax.jit(to_design))(best)
     result = _report(config, problem, design, meta["history"], time.perf_counter() - start)
     (out / "result.json").write_text(json.dumps(result, indent=2))
-    _plots(out, problem, param.gains_of(design), meta["history"])
+    _plots(out, problem, digest, param.gains_of(design), meta["history"])
     return result
 
 
@@ -480,9 +518,9 @@ def _truncate(history, iterations, validations):
     del history["validation"][validations:]
 
 
-def _run_pso(run, cfg, key, arrays):
-    """The swarm phase; returns the best box point (d,)."""
-    param, meta = run.problem.param, run.meta
+def _swarm(problem, cfg, key):
+    """The jitted ``init() -> PSOState`` and ``advance(state, n)`` of the swarm phase."""
+    param = problem.param
     lower, upper = param.box_bounds
     swarm = pso.pso(cfg["particles"], lower, upper, cfg["boundary"])
     params = pso.PSOParams(cfg["inertia"], cfg["cognitive"], cfg["social"], cfg["max_speed"])
@@ -494,11 +532,18 @@ def _run_pso(run, cfg, key, arrays):
         start = jnp.clip(param.box(param.template), swarm.lower, swarm.upper)
         return pso.place(swarm.init(k_init, params), start[None])
 
+    fitness = jax.vmap(lambda b: problem.train(param.gains_from_box(b)))
+    advance = jax.jit(lambda s, n: pso.run(swarm, params, fitness, k_run, s, n), static_argnums=1)
+    return init, advance
+
+
+def _run_pso(run, cfg, key, arrays):
+    """The swarm phase; returns the best box point (d,)."""
+    meta = run.meta
+    init, advance = _cached(run.digest, "pso", lambda: _swarm(run.problem, cfg, key))
     state = init()
     if arrays:
         state = _restore(run.ckpt, arrays, "pso", state)
-    fitness = jax.vmap(lambda b: run.problem.train(param.gains_from_box(b)))
-    advance = jax.jit(lambda s, n: pso.run(swarm, params, fitness, k_run, s, n), static_argnums=1)
     history, total = meta["history"], cfg["generations"]
     saved = int(state.generation)
     try:
@@ -529,10 +574,14 @@ def _run_gradient(run, cfg, theta0, start, arrays):
     ``start`` (the previous phase's result) is saved with every checkpoint."""
     param, meta, problem = run.problem.param, run.meta, run.problem
     settings = gradient.GradientSettings(**cfg)
-    tuner = gradient.gradient_tuner(
-        lambda th: problem.train(param.gains(th)),
-        settings,
-        lambda th: problem.validation(param.gains(th)),
+    tuner = _cached(
+        run.digest,
+        "gradient",
+        lambda: gradient.gradient_tuner(
+            lambda th: problem.train(param.gains(th)),
+            settings,
+            lambda th: problem.validation(param.gains(th)),
+        ),
     )
     state = tuner.init(theta0)
     if any(k.startswith("gradient/") for k in arrays):
@@ -603,14 +652,12 @@ def _report(config, problem, design, history, wall):
     }
 
 
-def _plots(out, problem, tuned, history):
+def _plots(out, problem, digest, tuned, history):
     """``convergence.png`` (cost per iteration) and ``trajectories.png`` (book vs tuned)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-
-    from diffwmr.metrics import errors
 
     cost = np.asarray(history["cost"], float)
     phase = np.asarray(history["phase"])
@@ -637,21 +684,12 @@ def _plots(out, problem, tuned, history):
     setup, batch = problem.setup, problem.sets.validation
     costs = np.asarray(problem.costs(setup.gains, batch))
     picks = np.argsort(costs)[-3:][::-1]  # the book gains' three worst validation scenarios
+    rollouts = _cached(digest, "rollouts", lambda: _rollouts(setup))
     chosen = jax.tree_util.tree_map(lambda x: x[picks], batch)
-
-    @jax.jit
-    def rollouts(gains):
-        def one(scenario):
-            r = scenarios.simulate_scenario(setup, gains, scenario)
-            return r.q, errors(r, setup.reference).position
-
-        return jax.vmap(one)(chosen)
-
-    runs = {"book": rollouts(setup.gains), "tuned": rollouts(tuned)}
+    runs = {"book": rollouts(setup.gains, chosen), "tuned": rollouts(tuned, chosen)}
     fig, (ax_path, ax_err) = plt.subplots(1, 2, figsize=(13, 5))
     t = np.arange(setup.steps + 1) * setup.dt
-    ref = jax.jit(jax.vmap(setup.reference.sample))(t)
-    ref = np.stack([np.asarray(ref.x), np.asarray(ref.y)], axis=-1)
+    ref = np.stack([np.asarray(a) for a in _cached(digest, "path", lambda: _path(setup))], -1)
     ax_path.plot(ref[:, 0], ref[:, 1], "k--", lw=1, label="reference")
     for j, i in enumerate(picks):
         for who, style in (("book", ":"), ("tuned", "-")):
@@ -671,6 +709,23 @@ def _plots(out, problem, tuned, history):
     fig.tight_layout()
     fig.savefig(out / "trajectories.png", dpi=110)
     plt.close(fig)
+
+
+def _rollouts(setup):
+    """Jitted ``(gains, batch) -> (poses, position errors)`` of a few scenarios."""
+    from diffwmr.metrics import errors
+
+    def one(gains, scenario):
+        r = scenarios.simulate_scenario(setup, gains, scenario)
+        return r.q, errors(r, setup.reference).position
+
+    return jax.jit(jax.vmap(one, in_axes=(None, 0)))
+
+
+def _path(setup):
+    """The reference positions ``(x_r, y_r)`` at the set-up's samples."""
+    ref = jax.jit(jax.vmap(setup.reference.sample))(jnp.arange(setup.steps + 1) * setup.dt)
+    return np.asarray(ref.x), np.asarray(ref.y)
 
 
 def format_table(result):

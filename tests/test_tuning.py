@@ -1,0 +1,265 @@
+"""Tuning building blocks: parametrisations, swarm, gradient tuner, guarded objectives."""
+
+import math
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from diffwmr import book, scenarios
+from diffwmr.controllers.tracking import FeedbackLinearizationGains, TrackingGains
+from tuning import gradient, objectives, parametrize, pso
+
+# --- parametrisations -----------------------------------------------------------------------
+
+
+class G(NamedTuple):
+    a: float = 2.0
+    b: float = 0.5
+    c: float = -1.0
+    d: float = 3.0
+
+
+FREE = {
+    "a": (0.1, 10.0, "log"),
+    "b": (0.0, 1.0),
+    "c": None,
+    "d": {"lo": 1.0},
+}
+
+
+def test_theta_round_trip_and_every_theta_is_admissible():
+    p = parametrize.parametrize(G(), FREE)
+    theta = p.theta(G())
+    np.testing.assert_allclose(jnp.stack(list(p.gains(theta))), [2.0, 0.5, -1.0, 3.0], rtol=1e-12)
+    wild = jax.random.normal(jax.random.key(0), (200, 4)) * 30.0
+    g = jax.jit(jax.vmap(p.gains))(wild)
+    assert bool(jnp.all((g.a >= 0.1) & (g.a <= 10.0) & (g.b >= 0) & (g.b <= 1) & (g.d >= 1.0)))
+    grads = jax.jit(jax.vmap(jax.grad(lambda t: sum(p.gains(t)))))(wild)
+    assert bool(jnp.all(jnp.isfinite(grads)))
+
+
+def test_fixed_fields_stay_and_box_round_trip():
+    p = parametrize.parametrize(G(), {"a": (0.1, 10.0, "log"), "b": (0.0, 1.0)})
+    g = p.gains(jnp.zeros(2))
+    assert (g.c, g.d) == (-1.0, 3.0)
+    np.testing.assert_allclose(g.a, 1.0, rtol=1e-12)  # σ(0) = ½: the geometric middle
+    lower, upper = p.box_bounds
+    np.testing.assert_allclose(lower, [math.log(0.1), 0.0])
+    np.testing.assert_allclose(upper, [math.log(10.0), 1.0])
+    box = p.box(G())
+    np.testing.assert_allclose(p.gains_from_box(box).a, 2.0, rtol=1e-12)
+    np.testing.assert_allclose(p.theta_of_box(p.box_of_theta(jnp.array([0.3, -2.0]))), [0.3, -2.0])
+
+
+@pytest.mark.parametrize(
+    "free, message",
+    [
+        ({"x": (0, 1)}, "not a field"),
+        ({"a": (5.0, 1.0)}, "lo < hi"),
+        ({"a": (0.0, 10.0, "log")}, "log scale needs lo > 0"),
+        ({"a": (3.0, 10.0)}, "outside its bounds"),
+        ({"a": {"lo": 1.0, "top": 3.0}}, "unknown keys"),
+        ({"a": (0.1, 10.0, "cubic")}, "scale must be one of"),
+        ({}, "at least one free gain"),
+    ],
+)
+def test_bad_free_gains_are_refused(free, message):
+    with pytest.raises(ValueError, match=message):
+        parametrize.parametrize(G(), free)
+
+
+def test_infinite_bounds_are_refused_for_the_swarm():
+    with pytest.raises(ValueError, match="gain c needs finite bounds"):
+        _ = parametrize.parametrize(G(), {"c": None}).box_bounds
+
+
+@pytest.mark.parametrize("by", parametrize.POLE_DESIGNS)
+def test_pole_designs_start_at_the_books_poles(by):
+    p = parametrize.poles(FeedbackLinearizationGains, by)
+    g = p.gains(p.theta(p.template))
+    np.testing.assert_allclose([g.k1, g.k2, g.k3, g.k4], [5.0, 4.0, 5.0, 4.0], rtol=1e-9)
+    # any design is a stable double integrator: k1, k2 > 0
+    wild = jax.vmap(p.gains)(3.0 * jax.random.normal(jax.random.key(1), (100, 4)))
+    assert bool(jnp.all((wild.k1 > 0) & (wild.k2 > 0) & (wild.k3 > 0) & (wild.k4 > 0)))
+
+
+# --- particle swarm -------------------------------------------------------------------------
+
+C = jnp.array([0.3, -1.2, 2.0])
+W = jnp.array([1.0, 3.0, 0.5])
+
+
+def quadratic(x):
+    return jnp.sum(W * (x - C) ** 2)
+
+
+def test_swarm_finds_the_optimum_of_a_quadratic():
+    x, f, history = pso.minimize(
+        jax.vmap(quadratic), -3 * jnp.ones(3), 3 * jnp.ones(3), jax.random.key(0), 120, 24
+    )
+    np.testing.assert_allclose(x, C, atol=1e-4)
+    assert float(f) < 1e-7
+    assert bool(jnp.all(jnp.diff(history) <= 0))
+
+
+def rastrigin(x):
+    return 10 * x.shape[-1] + jnp.sum(x**2 - 10 * jnp.cos(2 * jnp.pi * x))
+
+
+@pytest.mark.parametrize("boundary", pso.BOUNDARIES)
+def test_swarm_keeps_its_bests_and_its_box(boundary):
+    lower, upper = jnp.array([-1.0, 0.5]), jnp.array([2.0, 4.0])
+    swarm = pso.pso(10, lower, upper, boundary)
+    params = pso.PSOParams(inertia=1.1, max_speed=2.0)  # wild: many particles hit the walls
+    state = swarm.init(jax.random.key(3), params)
+    fitness = jax.vmap(rastrigin)
+    ask, tell = jax.jit(swarm.ask), jax.jit(swarm.tell)
+    best, personal = [], []
+    for k in range(40):
+        x, state = ask(jax.random.key(k), state, params)
+        assert bool(jnp.all((x >= lower) & (x <= upper)))
+        f = fitness(x)
+        f = jnp.where(jnp.arange(10) == k % 10, jnp.nan, f)  # a NaN fitness must not become best
+        state = tell(x, f, state, params)
+        best.append(float(state.global_fitness))
+        personal.append(np.asarray(state.best_fitness))
+        seen = jnp.isfinite(state.best_fitness)
+        np.testing.assert_allclose(fitness(state.best_position)[seen], state.best_fitness[seen])
+    assert np.all(np.diff(best) <= 0)
+    assert np.all(np.diff(np.stack(personal), axis=0) <= 0)
+    assert best[-1] == min(np.min(p) for p in personal)
+
+
+def test_swarm_is_never_worse_than_a_placed_start():
+    lower, upper = -5 * jnp.ones(3), 5 * jnp.ones(3)
+    swarm = pso.pso(4, lower, upper)
+    params = pso.PSOParams()
+    start = C + 1e-3  # nearly optimal: random particles will not beat it in 3 generations
+    state = pso.place(swarm.init(jax.random.key(0), params), start[None])
+    run = jax.jit(lambda s: pso.run(swarm, params, jax.vmap(quadratic), jax.random.key(1), s, 3))
+    state, _ = run(state)
+    assert float(state.global_fitness) <= float(quadratic(start))
+
+
+def test_swarm_run_in_chunks_equals_one_piece():
+    swarm = pso.pso(6, -jnp.ones(2), jnp.ones(2))
+    params, key = pso.PSOParams(), jax.random.key(5)
+    s0 = swarm.init(jax.random.key(4), params)
+    fit = jax.vmap(rastrigin)
+    whole, _ = pso.run(swarm, params, fit, key, s0, 7)
+    part, _ = pso.run(swarm, params, fit, key, s0, 3)
+    part, _ = pso.run(swarm, params, fit, key, part, 4)
+    for a, b in zip(whole, part):
+        np.testing.assert_array_equal(a, b)
+
+
+# --- gradient tuner -------------------------------------------------------------------------
+
+
+def test_gradient_tuner_finds_the_optimum_of_a_quadratic():
+    settings = gradient.GradientSettings(steps=400, learning_rate=0.1, chunk=50)
+    theta, value, losses = gradient.minimize(quadratic, jnp.zeros(3), settings)
+    np.testing.assert_allclose(theta, C, atol=1e-6)
+    assert float(value) < 1e-10 and losses.shape == (400,)
+
+
+def test_gradient_tuner_is_never_worse_than_its_start():
+    # a far too large step: Adam overshoots the optimum the start is near
+    settings = gradient.GradientSettings(steps=20, learning_rate=5.0, clip_norm=100.0, chunk=5)
+    start = C + 1e-4
+    theta, value, _ = gradient.minimize(quadratic, start, settings)
+    assert float(value) <= float(quadratic(start)) and float(quadratic(theta)) == float(value)
+    # early stopping on a validation loss that only gets worse: the start is returned
+    val = lambda th: jnp.sum((th - C - 2.0) ** 2)  # noqa: E731
+    settings = settings._replace(learning_rate=0.1, patience=2)
+    calls = []
+    theta, value, losses = gradient.minimize(
+        quadratic, C + 1.0, settings, val, callback=lambda s, c: calls.append(c)
+    )
+    np.testing.assert_array_equal(theta, C + 1.0)
+    assert len(calls) == 2 and losses.shape == (10,)  # stopped after `patience` chunks
+
+
+def test_gradient_settings_are_checked():
+    with pytest.raises(ValueError, match="learning_rate"):
+        gradient.gradient_tuner(quadratic, gradient.GradientSettings(learning_rate=0.0))
+    with pytest.raises(ValueError, match="chunk"):
+        gradient.gradient_tuner(quadratic, gradient.GradientSettings(chunk=0))
+
+
+# --- objectives -----------------------------------------------------------------------------
+
+
+def test_aggregates_have_their_closed_forms():
+    costs = jnp.arange(1.0, 11.0)
+    assert float(objectives.aggregate(costs, "mean")) == 5.5
+    assert float(objectives.aggregate(costs, "worst")) == 10.0
+    assert float(objectives.aggregate(costs, "cvar", 0.8)) == 9.5  # mean of the worst 2
+    assert float(objectives.aggregate(costs, "cvar", 0.0)) == 5.5
+    grad = jax.grad(lambda c: objectives.aggregate(c, "cvar", 0.7))(costs)
+    np.testing.assert_allclose(grad, [0] * 7 + [1 / 3] * 3)
+    stats = objectives.summary(costs, objectives.Objective(aggregate="cvar", alpha=0.8))
+    assert stats["cost"] == stats["cvar"] == 9.5 and stats["diverged"] == 0.0
+
+
+def short_setup(steps=150):
+    """Example 3.9, its first 5 s: fast enough for gradient checks."""
+    return book.example("3.9")._replace(steps=steps)
+
+
+def test_divergent_scenarios_cost_the_penalty_with_zero_finite_gradient():
+    setup = short_setup()
+    batch = scenarios.sample(scenarios.ScenarioSpec(q0_box=(0.2, 0.2, 0.3)), setup, 0, 4)
+    objective = objectives.Objective()
+    costs = objectives.batch_costs(setup, objective)
+    total = lambda g: jnp.sum(costs(g, batch))  # noqa: E731
+    # K_x Ts ≫ 2: the discrete loop explodes to inf/NaN within the horizon
+    wild = TrackingGains(zeta=jnp.asarray(400.0), g=jnp.asarray(85.0))
+    value, grad = jax.jit(jax.value_and_grad(total))(wild)
+    assert float(value) == 4 * objective.divergence_cost
+    assert float(grad.zeta) == 0.0 and float(grad.g) == 0.0
+    # escaping the bound counts as divergence too
+    tight = objective._replace(bound=1e-3)
+    J = jax.jit(objectives.objective_fn(setup, tight, batch))
+    assert float(J(setup.gains)) == tight.divergence_cost
+    # CVaR and the worst case see a single divergent scenario, the mean does not hide it
+    mixed = jnp.array([0.01, 0.02, objective.divergence_cost])
+    assert float(objectives.aggregate(mixed, "mean")) > 300.0
+
+
+def test_objective_gradient_matches_finite_differences(fd):
+    setup = short_setup(100)
+    spec = scenarios.ScenarioSpec(q0_box=(0.2, 0.2, 0.3))
+    batch = scenarios.sample(spec, setup, 1, 3)
+    objective = objectives.Objective(ise_heading=0.1, itae_position=0.1, smoothness=1e-4)
+    p = parametrize.parametrize(setup.gains, {"zeta": (0.1, 10.0, "log"), "g": (1.0, 1e3, "log")})
+    J = jax.jit(lambda th: objectives.objective_fn(setup, objective, batch)(p.gains(th)))
+    theta = p.theta(setup.gains)
+    np.testing.assert_allclose(jax.grad(J)(theta), fd(J, theta), rtol=1e-5)
+
+
+def test_scenario_sets_are_disjoint_and_fixed_by_the_seed():
+    setup = short_setup()
+    spec = scenarios.ScenarioSpec(q0_box=(0.3, 0.3, 0.6))
+    a = objectives.split(spec, setup, 3, 5, 4)
+    b = objectives.split(spec, setup, 3, 5, 4)
+    np.testing.assert_array_equal(a.train.q0, b.train.q0)
+    np.testing.assert_array_equal(a.validation.q0, scenarios.sample(spec, setup, 3, 4, 5).q0)
+    assert a.train.q0.shape == (5, 3) and a.validation.q0.shape == (4, 3)
+    assert not np.any(np.all(np.isclose(a.train.q0[:, None], a.validation.q0[None]), -1))
+
+
+def test_gradient_tuner_lowers_a_real_tracking_cost():
+    setup = short_setup()
+    batch = scenarios.sample(scenarios.ScenarioSpec(q0_box=(0.3, 0.3, 0.6)), setup, 0, 16)
+    J = objectives.objective_fn(setup, objectives.Objective(), batch)
+    p = parametrize.parametrize(setup.gains, {"zeta": (0.1, 10.0, "log"), "g": (1.0, 1e3, "log")})
+    loss = jax.jit(lambda th: J(p.gains(th)))
+    theta0 = p.theta(setup.gains)
+    settings = gradient.GradientSettings(steps=10, learning_rate=0.1, chunk=10)
+    theta, value, losses = gradient.minimize(loss, theta0, settings)
+    start = float(loss(theta0))
+    assert float(value) < 0.8 * start and float(losses[0]) == pytest.approx(start)
