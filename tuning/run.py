@@ -291,6 +291,11 @@ def build(config):
     return Problem(setup, param, objective, sets, train, validation, costs)
 
 
+def cached_problem(config):
+    """:func:`build`, memoised for the few most recent configs (with their compiled pieces)."""
+    return _cached(config_hash(config), "problem", lambda: build(config))
+
+
 def _free_gains(config, name, gains):
     free = config["gains"] if config["gains"] is not None else DEFAULT_FREE.get(name)
     if not free:
@@ -453,7 +458,7 @@ def tune(config, out, resume=False, progress=True, callback=None):
         if not ckpt.exists():
             raise FileNotFoundError(f"no checkpoint {ckpt} to resume; run without --resume")
         meta, arrays = _load_meta(ckpt, digest)
-    problem = _cached(digest, "problem", lambda: build(config))
+    problem = cached_problem(config)
     tuner = config["tuner"]
     for section, key in (("pso", "generations"), ("gradient", "steps")):
         if tuner[section][key] < 1 or tuner[section]["chunk"] < 1:

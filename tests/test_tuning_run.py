@@ -1,0 +1,206 @@
+"""Tuning runs: configs, results directory, checkpoints, bit-exact resume, the CLI."""
+
+import json
+
+import jax
+import numpy as np
+import pytest
+
+from diffwmr import cli, scenarios
+from tuning import objectives, run
+
+
+@pytest.fixture(scope="module")
+def quick(tmp_path_factory):
+    """``diffwmr tune --preset quick``: the CLI's printed table and results directory."""
+    out = tmp_path_factory.mktemp("quick")
+    import contextlib
+    import io
+
+    buffer = io.StringIO()
+    with contextlib.redirect_stdout(buffer):
+        rc = cli.main(["tune", "--preset", "quick", "--out", str(out), "--no-progress"])
+    assert rc == 0
+    return out, buffer.getvalue(), json.loads((out / "result.json").read_text())
+
+
+def test_quick_preset_prints_the_table_and_writes_the_results(quick):
+    out, printed, result = quick
+    for name in ("result.json", "convergence.png", "trajectories.png", "checkpoint.npz"):
+        assert (out / name).stat().st_size > 0
+    assert "zeta" in printed and "validation cost" in printed and "book" in printed
+    assert result["controller"] == "linear_tracking" and result["free"] == ["zeta", "g"]
+    assert set(result["gains"]) == {"zeta", "g"}
+    assert result["book_gains"] == {"zeta": 0.9, "g": 85.0}
+    config = run.load_config(preset="quick")
+    n_iter = config["tuner"]["pso"]["generations"] + config["tuner"]["gradient"]["steps"]
+    assert len(result["history"]["cost"]) <= n_iter
+    assert result["final_cost"] < result["initial_cost"]
+    assert result["validation"]["tuned"]["cost"] < result["validation"]["book"]["cost"]
+
+
+def test_tuned_gains_beat_the_book_on_fresh_scenarios(quick):
+    _, _, result = quick
+    _assert_better_on_fresh_scenarios(result, run.load_config(preset="quick"))
+
+
+def _assert_better_on_fresh_scenarios(result, config):
+    problem = run.cached_problem(config)
+    spec = run._spec(config["scenarios"])
+    n = config["scenarios"]["n_validation"]  # the compiled costs of that batch size are reused
+    fresh = scenarios.sample(spec, problem.setup, config["seed"] + 1000, n)
+    tuned = problem.setup.gains._replace(**result["gains"])
+    book = objectives.summary(problem.costs(problem.setup.gains, fresh), problem.objective)
+    new = objectives.summary(problem.costs(tuned, fresh), problem.objective)
+    assert new["cost"] < book["cost"] and new["diverged"] == 0.0
+
+
+@pytest.mark.slow
+def test_default_preset_beats_the_book_on_fresh_scenarios(tmp_path):
+    config = run.load_config(preset="default")
+    result = run.tune(config, tmp_path, progress=False)
+    assert result["validation"]["tuned"]["cost"] < result["validation"]["book"]["cost"]
+    _assert_better_on_fresh_scenarios(result, config)
+
+
+def _interrupt_at(phase, iteration):
+    def callback(p, i):
+        if (p, i) == (phase, iteration):
+            raise KeyboardInterrupt
+
+    return callback
+
+
+def test_resume_after_interrupts_equals_the_uninterrupted_run(quick, tmp_path):
+    _, _, whole = quick
+    config = run.load_config(preset="quick")
+    # Ctrl-C inside the swarm phase, then inside the gradient phase; resume each time
+    with pytest.raises(KeyboardInterrupt):
+        run.tune(config, tmp_path, progress=False, callback=_interrupt_at("pso", 3))
+    meta, _ = run._load_meta(tmp_path / "checkpoint.npz", run.config_hash(config))
+    assert meta["phase"] == "pso" and len(meta["history"]["cost"]) == 3
+    with pytest.raises(KeyboardInterrupt):
+        run.tune(
+            config, tmp_path, resume=True, progress=False, callback=_interrupt_at("gradient", 10)
+        )
+    resumed = run.tune(config, tmp_path, resume=True, progress=False)
+    for key in ("gains", "all_gains", "initial_cost", "final_cost", "validation", "history"):
+        assert resumed[key] == whole[key], key
+
+
+def test_resume_of_a_finished_run_reproduces_it(quick):
+    out, _, whole = quick
+    again = run.tune(run.load_config(preset="quick"), out, resume=True, progress=False)
+    assert again["gains"] == whole["gains"] and again["history"] == whole["history"]
+
+
+def test_corrupt_foreign_or_missing_checkpoints_are_refused(quick, tmp_path):
+    out, _, _ = quick
+    config = run.load_config(preset="quick")
+    with pytest.raises(FileNotFoundError, match="no checkpoint"):
+        run.tune(config, tmp_path, resume=True, progress=False)
+    (tmp_path / "checkpoint.npz").write_bytes(b"not a checkpoint")
+    with pytest.raises(ValueError, match="corrupt"):
+        run.tune(config, tmp_path, resume=True, progress=False)
+    other = run.resolve({"seed": 1, **{k: v for k, v in config.items() if k != "seed"}})
+    with pytest.raises(ValueError, match="another config"):
+        run.tune(other, out, resume=True, progress=False)
+
+
+def test_cli_resume_uses_the_saved_config(quick, capsys):
+    out, printed, _ = quick
+    assert cli.main(["tune", "--out", str(out), "--resume", "--no-progress"]) == 0
+    assert capsys.readouterr().out == printed
+
+
+def test_checkpoints_are_written_atomically(tmp_path):
+    path = tmp_path / "checkpoint.npz"
+    run._save(path, {"format": run.FORMAT, "x": 1}, {"s": (np.arange(3.0), np.int32(4))})
+    assert not (tmp_path / "checkpoint.npz.tmp").exists()
+    with np.load(path) as data:
+        np.testing.assert_array_equal(data["s/0"], np.arange(3.0))
+
+
+@pytest.mark.parametrize(
+    "text, message",
+    [
+        ("sede = 1", "unknown config key sede; allowed keys: seed, controller"),
+        (
+            "[scenarios]\nn_trian = 3",
+            r"unknown config key scenarios.n_trian; allowed keys in \[scenarios\]",
+        ),
+        ("[tuner.pso]\nparticles = 'many'", "tuner.pso.particles must be an integer"),
+        (
+            "[tuner]\nmethod = 'annealing'",
+            r"tuner.method must be one of \['pso', 'gradient', 'hybrid'\]",
+        ),
+        ("[objective]\naggregate = 'median'", "objective.aggregate must be one of"),
+        ("[scenarios]\nq0_box = [0.1, 0.2]", "q0_box must have 3 entries"),
+        ("seed = [", "invalid TOML"),
+        ("scenarios = 3", r"\[scenarios\] must be a table"),
+        ("[objective]\nise_position = true", "objective.ise_position must be a number"),
+    ],
+)
+def test_bad_toml_configs_name_the_key(tmp_path, text, message):
+    path = tmp_path / "bad.toml"
+    path.write_text(text)
+    with pytest.raises(ValueError, match=message):
+        run.load_config(path)
+
+
+@pytest.mark.parametrize(
+    "config, message",
+    [
+        ({"controller": "pid"}, "controller must be one of"),
+        ({"controller_options": {"gain": 2}}, "unknown config key controller_options.gain"),
+        ({"gains": {"zeta": {"lo": 0.1, "hi": 10.0, "sclae": "log"}}}, "unknown keys"),
+        ({"gains": {"K": {"lo": 0.1, "hi": 1.0}}}, "not a field"),
+        ({"gains": {"zeta": 3.0}}, r"gains.zeta must be a table"),
+        ({"controller": "nonlinear_tracking", "gains": {}}, r"\[gains\] must name the free gains"),
+        ({"objective": {"alpha": 1.5}}, r"alpha must lie in \[0, 1\)"),
+        ({"example": "9.9"}, "example must be one of"),
+    ],
+)
+def test_bad_configs_give_clear_errors(config, message):
+    with pytest.raises(ValueError, match=message):
+        run.build(run.resolve(config))
+
+
+def test_cli_reports_a_bad_config_in_one_line(tmp_path, capsys):
+    path = tmp_path / "bad.toml"
+    path.write_text("[tuner]\nmethd = 'pso'")
+    assert cli.main(["tune", "--config", str(path), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert (
+        err.startswith("diffwmr tune: error: unknown config key tuner.methd")
+        and err.count("\n") == 1
+    )
+    with pytest.raises(SystemExit):
+        cli.main(["tune", "--config", str(path), "--preset", "quick", "--out", "x"])
+
+
+def test_a_toml_config_tunes_feedback_linearization_by_its_poles(tmp_path):
+    path = tmp_path / "fl.toml"
+    path.write_text(
+        """
+controller = "feedback_linearization"
+example = "3.8"
+pole_design = "wn_zeta"
+[gains]
+wn_x = { lo = 0.5, hi = 5.0, scale = "log" }
+[scenarios]
+n_train = 4
+n_validation = 4
+q0_box = [0.05, 0.05, 0.1]
+"""
+    )
+    problem = run.build(run.load_config(path))
+    param = problem.param
+    assert param.names == ("wn_x", "zeta_x", "wn_y", "zeta_y")
+    assert param.fields[0].lo == 0.5 and param.fields[1].lo == 0.2
+    book = param.gains(param.theta(param.template))
+    np.testing.assert_allclose(list(book), list(problem.setup.gains), rtol=1e-9)  # -2 ± i
+    value, grad = jax.jit(jax.value_and_grad(lambda th: problem.train(param.gains(th))))(
+        param.theta(param.template)
+    )
+    assert np.isfinite(float(value)) and np.all(np.isfinite(grad)) and np.any(grad != 0)
