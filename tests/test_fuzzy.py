@@ -84,18 +84,15 @@ def test_closed_loop_tracks_the_figure_eight_from_the_book_start():
     assert e[0] > 0.09 and float(jnp.max(e[len(e) // 2 :])) < 5e-3 and float(e[-1]) < 1e-3
 
 
-def test_gradient_in_the_vertex_gains_matches_finite_differences(fd):
+def test_derivative_in_the_gains_matches_finite_differences():
+    from tests.test_mpc import directional_check
+
     base = make("fuzzy_tracking").default_gains
 
-    def cost(K):
-        return metrics.ise(run(base._replace(K=K), steps=25), FigureEight())
+    def cost(gains):
+        return metrics.ise(run(gains, steps=25), FigureEight())
 
-    K = jnp.asarray(base.K)
-    direction = jnp.asarray(np.random.default_rng(0).normal(size=K.shape))
-    along = jnp.vdot(jax.grad(cost)(K), direction)
-    h = 1e-6
-    central = (cost(K + h * direction) - cost(K - h * direction)) / (2 * h)
-    np.testing.assert_allclose(along, central, rtol=1e-5)
+    directional_check(cost, jax.tree_util.tree_map(jnp.asarray, base))
 
 
 def test_bad_bounds_are_refused():

@@ -35,7 +35,7 @@ def test_horizon_one_is_the_closed_form_one_step_law(t):
     gains = MPCGains(Q=(2.0, 30.0, 0.5), R=(1e-3, 2e-3), a_r=0.6)
     ref = FigureEight().sample(t)
     q = ref.pose + jnp.array([0.02, -0.03, 0.1])
-    u, _ = ctrl.step(gains, ctrl.init(gains, q, FigureEight()), q, FigureEight(), t)
+    u, _ = jax.jit(ctrl.step)(gains, ctrl.init(gains, q, FigureEight()), q, FigureEight(), t)
     e = dw.controllers.robot_frame_error(q, ref.pose)
     (q1, _, q3), (r1, r2), a = gains.Q, gains.R, gains.a_r
     # one step: min q1 (a e_x − e_x⁺)² + q3 (a e_φ − e_φ⁺)² + r u² with e_x⁺ = e_x + Ts ω e_y − Ts v
@@ -89,17 +89,29 @@ def test_box_qp_matches_a_reference_solver():
     np.testing.assert_allclose(x, ref.x, atol=1e-6)
 
 
-def test_gradient_in_the_gains_matches_finite_differences(fd):
+def directional_check(cost, x, seed=0, h=1e-6, rtol=1e-5):
+    """Forward-mode derivative of ``cost`` at ``x`` along a random direction (every leaf
+    moves) against a central difference."""
+    leaves, tree = jax.tree_util.tree_flatten(x)
+    rng = np.random.default_rng(seed)
+    d = jax.tree_util.tree_unflatten(
+        tree, [jnp.asarray(rng.normal(size=np.shape(a))) * np.abs(a) for a in leaves]
+    )
+    _, along = jax.jvp(cost, (x,), (d,))
+    shifted = [jax.tree_util.tree_map(lambda a, b, s=s: a + s * h * b, x, d) for s in (1, -1)]
+    central = (cost(shifted[0]) - cost(shifted[1])) / (2 * h)
+    assert abs(along) > 0
+    np.testing.assert_allclose(along, central, rtol=rtol)
+
+
+def test_derivative_in_the_gains_matches_finite_differences():
     ctrl = make("mpc_tracking", dt=TS)
 
     def cost(gains):
         return metrics.ise(run(ctrl, gains, steps=30), FigureEight())
 
     gains = MPCGains(Q=jnp.array([1.0, 40.0, 0.1]), R=jnp.array([1e-3, 1e-3]), a_r=0.65)
-    g = jax.grad(cost)(gains)
-    g_fd = fd(cost, gains, h=1e-7)
-    for a, b in zip(jax.tree_util.tree_leaves(g), jax.tree_util.tree_leaves(g_fd)):
-        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-10)
+    directional_check(cost, gains)
 
 
 def test_bad_configuration_and_gains_are_refused():

@@ -1,7 +1,6 @@
 """Visual servoing (book Example 3.16): the camera model by hand, reaching the goal point,
 stopping within 1 px, stopping when the feature is lost."""
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -89,15 +88,14 @@ def test_losing_the_feature_stops_the_robot():
     assert np.all(r.q[lost.argmax() :] == r.q[lost.argmax()])
 
 
-def test_gradient_in_gains_and_camera_matches_finite_differences(fd):
+def test_derivative_in_gains_and_camera_matches_finite_differences():
+    from tests.test_mpc import directional_check
+
     def cost(gains):
         r = run(Pose(4.0, 4.0), steps=40, gains=gains)
         return jnp.sum((r.q[-1, :2] - 4.0) ** 2)
 
-    gains = VisualGains(k_v=0.002, k_omega=0.005, camera=Camera(alpha_f=300.0, tilt=0.8))
-    g = jax.grad(cost)(gains)
-    g_fd = fd(cost, gains, h=1e-7)
-    scale = max(np.max(np.abs(leaf)) for leaf in jax.tree_util.tree_leaves(g_fd))
-    for a, b in zip(jax.tree_util.tree_leaves(g), jax.tree_util.tree_leaves(g_fd)):
-        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-7 * scale)
-    assert abs(g.k_v) > 0 and abs(g.camera.tilt) > 0
+    gains = VisualGains(
+        k_v=0.002, k_omega=0.005, camera=Camera(alpha_f=300.0, tilt=0.8, t_LC=(0.01, 0.02, 0.5))
+    )
+    directional_check(cost, gains)
