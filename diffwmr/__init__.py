@@ -7,6 +7,7 @@ from diffwmr.actuators import Actuator
 from diffwmr.controllers import REGISTRY, Controller
 from diffwmr.models import Ackermann, DiffDrive
 from diffwmr.simulate import Noise, Rollout, Setup, simulate
+from diffwmr.velocity_profile import VelocityProfile, optimal_velocity_profile
 
 __all__ = [
     "REGISTRY",
@@ -17,7 +18,9 @@ __all__ = [
     "Noise",
     "Rollout",
     "Setup",
+    "VelocityProfile",
     "controllers",
+    "optimal_velocity_profile",
     "references",
     "simulate",
     "wrap_angle",

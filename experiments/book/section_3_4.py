@@ -19,6 +19,7 @@ import numpy as np
 import diffwmr as dw
 from diffwmr import book, metrics
 from diffwmr.controllers import make
+from diffwmr.plot import plot_rollout
 from diffwmr.velocity_profile import plot_velocity_profile
 
 
@@ -61,7 +62,7 @@ def main(argv=None):
     )
     d = np.asarray(metrics.errors(r, profile).position)
     print(f"MPC (|v| ≤ 2.5) following the profile: final error {d[-1]:.2e} m, max {d.max():.2e} m")
-    dw.plot.plot_rollout(
+    plot_rollout(
         r, profile, title="MPC following the Example 3.17 profile", path=out / "profile_mpc.png"
     )
     print(f"wrote figures to {out}")
