@@ -122,3 +122,11 @@ def test_bad_configuration_and_gains_are_refused():
         run(ctrl, MPCGains(a_r=1.2), steps=2)
     with pytest.raises(ValueError, match="gain R must be 2 weights > 0"):
         run(ctrl, MPCGains(R=(0.0, 1e-3)), steps=2)
+
+
+def test_vmap_over_starts_equals_a_loop():
+    ctrl = make("mpc_tracking", dt=TS, constrained=True, v_max=0.5, omega_max=4.0)
+    starts = START + 0.05 * jax.random.normal(jax.random.key(3), (4, 3))
+    batch = run(ctrl, q0=starts, steps=50)
+    for k in range(4):
+        np.testing.assert_allclose(batch.q[k], run(ctrl, q0=starts[k], steps=50).q, atol=1e-12)
