@@ -35,6 +35,10 @@ def book_example(num):
 
 def example(num) -> Setup:
     """The set-up of the book's example ``num`` (e.g. ``"3.9"``); ``EXAMPLES`` lists them."""
+    if isinstance(num, float) and f"{num}0" in EXAMPLES:
+        raise TypeError(
+            f"example number {num!r} is ambiguous as a float ({num} or {num}0?): pass a string"
+        )
     num = str(num)
     if num not in EXAMPLES:
         raise ValueError(f"example must be one of {sorted(EXAMPLES, key=_order)}, got {num!r}")

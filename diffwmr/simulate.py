@@ -13,7 +13,7 @@ import numpy as np
 
 from diffwmr import actuators
 from diffwmr._math import wrap_angle
-from diffwmr.controllers.base import Controller
+from diffwmr.controllers.base import Controller, check_gains_like
 from diffwmr.integrators import INTEGRATORS, get_integrator
 
 
@@ -52,7 +52,7 @@ def _is_concrete(x):
     return not any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree_util.tree_leaves(x))
 
 
-def _check_args(model, controller, gains, q0, dt, steps, integrator, noise, key):
+def _check_args(model, controller, gains, q0, reference, dt, steps, integrator, noise, key):
     if not isinstance(controller, Controller):
         raise TypeError(f"controller must be a diffwmr Controller, got {type(controller).__name__}")
     get_integrator(integrator)
@@ -73,6 +73,17 @@ def _check_args(model, controller, gains, q0, dt, steps, integrator, noise, key)
             raise ValueError(f"q0 must have shape (3,) or (..., 3), got {q0_value.shape}")
         if not np.all(np.isfinite(q0_value)):
             raise ValueError(f"q0 must be finite, got {q0_value}")
+    check_gains_like(gains, controller.default_gains)
+    if not callable(getattr(reference, "sample", None)):
+        raise TypeError(
+            f"reference must have a sample(t) method (see diffwmr.references), got "
+            f"{type(reference).__name__}"
+        )
+    for method in ("derivative", "limit", "from_unicycle"):
+        if not callable(getattr(model, method, None)):
+            raise TypeError(
+                f"model must be a diffwmr model (DiffDrive, Ackermann), got {type(model).__name__}"
+            )
     if _is_concrete(gains):
         for path, leaf in jax.tree_util.tree_leaves_with_path(gains):
             if not np.all(np.isfinite(np.asarray(leaf, dtype=float))):
@@ -240,7 +251,7 @@ def simulate(
         :class:`Rollout` with ``t`` (steps+1,), ``q`` (steps+1, 3), ``u`` (steps, 2); batched
         ``q0`` adds its leading axes to ``q`` and ``u``.
     """
-    _check_args(model, controller, gains, q0, dt, steps, integrator, noise, key)
+    _check_args(model, controller, gains, q0, reference, dt, steps, integrator, noise, key)
     if checkpoint_every is not None and (
         isinstance(checkpoint_every, bool)
         or not isinstance(checkpoint_every, numbers.Integral)

@@ -3,10 +3,13 @@
 from __future__ import annotations
 
 import functools
+import math
+import numbers
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
 import jax.numpy as jnp
+import numpy as np
 
 from diffwmr._math import wrap_angle
 
@@ -79,15 +82,19 @@ def make(name, **config):
     return REGISTRY[name](**config)
 
 
+def _refused(value, ok):
+    """Whether a concrete gain value fails ``ok`` anywhere (NaN fails); False for a tracer."""
+    try:
+        return bool(jnp.any(~ok(jnp.asarray(value))))
+    except Exception:  # a tracer: checked where it is concrete
+        return False
+
+
 def check_positive(gains, *fields):
     """Raise ValueError unless every named gain field is > 0 (concrete values only)."""
     for field in fields:
         value = getattr(gains, field)
-        try:
-            bad = bool(jnp.any(jnp.asarray(value) <= 0))
-        except Exception:  # a tracer: checked where it is concrete
-            continue
-        if bad:
+        if _refused(value, lambda x: x > 0):
             raise ValueError(f"gain {field} must be > 0, got {value!r}")
 
 
@@ -95,12 +102,91 @@ def check_nonnegative(gains, *fields):
     """Raise ValueError unless every named gain field is >= 0 (concrete values only)."""
     for field in fields:
         value = getattr(gains, field)
-        try:
-            bad = bool(jnp.any(jnp.asarray(value) < 0))
-        except Exception:  # a tracer: checked where it is concrete
-            continue
-        if bad:
+        if _refused(value, lambda x: x >= 0):
             raise ValueError(f"gain {field} must be >= 0, got {value!r}")
+
+
+def check_gains_like(gains, default, prefix="gains"):
+    """Raise TypeError/ValueError unless ``gains`` has the fields of the law's ``default``
+    gains, each numeric and of the same shape (a batch of gains is simulated by ``jax.vmap``).
+    """
+    fields = getattr(default, "_fields", None)
+    if fields is None:
+        return
+    missing = [f for f in fields if not hasattr(gains, f)]
+    if missing:
+        raise TypeError(
+            f"{prefix} must be a {type(default).__name__} with fields {fields} (the law's "
+            f"default_gains), got {type(gains).__name__} without {tuple(missing)}"
+        )
+    for field in fields:
+        value, expected = getattr(gains, field), getattr(default, field)
+        name = f"{prefix}.{field}"
+        if hasattr(expected, "_fields"):
+            check_gains_like(value, expected, name)
+            continue
+        if isinstance(value, (str, bytes, bool)) or value is None:
+            raise TypeError(f"{name} must be a number or an array, got {value!r}")
+        try:
+            array = jnp.asarray(value)
+        except Exception as err:  # noqa: BLE001  (anything jnp cannot make an array of)
+            raise TypeError(f"{name} must be a number or an array, got {value!r}") from err
+        if not jnp.issubdtype(array.dtype, jnp.number):
+            raise TypeError(f"{name} must be numeric, got dtype {array.dtype}")
+        if array.shape != jnp.shape(jnp.asarray(expected)):
+            raise ValueError(
+                f"{name} must have shape {jnp.shape(jnp.asarray(expected))}, got {array.shape} "
+                "(simulate a batch of gains with jax.vmap)"
+            )
+
+
+def check_option_positive(name, value, unit="", infinite_ok=False):
+    """A static configuration number: real, > 0 and finite (or ``inf`` if ``infinite_ok``).
+
+    Returns it as a float; raises TypeError (not a number) or ValueError naming ``name``.
+    """
+    allowed = "a number > 0" + (" (inf: no limit)" if infinite_ok else ", finite")
+    allowed += f" ({unit})" if unit else ""
+    real = isinstance(value, numbers.Real) and not isinstance(value, bool)
+    if not real or not value > 0 or (math.isinf(value) and not infinite_ok):
+        raise (ValueError if real else TypeError)(f"{name} must be {allowed}, got {value!r}")
+    return float(value)
+
+
+def check_option_int(name, value, minimum=1):
+    """A static configuration integer ``>= minimum`` (a bool or float is refused)."""
+    allowed = "a positive integer" if minimum == 1 else f"an integer >= {minimum}"
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
+        raise TypeError(f"{name} must be {allowed}, got {value!r}")
+    if value < minimum:
+        raise ValueError(f"{name} must be {allowed}, got {value!r}")
+    return int(value)
+
+
+def check_option_choice(name, value, choices):
+    """A static configuration option that must be one of ``choices`` (e.g. ``drive``)."""
+    if not any(isinstance(value, type(c)) and value == c for c in choices):
+        raise ValueError(f"{name} must be one of {tuple(choices)}, got {value!r}")
+    return value
+
+
+def check_option_flag(name, value):
+    """A static configuration flag: True or False (a string such as ``"no"`` is refused)."""
+    if not isinstance(value, (bool, np.bool_)):
+        raise TypeError(f"{name} must be True or False, got {value!r}")
+    return bool(value)
+
+
+def check_option_temperature(temperature):
+    """The ``temperature`` of a switching law: None (hard switch) or a finite number > 0."""
+    if temperature is None:
+        return None
+    real = isinstance(temperature, numbers.Real) and not isinstance(temperature, bool)
+    if not real or not 0 < temperature < math.inf:
+        raise (ValueError if real else TypeError)(
+            f"temperature must be None (hard switch) or a finite number > 0, got {temperature!r}"
+        )
+    return float(temperature)
 
 
 def robot_frame_error(q, q_ref):

@@ -33,7 +33,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from diffwmr.controllers.base import Controller, register, robot_frame_error, stateless_init
+from diffwmr.controllers.base import (
+    Controller,
+    check_option_flag,
+    check_option_int,
+    check_option_positive,
+    register,
+    robot_frame_error,
+    stateless_init,
+)
 
 
 class MPCGains(NamedTuple):
@@ -165,14 +173,12 @@ def mpc_tracking(dt, horizon=4, v_max=1.0, omega_max=15.0, constrained=False, it
         A :class:`~diffwmr.controllers.Controller` with :class:`MPCGains` (book values); the
         command is ``(v, ω)``.
     """
-    if not dt > 0:
-        raise ValueError(f"dt must be > 0 (s), got {dt!r}")
-    if isinstance(horizon, bool) or not isinstance(horizon, int) or horizon < 1:
-        raise ValueError(f"horizon must be a positive integer, got {horizon!r}")
-    if not (v_max > 0 and omega_max > 0):
-        raise ValueError(f"v_max and omega_max must be > 0, got {v_max!r}, {omega_max!r}")
-    if isinstance(iterations, bool) or not isinstance(iterations, int) or iterations < 1:
-        raise ValueError(f"iterations must be a positive integer, got {iterations!r}")
+    check_option_positive("dt", dt, "s")
+    horizon = check_option_int("horizon", horizon)
+    check_option_positive("v_max", v_max, "m/s", infinite_ok=True)
+    check_option_positive("omega_max", omega_max, "rad/s", infinite_ok=True)
+    check_option_flag("constrained", constrained)
+    iterations = check_option_int("iterations", iterations)
 
     def step(gains, state, q, reference, t):
         times = t + dt * jnp.arange(horizon, dtype=jnp.result_type(t, float))

@@ -8,14 +8,21 @@ from typing import Any, NamedTuple
 import jax.numpy as jnp
 
 from diffwmr._math import safe_norm, wrap_angle
-from diffwmr.controllers.base import Controller, check_positive, register, stateless_init
+from diffwmr.controllers.base import (
+    Controller,
+    check_option_choice,
+    check_option_flag,
+    check_option_positive,
+    check_positive,
+    register,
+    stateless_init,
+)
 
 DRIVES = ("diff", "ackermann")
 
 
 def _check_drive(drive):
-    if drive not in DRIVES:
-        raise ValueError(f"drive must be one of {DRIVES}, got {drive!r}")
+    check_option_choice("drive", drive, DRIVES)
     return "unicycle" if drive == "diff" else "ackermann"
 
 
@@ -60,6 +67,7 @@ def orientation(drive="diff", wrap_error=True):
     ``d/(K V)``. The command is ``(V, ω)`` resp. ``(V, α)``.
     """
     command = _check_drive(drive)
+    check_option_flag("wrap_error", wrap_error)
 
     def step(gains, state, q, reference, t):
         e = heading_error(reference.sample(t).phi, q[2], wrap_error)
@@ -86,6 +94,8 @@ def orientation_pi(dt, drive="diff", wrap_error=True):
     after the command of the step.
     """
     command = _check_drive(drive)
+    check_option_positive("dt", dt, "s")
+    check_option_flag("wrap_error", wrap_error)
 
     def init(gains, q0, reference):
         del gains, reference
@@ -113,6 +123,7 @@ def forward_motion(v_max=math.inf):
     It only reaches the goal if the robot already faces it; the pose laws of book 3.2.3
     combine it with orientation control.
     """
+    check_option_positive("v_max", v_max, "m/s", infinite_ok=True)
 
     def step(gains, state, q, reference, t):
         ref = reference.sample(t)

@@ -7,8 +7,16 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from diffwmr._math import safe_div, switch, wrap_angle
-from diffwmr.controllers.base import Controller, check_nonnegative, check_positive, register
+from diffwmr._math import safe_atan2, safe_div, switch, wrap_angle
+from diffwmr.controllers.base import (
+    Controller,
+    check_nonnegative,
+    check_option_flag,
+    check_option_positive,
+    check_option_temperature,
+    check_positive,
+    register,
+)
 
 
 class LineSegmentsGains(NamedTuple):
@@ -60,7 +68,7 @@ def segment_errors(points, i, x, y):
     return (
         safe_div(dx * rx + dy * ry, length2),
         safe_div(dy * rx - dx * ry, length2),
-        jnp.arctan2(dy, dx),
+        safe_atan2(dy, dx),  # a repeated waypoint: direction 0, finite gradient
     )
 
 
@@ -88,10 +96,12 @@ def line_segments(temperature=None, pid=False, dt=None):
         pid: add the integral and derivative terms (needs ``dt``).
         dt: the sampling time (s) of the PID.
     """
-    if temperature is not None and not temperature > 0:
-        raise ValueError(f"temperature must be None (hard switch) or > 0, got {temperature!r}")
+    check_option_temperature(temperature)
+    check_option_flag("pid", pid)
     if pid and dt is None:
         raise ValueError("pid=True needs the sampling time dt")
+    if dt is not None:
+        check_option_positive("dt", dt, "s")
 
     def segment_heading_error(gains, points, i, q):
         u, d_n, phi_lin = segment_errors(points, i, q[0], q[1])
@@ -115,6 +125,10 @@ def line_segments(temperature=None, pid=False, dt=None):
     def init(gains, q0, reference):
         q0 = jnp.asarray(q0, dtype=float)
         points = jnp.asarray(reference.points, dtype=q0.dtype)
+        if points.ndim != 2 or points.shape[0] < 2 or points.shape[1] != 2:
+            raise ValueError(
+                f"reference.points must be (n, 2) waypoints with n >= 2, got shape {points.shape}"
+            )
         if temperature is None:
             segment = jnp.zeros((), jnp.int32)
         else:

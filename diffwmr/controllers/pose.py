@@ -19,6 +19,9 @@ from diffwmr._math import fold_half, safe_atan2, safe_div, safe_norm, switch, wr
 from diffwmr.controllers.base import (
     Controller,
     check_nonnegative,
+    check_option_flag,
+    check_option_positive,
+    check_option_temperature,
     check_positive,
     register,
     stateless_init,
@@ -34,11 +37,6 @@ def _blend(w, on, off):
 def _latch(flag, x, temperature):
     """A flag that turns on once ``x > 0`` and stays on: ``f + (1 − f) [x > 0]``."""
     return flag + (1.0 - flag) * switch(x, temperature)
-
-
-def _check_temperature(temperature):
-    if temperature is not None and not temperature > 0:
-        raise ValueError(f"temperature must be None (hard switch) or > 0, got {temperature!r}")
 
 
 # --- reference position (3.10–3.13, Example 3.1) --------------------------------------------
@@ -101,7 +99,11 @@ def reference_position(
             rear's heading error with the same weight).
     """
     command = _check_drive(drive)
-    _check_temperature(temperature)
+    check_option_flag("upgraded", upgraded)
+    check_option_flag("wrap_error", wrap_error)
+    check_option_positive("v_max", v_max, "m/s", infinite_ok=True)
+    check_option_positive("turn_max", turn_max, "rad/s or rad", infinite_ok=True)
+    check_option_temperature(temperature)
 
     def step(gains, state, q, reference, t):
         ref = reference.sample(t)
@@ -177,7 +179,7 @@ def intermediate_point(temperature=None):
         temperature: None for the hard phase switch and stop rule; > 0 blends both by
             sigmoids (the phase then rises smoothly from 0 to 1 and never falls).
     """
-    _check_temperature(temperature)
+    check_option_temperature(temperature)
 
     def init(gains, q0, reference):
         del gains, reference
@@ -232,7 +234,7 @@ def intermediate_direction(temperature=None):
         temperature: None for the hard switch; > 0 blends the two targets by
             ``σ((|β| − |α|)/T)``.
     """
-    _check_temperature(temperature)
+    check_option_temperature(temperature)
 
     def step(gains, state, q, reference, t):
         ref = reference.sample(t)
@@ -391,7 +393,8 @@ def line_circle(dt, temperature=None):
         dt: the sampling time ``Ts`` (s) of the ramp.
         temperature: None for the hard phase and brake switches; > 0 blends them by sigmoids.
     """
-    _check_temperature(temperature)
+    check_option_positive("dt", dt, "s")
+    check_option_temperature(temperature)
 
     def init(gains, q0, reference):
         del gains, reference

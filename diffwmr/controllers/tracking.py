@@ -34,6 +34,8 @@ from diffwmr import poles as _poles
 from diffwmr._math import fold_half, safe_atan2, safe_norm, sinc, wrap_angle
 from diffwmr.controllers.base import (
     Controller,
+    check_option_choice,
+    check_option_positive,
     check_positive,
     register,
     robot_frame_error,
@@ -96,8 +98,7 @@ def _lyapunov_law(feedback, schedule, defaults, checks, constant=_constant):
 
     ``constant(gains, ref) -> Schedule`` reads the gains of ``schedule="constant"``.
     """
-    if schedule not in SCHEDULES:
-        raise ValueError(f"schedule must be one of {SCHEDULES}, got {schedule!r}")
+    check_option_choice("schedule", schedule, SCHEDULES)
     gains_at = _scheduled if schedule == "scheduled" else constant
 
     def step(gains, state, q, reference, t):
@@ -320,10 +321,8 @@ def moving_point(drive="ackermann", v_max=0.8):
     Unlike ``reference_position(upgraded=True, drive="ackermann")`` the steering is not
     flipped while reversing: this is the book's Example 3.7 law as written.
     """
-    if drive not in ("diff", "ackermann"):
-        raise ValueError(f"drive must be one of ('diff', 'ackermann'), got {drive!r}")
-    if not v_max > 0:
-        raise ValueError(f"v_max must be > 0 (m/s), got {v_max!r}")
+    check_option_choice("drive", drive, ("diff", "ackermann"))
+    check_option_positive("v_max", v_max, "m/s", infinite_ok=True)
 
     def step(gains, state, q, reference, t):
         ref = reference.sample(t)
@@ -403,10 +402,8 @@ def feedback_linearization(dt, v_min=1e-3):
         dt: the sampling time of the ``v`` integrator (s).
         v_min: speed below which ``F⁻¹`` is regularised (m/s), > 0.
     """
-    if not dt > 0:
-        raise ValueError(f"dt must be > 0 (s), got {dt!r}")
-    if not v_min > 0:
-        raise ValueError(f"v_min must be > 0 (m/s), got {v_min!r}")
+    check_option_positive("dt", dt, "s")
+    check_option_positive("v_min", v_min, "m/s")
 
     def init(gains, q0, reference):
         del gains

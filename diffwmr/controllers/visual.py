@@ -23,7 +23,13 @@ from typing import Any, NamedTuple
 import jax.numpy as jnp
 
 from diffwmr._math import safe_div
-from diffwmr.controllers.base import Controller, check_positive, register, stateless_init
+from diffwmr.controllers.base import (
+    Controller,
+    check_option_positive,
+    check_positive,
+    register,
+    stateless_init,
+)
 
 
 def rotation_x(a):
@@ -137,8 +143,7 @@ def visual_servoing(tolerance=1.0):
     (px, the book: 1) or when the feature is not in the image. Use a
     :class:`~diffwmr.references.Pose` reference as the goal point.
     """
-    if not tolerance > 0:
-        raise ValueError(f"tolerance must be > 0 (px), got {tolerance!r}")
+    check_option_positive("tolerance", tolerance, "px")
 
     def step(gains, state, q, reference, t):
         ref = reference.sample(t)
