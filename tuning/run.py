@@ -2,34 +2,36 @@
 
 Config (every key optional; the defaults are the ``default`` preset)::
 
-    seed = 0
+    seed = 0                            # scenarios, swarm and split are fixed by it
     controller = "linear_tracking"      # a name in diffwmr.controllers.REGISTRY
-    example = "3.9"                     # the book's set-up used as the nominal scenario
+    example = "3.9"                     # the book's set-up: the nominal scenario, book gains
+    pole_design = "none"                # feedback_linearization: "wn_zeta" or "locations"
     [controller_options]                # keyword arguments of the controller's factory
-    [gains]                             # the free gains; the others keep the book's values
-    zeta = { lo = 0.1, hi = 10.0, scale = "log" }
+    [gains]                             # the free gains (or pole-design fields) and bounds;
+    zeta = { lo = 0.1, hi = 10.0, scale = "log" }   # the other fields keep the book's values
     g = { lo = 1.0, hi = 1000.0, scale = "log" }
-    [scenarios]                         # n_train, n_validation + diffwmr.scenarios.ScenarioSpec
-    n_train = 1000
-    n_validation = 500
+    [scenarios]                         # n_train, n_validation + ScenarioSpec fields:
+    n_train = 1000                      # q0_box, q0_std, measurement_std, slip_std,
+    n_validation = 500                  # mismatch, process_std, delay, actuator, reference
     q0_box = [0.3, 0.3, 0.6]
-    [objective]                         # tuning.objectives.Objective
-    ise_position = 1.0
-    aggregate = "mean"
+    [objective]                         # tuning.objectives.Objective: weights, aggregate
+    ise_position = 1.0                  # ("mean", "cvar" at alpha, "worst"), bound,
+    ise_heading = 0.01                  # divergence_cost, u_max and limit
+    smoothness = 1e-6
     [tuner]
     method = "hybrid"                   # "pso", "gradient" or "hybrid" (swarm, then gradient)
     checkpoint_every = 10               # iterations (generations or steps); 0: phase ends only
-    [tuner.pso]
-    particles = 24
+    [tuner.pso]                         # particles, generations, chunk, inertia, cognitive,
+    particles = 24                      # social, max_speed, boundary ("reflect" or "clip")
     generations = 20
-    [tuner.gradient]
+    [tuner.gradient]                    # steps, learning_rate, clip_norm, chunk, patience
     steps = 100
-    learning_rate = 0.05
 
-The results directory receives ``result.json``, ``convergence.png``, ``trajectories.png``,
-``config.json`` (the resolved config) and ``checkpoint.npz``. A run resumed from its
-checkpoint ends bit for bit where the uninterrupted run ends: every chunk of iterations is a
-pure function of the state saved before it, and the chunk boundaries do not move.
+An unknown key or a value of the wrong type is a ValueError naming the key (and the allowed
+keys). The results directory receives ``result.json``, ``convergence.png``,
+``trajectories.png``, ``config.json`` (the resolved config) and ``checkpoint.npz``. A run
+resumed from its checkpoint ends bit for bit where the uninterrupted run ends: every chunk of
+iterations is a pure function of the state saved before it, and chunk boundaries do not move.
 """
 
 from __future__ import annotations
@@ -489,11 +491,11 @@ def tune(config, out, resume=False, progress=True, callback=None):
             _save(ckpt, meta, {"result": best})
             arrays = {}
         elif meta["result"] is not None:
-            best = _restore(ckpt, arrays, "result", np.zeros(problem.param.size))
+            template = np.zeros(problem.param.size, jnp.result_type(float))
+            best = _restore(ckpt, arrays, "result", template)
         else:
-            best = _cached(digest, "theta", lambda: jax.jit(problem.param.theta))(
-                problem.setup.gains
-            )
+            theta = _cached(digest, "theta", lambda: jax.jit(problem.param.theta))
+            best = theta(problem.param.template)
         if meta["phase"] == "gradient":
             convert = _cached(digest, "theta_of_box", lambda: jax.jit(problem.param.theta_of_box))
             theta0 = convert(best) if meta["result"] == "box" else best
@@ -542,6 +544,15 @@ def _swarm(problem, cfg, key):
     return init, advance
 
 
+def _settle(pending):
+    """Wait for the computation an interrupt left in flight: a process that exits while the
+    runtime still computes can crash on the way out."""
+    try:
+        jax.block_until_ready(pending)
+    except Exception:  # noqa: BLE001 - a failed chunk is discarded anyway
+        pass
+
+
 def _run_pso(run, cfg, key, arrays):
     """The swarm phase; returns the best box point (d,)."""
     meta = run.meta
@@ -551,10 +562,12 @@ def _run_pso(run, cfg, key, arrays):
         state = _restore(run.ckpt, arrays, "pso", state)
     history, total = meta["history"], cfg["generations"]
     saved = int(state.generation)
+    pending = None
     try:
         while int(state.generation) < total:
             n = min(cfg["chunk"], total - int(state.generation))
-            new, (best, _) = advance(state, n)
+            pending = advance(state, n)
+            new, (best, _) = pending
             best = np.asarray(best).tolist()  # blocks until the chunk is complete
             state = new
             history["phase"] += ["pso"] * n
@@ -567,6 +580,7 @@ def _run_pso(run, cfg, key, arrays):
             if run.callback is not None:
                 run.callback("pso", done)
     except KeyboardInterrupt:
+        _settle(pending)
         _truncate(history, int(state.generation), len(history["validation"]))
         _save(run.ckpt, meta, {"pso": state})
         raise
@@ -598,11 +612,12 @@ def _run_gradient(run, cfg, theta0, start, arrays):
     if n_val == 0:
         history["validation"].append([offset, float(state.val_last)])
         n_val = 1
+    pending = None
     try:
         while not tuner.done(state):
             n = min(settings.chunk, settings.steps - int(state.step))
-            new, losses = tuner.run(state, n)
-            new = tuner.validate(new)
+            new, losses = pending = tuner.run(state, n)
+            new = pending = tuner.validate(new)
             losses = np.asarray(losses).tolist()  # blocks until the chunk is complete
             val = float(new.val_last)
             state = new
@@ -618,6 +633,7 @@ def _run_gradient(run, cfg, theta0, start, arrays):
             if run.callback is not None:
                 run.callback("gradient", done)
     except KeyboardInterrupt:
+        _settle(pending)
         _truncate(history, offset + int(state.step), n_val)
         _save(run.ckpt, meta, {"result": start, "gradient": state})
         raise

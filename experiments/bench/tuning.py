@@ -1,0 +1,300 @@
+"""Tuning benchmarks (issue 6): our swarm vs pyswarms and evosax's PSO at equal numbers of
+objective evaluations, and our gradient tuner vs scipy.optimize.minimize (L-BFGS-B with
+finite differences) on a NumPy simulation.
+
+The problem: the book's Example 3.9 law (linear tracking on the figure eight, Ts = 0.033,
+910 steps) with free ``(ζ, g)`` searched in ``(log ζ, log g)`` over ``ζ ∈ [0.1, 10]``,
+``g ∈ [1, 1000]``; the default tuning objective (ISE of position + 0.01 ISE of heading +
+1e-6 smoothness, divergence penalised) averaged over perturbed starts. Every method's result
+is re-scored with the same diffwmr objective. All runs in float64, in this process; times are
+wall-clock seconds after compilation (compile times are listed apart), ratios are against
+our implementation. Run:
+
+    python -m experiments.bench.tuning [--quick]
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import platform
+import time
+from pathlib import Path
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+from diffwmr import book, scenarios  # noqa: E402
+from tuning import gradient, objectives, parametrize, pso  # noqa: E402
+from tuning.run import _objective_schema  # noqa: E402
+
+OUT = Path(__file__).with_suffix(".md")
+W, C1, C2 = 0.7298, 1.49618, 1.49618  # the same PSO coefficients for every swarm
+
+
+def problem(n):
+    setup = book.example("3.9")
+    setup = setup._replace(gains=jax.tree_util.tree_map(jnp.asarray, setup.gains))
+    spec = scenarios.ScenarioSpec(q0_box=(0.3, 0.3, 0.6))
+    batch = scenarios.sample(spec, setup, 0, n)
+    weights = {k: v.default for k, v in _objective_schema().items()}
+    objective = objectives.Objective(**weights)
+    param = parametrize.parametrize(
+        setup.gains, {"zeta": (0.1, 10.0, "log"), "g": (1.0, 1000.0, "log")}
+    )
+    return setup, batch, objective, param
+
+
+# --- the same law and cost in NumPy, for pyswarms and scipy --------------------------------
+
+
+class NumpyObjective:
+    """Example 3.9 rollouts of many gain sets × scenarios at once, NumPy-vectorised."""
+
+    def __init__(self, setup, batch, objective):
+        t = np.arange(setup.steps + 1) * setup.dt
+        ref = jax.vmap(setup.reference.sample)(jnp.asarray(t))
+        self.ref = {k: np.asarray(getattr(ref, k)) for k in ("x", "y", "phi", "v", "omega")}
+        self.q0 = np.asarray(batch.q0)
+        self.dt, self.steps, self.o = setup.dt, setup.steps, objective
+
+    def __call__(self, box):
+        """Costs (p,) of the box points ``box`` (p, 2) = ``(log ζ, log g)``."""
+        box = np.atleast_2d(box)
+        zeta, g = np.exp(box[:, :1]), np.exp(box[:, 1:])  # (p, 1) against (1, n) scenarios
+        q0 = self.q0[None]
+        x, y, phi = (np.repeat(q0[..., i], len(box), 0) for i in range(3))
+        r, dt, o = self.ref, self.dt, self.o
+        ise_p = np.zeros_like(x)
+        ise_h = np.zeros_like(x)
+        rough = np.zeros_like(x)
+        worst = np.zeros_like(x)
+        u_prev = None
+        for k in range(self.steps + 1):
+            dx, dy = r["x"][k] - x, r["y"][k] - y
+            ep = (r["phi"][k] - phi + np.pi) % (2 * np.pi) - np.pi
+            d2 = dx * dx + dy * dy
+            ise_p += d2
+            ise_h += ep * ep
+            worst = np.maximum(worst, np.sqrt(d2))
+            if k == self.steps:
+                break
+            c, s = np.cos(phi), np.sin(phi)
+            ex, ey = c * dx + s * dy, -s * dx + c * dy
+            vr, wr = r["v"][k], r["omega"][k]
+            K = 2 * zeta * np.sqrt(wr * wr + g * vr * vr)
+            v = vr * np.cos(ep) + K * ex
+            w = wr + g * vr * ey + K * ep
+            if u_prev is not None:
+                rough += (v - u_prev[0]) ** 2 + (w - u_prev[1]) ** 2
+            u_prev = (v, w)
+            x, y = x + dt * v * c, y + dt * v * s
+            phi = (phi + dt * w + np.pi) % (2 * np.pi) - np.pi
+        with np.errstate(invalid="ignore", over="ignore"):
+            cost = o.ise_position * ise_p * dt + o.ise_heading * ise_h * dt
+            cost = cost + o.smoothness * rough / dt
+            bad = ~np.isfinite(cost) | ~(worst <= o.bound)
+        return np.where(bad, o.divergence_cost, cost).mean(axis=1)
+
+
+def timed(fn, repeats=1):
+    best, out = math.inf, None
+    for _ in range(repeats):
+        start = time.perf_counter()
+        out = jax.block_until_ready(fn())
+        best = min(best, time.perf_counter() - start)
+    return best, out
+
+
+# --- swarms ---------------------------------------------------------------------------------
+
+
+def bench_swarms(setup, batch, objective, param, particles, generations):
+    J = objectives.objective_fn(setup, objective, batch)
+    fitness = jax.vmap(lambda b: J(param.gains_from_box(b)))
+    lower, upper = param.box_bounds
+    score = jax.jit(fitness)
+    rows = {}
+
+    # ours: one lax.scan over the generations
+    swarm = pso.pso(particles, lower, upper)
+    params = pso.PSOParams(W, C1, C2)
+    k_init, k_run = jax.random.split(jax.random.key(0))
+    run = jax.jit(
+        lambda: pso.run(swarm, params, fitness, k_run, swarm.init(k_init, params), generations)
+    )
+    start = time.perf_counter()
+    jax.block_until_ready(run.lower().compile())
+    compile_ours = time.perf_counter() - start
+    t_ours, (state, _) = timed(run)
+    rows["diffwmr + tuning.pso (jit, lax.scan)"] = (
+        t_ours,
+        float(state.global_fitness),
+        compile_ours,
+    )
+
+    # evosax PSO, same fitness, ask/tell in a lax.scan; evosax has no bounds: we clip
+    try:
+        from evosax.algorithms import PSO
+
+        es = PSO(population_size=particles, solution=jnp.zeros(len(lower)))
+        es_params = es.default_params.replace(inertia_coeff=W, cognitive_coeff=C1, social_coeff=C2)
+
+        def evosax_run():
+            key = jax.random.key(1)
+            x0 = lower + (upper - lower) * jax.random.uniform(key, (particles, len(lower)))
+            st = es.init(key, x0, fitness(x0), es_params)
+
+            def gen(st, k):
+                x, st = es.ask(k, st, es_params)
+                x = jnp.clip(x, lower, upper)
+                st, _ = es.tell(k, x, fitness(x), st, es_params)
+                return st, None
+
+            keys = jax.random.split(jax.random.key(2), generations - 1)
+            st, _ = jax.lax.scan(gen, st, keys)
+            return st.best_solution, st.best_fitness
+
+        ev = jax.jit(evosax_run)
+        start = time.perf_counter()
+        jax.block_until_ready(ev.lower().compile())
+        compile_ev = time.perf_counter() - start
+        t_ev, (x_ev, _) = timed(ev)
+        rows["evosax 0.3 PSO (same JAX objective)"] = (
+            t_ev,
+            float(score(x_ev[None])[0]),
+            compile_ev,
+        )
+    except ImportError as err:
+        rows[f"evosax: not available ({err})"] = None
+
+    # pyswarms GlobalBestPSO, NumPy-vectorised objective of the same law
+    try:
+        import logging
+
+        import pyswarms
+
+        logging.getLogger("pyswarms").setLevel(logging.ERROR)
+        f_np = NumpyObjective(setup, batch, objective)
+        check = param.box(setup.gains)[None]
+        np.testing.assert_allclose(f_np(np.asarray(check)), score(check), rtol=1e-8)
+        np.random.seed(0)
+        opt = pyswarms.single.GlobalBestPSO(
+            particles, len(lower), {"c1": C1, "c2": C2, "w": W}, bounds=(lower, upper)
+        )
+        t_ps, (_, x_ps) = timed(lambda: opt.optimize(f_np, iters=generations, verbose=False))
+        rows[f"pyswarms {pyswarms.__version__} (NumPy objective)"] = (
+            t_ps,
+            float(score(jnp.asarray(x_ps)[None])[0]),
+            0.0,
+        )
+    except ImportError as err:
+        rows[f"pyswarms: not available ({err})"] = None
+    return rows, t_ours
+
+
+# --- gradient -------------------------------------------------------------------------------
+
+
+def bench_gradient(setup, batch, objective, param, steps):
+    J = objectives.objective_fn(setup, objective, batch)
+    loss = lambda th: J(param.gains(th))  # noqa: E731
+    theta0 = param.theta(setup.gains)
+    settings = gradient.GradientSettings(steps=steps, learning_rate=0.05, chunk=steps, patience=0)
+    tuner = gradient.gradient_tuner(loss, settings)
+    state0 = tuner.init(theta0)
+    start = time.perf_counter()
+    jax.block_until_ready(tuner.run(state0, steps))
+    compile_ours = time.perf_counter() - start  # compile + one run; the run is timed below
+    t_ours, (state, _) = timed(lambda: tuner.run(state0, steps))
+    theta, _ = tuner.result(state)
+    box_score = jax.jit(lambda b: J(param.gains_from_box(b)))
+    ours = float(box_score(param.box_of_theta(theta)))
+    rows = {
+        f"diffwmr + tuning.gradient (Adam, {steps} steps, value_and_grad)": (
+            t_ours,
+            ours,
+            compile_ours - t_ours,
+            f"{steps} value+grad",
+        )
+    }
+    from scipy.optimize import minimize
+
+    f_np = NumpyObjective(setup, batch, objective)
+    lower, upper = param.box_bounds
+    start = time.perf_counter()
+    res = minimize(
+        lambda b: float(f_np(b[None])[0]),
+        np.asarray(param.box(setup.gains)),
+        method="L-BFGS-B",
+        bounds=list(zip(lower, upper)),
+    )
+    t_sp = time.perf_counter() - start
+    rows["scipy L-BFGS-B, finite differences, NumPy simulation"] = (
+        t_sp,
+        float(box_score(jnp.asarray(res.x))),
+        0.0,
+        f"{res.nfev} evaluations",
+    )
+    return rows, t_ours
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--quick", action="store_true", help="small sizes (a smoke test)")
+    args = p.parse_args(argv)
+    n, particles, generations, steps = (32, 8, 4, 10) if args.quick else (200, 16, 15, 60)
+    setup, batch, objective, param = problem(n)
+    book_cost = float(objectives.objective_fn(setup, objective, batch)(setup.gains))
+    swarm_rows, t_swarm = bench_swarms(setup, batch, objective, param, particles, generations)
+    grad_rows, t_grad = bench_gradient(setup, batch, objective, param, steps)
+
+    lines = [
+        "# Tuning benchmarks",
+        "",
+        f"Example 3.9 law, {n} perturbed starts × {setup.steps} steps, float64, "
+        f"{platform.processor() or platform.machine()}, {jax.device_count()} "
+        f"{jax.default_backend()} device(s), jax {jax.__version__}. "
+        f"Book gains (ζ = 0.9, g = 85): cost {book_cost:.6g}. Load average during the run "
+        f"{os.getloadavg()[0]:.1f} (the machine is shared: times are noisy).",
+        "",
+        f"## Swarm: {particles} particles × {generations} generations "
+        f"= {particles * generations} objective evaluations each",
+        "",
+        "| method | wall time [s] | time / ours | final cost | compile [s] |",
+        "|---|---|---|---|---|",
+    ]
+    for name, row in swarm_rows.items():
+        if row is None:
+            lines.append(f"| {name} | – | – | – | – |")
+            continue
+        t, cost, comp = row
+        lines.append(f"| {name} | {t:.3f} | {t / t_swarm:.2f} | {cost:.6g} | {comp:.2f} |")
+    lines += [
+        "",
+        "evosax's PSO has no box handling: its positions are clipped to the box before "
+        "evaluation. pyswarms uses its default periodic boundary handling.",
+        "",
+        "## Gradient tuner vs scipy",
+        "",
+        "| method | wall time [s] | time / ours | final cost | work | compile [s] |",
+        "|---|---|---|---|---|---|",
+    ]
+    for name, (t, cost, comp, work) in grad_rows.items():
+        lines.append(
+            f"| {name} | {t:.3f} | {t / t_grad:.2f} | {cost:.6g} | {work} | {max(comp, 0):.2f} |"
+        )
+    text = "\n".join(lines) + "\n"
+    print(text)
+    if not args.quick:
+        OUT.write_text(text)
+        print(f"wrote {OUT}")
+
+
+if __name__ == "__main__":
+    main()
