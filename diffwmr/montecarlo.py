@@ -124,8 +124,10 @@ def _check_run_args(n, chunk_size, seed):
             raise ValueError(f"{name} must be an integer ≥ {low}, got {value!r}")
 
 
-class _Study:
-    """A compiled study: call with gains for a :class:`Result` (gains do not recompile)."""
+class Study:
+    """A study compiled once: ``Study(setup, spec, n, seed, criteria, chunk_size, devices)``,
+    then ``study(gains, progress=False)`` → :class:`Result`, for as many gain sets as wanted
+    without recompiling (arguments as in :func:`run`)."""
 
     def __init__(self, setup, spec, n, seed, criteria, chunk_size, devices):
         spec = ScenarioSpec() if spec is None else spec
@@ -208,7 +210,7 @@ def run(
     Returns:
         :class:`Result`.
     """
-    return _Study(setup, spec, n, seed, criteria, chunk_size, devices)(gains, progress)
+    return Study(setup, spec, n, seed, criteria, chunk_size, devices)(gains, progress)
 
 
 # --- statistics -----------------------------------------------------------------------------
@@ -341,7 +343,7 @@ def compare(
     Returns:
         ``(result_a, result_b, paired_comparison(result_a, result_b))``.
     """
-    study = _Study(setup, spec, n, seed, criteria, chunk_size, devices)
+    study = Study(setup, spec, n, seed, criteria, chunk_size, devices)
     a, b = study(gains_a, progress), study(gains_b, progress)
     return a, b, paired_comparison(a, b, confidence)
 

@@ -1,0 +1,208 @@
+"""Benchmark of :func:`diffwmr.montecarlo.run` (python -m experiments.bench.montecarlo).
+
+1. Throughput: scenario-steps per second of the Monte Carlo study of Example 3.9 (linear
+   tracking law, 910 Euler steps) against a NumPy implementation of the same study written
+   here — the same law, the same scenarios (starts, track-width/wheel-radius mismatch through
+   the wheels, actuator delay, saturation; drawn once by :func:`diffwmr.scenarios.sample`),
+   vectorised over scenarios with a Python loop over time. Both run in this process on the
+   same CPU; the NumPy metrics are checked against diffwmr's.
+2. Memory: peak resident memory of a fresh process running a study of n scenarios, chunked
+   (``chunk_size=8192``) and in one chunk, as n grows.
+
+Writes the markdown tables to experiments/bench/montecarlo.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import resource
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+SPEC_ARGS = dict(
+    q0_box=(0.3, 0.3, 1.0),
+    mismatch={"L": 0.1, "r": 0.05},
+    delay=(0, 4),
+)
+U_MAX = (0.8, 8.0)
+
+
+def _study(n, chunk_size):
+    import diffwmr as dw
+    from diffwmr import book
+    from diffwmr.metrics import Criteria
+    from diffwmr.scenarios import ScenarioSpec
+
+    setup = book.example("3.9")
+    spec = ScenarioSpec(**SPEC_ARGS, actuator=dw.Actuator(u_max=U_MAX))
+    return setup, spec, Criteria(tolerance=0.02, settle_time=5.0, bound=2.0)
+
+
+def numpy_study(q0, L_nom, r_nom, L, r, delay, max_delay, steps, dt, zeta, g, u_max):
+    """The same study in NumPy: (n,) arrays of scenario parameters → rms and max error."""
+    n = q0.shape[0]
+    t = np.arange(steps + 1) * dt
+    w = 2 * np.pi / 30.0
+    xr, yr = 1.1 + 0.7 * np.sin(w * t), 0.9 + 0.7 * np.sin(2 * w * t)
+    dx, dy = 0.7 * w * np.cos(w * t), 1.4 * w * np.cos(2 * w * t)
+    ddx, ddy = -0.7 * w * w * np.sin(w * t), -2.8 * w * w * np.sin(2 * w * t)
+    v_ref, phi_ref = np.hypot(dx, dy), np.arctan2(dy, dx)
+    w_ref = (dx * ddy - dy * ddx) / (dx * dx + dy * dy)
+    wrap = lambda a: np.mod(a + np.pi, 2 * np.pi) - np.pi
+    q = q0.copy()
+    queue = np.zeros((n, max_delay + 1, 2))
+    rows = np.arange(n)
+    scale = r / r_nom
+    err2 = np.zeros(n)
+    err_max = np.zeros(n)
+    for k in range(steps + 1):
+        ex_w, ey_w = xr[k] - q[:, 0], yr[k] - q[:, 1]
+        e_pos = np.hypot(ex_w, ey_w)
+        err2 += e_pos**2
+        err_max = np.maximum(err_max, e_pos)
+        if k == steps:
+            break
+        c, s = np.cos(q[:, 2]), np.sin(q[:, 2])
+        ex, ey, ephi = c * ex_w + s * ey_w, -s * ex_w + c * ey_w, wrap(phi_ref[k] - q[:, 2])
+        K = 2 * zeta * np.sqrt(w_ref[k] ** 2 + g * v_ref[k] ** 2)
+        v = v_ref[k] * np.cos(ephi) + K * ex
+        om = w_ref[k] + g * v_ref[k] * ey + K * ephi
+        queue[:, 1:] = queue[:, :-1].copy()
+        queue[:, 0, 0], queue[:, 0, 1] = v, om
+        u = queue[rows, delay]
+        v, om = np.clip(u[:, 0], -u_max[0], u_max[0]), np.clip(u[:, 1], -u_max[1], u_max[1])
+        v_r, v_l = scale * (v + 0.5 * om * L_nom), scale * (v - 0.5 * om * L_nom)
+        v_p, om_p = 0.5 * (v_r + v_l), (v_r - v_l) / L
+        q = q + dt * np.stack([v_p * np.cos(q[:, 2]), v_p * np.sin(q[:, 2]), om_p], axis=1)
+        q[:, 2] = wrap(q[:, 2])
+    return np.sqrt(err2 / (steps + 1)), err_max
+
+
+def throughput(n, repeats):
+    import jax
+
+    from diffwmr import montecarlo as mc
+    from diffwmr.scenarios import sample
+
+    setup, spec, crit = _study(n, 8192)
+    steps = setup.steps
+    study = mc.Study(setup, spec, n, 0, crit, 8192, None)
+    result = study()  # compiles
+    first = result.seconds
+    jax_s = min(study().seconds for _ in range(repeats))
+
+    s = jax.device_get(sample(spec, setup, 0, n))
+    args = dict(
+        q0=np.asarray(s.q0, float),
+        L_nom=setup.model.L,
+        r_nom=setup.model.r,
+        L=np.asarray(s.model.plant.L, float),
+        r=np.asarray(s.model.plant.r, float),
+        delay=np.asarray(s.actuator.delay.steps),
+        max_delay=SPEC_ARGS["delay"][1],
+        steps=steps,
+        dt=setup.dt,
+        zeta=setup.gains.zeta,
+        g=setup.gains.g,
+        u_max=U_MAX,
+    )
+    np_s = []
+    for _ in range(repeats):
+        tic = time.perf_counter()
+        rms, emax = numpy_study(**args)
+        np_s.append(time.perf_counter() - tic)
+    agree = max(
+        np.abs(rms - result.metrics["rms_error"]).max(),
+        np.abs(emax - result.metrics["max_error"]).max(),
+    )
+    return dict(
+        n=n,
+        steps=steps,
+        jax_s=jax_s,
+        jax_first_s=first,
+        numpy_s=min(np_s),
+        jax_rate=n * steps / jax_s,
+        numpy_rate=n * steps / min(np_s),
+        max_abs_metric_diff=float(agree),
+        success_rate=float(result.success.mean()),
+    )
+
+
+def memory_child(n, chunk_size):
+    """Run one study in this (fresh) process and print its peak RSS."""
+    from diffwmr import montecarlo as mc
+
+    setup, spec, crit = _study(n, chunk_size)
+    result = mc.run(setup, spec, n=n, criteria=crit, chunk_size=chunk_size)
+    peak_kib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    print(json.dumps(dict(n=n, chunk=chunk_size, peak_mib=peak_kib / 1024, s=result.seconds)))
+
+
+def memory(n, chunk_size):
+    out = subprocess.run(
+        [sys.executable, "-m", "experiments.bench.montecarlo", "--child", str(n), str(chunk_size)],
+        capture_output=True,
+        text=True,
+        check=True,
+        cwd=Path(__file__).resolve().parents[2],
+        env=dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[2])),
+    )
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--n", type=int, default=20_000, help="scenarios of the throughput study")
+    p.add_argument("--repeats", type=int, default=2)
+    p.add_argument("--memory-n", type=int, nargs="*", default=[8_192, 32_768, 98_304])
+    p.add_argument("--child", type=int, nargs=2, help=argparse.SUPPRESS)
+    args = p.parse_args(argv)
+    if args.child:
+        return memory_child(*args.child)
+    import jax
+
+    tp = throughput(args.n, args.repeats)
+    mem = [(memory(n, 8192), memory(n, n)) for n in args.memory_n]
+    host = f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPU cores"
+    lines = [
+        "# Monte Carlo benchmark (`python -m experiments.bench.montecarlo`)",
+        "",
+        f"Device: {jax.devices()[0].device_kind} ({host}), jax {jax.__version__}, float32.",
+        f"Study: Example 3.9 (linear tracking, {tp['steps']} Euler steps), {tp['n']} scenarios "
+        f"(start box ±0.3 m/±1 rad, L ±10 %, r ±5 %, delay 0–4 steps, |v| ≤ {U_MAX[0]}, "
+        f"|ω| ≤ {U_MAX[1]}); success rate {tp['success_rate']:.3f}.",
+        "",
+        "| implementation | time (s) | scenario-steps/s | ratio |",
+        "|---|---:|---:|---:|",
+        f"| NumPy, vectorised over scenarios | {tp['numpy_s']:.2f} | "
+        f"{tp['numpy_rate']:.3g} | 1.0 |",
+        f"| diffwmr.montecarlo.run (jit, chunks of 8192) | {tp['jax_s']:.2f} | "
+        f"{tp['jax_rate']:.3g} | {tp['jax_rate'] / tp['numpy_rate']:.1f} |",
+        "",
+        f"First call including compilation: {tp['jax_first_s']:.2f} s. Largest difference of "
+        f"the per-scenario rms/max errors between the two: {tp['max_abs_metric_diff']:.2e} m "
+        "(float32 against float64).",
+        "",
+        "Peak resident memory of a fresh process (MiB):",
+        "",
+        "| scenarios | chunked (8192) | one chunk | chunked time (s) |",
+        "|---:|---:|---:|---:|",
+        *(
+            f"| {c['n']} | {c['peak_mib']:.0f} | {u['peak_mib']:.0f} | {c['s']:.1f} |"
+            for c, u in mem
+        ),
+    ]
+    text = "\n".join(lines) + "\n"
+    print(text)
+    (Path(__file__).parent / "montecarlo.md").write_text(text)
+
+
+if __name__ == "__main__":
+    main()
