@@ -510,7 +510,7 @@ def tune(config, out, resume=False, progress=True, callback=None):
     design = _cached(digest, "design_" + meta["result"], lambda: jax.jit(to_design))(best)
     result = _report(config, problem, design, meta["history"], time.perf_counter() - start)
     (out / "result.json").write_text(json.dumps(result, indent=2))
-    _plots(out, problem, digest, param.gains_of(design), meta["history"])
+    _plots(out, problem, digest, param.gains_of(design), meta["history"], result["gains"])
     return result
 
 
@@ -673,7 +673,7 @@ def _report(config, problem, design, history, wall):
     }
 
 
-def _plots(out, problem, digest, tuned, history):
+def _plots(out, problem, digest, tuned, history, tuned_values):
     """``convergence.png`` (cost per iteration) and ``trajectories.png`` (book vs tuned)."""
     import matplotlib
 
@@ -726,7 +726,10 @@ def _plots(out, problem, digest, tuned, history):
     ax_path.grid(alpha=0.3)
     ax_err.set(xlabel="t [s]", ylabel="position error [m]", yscale="log", title="position error")
     ax_err.grid(alpha=0.3, which="both")
-    fig.suptitle(f"{setup.title}: the book's gains' three worst validation scenarios")
+    tuned_text = ", ".join(f"{k} = {_fmt(v, 4)}" for k, v in tuned_values.items())
+    fig.suptitle(
+        f"{setup.title}; tuned: {tuned_text}. The book gains' three worst validation scenarios"
+    )
     fig.tight_layout()
     fig.savefig(out / "trajectories.png", dpi=110)
     plt.close(fig)
@@ -778,7 +781,7 @@ def format_table(result):
     return "\n".join(lines)
 
 
-def _fmt(value):
+def _fmt(value, digits=6):
     if isinstance(value, list):
-        return "[" + ", ".join(_fmt(v) for v in value) + "]"
-    return f"{value:.6g}"
+        return "[" + ", ".join(_fmt(v, digits) for v in value) + "]"
+    return f"{value:.{digits}g}"
