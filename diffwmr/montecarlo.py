@@ -388,17 +388,21 @@ def plot_study(result, setup, spec, out_dir, gains=None, n_paths=200, n_envelope
     t = np.asarray(rollout.t)[0]
     q, err = np.asarray(rollout.q), np.asarray(err)
     is_fail = ~result.success[indices]
+    shown = n_env + np.arange(failed.size)  # the failures drawn in red, at most 30
 
     fig, (ax_xy, ax_e) = plt.subplots(1, 2, figsize=(13, 5))
     for i in np.flatnonzero(~is_fail[:n_paths]):
         ax_xy.plot(q[i, :, 0], q[i, :, 1], color="C0", alpha=0.15, lw=0.7)
-    for i in np.flatnonzero(is_fail):
+    for i in shown:
         ax_xy.plot(q[i, :, 0], q[i, :, 1], color="C3", alpha=0.6, lw=0.9)
     ref_xy = reference_path(setup.reference, t)
     ax_xy.plot(ref_xy[:, 0], ref_xy[:, 1], "k--", lw=1.2, label="nominal reference")
     ax_xy.plot([], [], color="C0", label="runs")
     ax_xy.plot(
-        [], [], color="C3", label=f"failures ({result.failures.size} of {result.n_scenarios})"
+        [],
+        [],
+        color="C3",
+        label=f"failures ({failed.size} of {result.failures.size} shown; n = {result.n_scenarios})",
     )
     ax_xy.set(xlabel="x [m]", ylabel="y [m]", title="paths", aspect="equal")
     ax_xy.legend(loc="best", fontsize=8)
@@ -408,7 +412,7 @@ def plot_study(result, setup, spec, out_dir, gains=None, n_paths=200, n_envelope
     ax_e.fill_between(t, bands[1], bands[5], color="C0", alpha=0.25, label="p5–p95")
     ax_e.fill_between(t, bands[2], bands[4], color="C0", alpha=0.4, label="p25–p75")
     ax_e.plot(t, bands[3], color="C0", lw=1.5, label="median")
-    for i in np.flatnonzero(is_fail):
+    for i in shown:
         ax_e.plot(t, err[i], color="C3", alpha=0.5, lw=0.8)
     crit = result.criteria
     ax_e.axhline(crit.tolerance, color="k", ls=":", lw=1, label="tolerance")
