@@ -61,12 +61,25 @@ from tuning import gradient, objectives, parametrize, pso
 METHODS = ("pso", "gradient", "hybrid")
 FORMAT = 1  # checkpoint format version
 
-# Free gains when the config names none, per controller.
+# Free gains when the config names none, per controller: explicit bounds, or a tuple of
+# fields searched over a decade either side of the book's value on a log scale.
 DEFAULT_FREE = {
     "linear_tracking": {
         "zeta": {"lo": 0.1, "hi": 10.0, "scale": "log"},
         "g": {"lo": 1.0, "hi": 1000.0, "scale": "log"},
     },
+    "nonlinear_tracking": ("zeta", "g"),
+    "periodic_tracking": ("zeta", "g"),
+    "four_state_tracking": ("zeta", "g"),
+    "feedback_linearization": ("k1", "k2", "k3", "k4"),
+    "moving_point": ("K_v", "K_phi"),
+    "reference_position": ("K1", "K2"),
+    "intermediate_point": ("Kv", "Kw"),
+    "intermediate_direction": ("Kv", "Kw"),
+    "line_segments": ("K1", "K2"),
+    "orientation": ("K",),
+    "orientation_pi": ("K1", "K2"),
+    "forward_motion": ("K",),
 }
 
 
@@ -300,6 +313,10 @@ def cached_problem(config):
 
 def _free_gains(config, name, gains):
     free = config["gains"] if config["gains"] is not None else DEFAULT_FREE.get(name)
+    if isinstance(free, tuple):
+        # the book value as written (str of a float32 is its shortest decimal, e.g. 0.9)
+        book = {k: float(str(np.asarray(getattr(gains, k))[()])) for k in free}
+        free = {k: {"lo": v / 10, "hi": v * 10, "scale": "log"} for k, v in book.items()}
     if not free:
         raise ValueError(
             f"config table [gains] must name the free gains of {name} among {list(gains._fields)}"
