@@ -122,6 +122,8 @@ def _check_run_args(n, chunk_size, seed):
     for name, value, low in (("n", n, 1), ("chunk_size", chunk_size, 1), ("seed", seed, 0)):
         if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < low:
             raise ValueError(f"{name} must be an integer ≥ {low}, got {value!r}")
+    if seed >= 2**32:
+        raise ValueError(f"seed must be < 2**32, got {seed!r}")
 
 
 class Study:
@@ -137,8 +139,9 @@ class Study:
         self.criteria = _criteria_for(criteria, spec, setup)
         mesh = _mesh(devices)
         n_dev = mesh.devices.size
-        # a multiple of the device count, no larger than needed for n
-        self.chunk = n_dev * math.ceil(min(chunk_size, self.n) / n_dev)
+        # equal chunks (little padding in the last), each a multiple of the device count
+        per_chunk = math.ceil(self.n / math.ceil(self.n / chunk_size))
+        self.chunk = n_dev * math.ceil(per_chunk / n_dev)
         self.fn = _study_fn(setup, spec, self.criteria, self.chunk, mesh)
 
     def __call__(self, gains=None, progress=False):
@@ -204,7 +207,8 @@ def run(
         criteria: :class:`~diffwmr.metrics.Criteria` of success and divergence; its
             ``u_max`` defaults to the saturation of the actuator in use.
         chunk_size: scenarios per chunk (rounded up to a multiple of the device count); it
-            bounds the device memory and does not change the results.
+            bounds the device memory and does not change the results; the study runs in
+            equal chunks of at most this size.
         devices: the devices to shard over (default: ``jax.devices()``, every host's).
         progress: show a tqdm progress bar.
     Returns:
