@@ -1,0 +1,301 @@
+"""Singular points stay finite in value AND gradient (issue 9), under ``jax.debug_nans``.
+
+The robot exactly on its goal (``D = 0``), at standstill (``v = 0``: feedback linearisation,
+the Ackermann conversion), zero heading error (``sin e/e``), the error exactly abeam
+(``e = ±π/2`` in ``arctan(tan e)``), headings across ``±π``, and a reference that stops
+(``v_ref = 0``) — for every registered law concerned (scenes from ``tests/laws.py``).
+"""
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import diffwmr as dw
+from diffwmr._math import fold_half, sinc
+from diffwmr.controllers import make
+from diffwmr.models import Ackermann, DiffDrive
+from diffwmr.references import Pose, Trajectory, Waypoints
+from tests.laws import FIRST, NOT_DIFFERENTIABLE, POINTS, TS
+
+STEPS = 25
+
+
+def _float_leaves(gains):
+    return [
+        x
+        for x in jax.tree_util.tree_leaves(gains)
+        if jnp.issubdtype(jnp.asarray(x).dtype, jnp.floating)
+    ]
+
+
+def assert_finite(name, model, ctrl, gains, q0, reference, steps=STEPS, grad=True):
+    """The rollout and the gradient of a cost in the gains and the start are finite."""
+    q0 = jnp.asarray(q0, float)
+    gains = jax.tree_util.tree_map(lambda x: jnp.asarray(x, float), gains)
+
+    def cost(gains, q0):
+        r = dw.simulate(model, ctrl, gains, q0, reference, dt=TS, steps=steps)
+        return jnp.sum(r.q[:, :2] ** 2) + jnp.sum(jnp.cos(r.q[:, 2])) + jnp.sum(r.u**2), r
+
+    with jax.debug_nans(True):
+        if grad and name not in NOT_DIFFERENTIABLE:
+            (_, r), (g_gains, g_q0) = jax.jit(jax.value_and_grad(cost, (0, 1), has_aux=True))(
+                gains, q0
+            )
+            assert all(np.all(np.isfinite(g)) for g in _float_leaves(g_gains)), name
+            assert np.all(np.isfinite(g_q0)), name
+        else:
+            r = jax.jit(cost)(gains, q0)[1]
+    assert np.all(np.isfinite(r.q)) and np.all(np.isfinite(r.u)), name
+    return r
+
+
+# --- D = 0: the robot exactly on its goal -------------------------------------------------------
+
+POSE_LAWS = [
+    s
+    for s in FIRST.values()
+    if isinstance(s.reference, (Pose, Waypoints))
+    and s.name not in ("constant", "orientation", "orientation_pi")
+]
+
+
+@pytest.mark.parametrize("scene", POSE_LAWS, ids=lambda s: s.label)
+def test_pose_law_started_exactly_on_its_goal_is_finite(scene):
+    """On the goal with its heading, and on the goal point with a heading the law would not
+    choose (``atan2(0, 0)``); line segments on the last and on an inner waypoint."""
+    ctrl = scene.controller()
+    ref = scene.reference
+    if isinstance(ref, Waypoints):
+        starts = [(*POINTS[-1], 0.3), (*POINTS[1], -2.0)]
+    else:
+        starts = [(ref.x, ref.y, ref.phi), (ref.x, ref.y, ref.phi + 2.5)]
+    r = assert_finite(scene.name, scene.model, ctrl, ctrl.default_gains, starts, ref)
+    if scene.name not in ("line_segments", "visual_servoing"):
+        assert np.allclose(r.q[0, :, :2], np.asarray(starts[0])[:2], atol=1e-2), scene.label
+
+
+def test_intermediate_point_and_line_circle_at_their_own_singular_points():
+    goal = FIRST["intermediate_point"].reference
+    ctrl = make("intermediate_point")
+    g = ctrl.default_gains
+    xt, yt = goal.x - g.r * math.cos(goal.phi), goal.y - g.r * math.sin(goal.phi)
+    assert_finite("intermediate_point", DiffDrive(), ctrl, g, (xt, yt, 0.0), goal)
+    ctrl = make("line_circle", dt=TS)
+    g = ctrl.default_gains
+    # the centre of the circle left of the goal heading, where the tangent degenerates
+    cx, cy = goal.x - g.R * math.sin(goal.phi), goal.y + g.R * math.cos(goal.phi)
+    assert_finite("line_circle", DiffDrive(), ctrl, g, (cx, cy, 1.0), goal)
+
+
+def test_a_repeated_waypoint_has_finite_gradients():
+    points = jnp.asarray(((0.0, 0.0), (1.0, 0.0), (1.0, 0.0), (1.0, 1.0)))
+    ctrl = make("line_segments")
+
+    def cost(points):
+        r = dw.simulate(
+            DiffDrive(),
+            ctrl,
+            ctrl.default_gains,
+            (0.5, 0.2, 0.0),
+            Waypoints(points),
+            dt=TS,
+            steps=80,
+        )
+        return jnp.sum(r.q[:, :2] ** 2)
+
+    with jax.debug_nans(True):
+        g = jax.jit(jax.grad(cost))(points)
+    assert np.all(np.isfinite(g))
+
+
+# --- v = 0: standstill ------------------------------------------------------------------------
+
+
+def test_feedback_linearization_at_standstill_is_finite_and_leaves_it():
+    ctrl = make("feedback_linearization", dt=TS)
+    # A goal pose: v_ref(0) = 0, so the integrator starts at v = 0 where F is singular.
+    r = assert_finite(
+        "feedback_linearization",
+        DiffDrive(),
+        ctrl,
+        ctrl.default_gains,
+        (0.0, 0.0, 0.0),
+        Pose(1.0, 0.5, 0.0),
+        steps=150,
+    )
+    assert abs(r.u[0, 0]) > 0  # v̇ is unaffected by the regularisation: the robot sets off
+    assert np.hypot(*(r.q[-1, :2] - np.array([1.0, 0.5]))) < 0.5
+
+
+def test_ackermann_conversion_at_standstill():
+    car = Ackermann(d=0.1, alpha_max=math.pi / 4)
+    with jax.debug_nans(True):
+        for v, omega in ((0.0, 1.0), (0.0, 0.0), (1e-9, -2.0)):
+            g = jax.grad(lambda a: car.steering(a[0], a[1]))(jnp.array([v, omega]))
+            assert np.all(np.isfinite(g)) and float(car.steering(v, omega)) == 0.0
+    # A unicycle law on a car that stands on its goal, and one that starts from rest.
+    ctrl = make("reference_position")
+    goal = FIRST["reference_position"].reference
+    assert_finite("reference_position", car, ctrl, ctrl.default_gains, (goal.x, goal.y, 1.0), goal)
+
+
+# --- e_φ = 0 and e_φ = ±π/2 -------------------------------------------------------------------
+
+
+def test_sinc_and_fold_half_at_their_singular_points():
+    with jax.debug_nans(True):
+        assert float(jax.grad(sinc)(0.0)) == 0.0 and float(sinc(0.0)) == 1.0
+        for e in (math.pi / 2, -math.pi / 2, jnp.nextafter(math.pi / 2, 0.0)):
+            assert abs(float(fold_half(e))) <= math.pi / 2 + 1e-15
+            assert float(jax.grad(fold_half)(e)) == 1.0
+
+
+ABEAM = [
+    ("reference_position", {"upgraded": True}),
+    ("reference_position", {"upgraded": True, "drive": "ackermann"}),
+    ("moving_point", {"drive": "diff"}),
+    ("moving_point", {}),
+]
+
+
+@pytest.mark.parametrize("name, config", ABEAM, ids=[f"{n}{c}" for n, c in ABEAM])
+def test_goal_exactly_abeam_arctan_tan_laws(name, config):
+    """``e = ±π/2`` exactly: ``arctan(tan e)`` and ``sgn(cos e)`` at their singular point —
+    the goal on the left (heading 0) and on the right (heading π)."""
+    ctrl = make(name, **config)
+    model = Ackermann() if ctrl.command == "ackermann" else DiffDrive()
+    starts = [(0.0, 0.0, 0.0), (0.0, 0.0, math.pi)]
+    r = assert_finite(name, model, ctrl, ctrl.default_gains, starts, Pose(0.0, 1.0, 0.0), 60)
+    assert np.all(np.hypot(r.q[:, -1, 0], r.q[:, -1, 1] - 1.0) < 0.9)  # both make progress
+    assert np.all(r.q[:, -1, 1] > 0)  # toward the goal's side
+
+
+# --- headings across ±π -----------------------------------------------------------------------
+
+
+def test_constant_turn_across_pi_is_continuous_and_matches_the_closed_form(fd):
+    ctrl = make("constant")
+    q0 = jnp.array([0.0, 0.0, math.pi - 0.2])
+
+    def run(gains):
+        return dw.simulate(DiffDrive(), ctrl, gains, q0, Pose(), dt=TS, steps=40)
+
+    gains = ctrl.default_gains._replace(v=jnp.asarray(0.3), omega=jnp.asarray(0.5))
+    r = run(gains)
+    assert np.any(r.q[:, 2] < 0) and np.all(np.abs(r.q[:, 2]) <= math.pi)  # it wrapped
+    steps = np.diff(np.unwrap(np.asarray(r.q[:, 2])))
+    np.testing.assert_allclose(steps, 0.5 * TS, atol=1e-12)
+    np.testing.assert_allclose(np.hypot(*np.diff(r.q[:, :2], axis=0).T), 0.3 * TS, atol=1e-12)
+
+    def cost(gains):
+        q = run(gains).q
+        return jnp.sum(q[:, 0] ** 2 + q[:, 1]) + jnp.sum(jnp.sin(q[:, 2]))
+
+    with jax.debug_nans(True):
+        g = jax.grad(cost)(gains)
+    g_fd = fd(cost, gains)
+    np.testing.assert_allclose(np.array(g), np.array(g_fd), rtol=1e-6, atol=1e-8)
+
+
+def test_pose_law_driving_across_pi_has_gradients_equal_to_finite_differences(fd):
+    """The heading crosses ±π on the way to a goal behind: the wrap does not break d/dgains."""
+    ctrl = make("reference_position")
+    goal = Pose(-2.0, -0.5, 0.0)
+    q0 = jnp.array([0.0, 0.0, math.pi - 0.3])
+
+    def run(k):
+        gains = ctrl.default_gains._replace(K1=k[0], K2=k[1])
+        return dw.simulate(DiffDrive(), ctrl, gains, q0, goal, dt=TS, steps=60).q
+
+    def cost(k):
+        q = run(k)
+        return jnp.sum((q[:, 0] + 2.0) ** 2 + (q[:, 1] + 0.5) ** 2)
+
+    k = jnp.array([2.0, 0.5])
+    q = run(k)
+    assert np.any(q[:, 2] < 0) and np.any(q[:, 2] > 2.5)  # it crossed ±π
+    with jax.debug_nans(True):
+        g = jax.grad(cost)(k)
+    np.testing.assert_allclose(g, fd(cost, k), rtol=1e-5)
+
+
+# --- tracking: headings across ±π, zero error, a reference that stops or stands still ---------
+
+T_STOP = 20 * TS  # the stopping reference stands still at the 21st sample
+
+
+def _arc(t, p):
+    """A point on the unit circle about ``(0.2, 0.1)`` at ``s = phase + rate t + c (t − t0)³``."""
+    phase, rate, cubic, t0 = p
+    s = phase + rate * t + cubic * (t - t0) ** 3
+    return 0.2 + jnp.cos(s), 0.1 + jnp.sin(s)
+
+
+# (phase, rate, cubic, t0): at phase π/2 the heading starts at π and crosses to −π at once;
+# the cubic arc stops (ṡ = s̈ = 0) at T_STOP; with rate = cubic = 0 it stands still.
+CROSSING, STOPS, STILL = (math.pi / 2, 0.5, 0.0, 0.0), (0.0, 0.0, 2.0, T_STOP), (1.0, 0, 0, 0)
+CASES = {"crossing": CROSSING, "on the reference": CROSSING, "stops": STOPS, "still": STILL}
+
+
+def _start(name, params):
+    q = Trajectory(_arc, jnp.asarray(params)).sample(0.0).pose
+    return q if name == "on the reference" else q + jnp.array([0.03, -0.04, 0.06])
+
+
+def test_the_references_cross_pi_stop_and_stand_still():
+    crossing, stops, still = (Trajectory(_arc, jnp.asarray(p)) for p in (CROSSING, STOPS, STILL))
+    assert abs(float(crossing.sample(0.0).phi)) == pytest.approx(math.pi, abs=1e-12)
+    assert -3.0 < float(crossing.sample(0.3).phi) < -2.5  # past the wrap
+    ref = stops.sample(T_STOP)
+    assert float(ref.v) == 0.0 and float(ref.omega) == 0.0
+    assert float(stops.sample(T_STOP - 0.3).v) > 0.1
+    assert float(still.sample(0.7).v) == 0.0
+
+
+TRACKING = [s for s in FIRST.values() if s.tracking]
+STEPS_TRACK = 45
+
+
+@pytest.mark.parametrize("scene", TRACKING, ids=lambda s: s.label)
+def test_tracking_law_across_pi_on_the_reference_and_when_the_reference_stops(scene):
+    """One batched rollout per law: heading across ``±π``, started exactly on the reference
+    (``e = 0``: ``sin e_φ/e_φ``), a reference that stops (``v_ref = 0`` at ``T_STOP``) and one
+    that stands still (``v_ref ≡ ω_ref ≡ 0``: the scheduled gains ``√(ω² + g v²)`` vanish)."""
+    ctrl = scene.controller()
+    params = jnp.asarray(list(CASES.values()), float)
+    starts = jnp.stack([_start(name, p) for name, p in CASES.items()])
+    model, gains = (
+        scene.model,
+        jax.tree_util.tree_map(lambda x: jnp.asarray(x, float), ctrl.default_gains),
+    )
+
+    def rollouts(gains, starts):
+        one = lambda p, q0: dw.simulate(
+            model, ctrl, gains, q0, Trajectory(_arc, p), dt=TS, steps=STEPS_TRACK
+        )
+        return jax.vmap(one)(params, starts)
+
+    def cost(gains, starts):
+        r = rollouts(gains, starts)
+        return jnp.sum(r.q[..., :2] ** 2) + jnp.sum(jnp.cos(r.q[..., 2])) + jnp.sum(r.u**2), r
+
+    with jax.debug_nans(True):
+        if scene.name in NOT_DIFFERENTIABLE:
+            r = jax.jit(cost)(gains, starts)[1]
+        else:
+            (_, r), grads = jax.jit(jax.value_and_grad(cost, (0, 1), has_aux=True))(gains, starts)
+            assert all(np.all(np.isfinite(g)) for g in jax.tree_util.tree_leaves(grads))
+    assert np.all(np.isfinite(r.q)) and np.all(np.isfinite(r.u)), scene.label
+    heading = np.asarray(r.q[0, :, 2])
+    assert np.any(heading < 0) and np.any(heading > 3.0)  # it crossed ±π
+    assert np.max(np.abs(np.diff(np.unwrap(heading)))) < 0.5, scene.label  # no turn of 2π
+    if scene.name not in NOT_DIFFERENTIABLE:
+        assert np.max(np.abs(np.diff(np.asarray(r.u[0, :, 1])))) < 2.0, scene.label
+    if scene.name not in NOT_DIFFERENTIABLE | {"moving_point"}:  # these lag or search
+        ref = jax.vmap(Trajectory(_arc, params[1]).sample)(r.t)
+        off = np.hypot(r.q[1, :, 0] - ref.x, r.q[1, :, 1] - ref.y)
+        assert np.max(off) < 1e-2, scene.label  # Euler's chord error only (start offset 5 cm)
