@@ -1,20 +1,32 @@
-"""One-step integrators of ``q̇ = f(q, u)`` with the input held over the step (zero-order hold)."""
+"""One-step integrators of ``q̇ = f(q, u)`` with the input held over the step (zero-order hold).
+
+The state ``q`` may be any pytree of arrays (an array, or a tuple of components); ``f``
+returns a pytree of the same structure.
+"""
 
 from __future__ import annotations
+
+import jax
+
+
+def _axpy(a, x, y):
+    """``y + a x`` leaf by leaf."""
+    return jax.tree_util.tree_map(lambda xi, yi: yi + a * xi, x, y)
 
 
 def euler(f, q, u, dt):
     """Forward Euler, the book's integration: ``q + dt f(q, u)`` (order 1)."""
-    return q + dt * f(q, u)
+    return _axpy(dt, f(q, u), q)
 
 
 def rk4(f, q, u, dt):
     """Classical Runge–Kutta of order 4 with ``u`` held constant over the step."""
     k1 = f(q, u)
-    k2 = f(q + 0.5 * dt * k1, u)
-    k3 = f(q + 0.5 * dt * k2, u)
-    k4 = f(q + dt * k3, u)
-    return q + dt / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+    k2 = f(_axpy(0.5 * dt, k1, q), u)
+    k3 = f(_axpy(0.5 * dt, k2, q), u)
+    k4 = f(_axpy(dt, k3, q), u)
+    slope = jax.tree_util.tree_map(lambda a, b, c, d: a + 2.0 * b + 2.0 * c + d, k1, k2, k3, k4)
+    return _axpy(dt / 6.0, slope, q)
 
 
 INTEGRATORS = {"euler": euler, "rk4": rk4}

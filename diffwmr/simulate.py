@@ -111,6 +111,16 @@ def _plant_command(command, controller_model, u):
     return u
 
 
+def _components(derivative):
+    """``derivative(q, u)`` on a pose given as the tuple ``(x, y, φ)``."""
+
+    def f(pose, u):
+        dq = derivative(jnp.stack(pose), u)
+        return dq[0], dq[1], dq[2]
+
+    return f
+
+
 @partial(
     jax.jit,
     static_argnames=(
@@ -146,10 +156,14 @@ def _rollout(
     q0 = jnp.asarray(q0, dtype=jnp.result_type(float))
     dtype = q0.dtype
     zeros2 = jnp.zeros(2, dtype)
-    carry0 = (q0, init(gains, q0, reference), actuators.init(actuator, zeros2))
+    # The pose travels through the scan and the integrator as three scalars, not a (3,)
+    # vector: XLA then fuses a step into one multi-output loop instead of a concatenation that
+    # re-evaluates the shared work (sin φ, cos φ, the tracking error …) once per component.
+    carry0 = (tuple(q0), init(gains, q0, reference), actuators.init(actuator, zeros2))
 
     def body(carry, k):
-        q, ctrl_state, act_state = carry
+        pose, ctrl_state, act_state = carry
+        q = jnp.stack(pose)
         t = k.astype(dtype) * dt
         q_meas = q
         slip = None
@@ -166,19 +180,19 @@ def _rollout(
         u = _plant_command(command, controller_model, jnp.asarray(u, dtype))
         u, act_state = actuators.apply(actuator, act_state, u, dt)
         u = model.limit(u)
-        q_next = integrate(model.derivative, q, u if slip is None else u * slip, dt)
+        f = _components(model.derivative)
+        x, y, phi = integrate(f, pose, u if slip is None else u * slip, dt)
         if noise is not None and noise.process is not None:
             process_key = jax.random.fold_in(step_key, 2)  # keeps the other draws unchanged
-            q_next = q_next + jnp.asarray(noise.process) * jnp.sqrt(dt) * jax.random.normal(
-                process_key, (3,), dtype
-            )
-        if wrap_heading:
-            q_next = q_next.at[2].set(wrap_angle(q_next[2]))
-        return (q_next, ctrl_state, act_state), (q_next, u)
+            kick = jnp.asarray(noise.process) * jnp.sqrt(dt)
+            kick = kick * jax.random.normal(process_key, (3,), dtype)
+            x, y, phi = x + kick[0], y + kick[1], phi + kick[2]
+        pose = (x, y, wrap_angle(phi) if wrap_heading else phi)
+        return (pose, ctrl_state, act_state), (pose, u)
 
-    qs, us = _scan(body, carry0, steps, checkpoint_every)
+    poses, us = _scan(body, carry0, steps, checkpoint_every)
     t = jnp.arange(steps + 1, dtype=dtype) * dt
-    return Rollout(t, jnp.concatenate([q0[None], qs]), us)
+    return Rollout(t, jnp.concatenate([q0[None], jnp.stack(poses, axis=-1)]), us)
 
 
 def _scan(body, carry, steps, block):
