@@ -110,6 +110,11 @@ def test_a_repeated_waypoint_has_finite_gradients():
     with jax.debug_nans(True):
         g = jax.jit(jax.grad(cost))(points)
     assert np.all(np.isfinite(g))
+    # The zero-length segment is passed at once: the robot goes on up the last segment.
+    r = dw.simulate(
+        DiffDrive(), ctrl, ctrl.default_gains, (0.5, 0.2, 0.0), Waypoints(points), dt=TS, steps=300
+    )
+    assert r.q[-1, 1] > 0.6 and abs(r.q[-1, 0] - 1.0) < 0.1
 
 
 # --- v = 0: standstill ------------------------------------------------------------------------

@@ -18,6 +18,8 @@ from diffwmr.controllers.base import (
     register,
 )
 
+_POINT = 1e-6  # a segment shorter than this (m) is a repeated waypoint
+
 
 class LineSegmentsGains(NamedTuple):
     """Gains of the line-segment law (book 3.2.3, Example 3.6).
@@ -57,6 +59,8 @@ def segment_errors(points, i, x, y):
 
     ``v = T_{i+1} − T_i``, ``r = (x, y) − T_i``, ``v_n = (Δy, −Δx)``: ``u = vᵀr / vᵀv``,
     ``d_n = v_nᵀr / v_nᵀv_n`` (positive right of the segment), ``φ_lin = atan2(Δy, Δx)``.
+    A repeated waypoint (a segment shorter than 1 µm) counts as done, ``u = 2``, so the law
+    moves on to the next segment instead of stalling on it; its ``d_n`` and ``φ_lin`` are 0.
 
     Args:
         points: (n, 2) waypoints (m); i: segment index (traced int, ``0 ≤ i ≤ n − 2``).
@@ -65,10 +69,11 @@ def segment_errors(points, i, x, y):
     dx, dy = end[0] - start[0], end[1] - start[1]
     rx, ry = x - start[0], y - start[1]
     length2 = dx * dx + dy * dy
+    u = safe_div(dx * rx + dy * ry, length2)
     return (
-        safe_div(dx * rx + dy * ry, length2),
+        jnp.where(length2 < _POINT * _POINT, 2.0, u),
         safe_div(dy * rx - dx * ry, length2),
-        safe_atan2(dy, dx),  # a repeated waypoint: direction 0, finite gradient
+        safe_atan2(dy, dx),
     )
 
 
