@@ -112,9 +112,10 @@ def terms(objective, rollout, reference):
         cost += o.smoothness * metrics.smoothness(rollout)
     if o.limit:
         cost += o.limit * violation(rollout, o.u_max)
-    finite = jnp.all(jnp.isfinite(rollout.q)) & jnp.all(jnp.isfinite(rollout.u))
-    escaped = jnp.max(e.position) > o.bound
-    return cost, ~finite | escaped | ~jnp.isfinite(cost)
+    # one pass over the run: a NaN or inf pose makes the largest error NaN or inf, and a
+    # comparison with NaN is False, so `~(max <= bound)` flags non-finite runs as well
+    inside = jnp.max(e.position) <= o.bound
+    return cost, ~inside | ~jnp.isfinite(cost)
 
 
 def scenario_cost(setup, objective):
@@ -127,7 +128,9 @@ def scenario_cost(setup, objective):
 
     def raw(gains, scenario):
         rollout = scenarios.simulate_scenario(setup, gains, scenario)
-        return terms(objective, rollout, setup.reference)
+        # a scenario may follow a perturbed reference; its errors are measured against it
+        reference = getattr(scenario, "reference", None)
+        return terms(objective, rollout, setup.reference if reference is None else reference)
 
     @jax.custom_vjp
     def cost(gains, scenario):
