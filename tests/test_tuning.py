@@ -274,3 +274,15 @@ def test_limit_violation_has_its_closed_form():
     assert float(objectives.violation(r, (1.5, 1.0))) == pytest.approx((0.5**2 + 2.0**2) * 0.5)
     with pytest.raises(ValueError, match="needs u_max"):
         objectives.check_objective(objectives.Objective(limit=1.0))
+
+
+def test_costs_are_measured_against_the_scenarios_own_reference():
+    from diffwmr import metrics
+
+    setup = short_setup()
+    batch = scenarios.sample(scenarios.ScenarioSpec(reference={"x0": 0.3}), setup, 0, 2)
+    costs = jax.jit(objectives.batch_costs(setup, objectives.Objective()))(setup.gains, batch)
+    one = jax.tree_util.tree_map(lambda x: x[0], batch)
+    r = scenarios.simulate_scenario(setup, setup.gains, one)
+    np.testing.assert_allclose(costs[0], metrics.ise(r, one.reference), rtol=1e-10)
+    assert abs(float(metrics.ise(r, setup.reference)) - float(costs[0])) > 1e-3
