@@ -20,6 +20,7 @@ import math
 import os
 import platform
 import time
+from importlib import metadata
 from pathlib import Path
 
 import jax
@@ -102,41 +103,49 @@ class NumpyObjective:
         return np.where(bad, o.divergence_cost, cost).mean(axis=1)
 
 
-def timed(fn, repeats=1):
-    best, out = math.inf, None
-    for _ in range(repeats):
-        start = time.perf_counter()
-        out = jax.block_until_ready(fn())
-        best = min(best, time.perf_counter() - start)
+def interleaved(fns, rounds):
+    """Best wall time of each callable over ``rounds`` rounds run one after another (so
+    that a load spike on the shared machine hits every method alike), and its last output."""
+    best = dict.fromkeys(fns, math.inf)
+    out = {}
+    for _ in range(rounds):
+        for name, fn in fns.items():
+            start = time.perf_counter()
+            out[name] = jax.block_until_ready(fn())
+            best[name] = min(best[name], time.perf_counter() - start)
     return best, out
+
+
+def compiled(fn):
+    """``(jitted fn, compile seconds)``."""
+    fn = jax.jit(fn)
+    start = time.perf_counter()
+    fn.lower().compile()
+    return fn, time.perf_counter() - start
 
 
 # --- swarms ---------------------------------------------------------------------------------
 
 
-def bench_swarms(setup, batch, objective, param, particles, generations):
+def bench_swarms(setup, batch, objective, param, particles, generations, rounds):
     J = objectives.objective_fn(setup, objective, batch)
     fitness = jax.vmap(lambda b: J(param.gains_from_box(b)))
     lower, upper = param.box_bounds
     score = jax.jit(fitness)
-    rows = {}
+    fns, compile_s, missing = {}, {}, []
 
     # ours: one lax.scan over the generations
     swarm = pso.pso(particles, lower, upper)
     params = pso.PSOParams(W, C1, C2)
     k_init, k_run = jax.random.split(jax.random.key(0))
-    run = jax.jit(
-        lambda: pso.run(swarm, params, fitness, k_run, swarm.init(k_init, params), generations)
-    )
-    start = time.perf_counter()
-    jax.block_until_ready(run.lower().compile())
-    compile_ours = time.perf_counter() - start
-    t_ours, (state, _) = timed(run)
-    rows["diffwmr + tuning.pso (jit, lax.scan)"] = (
-        t_ours,
-        float(state.global_fitness),
-        compile_ours,
-    )
+
+    def ours():
+        state = swarm.init(k_init, params)
+        state, _ = pso.run(swarm, params, fitness, k_run, state, generations)
+        return state.global_position
+
+    ours_name = "diffwmr + tuning.pso (jit, lax.scan)"
+    fns[ours_name], compile_s[ours_name] = compiled(ours)
 
     # evosax PSO, same fitness, ask/tell in a lax.scan; evosax has no bounds: we clip
     try:
@@ -158,20 +167,12 @@ def bench_swarms(setup, batch, objective, param, particles, generations):
 
             keys = jax.random.split(jax.random.key(2), generations - 1)
             st, _ = jax.lax.scan(gen, st, keys)
-            return st.best_solution, st.best_fitness
+            return st.best_solution
 
-        ev = jax.jit(evosax_run)
-        start = time.perf_counter()
-        jax.block_until_ready(ev.lower().compile())
-        compile_ev = time.perf_counter() - start
-        t_ev, (x_ev, _) = timed(ev)
-        rows["evosax 0.3 PSO (same JAX objective)"] = (
-            t_ev,
-            float(score(x_ev[None])[0]),
-            compile_ev,
-        )
+        name = f"evosax {metadata.version('evosax')} PSO (same JAX objective)"
+        fns[name], compile_s[name] = compiled(evosax_run)
     except ImportError as err:
-        rows[f"evosax: not available ({err})"] = None
+        missing.append(f"evosax: not available ({err})")
 
     # pyswarms GlobalBestPSO, NumPy-vectorised objective of the same law
     try:
@@ -183,65 +184,75 @@ def bench_swarms(setup, batch, objective, param, particles, generations):
         f_np = NumpyObjective(setup, batch, objective)
         check = param.box(setup.gains)[None]
         np.testing.assert_allclose(f_np(np.asarray(check)), score(check), rtol=1e-8)
-        np.random.seed(0)
-        opt = pyswarms.single.GlobalBestPSO(
-            particles, len(lower), {"c1": C1, "c2": C2, "w": W}, bounds=(lower, upper)
-        )
-        t_ps, (_, x_ps) = timed(lambda: opt.optimize(f_np, iters=generations, verbose=False))
-        rows[f"pyswarms {pyswarms.__version__} (NumPy objective)"] = (
-            t_ps,
-            float(score(jnp.asarray(x_ps)[None])[0]),
-            0.0,
-        )
+
+        def pyswarms_run():
+            np.random.seed(0)
+            opt = pyswarms.single.GlobalBestPSO(
+                particles, len(lower), {"c1": C1, "c2": C2, "w": W}, bounds=(lower, upper)
+            )
+            return opt.optimize(f_np, iters=generations, verbose=False)[1]
+
+        name = f"pyswarms {pyswarms.__version__} (NumPy objective)"
+        fns[name], compile_s[name] = pyswarms_run, 0.0
     except ImportError as err:
-        rows[f"pyswarms: not available ({err})"] = None
-    return rows, t_ours
+        missing.append(f"pyswarms: not available ({err})")
+
+    times, out = interleaved(fns, rounds)
+    rows = {
+        name: (times[name], float(score(jnp.asarray(out[name])[None])[0]), compile_s[name])
+        for name in fns
+    }
+    rows.update(dict.fromkeys(missing))
+    return rows, times[ours_name]
 
 
 # --- gradient -------------------------------------------------------------------------------
 
 
-def bench_gradient(setup, batch, objective, param, steps):
-    J = objectives.objective_fn(setup, objective, batch)
-    loss = lambda th: J(param.gains(th))  # noqa: E731
-    theta0 = param.theta(setup.gains)
-    settings = gradient.GradientSettings(steps=steps, learning_rate=0.05, chunk=steps, patience=0)
-    tuner = gradient.gradient_tuner(loss, settings)
-    state0 = tuner.init(theta0)
-    start = time.perf_counter()
-    jax.block_until_ready(tuner.run(state0, steps))
-    compile_ours = time.perf_counter() - start  # compile + one run; the run is timed below
-    t_ours, (state, _) = timed(lambda: tuner.run(state0, steps))
-    theta, _ = tuner.result(state)
-    box_score = jax.jit(lambda b: J(param.gains_from_box(b)))
-    ours = float(box_score(param.box_of_theta(theta)))
-    rows = {
-        f"diffwmr + tuning.gradient (Adam, {steps} steps, value_and_grad)": (
-            t_ours,
-            ours,
-            compile_ours - t_ours,
-            f"{steps} value+grad",
-        )
-    }
+def bench_gradient(setup, batch, objective, param, steps, rounds):
     from scipy.optimize import minimize
 
+    J = objectives.objective_fn(setup, objective, batch)
+    loss = lambda th: J(param.gains(th))  # noqa: E731
+    settings = gradient.GradientSettings(steps=steps, learning_rate=0.05, chunk=steps, patience=0)
+    tuner = gradient.gradient_tuner(loss, settings)
+    state0 = tuner.init(param.theta(setup.gains))
+    start = time.perf_counter()
+    tuner.run.lower(state0, steps).compile()
+    compile_ours = time.perf_counter() - start
     f_np = NumpyObjective(setup, batch, objective)
     lower, upper = param.box_bounds
-    start = time.perf_counter()
-    res = minimize(
-        lambda b: float(f_np(b[None])[0]),
-        np.asarray(param.box(setup.gains)),
-        method="L-BFGS-B",
-        bounds=list(zip(lower, upper)),
-    )
-    t_sp = time.perf_counter() - start
-    rows["scipy L-BFGS-B, finite differences, NumPy simulation"] = (
-        t_sp,
-        float(box_score(jnp.asarray(res.x))),
-        0.0,
-        f"{res.nfev} evaluations",
-    )
-    return rows, t_ours
+    box0 = np.asarray(param.box(setup.gains))
+
+    def scipy_run():
+        return minimize(
+            lambda b: float(f_np(b[None])[0]),
+            box0,
+            method="L-BFGS-B",
+            bounds=list(zip(lower, upper)),
+        )
+
+    ours_name = f"diffwmr + tuning.gradient (Adam, {steps} steps, value_and_grad)"
+    sp_name = "scipy L-BFGS-B, finite differences, NumPy simulation"
+    fns = {ours_name: lambda: tuner.run(state0, steps)[0], sp_name: scipy_run}
+    times, out = interleaved(fns, rounds)
+    box_score = jax.jit(lambda b: J(param.gains_from_box(b)))
+    theta, _ = tuner.result(out[ours_name])
+    rows = {
+        ours_name: (
+            times[ours_name],
+            float(box_score(param.box_of_theta(theta))),
+            compile_ours,
+            f"{steps} value+grad",
+        ),
+        sp_name: (
+            times[sp_name],
+            float(box_score(jnp.asarray(out[sp_name].x))),
+            0.0,
+            f"{out[sp_name].nfev} evaluations",
+        ),
+    }
+    return rows, times[ours_name]
 
 
 def main(argv=None):
@@ -249,10 +260,13 @@ def main(argv=None):
     p.add_argument("--quick", action="store_true", help="small sizes (a smoke test)")
     args = p.parse_args(argv)
     n, particles, generations, steps = (32, 8, 4, 10) if args.quick else (200, 16, 15, 60)
+    rounds = 1 if args.quick else 3
     setup, batch, objective, param = problem(n)
     book_cost = float(objectives.objective_fn(setup, objective, batch)(setup.gains))
-    swarm_rows, t_swarm = bench_swarms(setup, batch, objective, param, particles, generations)
-    grad_rows, t_grad = bench_gradient(setup, batch, objective, param, steps)
+    swarm_rows, t_swarm = bench_swarms(
+        setup, batch, objective, param, particles, generations, rounds
+    )
+    grad_rows, t_grad = bench_gradient(setup, batch, objective, param, steps, rounds)
 
     lines = [
         "# Tuning benchmarks",
@@ -261,7 +275,8 @@ def main(argv=None):
         f"{platform.processor() or platform.machine()}, {jax.device_count()} "
         f"{jax.default_backend()} device(s), jax {jax.__version__}. "
         f"Book gains (ζ = 0.9, g = 85): cost {book_cost:.6g}. Load average during the run "
-        f"{os.getloadavg()[0]:.1f} (the machine is shared: times are noisy).",
+        f"{os.getloadavg()[0]:.1f} (the machine is shared): each time is the best of "
+        f"{rounds} interleaved rounds.",
         "",
         f"## Swarm: {particles} particles × {generations} generations "
         f"= {particles * generations} objective evaluations each",
