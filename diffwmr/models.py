@@ -13,7 +13,7 @@ from typing import NamedTuple
 
 import jax.numpy as jnp
 
-from diffwmr._math import safe_div
+from diffwmr._math import arctan, safe_div, sincos, tan
 
 _STILL = 1e-6  # |v| below which a car cannot turn: the steering for a yaw rate is set to 0
 
@@ -33,7 +33,8 @@ class DiffDrive(NamedTuple):
 
     def derivative(self, q, u):
         """Pose derivative. ``q``: (3,) pose (m, m, rad); ``u``: (2,) ``(v, ω)`` (m/s, rad/s)."""
-        return jnp.stack([u[0] * jnp.cos(q[2]), u[0] * jnp.sin(q[2]), u[1]])
+        s, c = sincos(q[2])
+        return jnp.stack([u[0] * c, u[0] * s, u[1]])
 
     def wheel_speeds(self, v, omega):
         """Rim speeds ``(v_R, v_L) = v ± ωL/2`` (m/s); divide by ``r`` for wheel rates."""
@@ -68,7 +69,8 @@ class Ackermann(NamedTuple):
     def derivative(self, q, u):
         """Pose derivative. ``q``: (3,) pose; ``u``: (2,) ``(v, α)`` (m/s, rad)."""
         v = u[0]
-        return jnp.stack([v * jnp.cos(q[2]), v * jnp.sin(q[2]), v / self.d * jnp.tan(u[1])])
+        s, c = sincos(q[2])
+        return jnp.stack([v * c, v * s, v / self.d * tan(u[1])])
 
     def steering(self, v, omega):
         """Structural equivalence: the steering ``α = arctan(d ω / v)`` that gives yaw rate ω.
@@ -76,11 +78,11 @@ class Ackermann(NamedTuple):
         At standstill (``|v| < 1e-6``) a car cannot turn and ``α = 0`` (finite gradient).
         """
         still = jnp.abs(v) < _STILL
-        return jnp.where(still, 0.0, jnp.arctan(safe_div(self.d * omega, jnp.where(still, 1.0, v))))
+        return jnp.where(still, 0.0, arctan(safe_div(self.d * omega, jnp.where(still, 1.0, v))))
 
     def yaw_rate(self, v, alpha):
         """``ω = (v/d) tan α``, the inverse of :meth:`steering`."""
-        return v / self.d * jnp.tan(alpha)
+        return v / self.d * tan(alpha)
 
     def from_unicycle(self, u):
         """``(v, ω) → (v, α)`` by structural equivalence."""

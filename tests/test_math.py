@@ -1,14 +1,28 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
-from hypothesis import given
+import pytest
+from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from diffwmr._math import fold_half, safe_atan2, safe_div, safe_norm, sinc, smooth_step, wrap_angle
+from diffwmr._math import (
+    arctan,
+    arctan2,
+    fold_half,
+    safe_atan2,
+    safe_div,
+    safe_norm,
+    sinc,
+    sincos,
+    smooth_step,
+    tan,
+    wrap_angle,
+)
 
 angles = st.floats(-1e4, 1e4, allow_nan=False)
 
 
+@settings(deadline=None)
 @given(angles)
 def test_wrap_angle_in_range_idempotent_and_congruent(a):
     w = float(wrap_angle(a))
@@ -47,3 +61,38 @@ def test_safe_functions_equal_plain_ones_away_from_singularities():
 def test_smooth_step_tends_to_hard_step():
     x = jnp.array([-0.1, -0.01, 0.01, 0.1])
     assert np.allclose(smooth_step(x, 1e-5), (x > 0).astype(float), atol=1e-6)
+
+
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+def test_vectorisable_trigonometry_is_accurate_to_a_few_ulp(dtype):
+    eps = float(np.finfo(dtype).eps)
+    x = np.concatenate([np.linspace(-60, 60, 100001), [0.0, np.pi / 2, np.pi, -np.pi, 1e4]])
+    x = x.astype(dtype)
+    exact = x.astype(np.float64)
+    s, c = sincos(jnp.asarray(x))
+    assert s.dtype == dtype
+    assert np.abs(np.asarray(s, float) - np.sin(exact)).max() < 2 * eps
+    assert np.abs(np.asarray(c, float) - np.cos(exact)).max() < 2 * eps
+    t = np.linspace(-1.4, 1.4, 1001).astype(dtype)
+    assert np.allclose(tan(jnp.asarray(t)), np.tan(t.astype(float)), rtol=8 * eps, atol=0)
+    assert np.abs(np.asarray(arctan(jnp.asarray(x)), float) - np.arctan(exact)).max() < 3 * eps
+    yy, xx = (
+        a.astype(dtype) for a in np.meshgrid(np.linspace(-3, 3, 121), np.linspace(-3, 3, 121))
+    )
+    got = np.asarray(arctan2(jnp.asarray(yy), jnp.asarray(xx)), float)
+    assert np.abs(got - np.arctan2(yy.astype(float), xx.astype(float))).max() < 4 * eps
+    for y0, x0 in ((0.0, -1.0), (-0.0, -1.0), (1.0, 0.0), (-1.0, 0.0), (0.0, 1.0)):
+        assert float(arctan2(jnp.asarray(y0, dtype), jnp.asarray(x0, dtype))) == pytest.approx(
+            np.arctan2(y0, x0), abs=4 * eps
+        )
+
+
+def test_vectorisable_trigonometry_has_exact_derivatives():
+    x = jnp.linspace(-7.0, 7.0, 57)
+    assert np.allclose(jax.vmap(jax.grad(lambda v: sincos(v)[0]))(x), np.cos(x), atol=1e-15)
+    assert np.allclose(jax.vmap(jax.grad(lambda v: sincos(v)[1]))(x), -np.sin(x), atol=1e-15)
+    assert np.allclose(jax.vmap(jax.grad(arctan))(x), 1 / (1 + x**2), atol=1e-15)
+    gy, gx = jax.grad(arctan2, argnums=(0, 1))(0.3, -0.8)
+    assert np.isclose(gy, -0.8 / 0.73) and np.isclose(gx, -0.3 / 0.73)
+    second = jax.grad(jax.grad(lambda v: sincos(v)[0]))(0.4)
+    assert np.isclose(second, -np.sin(0.4))

@@ -11,7 +11,7 @@ from typing import Any, NamedTuple
 import jax.numpy as jnp
 import numpy as np
 
-from diffwmr._math import wrap_angle
+from diffwmr._math import sincos, wrap_angle
 
 
 class Controller(NamedTuple):
@@ -129,7 +129,7 @@ def check_gains_like(gains, default, prefix="gains"):
             raise TypeError(f"{name} must be a number or an array, got {value!r}")
         try:
             array = jnp.asarray(value)
-        except Exception as err:  # noqa: BLE001  (anything jnp cannot make an array of)
+        except Exception as err:  # anything jnp cannot make an array of
             raise TypeError(f"{name} must be a number or an array, got {value!r}") from err
         if not jnp.issubdtype(array.dtype, jnp.number):
             raise TypeError(f"{name} must be numeric, got dtype {array.dtype}")
@@ -199,5 +199,5 @@ def robot_frame_error(q, q_ref):
         (3,) ``(e_x, e_y, e_φ)``.
     """
     dx, dy = q_ref[0] - q[0], q_ref[1] - q[1]
-    c, s = jnp.cos(q[2]), jnp.sin(q[2])
+    s, c = sincos(q[2])
     return jnp.stack([c * dx + s * dy, -s * dx + c * dy, wrap_angle(q_ref[2] - q[2])])
