@@ -76,10 +76,14 @@ def smoothness(rollout, weights=(1.0, 1.0)):
 def settling_time(rollout, reference, tolerance):
     """First time after which the position error stays ``≤ tolerance`` (s); ``inf`` if the
     last sample is outside (a non-finite error counts as outside)."""
-    outside = ~(errors(rollout, reference).position <= tolerance)
+    return _settling(errors(rollout, reference).position, tolerance, _dt(rollout))
+
+
+def _settling(position, tolerance, dt):
+    outside = ~(position <= tolerance)
     k = jnp.arange(outside.shape[0])
     settled_at = jnp.max(jnp.where(outside, k, -1)) + 1
-    return jnp.where(outside[-1], jnp.inf, settled_at * _dt(rollout))
+    return jnp.where(outside[-1], jnp.inf, settled_at * dt)
 
 
 def saturation_time(rollout, u_max, rtol=1e-9):
@@ -124,8 +128,12 @@ class ScenarioMetrics(NamedTuple):
 
 def diverged(rollout, reference, bound):
     """Whether the run left ``bound`` (position error, m) or went non-finite anywhere."""
+    return _diverged(rollout, errors(rollout, reference).position, bound)
+
+
+def _diverged(rollout, position, bound):
     finite = jnp.all(jnp.isfinite(rollout.q)) & jnp.all(jnp.isfinite(rollout.u))
-    return ~finite | ~jnp.all(errors(rollout, reference).position <= bound)
+    return ~finite | ~jnp.all(position <= bound)
 
 
 def scenario_metrics(rollout, reference, criteria=None):
@@ -144,7 +152,7 @@ def scenario_metrics(rollout, reference, criteria=None):
     inside = e.position <= criteria.tolerance
     if criteria.heading_tolerance is not None:
         inside = inside & (jnp.abs(e.heading) <= criteria.heading_tolerance)
-    gone = diverged(rollout, reference, criteria.bound)
+    gone = _diverged(rollout, e.position, criteria.bound)
     if criteria.u_max is None:
         sat = jnp.zeros((), rollout.u.dtype)
     else:
@@ -154,7 +162,7 @@ def scenario_metrics(rollout, reference, criteria=None):
         max_error=jnp.max(e.position),
         final_position_error=e.position[-1],
         final_heading_error=jnp.abs(e.heading[-1]),
-        settling_time=settling_time(rollout, reference, criteria.tolerance),
+        settling_time=_settling(e.position, criteria.tolerance, _dt(rollout)),
         saturation_time=sat,
         success=~gone & jnp.all(inside | ~late),
         diverged=gone,
