@@ -63,32 +63,31 @@ POSE_LAWS = [
 ]
 
 
+def _own_singular_point(name, goal, gains):
+    """The intermediate point (``d_t = 0``) and the circle centre (the tangent degenerates)."""
+    if name == "intermediate_point":
+        return (goal.x - gains.r * math.cos(goal.phi), goal.y - gains.r * math.sin(goal.phi), 0.0)
+    if name == "line_circle":
+        return (goal.x - gains.R * math.sin(goal.phi), goal.y + gains.R * math.cos(goal.phi), 1.0)
+    return None
+
+
 @pytest.mark.parametrize("scene", POSE_LAWS, ids=lambda s: s.label)
 def test_pose_law_started_exactly_on_its_goal_is_finite(scene):
     """On the goal with its heading, and on the goal point with a heading the law would not
-    choose (``atan2(0, 0)``); line segments on the last and on an inner waypoint."""
+    choose (``atan2(0, 0)``); line segments on the last and on an inner waypoint; the
+    intermediate point and the line + circle centre at their own singular points."""
     ctrl = scene.controller()
     ref = scene.reference
     if isinstance(ref, Waypoints):
         starts = [(*POINTS[-1], 0.3), (*POINTS[1], -2.0)]
     else:
         starts = [(ref.x, ref.y, ref.phi), (ref.x, ref.y, ref.phi + 2.5)]
+        own = _own_singular_point(scene.name, ref, ctrl.default_gains)
+        starts += [] if own is None else [own]
     r = assert_finite(scene.name, scene.model, ctrl, ctrl.default_gains, starts, ref)
     if scene.name not in ("line_segments", "visual_servoing"):
         assert np.allclose(r.q[0, :, :2], np.asarray(starts[0])[:2], atol=1e-2), scene.label
-
-
-def test_intermediate_point_and_line_circle_at_their_own_singular_points():
-    goal = FIRST["intermediate_point"].reference
-    ctrl = make("intermediate_point")
-    g = ctrl.default_gains
-    xt, yt = goal.x - g.r * math.cos(goal.phi), goal.y - g.r * math.sin(goal.phi)
-    assert_finite("intermediate_point", DiffDrive(), ctrl, g, (xt, yt, 0.0), goal)
-    ctrl = make("line_circle", dt=TS)
-    g = ctrl.default_gains
-    # the centre of the circle left of the goal heading, where the tangent degenerates
-    cx, cy = goal.x - g.R * math.sin(goal.phi), goal.y + g.R * math.cos(goal.phi)
-    assert_finite("line_circle", DiffDrive(), ctrl, g, (cx, cy, 1.0), goal)
 
 
 def test_a_repeated_waypoint_has_finite_gradients():
@@ -137,15 +136,12 @@ def test_feedback_linearization_at_standstill_is_finite_and_leaves_it():
 
 
 def test_ackermann_conversion_at_standstill():
+    """``α = arctan(d ω / v)`` at ``v = 0``; in rollouts: linear tracking on a car below."""
     car = Ackermann(d=0.1, alpha_max=math.pi / 4)
     with jax.debug_nans(True):
         for v, omega in ((0.0, 1.0), (0.0, 0.0), (1e-9, -2.0)):
             g = jax.grad(lambda a: car.steering(a[0], a[1]))(jnp.array([v, omega]))
             assert np.all(np.isfinite(g)) and float(car.steering(v, omega)) == 0.0
-    # A unicycle law on a car that stands on its goal, and one that starts from rest.
-    ctrl = make("reference_position")
-    goal = FIRST["reference_position"].reference
-    assert_finite("reference_position", car, ctrl, ctrl.default_gains, (goal.x, goal.y, 1.0), goal)
 
 
 # --- e_φ = 0 and e_φ = ±π/2 -------------------------------------------------------------------
@@ -273,8 +269,9 @@ def test_tracking_law_across_pi_on_the_reference_and_when_the_reference_stops(sc
     ctrl = scene.controller()
     params = jnp.asarray(list(CASES.values()), float)
     starts = jnp.stack([_start(name, p) for name, p in CASES.items()])
+    # linear tracking drives a car: the Ackermann conversion where the reference stops
     model, gains = (
-        scene.model,
+        Ackermann(d=0.1, alpha_max=math.pi / 4) if scene.name == "linear_tracking" else scene.model,
         jax.tree_util.tree_map(lambda x: jnp.asarray(x, float), ctrl.default_gains),
     )
 
