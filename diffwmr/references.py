@@ -14,7 +14,7 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from diffwmr._math import safe_atan2, safe_div, safe_norm, wrap_angle
+from diffwmr._math import arctan2, cos, safe_atan2, safe_div, safe_norm, sin, wrap_angle
 
 
 class RefSample(NamedTuple):
@@ -88,7 +88,7 @@ class FigureEight(NamedTuple):
 
     def position(self, t):
         w = 2.0 * jnp.pi / self.period
-        return self.x0 + self.ax * jnp.sin(w * t), self.y0 + self.ay * jnp.sin(2.0 * w * t)
+        return self.x0 + self.ax * sin(w * t), self.y0 + self.ay * sin(2.0 * w * t)
 
     def sample(self, t):
         return flat_sample(self.position, t, self.reverse)
@@ -106,7 +106,7 @@ class Circle(NamedTuple):
 
     def position(self, t):
         a = self.phase + self.rate * t
-        return self.cx + self.radius * jnp.cos(a), self.cy + self.radius * jnp.sin(a)
+        return self.cx + self.radius * cos(a), self.cy + self.radius * sin(a)
 
     def sample(self, t):
         return flat_sample(self.position, t, self.reverse)
@@ -169,7 +169,7 @@ class Waypoints(NamedTuple):
     def sample(self, t):
         p = jnp.asarray(self.points, dtype=jnp.result_type(float))
         last = p[-1] - p[-2]
-        return Pose(p[-1, 0], p[-1, 1], jnp.arctan2(last[1], last[0])).sample(t)
+        return Pose(p[-1, 0], p[-1, 1], arctan2(last[1], last[0])).sample(t)
 
 
 REFERENCES = {"figure_eight": FigureEight, "circle": Circle, "pose": Pose, "waypoints": Waypoints}

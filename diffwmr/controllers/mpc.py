@@ -33,6 +33,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from diffwmr._math import cos
 from diffwmr.controllers.base import (
     Controller,
     check_option_flag,
@@ -187,7 +188,7 @@ def mpc_tracking(dt, horizon=4, v_max=1.0, omega_max=15.0, constrained=False, it
         A, B = error_model(refs.v, refs.omega, dt)
         P, c = quadratic_program(gains, predict(A, B), e)
         U = jnp.linalg.solve(P, c)
-        u_ff = jnp.stack([refs.v * jnp.cos(e[2]), refs.omega], -1).reshape(-1)
+        u_ff = jnp.stack([refs.v * cos(e[2]), refs.omega], -1).reshape(-1)
         limit = jnp.tile(jnp.array([v_max, omega_max], u_ff.dtype), horizon)
         if constrained:
             U = box_qp(P, c, -limit - u_ff, limit - u_ff, U, iterations)

@@ -7,7 +7,7 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from diffwmr._math import safe_atan2, safe_div, switch, wrap_angle
+from diffwmr._math import arctan, arctan2, cos, safe_atan2, safe_div, sin, switch, wrap_angle
 from diffwmr.controllers.base import (
     Controller,
     check_nonnegative,
@@ -110,7 +110,7 @@ def line_segments(temperature=None, pid=False, dt=None):
 
     def segment_heading_error(gains, points, i, q):
         u, d_n, phi_lin = segment_errors(points, i, q[0], q[1])
-        return u, wrap_angle(wrap_angle(phi_lin + jnp.arctan(gains.K1 * d_n)) - q[2])
+        return u, wrap_angle(wrap_angle(phi_lin + arctan(gains.K1 * d_n)) - q[2])
 
     def hard_switch(gains, state, points, q):
         i = state.segment
@@ -125,7 +125,7 @@ def line_segments(temperature=None, pid=False, dt=None):
         w = state.segment - flow + jnp.concatenate([jnp.zeros_like(flow[:1]), flow[:-1]])
         # Average the segments' errors as unit vectors: wrapped errors of different segments
         # may sit on either side of ±π.
-        return w, jnp.arctan2(jnp.sum(w * jnp.sin(e)), jnp.sum(w * jnp.cos(e)))
+        return w, arctan2(jnp.sum(w * sin(e)), jnp.sum(w * cos(e)))
 
     def init(gains, q0, reference):
         q0 = jnp.asarray(q0, dtype=float)
@@ -146,7 +146,7 @@ def line_segments(temperature=None, pid=False, dt=None):
         points = jnp.asarray(reference.points, dtype=jnp.result_type(q))
         advance = hard_switch if temperature is None else soft_switch
         segment, e = advance(gains, state, points, q)
-        v, omega = gains.V0 * jnp.cos(e), gains.K2 * e
+        v, omega = gains.V0 * cos(e), gains.K2 * e
         integral = state.integral
         if pid:
             omega = omega + gains.Ki * integral + gains.Kd * wrap_angle(e - state.error) / dt

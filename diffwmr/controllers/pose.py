@@ -15,7 +15,17 @@ from typing import Any, NamedTuple
 
 import jax.numpy as jnp
 
-from diffwmr._math import fold_half, safe_atan2, safe_div, safe_norm, switch, wrap_angle
+from diffwmr._math import (
+    arctan2,
+    cos,
+    fold_half,
+    safe_atan2,
+    safe_div,
+    safe_norm,
+    sin,
+    switch,
+    wrap_angle,
+)
 from diffwmr.controllers.base import (
     Controller,
     check_nonnegative,
@@ -113,9 +123,9 @@ def reference_position(
         if not upgraded:
             direction, turn_error = 1.0, e
         elif temperature is None:
-            direction, turn_error = jnp.sign(jnp.cos(e)), fold_half(e)
+            direction, turn_error = jnp.sign(cos(e)), fold_half(e)
         else:
-            w = switch(jnp.cos(e), temperature)
+            w = switch(cos(e), temperature)
             direction = 2.0 * w - 1.0
             turn_error = _blend(w, wrap_angle(e), wrap_angle(e + jnp.pi))
         v = jnp.clip(gains.K2 * D * direction, -v_max, v_max)
@@ -162,7 +172,7 @@ def _check_intermediate_point(gains):
 def intermediate_target(reference_sample, r):
     """The intermediate point ``(x_ref − r cos φ_ref, y_ref − r sin φ_ref)`` (book 3.2.3)."""
     ref = reference_sample
-    return ref.x - r * jnp.cos(ref.phi), ref.y - r * jnp.sin(ref.phi)
+    return ref.x - r * cos(ref.phi), ref.y - r * sin(ref.phi)
 
 
 @register("intermediate_point")
@@ -242,7 +252,7 @@ def intermediate_direction(temperature=None):
         D = safe_norm(dx, dy)
         phi_r = safe_atan2(dy, dx)
         alpha = wrap_angle(phi_r - ref.phi)
-        beta = jnp.arctan2(gains.r, D)
+        beta = arctan2(gains.r, D)
         beta = jnp.where(alpha < 0, -beta, beta)
         w = switch(jnp.abs(beta) - jnp.abs(alpha), temperature)
         target = phi_r + _blend(w, alpha, beta)
@@ -330,7 +340,7 @@ def line_circle_geometry(q, goal, R):
         q: (3,) robot pose; goal: ``(x, y, φ)`` of the goal pose; R: radius (m).
     """
     gx, gy, gphi = goal
-    fx, fy = jnp.cos(gphi), jnp.sin(gphi)
+    fx, fy = cos(gphi), sin(gphi)
     wx, wy = gx - q[0], gy - q[1]
     side = jnp.where(fy * wx - fx * wy >= 0, 1.0, -1.0)
     cx, cy = gx - side * R * fy, gy + side * R * fx
@@ -339,12 +349,12 @@ def line_circle_geometry(q, goal, R):
     h2 = distance * distance - R * R
     outside = h2 > 0
     tangent_length = jnp.where(outside, jnp.sqrt(jnp.where(outside, h2, 1.0)), 0.0)
-    phi_t = wrap_angle(safe_atan2(uy, ux) - side * jnp.arctan2(R, tangent_length))
-    xt = q[0] + tangent_length * jnp.cos(phi_t)
-    yt = q[1] + tangent_length * jnp.sin(phi_t)
+    phi_t = wrap_angle(safe_atan2(uy, ux) - side * arctan2(R, tangent_length))
+    xt = q[0] + tangent_length * cos(phi_t)
+    yt = q[1] + tangent_length * sin(phi_t)
     theta_c = safe_atan2(wy, wx)
     phi_tang = wrap_angle(2.0 * theta_c - gphi)
-    curvature = safe_div(2.0 * jnp.sin(gphi - theta_c), safe_norm(wx, wy))
+    curvature = safe_div(2.0 * sin(gphi - theta_c), safe_norm(wx, wy))
     return LineCircleGeometry(cx, cy, side, distance, xt, yt, phi_t, phi_tang, curvature)
 
 

@@ -31,6 +31,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from diffwmr._math import cos, sin
 from diffwmr.controllers.base import Controller, register, robot_frame_error
 
 
@@ -122,9 +123,7 @@ def pso_tracking(
             u = u_ref + p
 
             def predict(pose, target):
-                pose = pose + dt * jnp.stack(
-                    [u[0] * jnp.cos(pose[2]), u[0] * jnp.sin(pose[2]), u[1]]
-                )
+                pose = pose + dt * jnp.stack([u[0] * cos(pose[2]), u[0] * sin(pose[2]), u[1]])
                 e = robot_frame_error(pose, target)
                 return pose, e @ (Q * e)
 

@@ -31,7 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from diffwmr import poles as _poles
-from diffwmr._math import fold_half, safe_atan2, safe_norm, sinc, wrap_angle
+from diffwmr._math import cos, fold_half, safe_atan2, safe_norm, sin, sinc, tan, wrap_angle
 from diffwmr.controllers.base import (
     Controller,
     check_option_choice,
@@ -105,7 +105,7 @@ def _lyapunov_law(feedback, schedule, defaults, checks, constant=_constant):
         ref = reference.sample(t)
         e = robot_frame_error(q, ref.pose)
         K = gains_at(gains, ref)
-        v = ref.v * jnp.cos(e[2]) + K.Kx * e[0]
+        v = ref.v * cos(e[2]) + K.Kx * e[0]
         omega = ref.omega + feedback(gains, e, K)
         return jnp.stack([v, omega]), state
 
@@ -182,11 +182,11 @@ def lyapunov_periodic(gains, e):
         gains: :class:`TrackingGains` (only ``g`` is used).
         e: (3,) robot-frame error ``(e_x, e_y, e_φ)``.
     """
-    return _position_part(gains.g, e) + 2.0 * jnp.tan(0.5 * e[2]) ** 2
+    return _position_part(gains.g, e) + 2.0 * tan(0.5 * e[2]) ** 2
 
 
 def _periodic_feedback(gains, e, K):
-    return K.Ky * jnp.cos(0.5 * e[2]) ** 4 * e[1] + K.Kphi * jnp.sin(e[2])
+    return K.Ky * cos(0.5 * e[2]) ** 4 * e[1] + K.Kphi * sin(e[2])
 
 
 @register("periodic_tracking")
@@ -258,12 +258,12 @@ def lyapunov_four_state(gains, e):
         gains: :class:`FourStateGains` (``g`` and ``a`` are used).
         e: (3,) robot-frame error ``(e_x, e_y, e_φ)``.
     """
-    e_c = jnp.cos(e[2]) - 1.0
+    e_c = cos(e[2]) - 1.0
     return _position_part(gains.g, e) - gains.a * e_c / (gains.a + e_c)
 
 
 def _four_state_feedback(gains, e, K):
-    e_s, e_c = jnp.sin(e[2]), jnp.cos(e[2]) - 1.0
+    e_s, e_c = sin(e[2]), cos(e[2]) - 1.0
     shape = 1.0 + e_c / gains.a
     # K.Kphi is K_s = K_x under both schedules
     return K.Ky * e[1] * shape**2 + K.Kphi * e_s * shape ** (2 * gains.n)
@@ -331,7 +331,7 @@ def moving_point(drive="ackermann", v_max=0.8):
         # At the book's start the point lies exactly abeam (e = π/2, where MATLAB's
         # cos(π/2) = 6e-17 > 0 drives forward and steers toward it): break that tie the same
         # way, so rounding cannot reverse the car or flip its steering.
-        cos_e = jnp.cos(e)
+        cos_e = cos(e)
         abeam = jnp.abs(cos_e) < _ABEAM
         direction = jnp.where(abeam | (cos_e > 0), 1.0, -1.0)
         v = gains.K_v * safe_norm(dx, dy) * direction
@@ -412,7 +412,7 @@ def feedback_linearization(dt, v_min=1e-3):
 
     def step(gains, state, q, reference, t):
         ref = reference.sample(t)
-        c, s = jnp.cos(q[2]), jnp.sin(q[2])
+        c, s = cos(q[2]), sin(q[2])
         v = state.v
         u1 = ref.ddx + gains.k1 * (ref.x - q[0]) + gains.k2 * (ref.dx - v * c)
         u2 = ref.ddy + gains.k3 * (ref.y - q[1]) + gains.k4 * (ref.dy - v * s)

@@ -22,7 +22,7 @@ from typing import Any, NamedTuple
 
 import jax.numpy as jnp
 
-from diffwmr._math import safe_div
+from diffwmr._math import cos, safe_div, sin
 from diffwmr.controllers.base import (
     Controller,
     check_option_positive,
@@ -34,7 +34,7 @@ from diffwmr.controllers.base import (
 
 def rotation_x(a):
     """``R_x(a) = [[1, 0, 0], [0, cos a, sin a], [0, −sin a, cos a]]`` (book 3.16)."""
-    c, s = jnp.cos(a), jnp.sin(a)
+    c, s = cos(a), sin(a)
     one, zero = jnp.ones_like(c), jnp.zeros_like(c)
     return jnp.stack(
         [jnp.stack([one, zero, zero]), jnp.stack([zero, c, s]), jnp.stack([zero, -s, c])]
@@ -43,7 +43,7 @@ def rotation_x(a):
 
 def rotation_y(a):
     """``R_y(a) = [[cos a, 0, −sin a], [0, 1, 0], [sin a, 0, cos a]]`` (book 3.16)."""
-    c, s = jnp.cos(a), jnp.sin(a)
+    c, s = cos(a), sin(a)
     one, zero = jnp.ones_like(c), jnp.zeros_like(c)
     return jnp.stack(
         [jnp.stack([c, zero, -s]), jnp.stack([zero, one, zero]), jnp.stack([s, zero, c])]
@@ -52,7 +52,7 @@ def rotation_y(a):
 
 def rotation_z(a):
     """``R_z(a) = [[cos a, sin a, 0], [−sin a, cos a, 0], [0, 0, 1]]`` (book 3.16)."""
-    c, s = jnp.cos(a), jnp.sin(a)
+    c, s = cos(a), sin(a)
     one, zero = jnp.ones_like(c), jnp.zeros_like(c)
     return jnp.stack(
         [jnp.stack([c, s, zero]), jnp.stack([-s, c, zero]), jnp.stack([zero, zero, one])]
