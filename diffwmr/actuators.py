@@ -51,11 +51,18 @@ class Actuator(NamedTuple):
 
 
 class ActuatorState(NamedTuple):
-    """Filter memory ``u*`` and the last applied command (for the rate limit), each (2,), and
-    with a delay the ``queue`` (max_steps+1, 2) of the latest commands, newest first."""
+    """The actuator's memory, only for the stages in use (``None`` otherwise): the filter
+    output ``u*`` and the last applied command (for the rate limit), each a pair of channel
+    scalars, and with a delay the ``queue`` of the ``max_steps + 1`` latest commands (pairs),
+    newest first.
 
-    filtered: Any
-    applied: Any
+    Channels are kept as separate scalars rather than (2,) vectors: carried through a
+    batched ``lax.scan``, a (2,) vector is built by a concatenation that XLA:CPU does not
+    vectorise (measured: 8x slower rollouts with a saturation stage).
+    """
+
+    filtered: Any = None
+    applied: Any = None
     queue: Any = None
 
 
@@ -85,38 +92,62 @@ def resolve(actuator):
     return actuator._replace(delay=_as_delay(actuator.delay))
 
 
+def _pair(u):
+    return u[0], u[1]
+
+
 def init(actuator, u0):
     """Actuator state for a plant whose last command was ``u0`` (2,) — zero for a robot at rest."""
+    if actuator is None:
+        return ActuatorState()
     queue = None
-    if actuator is not None and actuator.delay is not None:
-        length = _as_delay(actuator.delay).max_steps + 1
-        queue = jnp.broadcast_to(u0, (length, *jnp.shape(u0)))
-    return ActuatorState(filtered=u0, applied=u0, queue=queue)
+    if actuator.delay is not None:
+        queue = (_pair(u0),) * (_as_delay(actuator.delay).max_steps + 1)
+    return ActuatorState(
+        filtered=None if actuator.tau is None else _pair(u0),
+        applied=None if actuator.rate_max is None else _pair(u0),
+        queue=queue,
+    )
 
 
 def apply(actuator, state, u, dt):
     """Pass the command ``u`` (2,) through the actuator over one step of ``dt`` seconds.
+
+    Works channel by channel on scalars and stacks once at the end, so XLA:CPU never has to
+    materialise a concatenated (2,) command inside the rollout loop.
 
     Returns:
         ``(u_applied, new_state)``.
     """
     if actuator is None:
         return u, state
+    u = _pair(u)
     queue = state.queue
     if actuator.delay is not None:
         delay = _as_delay(actuator.delay)
-        queue = jnp.concatenate([u[None], queue[:-1]])
-        u = queue[jnp.clip(jnp.asarray(delay.steps, int), 0, delay.max_steps)]
+        queue = (u, *queue[:-1])
+        steps = jnp.clip(jnp.asarray(delay.steps, int), 0, delay.max_steps)
+        for j in range(1, delay.max_steps + 1):
+            u = tuple(jnp.where(steps == j, new, old) for new, old in zip(queue[j], u))
+    filtered = state.filtered
     if actuator.tau is not None:
-        tau = jnp.asarray(actuator.tau)
-        active = tau > 0
-        a = jnp.where(active, jnp.exp(-dt / jnp.where(active, tau, 1.0)), 0.0)
-        u = a * state.filtered + (1.0 - a) * u
-    filtered = u
+        tau = _pair(jnp.broadcast_to(jnp.asarray(actuator.tau), (2,)))
+        u = tuple(_lag(c, m, t, dt) for c, m, t in zip(u, filtered, tau))
+        filtered = u
+    applied = state.applied
     if actuator.rate_max is not None:
-        step = jnp.asarray(actuator.rate_max) * dt
-        u = state.applied + jnp.clip(u - state.applied, -step, step)
+        rate = _pair(jnp.broadcast_to(jnp.asarray(actuator.rate_max), (2,)))
+        u = tuple(p + jnp.clip(c - p, -r * dt, r * dt) for c, p, r in zip(u, applied, rate))
     if actuator.u_max is not None:
-        u_max = jnp.asarray(actuator.u_max)
-        u = jnp.clip(u, -u_max, u_max)
-    return u, ActuatorState(filtered=filtered, applied=u, queue=queue)
+        u_max = _pair(jnp.broadcast_to(jnp.asarray(actuator.u_max), (2,)))
+        u = tuple(jnp.clip(c, -m, m) for c, m in zip(u, u_max))
+    if applied is not None:
+        applied = u
+    return jnp.stack(u), ActuatorState(filtered=filtered, applied=applied, queue=queue)
+
+
+def _lag(command, memory, tau, dt):
+    """One exact zero-order-hold step of ``τ u̇* + u* = u`` (``τ = 0``: pass-through)."""
+    active = tau > 0
+    a = jnp.where(active, jnp.exp(-dt / jnp.where(active, tau, 1.0)), 0.0)
+    return a * memory + (1.0 - a) * command
