@@ -172,7 +172,12 @@ def run_tune(args):
 
     saved = Path(args.out) / "config.json"
     if args.resume and args.config is None and args.preset is None and saved.exists():
-        config = run.resolve(json.loads(saved.read_text()))
+        try:
+            config = run.resolve(json.loads(saved.read_text()))
+        except json.JSONDecodeError as err:
+            raise ValueError(
+                f"{saved} is corrupt ({err}); resume with --config or --preset"
+            ) from None
     else:
         config = run.load_config(args.config, args.preset)
     try:
@@ -191,8 +196,15 @@ def run_tune(args):
 run_tune.configure = _tune_configure
 
 
+class _Parser(argparse.ArgumentParser):
+    """Usage errors as one line (and exit code 2), like every other bad input."""
+
+    def error(self, message):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
 def build_parser():
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="diffwmr",
         description="Differentiable wheeled-mobile-robot simulation, control and gain tuning "
         "(Wheeled Mobile Robotics, chapter 3).",
@@ -209,7 +221,7 @@ def main(argv=None):
     args = build_parser().parse_args(argv)
     try:
         args.func(args)
-    except (ValueError, TypeError, FileNotFoundError) as err:
+    except (ValueError, TypeError, OSError) as err:
         print(f"diffwmr {args.command}: error: {err}", file=sys.stderr)
         return 2
     return 0

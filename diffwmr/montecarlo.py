@@ -31,6 +31,7 @@ process returns the same :class:`Result`; write files from ``jax.process_index()
 
 from __future__ import annotations
 
+import inspect
 import json
 import math
 import numbers
@@ -49,6 +50,7 @@ from jax.sharding import PartitionSpec as P
 from diffwmr.actuators import Actuator
 from diffwmr.metrics import Criteria, ScenarioMetrics, errors, scenario_metrics
 from diffwmr.scenarios import ScenarioSpec, check, sample_one, simulate_scenario
+from diffwmr.simulate import Rollout
 
 METRICS = tuple(f for f in ScenarioMetrics._fields if f not in ("success", "diverged"))
 """The continuous per-scenario metrics that summaries describe."""
@@ -94,15 +96,20 @@ def _study_fn(setup, spec, criteria, chunk, mesh):
     """A jitted ``(gains, seed, start) -> ScenarioMetrics`` of scenarios ``start … +chunk``."""
     scenarios = NamedSharding(mesh, P("scenarios"))
 
-    def one(gains, seed, index):
-        scenario = sample_one(spec, setup, seed, index)
-        rollout = simulate_scenario(setup, gains, scenario)
+    def metrics(rollout, scenario):
         reference = setup.reference if scenario.reference is None else scenario.reference
         return scenario_metrics(rollout, reference, criteria)
 
     def chunk_fn(gains, seed, start):
         indices = jax.lax.with_sharding_constraint(start + jnp.arange(chunk), scenarios)
-        return jax.vmap(one, in_axes=(None, None, 0))(gains, seed, indices)
+        batch = jax.vmap(lambda i: sample_one(spec, setup, seed, i))(indices)
+        # Rollouts stay time-major (steps, scenarios): the metrics reduce over time without
+        # first transposing every trajectory to scenario-major (measured 20 % of a chunk).
+        time_major = Rollout(None, 1, 1)
+        rollouts = jax.vmap(lambda s: simulate_scenario(setup, gains, s), out_axes=time_major)(
+            batch
+        )
+        return jax.vmap(metrics, in_axes=(time_major, 0))(rollouts, batch)
 
     # replicated outputs: every process of a multi-host run can read all of them
     return jax.jit(chunk_fn, out_shardings=NamedSharding(mesh, P()))
@@ -472,8 +479,64 @@ def _integer(x):
     return isinstance(x, numbers.Integral) and not isinstance(x, bool)
 
 
-def _vector(n):
-    return (lambda x: isinstance(x, list) and len(x) == n and all(map(_number, x)), f"{n} numbers")
+def _vector(n, ok=lambda v: True, what=""):
+    def check(x):
+        return isinstance(x, list) and len(x) == n and all(_number(v) and ok(v) for v in x)
+
+    return check, f"{n} numbers{what}"
+
+
+def _positive(x):
+    return _number(x) and math.isfinite(x) and x > 0
+
+
+_ACTUATOR = {
+    "u_max": _vector(2, lambda v: v > 0, " > 0"),
+    "rate_max": _vector(2, lambda v: v > 0, " > 0"),
+    "tau": _vector(2, lambda v: math.isfinite(v) and v >= 0, " ≥ 0, finite"),
+}
+
+
+def actuator_from_table(table, where="actuator"):
+    """The :class:`~diffwmr.Actuator` of a config table ``{u_max, rate_max, tau}`` (each 2
+    numbers); raises ValueError naming the key ``where.key`` and what it allows."""
+    if not isinstance(table, dict):
+        raise ValueError(f"config key {where} must be a table {{{', '.join(_ACTUATOR)}}}")
+    for key, value in table.items():
+        if key not in _ACTUATOR:
+            raise ValueError(f"unknown config key {where}.{key}; allowed: {sorted(_ACTUATOR)}")
+        ok, what = _ACTUATOR[key]
+        if not ok(value):
+            raise ValueError(f"config key {where}.{key} must be {what}, got {value!r}")
+    return Actuator(**{k: tuple(float(x) for x in v) for k, v in table.items()})
+
+
+def check_options(name, options, where="controller_options"):
+    """Raise ValueError unless every key of ``options`` is an argument of controller
+    ``name``'s factory (naming the unknown key ``where.key`` and the accepted ones)."""
+    from diffwmr.controllers import REGISTRY
+
+    accepted = inspect.signature(REGISTRY[name]).parameters
+    unknown = sorted(set(options) - set(accepted))
+    if unknown:
+        raise ValueError(
+            f"unknown config key {where}.{unknown[0]}; "
+            f"{name} accepts: {', '.join(accepted) or 'nothing'}"
+        )
+
+
+def closed_loop_example(num, where="study.example"):
+    """``book.example(num)`` when it is a closed-loop :class:`~diffwmr.Setup` (not a
+    planning example); else ValueError naming ``where`` and the examples allowed."""
+    from diffwmr import book
+
+    setup = book.example(num)
+    if not isinstance(setup, book.Setup):
+        allowed = [k for k in book.EXAMPLES if isinstance(book.example(k), book.Setup)]
+        raise ValueError(
+            f"config key {where}: example {num} has no controller to simulate; one of {allowed}"
+        )
+    return setup
 
 
 def _table_of_numbers(x):
@@ -486,7 +549,7 @@ SCHEMA = {
         "controller": (lambda x: isinstance(x, str), "a controller registry name"),
         "controller_options": (lambda x: isinstance(x, dict), "a table of factory options"),
         "n_scenarios": (lambda x: _integer(x) and x > 0, "an integer > 0"),
-        "seed": (lambda x: _integer(x) and x >= 0, "an integer ≥ 0"),
+        "seed": (lambda x: _integer(x) and 0 <= x < 2**32, "an integer in [0, 2**32)"),
         "chunk_size": (lambda x: _integer(x) and x > 0, "an integer > 0"),
     },
     "scenarios": {
@@ -505,12 +568,15 @@ SCHEMA = {
         ),
         "reference": (_table_of_numbers, "a table {reference field = half-width}"),
     },
-    "actuator": {"u_max": _vector(2), "rate_max": _vector(2), "tau": _vector(2)},
+    "actuator": _ACTUATOR,
     "criteria": {
-        "tolerance": (_number, "a number (m)"),
-        "settle_time": (_number, "a number (s)"),
-        "heading_tolerance": (_number, "a number (rad)"),
-        "bound": (_number, "a number (m)"),
+        "tolerance": (_positive, "a number > 0 (m), finite"),
+        "settle_time": (
+            lambda x: _number(x) and math.isfinite(x) and x >= 0,
+            "a number ≥ 0 (s), finite",
+        ),
+        "heading_tolerance": (_positive, "a number > 0 (rad), finite"),
+        "bound": (_positive, "a number > 0 (m), finite"),
     },
 }
 
@@ -581,15 +647,17 @@ def controller_name(controller, dt=None):
 
 def study_from_config(config):
     """Build a :class:`StudyConfig` from a validated config dict."""
-    from diffwmr import book
-    from diffwmr.controllers import make
+    from diffwmr.controllers import REGISTRY, make
 
     validate_config(config)
     study = config.get("study", {})
-    setup = book.example(study.get("example", "3.9"))
+    setup = closed_loop_example(study.get("example", "3.9"))
     name = study.get("controller")
     if name is not None:
-        controller = make(name, **study.get("controller_options", {}))
+        options = study.get("controller_options", {})
+        if name in REGISTRY:  # else make names the registered controllers
+            check_options(name, options, "study.controller_options")
+        controller = make(name, **options)
         setup = setup._replace(controller=controller, gains=controller.default_gains)
     elif "controller_options" in study:
         raise ValueError("config key study.controller_options needs study.controller")
@@ -599,11 +667,7 @@ def study_from_config(config):
     for key in ("q0_box", "q0_std", "measurement_std", "slip_std", "process_std", "delay"):
         if key in scen:
             scen[key] = tuple(scen[key])
-    actuator = (
-        Actuator(**{k: tuple(v) for k, v in config["actuator"].items()})
-        if ("actuator" in config)
-        else None
-    )
+    actuator = actuator_from_table(config["actuator"]) if "actuator" in config else None
     spec = ScenarioSpec(**scen, actuator=actuator)
     check(spec, setup)
     return StudyConfig(

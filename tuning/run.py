@@ -42,10 +42,10 @@ import hashlib
 import inspect
 import io
 import json
+import math
 import os
 import time
 import tomllib
-import zipfile
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -53,9 +53,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from diffwmr import book, scenarios
-from diffwmr.actuators import Actuator
+from diffwmr import scenarios
 from diffwmr.controllers import REGISTRY, make
+from diffwmr.montecarlo import actuator_from_table, check_options, closed_loop_example
 from tuning import gradient, objectives, parametrize, pso
 
 METHODS = ("pso", "gradient", "hybrid")
@@ -88,6 +88,14 @@ class _Leaf(NamedTuple):
     default: Any
     choices: tuple = ()
     length: int | None = None
+    allowed: tuple = ()  # (predicate, what it allows) for an int or float
+
+
+def _at_least(low):
+    return (lambda v: v >= low, f">= {low}")
+
+
+_SEED = (lambda v: 0 <= v < 2**32, "in [0, 2**32)")
 
 
 def _objective_schema():
@@ -113,15 +121,15 @@ _SCENARIO_KINDS = {
 }
 
 SCHEMA = {
-    "seed": _Leaf("int", 0),
+    "seed": _Leaf("int", 0, allowed=_SEED),
     "controller": _Leaf("str", "linear_tracking"),
     "example": _Leaf("str", "3.9"),
     "controller_options": _Leaf("table", {}),
     "gains": _Leaf("table", None),
     "pole_design": _Leaf("str", "none", ("none",) + parametrize.POLE_DESIGNS),
     "scenarios": {
-        "n_train": _Leaf("int", 1000),
-        "n_validation": _Leaf("int", 500),
+        "n_train": _Leaf("int", 1000, allowed=_at_least(1)),
+        "n_validation": _Leaf("int", 500, allowed=_at_least(1)),
         **{
             name: _SCENARIO_KINDS.get(name, _Leaf("any", None))
             for name in scenarios.ScenarioSpec._fields
@@ -130,19 +138,25 @@ SCHEMA = {
     "objective": _objective_schema(),
     "tuner": {
         "method": _Leaf("str", "hybrid", METHODS),
-        "checkpoint_every": _Leaf("int", 10),
+        "checkpoint_every": _Leaf("int", 10, allowed=_at_least(0)),
         "pso": {
-            "particles": _Leaf("int", 24),
-            "generations": _Leaf("int", 20),
-            "chunk": _Leaf("int", 5),
+            "particles": _Leaf("int", 24, allowed=_at_least(2)),
+            "generations": _Leaf("int", 20, allowed=_at_least(1)),
+            "chunk": _Leaf("int", 5, allowed=_at_least(1)),
             "inertia": _Leaf("float", pso.PSOParams().inertia),
-            "cognitive": _Leaf("float", pso.PSOParams().cognitive),
-            "social": _Leaf("float", pso.PSOParams().social),
-            "max_speed": _Leaf("float", pso.PSOParams().max_speed),
+            "cognitive": _Leaf("float", pso.PSOParams().cognitive, allowed=_at_least(0)),
+            "social": _Leaf("float", pso.PSOParams().social, allowed=_at_least(0)),
+            "max_speed": _Leaf(
+                "float", pso.PSOParams().max_speed, allowed=(lambda v: v > 0, "> 0")
+            ),
             "boundary": _Leaf("str", "reflect", pso.BOUNDARIES),
         },
         "gradient": {
-            name: _Leaf("int" if isinstance(value, int) else "float", value)
+            name: _Leaf(
+                "int" if isinstance(value, int) else "float",
+                value,
+                allowed=_at_least(0 if name == "patience" else 1) if isinstance(value, int) else (),
+            )
             for name, value in gradient.GradientSettings()._asdict().items()
         },
     },
@@ -165,7 +179,8 @@ def resolve(config, schema=SCHEMA, where=""):
     """Check ``config`` (a dict, e.g. parsed TOML) against the schema and fill in defaults.
 
     Raises:
-        ValueError: an unknown key (naming the allowed ones) or a value of the wrong type.
+        ValueError: an unknown key (naming the allowed ones), a value of the wrong type, a
+            non-finite number or a count out of its range.
     """
     if not isinstance(config, dict):
         raise ValueError(f"[{where.rstrip('.')}] must be a table, got {config!r}")
@@ -197,8 +212,8 @@ def _check_leaf(name, spec, value):
         if isinstance(value, bool) or not isinstance(value, int):
             raise ValueError(f"config key {name} must be an integer, got {value!r}")
     elif kind == "float":
-        if not _is_number(value):
-            raise ValueError(f"config key {name} must be a number, got {value!r}")
+        if not _is_number(value) or not math.isfinite(value):
+            raise ValueError(f"config key {name} must be a number (finite), got {value!r}")
         value = float(value)
     elif kind == "str":
         if not isinstance(value, str):
@@ -218,6 +233,8 @@ def _check_leaf(name, spec, value):
     elif kind == "number_or_table":
         if not (_is_number(value) or isinstance(value, dict)):
             raise ValueError(f"config key {name} must be a number or a table, got {value!r}")
+    if spec.allowed and not spec.allowed[0](value):
+        raise ValueError(f"config key {name} must be {spec.allowed[1]}, got {value!r}")
     return value
 
 
@@ -262,21 +279,20 @@ class Problem(NamedTuple):
     costs: Any
 
 
-def build(config):
-    """The :class:`Problem` of a resolved config."""
-    setup = book.example(config["example"])
+def prepare(config):
+    """Everything a resolved config describes that needs no tracing: the nominal set-up (with
+    the book's gains), the free-gain parametrization, the objective and the scenario spec.
+
+    Raises:
+        ValueError, TypeError: naming the config key at fault and what it allows.
+    """
+    setup = closed_loop_example(config["example"], "example")
     name = config["controller"]
     if name not in REGISTRY:
         raise ValueError(f"config key controller must be one of {sorted(REGISTRY)}, got {name!r}")
     options = dict(config["controller_options"])
-    accepted = inspect.signature(REGISTRY[name]).parameters
-    unknown = sorted(set(options) - set(accepted))
-    if unknown:
-        raise ValueError(
-            f"unknown config key controller_options.{unknown[0]}; "
-            f"{name} accepts: {', '.join(accepted) or 'nothing'}"
-        )
-    if "dt" in accepted and "dt" not in options:
+    check_options(name, options, "controller_options")
+    if "dt" in inspect.signature(REGISTRY[name]).parameters and "dt" not in options:
         options["dt"] = setup.dt
     controller = make(name, **options)
     if controller != setup.controller:
@@ -293,8 +309,16 @@ def build(config):
         param = _free_gains(config, name, setup.gains)
     objective = objectives.Objective(**config["objective"])
     objectives.check_objective(objective)
+    spec = _spec(config["scenarios"])
+    scenarios.check(spec, setup)
+    return setup, param, objective, spec
+
+
+def build(config):
+    """The :class:`Problem` of a resolved config (checked by :func:`prepare` first)."""
+    setup, param, objective, spec = prepare(config)
     sets = objectives.split(
-        _spec(config["scenarios"]),
+        spec,
         setup,
         config["seed"],
         config["scenarios"]["n_train"],
@@ -341,7 +365,7 @@ def _spec(table):
         if value is None:
             continue
         if name == "actuator":
-            value = Actuator(**{k: None if v is None else tuple(v) for k, v in value.items()})
+            value = actuator_from_table(value, "scenarios.actuator")
         elif isinstance(value, list):
             value = tuple(value)
         fields[name] = value
@@ -367,6 +391,25 @@ def _cached(digest, name, make):
 # --- checkpoints ----------------------------------------------------------------------------
 
 
+def write_atomic(path, data):
+    """Write ``data`` (bytes or str) to ``path`` through a synced temporary file and a rename:
+    a reader (or a resumed run) sees the old file or the new one, never a torn one."""
+    path = Path(path)
+    data = data.encode() if isinstance(data, str) else data
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+    # the rename itself survives a power cut once the directory entry is synced
+    fd = os.open(path.parent, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
 def _save(path, meta, trees):
     """Write ``meta`` (JSON) and the pytrees' leaves to ``path`` atomically."""
     arrays = {"meta": np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)}
@@ -375,12 +418,7 @@ def _save(path, meta, trees):
             arrays[f"{label}/{i}"] = np.asarray(leaf)
     buffer = io.BytesIO()
     np.savez(buffer, **arrays)
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
-        f.write(buffer.getvalue())
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    write_atomic(path, buffer.getvalue())
 
 
 def _load_meta(path, digest):
@@ -388,9 +426,13 @@ def _load_meta(path, digest):
         with np.load(path) as data:
             meta = json.loads(bytes(data["meta"]).decode())
             arrays = {k: data[k] for k in data.files if k != "meta"}
-    except (OSError, ValueError, KeyError, zipfile.BadZipFile, UnicodeDecodeError) as err:
+        if not isinstance(meta, dict):
+            raise ValueError("its metadata is not a JSON object")
+    # whatever a torn or garbled file makes the readers raise (zip, npy header, JSON)
+    except Exception as err:  # noqa: BLE001
         raise ValueError(
-            f"checkpoint {path} is corrupt or unreadable ({err}); delete it or run without --resume"
+            f"checkpoint {path} is corrupt or unreadable ({type(err).__name__}: {err}); "
+            "delete it or run without --resume"
         ) from None
     if meta.get("format") != FORMAT:
         raise ValueError(f"checkpoint {path} has format {meta.get('format')}, expected {FORMAT}")
@@ -479,18 +521,11 @@ def tune(config, out, resume=False, progress=True, callback=None):
         meta, arrays = _load_meta(ckpt, digest)
     problem = cached_problem(config)
     tuner = config["tuner"]
-    for section, key in (("pso", "generations"), ("gradient", "steps")):
-        if tuner[section][key] < 1 or tuner[section]["chunk"] < 1:
-            raise ValueError(f"config keys tuner.{section}.{key} and .chunk must be >= 1")
-    if tuner["checkpoint_every"] < 0:
-        raise ValueError(
-            f"config key tuner.checkpoint_every must be >= 0, got {tuner['checkpoint_every']}"
-        )
     phases = {"pso": ["pso"], "gradient": ["gradient"], "hybrid": ["pso", "gradient"]}
     phases = phases[tuner["method"]]
     if not resume:
         out.mkdir(parents=True, exist_ok=True)
-        (out / "config.json").write_text(json.dumps(config, indent=2))
+        write_atomic(out / "config.json", json.dumps(config, indent=2))
         meta = {"format": FORMAT, "config_hash": digest, "phase": phases[0], "result": None}
         meta["history"] = {"phase": [], "cost": [], "validation": []}
     total = sum(
@@ -526,7 +561,7 @@ def tune(config, out, resume=False, progress=True, callback=None):
     to_design = param.design_from_box if meta["result"] == "box" else param.design
     design = _cached(digest, "design_" + meta["result"], lambda: jax.jit(to_design))(best)
     result = _report(config, problem, design, meta["history"], time.perf_counter() - start)
-    (out / "result.json").write_text(json.dumps(result, indent=2))
+    write_atomic(out / "result.json", json.dumps(result, indent=2))
     _plots(out, problem, digest, param.gains_of(design), meta["history"], result["gains"])
     return result
 
