@@ -190,8 +190,6 @@ def _bad_values(name, param):
 # Arguments that take any value of their type (a PRNG seed) or sequences (checked by shape).
 FREE = {("pso_tracking", "seed"), ("pso_tracking", "spread"), ("pso_tracking", "step_max")}
 # (law, argument, bad value) not yet refused by their module (owned elsewhere; reported).
-UNCHECKED = {("pso_tracking", p, v) for p in ("inertia", "c1", "c2") for v in (math.nan, -1.0, "1")}
-UNCHECKED |= {("pso_tracking", p, "1") for p in ("dt", "v_max", "omega_max")}
 
 CONFIG_CASES = [
     pytest.param(scene, pname, value, exc, id=f"{scene.name}-{pname}={value!r}")
@@ -199,7 +197,6 @@ CONFIG_CASES = [
     for pname, param in inspect.signature(REGISTRY[scene.name]).parameters.items()
     if (scene.name, pname) not in FREE
     for value, exc in _bad_values(scene.name, param)
-    if (scene.name, pname, value) not in UNCHECKED
 ]
 
 

@@ -153,6 +153,16 @@ def check_option_positive(name, value, unit="", infinite_ok=False):
     return float(value)
 
 
+def check_option_nonnegative(name, value):
+    """A static configuration number: real, finite and ≥ 0; returned as a float."""
+    real = isinstance(value, numbers.Real) and not isinstance(value, bool)
+    if not real or not (math.isfinite(value) and value >= 0):
+        raise (ValueError if real else TypeError)(
+            f"{name} must be a finite number >= 0, got {value!r}"
+        )
+    return float(value)
+
+
 def check_option_int(name, value, minimum=1):
     """A static configuration integer ``>= minimum`` (a bool or float is refused)."""
     allowed = "a positive integer" if minimum == 1 else f"an integer >= {minimum}"

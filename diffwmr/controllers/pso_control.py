@@ -32,7 +32,14 @@ import jax.numpy as jnp
 import numpy as np
 
 from diffwmr._math import cos, sin
-from diffwmr.controllers.base import Controller, register, robot_frame_error
+from diffwmr.controllers.base import (
+    Controller,
+    check_option_int,
+    check_option_nonnegative,
+    check_option_positive,
+    register,
+    robot_frame_error,
+)
 
 
 class PSOGains(NamedTuple):
@@ -96,12 +103,13 @@ def pso_tracking(
         A :class:`~diffwmr.controllers.Controller` with :class:`PSOGains` (book values).
     """
     for name, value in (("horizon", horizon), ("particles", particles), ("iterations", iterations)):
-        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-            raise ValueError(f"{name} must be a positive integer, got {value!r}")
-    if not dt > 0:
-        raise ValueError(f"dt must be > 0 (s), got {dt!r}")
-    if not (v_max > 0 and omega_max > 0):
-        raise ValueError(f"v_max and omega_max must be > 0, got {v_max!r}, {omega_max!r}")
+        check_option_int(name, value)
+    dt = check_option_positive("dt", dt, "s")
+    v_max = check_option_positive("v_max", v_max, "m/s")
+    omega_max = check_option_positive("omega_max", omega_max, "rad/s")
+    inertia, c1, c2 = (
+        check_option_nonnegative(n, v) for n, v in (("inertia", inertia), ("c1", c1), ("c2", c2))
+    )
 
     def init(gains, q0, reference):
         del gains, reference
