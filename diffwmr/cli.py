@@ -222,7 +222,8 @@ def main(argv=None):
     try:
         args.func(args)
     except (ValueError, TypeError, OSError) as err:
-        print(f"diffwmr {args.command}: error: {err}", file=sys.stderr)
+        message = " ".join(str(err).splitlines())  # one line, whatever the message holds
+        print(f"diffwmr {args.command}: error: {message}", file=sys.stderr)
         return 2
     return 0
 

@@ -497,6 +497,13 @@ _ACTUATOR = {
 }
 
 
+def show_key(key):
+    """A config key as an error message prints it: as written, or quoted when it holds
+    characters that are not printable (so that the message stays one line)."""
+    key = str(key)
+    return key if key.isprintable() else repr(key)
+
+
 def actuator_from_table(table, where="actuator"):
     """The :class:`~diffwmr.Actuator` of a config table ``{u_max, rate_max, tau}`` (each 2
     numbers); raises ValueError naming the key ``where.key`` and what it allows."""
@@ -504,7 +511,9 @@ def actuator_from_table(table, where="actuator"):
         raise ValueError(f"config key {where} must be a table {{{', '.join(_ACTUATOR)}}}")
     for key, value in table.items():
         if key not in _ACTUATOR:
-            raise ValueError(f"unknown config key {where}.{key}; allowed: {sorted(_ACTUATOR)}")
+            raise ValueError(
+                f"unknown config key {where}.{show_key(key)}; allowed: {sorted(_ACTUATOR)}"
+            )
         ok, what = _ACTUATOR[key]
         if not ok(value):
             raise ValueError(f"config key {where}.{key} must be {what}, got {value!r}")
@@ -517,10 +526,10 @@ def check_options(name, options, where="controller_options"):
     from diffwmr.controllers import REGISTRY
 
     accepted = inspect.signature(REGISTRY[name]).parameters
-    unknown = sorted(set(options) - set(accepted))
+    unknown = sorted(set(options) - set(accepted), key=str)
     if unknown:
         raise ValueError(
-            f"unknown config key {where}.{unknown[0]}; "
+            f"unknown config key {where}.{show_key(unknown[0])}; "
             f"{name} accepts: {', '.join(accepted) or 'nothing'}"
         )
 
@@ -606,13 +615,16 @@ def validate_config(config):
         raise ValueError("a Monte Carlo config must be a table")
     for section, entries in config.items():
         if section not in SCHEMA:
-            raise ValueError(f"unknown config section [{section}]; allowed: {sorted(SCHEMA)}")
+            raise ValueError(
+                f"unknown config section [{show_key(section)}]; allowed: {sorted(SCHEMA)}"
+            )
         if not isinstance(entries, dict):
             raise ValueError(f"config [{section}] must be a table")
         for key, value in entries.items():
             if key not in SCHEMA[section]:
                 raise ValueError(
-                    f"unknown config key {section}.{key}; allowed: {sorted(SCHEMA[section])}"
+                    f"unknown config key {section}.{show_key(key)}; "
+                    f"allowed: {sorted(SCHEMA[section])}"
                 )
             ok, what = SCHEMA[section][key]
             if not ok(value):

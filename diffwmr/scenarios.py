@@ -14,6 +14,7 @@ Example:
 
 from __future__ import annotations
 
+import math
 import numbers
 from typing import Any, NamedTuple
 
@@ -140,8 +141,8 @@ def _reference_offsets(spec, reference):
         if name not in fields or isinstance(getattr(reference, name), bool):
             numeric = [f for f in fields if not isinstance(getattr(reference, f), bool)]
             raise ValueError(f"reference field {name!r} is not one of {numeric}")
-        if not isinstance(h, numbers.Real) or h < 0:
-            raise ValueError(f"reference[{name!r}] must be a number ≥ 0, got {h!r}")
+        if not isinstance(h, numbers.Real) or not 0 <= h < math.inf:
+            raise ValueError(f"reference[{name!r}] must be a finite number ≥ 0, got {h!r}")
     return dict(spec.reference)
 
 
@@ -163,7 +164,12 @@ def check(spec, setup):
             _vector(name, getattr(spec, name), n)
     _mismatch(spec, setup.model)
     _reference_offsets(spec, setup.reference)
-    _delay_range(spec)
+    delays = _delay_range(spec)
+    if delays is not None and delays[1] > setup.steps:
+        # a longer delay never acts within the run, and its command buffer is sized by it
+        raise ValueError(
+            f"delay must be at most the {setup.steps} steps of the run, got {spec.delay!r}"
+        )
     if spec.actuator is not None and not isinstance(spec.actuator, Actuator):
         raise ValueError(f"actuator must be a diffwmr.Actuator, got {spec.actuator!r}")
 

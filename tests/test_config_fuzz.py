@@ -286,6 +286,19 @@ def test_the_toml_writer_round_trips():
             'controller = "orientation"\nexample = "3.9"\n[controller_options]\nk = 1',
             "unknown config key controller_options.k; orientation accepts: drive",
         ),
+        ("tune", "[scenarios]\nreference = {ax = nan}", r"reference\['ax'\] must be a finite"),
+        ("tune", "[objective]\nlimit = 1.0\nu_max = [nan, 1]", "u_max must be 2 numbers > 0"),
+        (
+            "montecarlo",
+            "[scenarios]\ndelay = [0, 1000000000000]",
+            "delay must be at most the 910 steps of the run",
+        ),
+        (
+            "tune",
+            'controller = "feedback_linearization"\nexample = "3.8"\n'
+            "controller_options = {dt = 0.01}",
+            "controller_options.dt must be the sampling time 0.033 s of example 3.8, got 0.01",
+        ),
         ("montecarlo", "[study]\ncontroller = 'nope'", "controller must be one of.*linear_track"),
         (
             "montecarlo",

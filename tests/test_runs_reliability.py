@@ -255,8 +255,7 @@ def _swarm_from(p, start, seed, params):
 )
 def test_swarm_is_never_worse_than_its_start(p, start, seed, params):
     state = _swarm_from(p, start, seed, pso.PSOParams(*params))
-    f_start = float(_bumpy(start, p))
-    assert float(state.global_fitness) <= f_start
+    assert float(state.global_fitness) <= _rounding(_bumpy(start, p))
     np.testing.assert_allclose(
         float(_bumpy(state.global_position, p)), float(state.global_fitness), rtol=1e-9, atol=1e-12
     )
@@ -279,11 +278,18 @@ def test_gradient_tuner_is_never_worse_than_its_start(p, start, lr, clip, steps,
     def shifted(theta):  # a validation loss that disagrees with the training loss
         return _bumpy(theta + 0.3, p)
 
-    chosen = shifted if validated else loss
+    chosen = jax.jit(shifted if validated else loss)
     settings_ = gradient.GradientSettings(steps=steps, learning_rate=lr, clip_norm=clip, chunk=2)
     theta, value, _ = gradient.minimize(loss, start, settings_, shifted if validated else None)
-    assert float(value) <= float(chosen(start))
+    assert float(chosen(theta)) <= _rounding(chosen(start))
     np.testing.assert_allclose(float(chosen(theta)), float(value), rtol=1e-9, atol=1e-12)
+
+
+def _rounding(f):
+    """``f`` plus a few units in the last place: the tuners compile the loss in their own
+    programs, whose rounding may differ from a separate evaluation by an ulp or two."""
+    f = float(f)
+    return f + 4 * np.spacing(abs(f))
 
 
 # --- NaN-free tuning steps ------------------------------------------------------------------------

@@ -79,8 +79,10 @@ def check_objective(objective):
             raise ValueError(f"weight {name} must be finite and >= 0, got {value}")
     if objective.limit > 0 and objective.u_max is None:
         raise ValueError("the limit penalty needs u_max (2,), the allowed command magnitudes")
-    if objective.u_max is not None and np.shape(objective.u_max) != (2,):
-        raise ValueError(f"u_max must have 2 entries, got {objective.u_max!r}")
+    if objective.u_max is not None and (
+        np.shape(objective.u_max) != (2,) or not np.all(np.asarray(objective.u_max) > 0)
+    ):
+        raise ValueError(f"u_max must be 2 numbers > 0, got {objective.u_max!r}")
 
 
 def violation(rollout, u_max):

@@ -55,7 +55,7 @@ import numpy as np
 
 from diffwmr import scenarios
 from diffwmr.controllers import REGISTRY, make
-from diffwmr.montecarlo import actuator_from_table, check_options, closed_loop_example
+from diffwmr.montecarlo import actuator_from_table, check_options, closed_loop_example, show_key
 from tuning import gradient, objectives, parametrize, pso
 
 METHODS = ("pso", "gradient", "hybrid")
@@ -184,11 +184,12 @@ def resolve(config, schema=SCHEMA, where=""):
     """
     if not isinstance(config, dict):
         raise ValueError(f"[{where.rstrip('.')}] must be a table, got {config!r}")
-    unknown = sorted(set(config) - set(schema))
+    unknown = sorted(set(config) - set(schema), key=str)
     if unknown:
         table = f" in [{where.rstrip('.')}]" if where else ""
         raise ValueError(
-            f"unknown config key {where}{unknown[0]}; allowed keys{table}: {', '.join(schema)}"
+            f"unknown config key {where}{show_key(unknown[0])}; "
+            f"allowed keys{table}: {', '.join(schema)}"
         )
     out = {}
     for key, spec in schema.items():
@@ -295,6 +296,11 @@ def prepare(config):
     if "dt" in inspect.signature(REGISTRY[name]).parameters and "dt" not in options:
         options["dt"] = setup.dt
     controller = make(name, **options)
+    if controller.dt is not None and controller.dt != setup.dt:
+        raise ValueError(
+            f"config key controller_options.dt must be the sampling time {setup.dt} s of "
+            f"example {config['example']}, got {controller.dt}"
+        )
     if controller != setup.controller:
         setup = setup._replace(controller=controller, gains=controller.default_gains)
     # arrays of one dtype, so that the book's and the tuned gains share compiled functions
@@ -309,6 +315,8 @@ def prepare(config):
         param = _free_gains(config, name, setup.gains)
     objective = objectives.Objective(**config["objective"])
     objectives.check_objective(objective)
+    if config["tuner"]["method"] != "gradient":
+        param.box_bounds  # noqa: B018 - the swarm needs finite bounds: refuse others now
     spec = _spec(config["scenarios"])
     scenarios.check(spec, setup)
     return setup, param, objective, spec
@@ -352,10 +360,10 @@ def _free_gains(config, name, gains):
 def _check_gain_tables(free):
     for key, bounds in free.items():
         if not isinstance(bounds, dict):
-            raise ValueError(f"config key gains.{key} must be a table {{lo, hi, scale}}")
+            raise ValueError(f"config key gains.{show_key(key)} must be a table {{lo, hi, scale}}")
         for field in ("lo", "hi"):
             if field in bounds and not _is_number(bounds[field]):
-                raise ValueError(f"config key gains.{key}.{field} must be a number")
+                raise ValueError(f"config key gains.{show_key(key)}.{field} must be a number")
 
 
 def _spec(table):
