@@ -27,11 +27,15 @@ Config (every key optional; the defaults are the ``default`` preset)::
     [tuner.gradient]                    # steps, learning_rate, clip_norm, chunk, patience
     steps = 100
 
-An unknown key or a value of the wrong type is a ValueError naming the key (and the allowed
-keys). The results directory receives ``result.json``, ``convergence.png``,
-``trajectories.png``, ``config.json`` (the resolved config) and ``checkpoint.npz``. A run
-resumed from its checkpoint ends bit for bit where the uninterrupted run ends: every chunk of
-iterations is a pure function of the state saved before it, and chunk boundaries do not move.
+An unknown key, a value of the wrong type, a non-finite number or a count out of its range is
+a one-line ValueError naming the key and what it allows, raised before anything is traced
+(:func:`resolve`, then :func:`prepare`). The results directory receives ``result.json``,
+``convergence.png``, ``trajectories.png``, ``config.json`` (the resolved config) and
+``checkpoint.npz``, each written atomically (temporary file, fsync, rename). A run resumed
+from its checkpoint ends bit for bit where the uninterrupted run ends, even after a SIGKILL:
+every chunk of iterations is a pure function of the state saved before it, and chunk
+boundaries do not move. A checkpoint that cannot be read, or one of another config or
+precision, is refused (ValueError), never silently restarted.
 """
 
 from __future__ import annotations
