@@ -1,0 +1,34 @@
+"""Run every benchmark and collect their tables: ``python -m experiments.bench`` (≈ 5 min).
+
+Each benchmark runs in its own process (the tuning one enables float64 for its baselines,
+the others measure float32) and writes its table next to itself; this runner concatenates
+them into ``experiments/bench/RESULTS.md`` — the tables the README quotes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import subprocess
+import sys
+from pathlib import Path
+
+HERE = Path(__file__).parent
+BENCHMARKS = ("rollout", "montecarlo", "tuning")
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--only", choices=BENCHMARKS, nargs="*", default=list(BENCHMARKS))
+    args = parser.parse_args(argv)
+    sections = []
+    for name in args.only:
+        print(f"== {name}", flush=True)
+        subprocess.run([sys.executable, "-m", f"experiments.bench.{name}"], check=True)
+        sections.append(f"## {name}\n\n" + (HERE / f"{name}.md").read_text().strip())
+    text = "# Benchmarks\n\n" + "\n\n".join(sections) + "\n"
+    (HERE / "RESULTS.md").write_text(text)
+    print(f"wrote {HERE / 'RESULTS.md'}")
+
+
+if __name__ == "__main__":
+    main()
