@@ -6,7 +6,7 @@ from diffwmr._math import wrap_angle
 from diffwmr.actuators import Actuator
 from diffwmr.controllers import REGISTRY, Controller
 from diffwmr.models import Ackermann, DiffDrive
-from diffwmr.simulate import Noise, Rollout, Setup, simulate
+from diffwmr.simulate import Noise, Rollout, Setup, Summary, simulate
 from diffwmr.velocity_profile import VelocityProfile, optimal_velocity_profile
 
 __all__ = [
@@ -18,6 +18,7 @@ __all__ = [
     "Noise",
     "Rollout",
     "Setup",
+    "Summary",
     "VelocityProfile",
     "controllers",
     "optimal_velocity_profile",

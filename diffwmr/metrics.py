@@ -22,12 +22,136 @@ class Errors(NamedTuple):
 
 def errors(rollout, reference):
     """Position distance and wrapped heading error to ``reference.sample(t)`` at every sample."""
-    ref = jax.vmap(reference.sample)(rollout.t)
-    q = rollout.q
-    return Errors(
-        position=safe_norm(ref.x - q[:, 0], ref.y - q[:, 1]),
-        heading=wrap_angle(ref.phi - q[:, 2]),
-    )
+    return Errors(*jax.vmap(lambda t, q: _sample_errors(reference, t, q))(rollout.t, rollout.q))
+
+
+class Totals(NamedTuple):
+    """Running totals of one run, accumulated inside the scan by :class:`Running`.
+
+    The same rectangle sums as the functions below on a stored :class:`~diffwmr.Rollout`.
+
+    Attributes:
+        ise_position: ``∫ e_pos² dt`` (m²·s); ise_heading: ``∫ e_φ² dt`` (rad²·s).
+        itae_position: ``∫ t e_pos dt`` (m·s²); itae_heading: ``∫ t |e_φ| dt`` (rad·s²).
+        final_position: ``e_pos(T)`` (m); final_heading: ``|e_φ(T)|`` (rad).
+        max_error: largest ``e_pos`` (m); NaN if a pose was NaN.
+        effort: (2,) ``∫ u_i² dt``; smoothness: (2,) ``Σ Δu_i² / dt``.
+        violation: ``∫ Σ max(|u_i| − u_max_i, 0)² dt`` (0 without ``u_max``).
+        finite: every pose and command was finite.
+    """
+
+    ise_position: jax.Array
+    ise_heading: jax.Array
+    itae_position: jax.Array
+    itae_heading: jax.Array
+    final_position: jax.Array
+    final_heading: jax.Array
+    max_error: jax.Array
+    effort: jax.Array
+    smoothness: jax.Array
+    violation: jax.Array
+    finite: jax.Array
+
+
+# How each total folds one sample in: the pose terms at every sample k = 0 … steps
+_POSE_TERMS = {
+    "ise_position": ("sum", lambda t, e, h: e * e),
+    "ise_heading": ("sum", lambda t, e, h: h * h),
+    "itae_position": ("sum", lambda t, e, h: t * e),
+    "itae_heading": ("sum", lambda t, e, h: t * jnp.abs(h)),
+    "final_position": ("last", lambda t, e, h: e),
+    "final_heading": ("last", lambda t, e, h: jnp.abs(h)),
+    "max_error": ("max", lambda t, e, h: e),
+}
+_PER_DT = ("smoothness",)  # Σ Δu² / dt; the other sums are rectangle rules (× dt)
+_AS_IS = ("final_position", "final_heading", "max_error", "finite")
+
+
+class Running(NamedTuple):
+    """The accumulator of :class:`Totals` for ``simulate(..., accumulate=Running())``.
+
+    Reduces a run inside the scan: the cost of a batch no longer grows with a stored
+    ``(steps, batch)`` trajectory and the reductions over it. Each total costs a pass over
+    the batch every step, so ask only for those you need.
+
+    Attributes:
+        u_max: ``None`` or (2,) command magnitudes for ``violation`` (a hashable tuple).
+        fields: the :class:`Totals` to accumulate (default: all, ``violation`` only with
+            ``u_max``); the others are ``None``.
+    """
+
+    u_max: tuple | None = None
+    fields: tuple | None = None
+
+    # The accumulator is a dict of scalars, each command channel apart: a (2,) vector
+    # carried through a batched loop is assembled by a concatenation that XLA:CPU scalarises.
+
+    def init(self, reference, t0, q0):
+        unknown = set(self.fields or ()) - set(Totals._fields)
+        if unknown:
+            raise ValueError(f"fields must be among {Totals._fields}, got {sorted(unknown)}")
+        if "violation" in self and self.u_max is None:
+            raise ValueError("the violation total needs u_max (2,), the allowed command magnitudes")
+        position, heading = _sample_errors(reference, t0, q0)
+        zero = jnp.zeros_like(position)
+        acc = {n: f(t0, position, heading) for n, (_, f) in _POSE_TERMS.items() if n in self}
+        acc.update({n: (zero, zero) for n in ("effort", "smoothness") if n in self})
+        if "violation" in self:
+            acc["violation"] = zero
+        if "finite" in self:
+            acc["finite"] = jnp.all(jnp.isfinite(q0))
+        if "smoothness" in self:
+            acc["u_prev"] = (zero, zero)
+        return acc
+
+    def __contains__(self, name):
+        if self.fields is None:
+            return name != "violation" or self.u_max is not None
+        return name in self.fields
+
+    def update(self, acc, reference, k, t, q, u):
+        position, heading = _sample_errors(reference, t, q)
+        u = (u[0], u[1])
+        new = {}
+        for name, (fold, f) in _POSE_TERMS.items():
+            if name in self:
+                value = f(t, position, heading)
+                old = acc[name]
+                # max is NaN-propagating, like jnp.max over a stored trajectory
+                new[name] = {"sum": old + value, "last": value, "max": jnp.maximum(old, value)}[
+                    fold
+                ]
+        if "effort" in self:
+            new["effort"] = tuple(e + a * a for e, a in zip(acc["effort"], u))
+        if "smoothness" in self:
+            du = [jnp.where(k > 0, a - b, 0.0) for a, b in zip(u, acc["u_prev"])]
+            new["smoothness"] = tuple(r + d * d for r, d in zip(acc["smoothness"], du))
+            new["u_prev"] = u
+        if "violation" in self:
+            excess = [jnp.maximum(jnp.abs(a) - m, 0.0) for a, m in zip(u, self.u_max)]
+            new["violation"] = acc["violation"] + excess[0] ** 2 + excess[1] ** 2
+        if "finite" in self:
+            finite = jnp.all(jnp.isfinite(q)) & jnp.isfinite(u[0]) & jnp.isfinite(u[1])
+            new["finite"] = acc["finite"] & finite
+        return new
+
+    def result(self, acc, dt):
+        def total(name):
+            if name not in self:
+                return None
+            value = acc[name]
+            if name in ("effort", "smoothness"):
+                value = jnp.stack(value)
+            if name in _AS_IS:
+                return value
+            return value / dt if name in _PER_DT else value * dt
+
+        return Totals(*(total(name) for name in Totals._fields))
+
+
+def _sample_errors(reference, t, q):
+    ref = reference.sample(t)
+    return safe_norm(ref.x - q[0], ref.y - q[1]), wrap_angle(ref.phi - q[2])
 
 
 def _dt(rollout):
@@ -71,6 +195,12 @@ def smoothness(rollout, weights=(1.0, 1.0)):
     """Command roughness ``Σ w |Δu|² / dt`` (the integral of the squared command rate)."""
     du = jnp.diff(rollout.u, axis=0)
     return jnp.sum(jnp.asarray(weights) * du**2) / _dt(rollout)
+
+
+def violation(rollout, u_max):
+    """``∫ Σ max(|u_i| − u_max_i, 0)² dt``: how far the commands exceed ``u_max`` (2,)."""
+    excess = jnp.maximum(jnp.abs(rollout.u) - jnp.asarray(u_max, rollout.u.dtype), 0.0)
+    return jnp.sum(excess**2) * _dt(rollout)
 
 
 def settling_time(rollout, reference, tolerance):

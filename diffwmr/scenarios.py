@@ -241,9 +241,10 @@ def sample(spec, setup, seed, n, start=0):
     return jax.jit(jax.vmap(lambda i: sample_one(spec, setup, seed, i)))(indices)
 
 
-def simulate_scenario(setup, gains, scenario):
+def simulate_scenario(setup, gains, scenario, accumulate=None):
     """Run ``setup`` with ``gains`` in one scenario: the plant is the scenario's model, the
-    controller keeps the set-up's nominal model. Vmap over ``scenario`` for a batch."""
+    controller keeps the set-up's nominal model. Vmap over ``scenario`` for a batch.
+    ``accumulate``: as in :func:`~diffwmr.simulate` (a :class:`~diffwmr.Summary` then)."""
     has_noise = any(x is not None for x in scenario.noise)
     overrides = {}
     if scenario.reference is not None:
@@ -257,5 +258,6 @@ def simulate_scenario(setup, gains, scenario):
         controller_model=setup.options.get("controller_model", setup.model),
         noise=scenario.noise if has_noise else None,
         key=scenario.key if has_noise else None,
+        accumulate=accumulate,
         **overrides,
     )

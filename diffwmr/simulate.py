@@ -32,6 +32,18 @@ class Rollout(NamedTuple):
     u: Any
 
 
+class Summary(NamedTuple):
+    """A run reduced inside the scan (``simulate(..., accumulate=...)``): no trajectory kept.
+
+    Attributes:
+        q: (3,) final pose ``q[steps]``.
+        value: the accumulator's result (any pytree).
+    """
+
+    q: Any
+    value: Any
+
+
 class Noise(NamedTuple):
     """Disturbances, each ``None`` (absent) or an array of standard deviations.
 
@@ -131,6 +143,7 @@ def _components(derivative):
         "integrator",
         "wrap_heading",
         "checkpoint_every",
+        "accumulate",
     ),
 )
 def _rollout(
@@ -151,6 +164,7 @@ def _rollout(
     integrator,
     wrap_heading,
     checkpoint_every,
+    accumulate,
 ):
     integrate = INTEGRATORS[integrator]
     q0 = jnp.asarray(q0, dtype=jnp.result_type(float))
@@ -160,9 +174,24 @@ def _rollout(
     # vector: XLA then fuses a step into one multi-output loop instead of a concatenation that
     # re-evaluates the shared work (sin φ, cos φ, the tracking error …) once per component.
     carry0 = (tuple(q0), init(gains, q0, reference), actuators.init(actuator, zeros2))
+    if accumulate is not None:
+        # The update of step k runs at the start of step k+1, on the carried q[k+1] and u[k]:
+        # fed from the loop's own outputs, XLA:CPU (no multi-output fusion) would re-evaluate
+        # the whole control law inside every accumulated quantity.
+        acc0 = accumulate.init(reference, jnp.zeros((), dtype), q0)
+        carry0 += (acc0, (zeros2[0], zeros2[1]))
+
+    def accumulated(acc, k, pose, u):
+        """The accumulator after step ``k`` (``pose = q[k+1]``, ``u = u[k]`` as scalars)."""
+        t_next = (k + 1).astype(dtype) * dt
+        return accumulate.update(acc, reference, k, t_next, jnp.stack(pose), jnp.stack(u))
 
     def body(carry, k):
-        pose, ctrl_state, act_state = carry
+        pose, ctrl_state, act_state = carry[:3]
+        if accumulate is not None:
+            acc, u_prev = carry[3:]
+            updated = accumulated(acc, k - 1, pose, u_prev)
+            acc = jax.tree_util.tree_map(lambda a, b: jnp.where(k > 0, a, b), updated, acc)
         q = jnp.stack(pose)
         t = k.astype(dtype) * dt
         q_meas = q
@@ -188,22 +217,30 @@ def _rollout(
             kick = kick * jax.random.normal(process_key, (3,), dtype)
             x, y, phi = x + kick[0], y + kick[1], phi + kick[2]
         pose = (x, y, wrap_angle(phi) if wrap_heading else phi)
-        return (pose, ctrl_state, act_state), (pose, u)
+        if accumulate is None:
+            return (pose, ctrl_state, act_state), (pose, u)
+        return (pose, ctrl_state, act_state, acc, (u[0], u[1])), None
 
-    poses, us = _scan(body, carry0, steps, checkpoint_every)
+    carry, outputs = _scan(body, carry0, steps, checkpoint_every)
+    if accumulate is not None:
+        pose, acc, u_last = carry[0], carry[3], carry[4]
+        acc = accumulated(acc, jnp.asarray(steps - 1), pose, u_last)
+        return Summary(jnp.stack(pose), accumulate.result(acc, dt))
+    poses, us = outputs
     t = jnp.arange(steps + 1, dtype=dtype) * dt
     return Rollout(t, jnp.concatenate([q0[None], jnp.stack(poses, axis=-1)]), us)
 
 
 def _scan(body, carry, steps, block):
-    """``lax.scan`` of ``body`` over ``k = 0 … steps−1``, returning the stacked outputs.
+    """``lax.scan`` of ``body`` over ``k = 0 … steps−1``: the final carry and the stacked
+    outputs.
 
     With ``block`` set, the steps run as an outer scan over blocks of ``block`` steps whose
     inner scans are rematerialised (``jax.checkpoint``): reverse-mode memory falls from
     O(steps) step residuals to O(steps/block) carries plus O(block) residuals.
     """
     if block is None or block >= steps:
-        return jax.lax.scan(body, carry, jnp.arange(steps))[1]
+        return jax.lax.scan(body, carry, jnp.arange(steps))
     n_blocks, tail = divmod(steps, block)
 
     @jax.checkpoint
@@ -214,9 +251,9 @@ def _scan(body, carry, steps, block):
     carry, ys = jax.lax.scan(run_block, carry, ks)
     ys = jax.tree_util.tree_map(lambda y: y.reshape(n_blocks * block, *y.shape[2:]), ys)
     if tail:
-        _, ys_tail = jax.lax.scan(body, carry, jnp.arange(n_blocks * block, steps))
+        carry, ys_tail = jax.lax.scan(body, carry, jnp.arange(n_blocks * block, steps))
         ys = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b]), ys, ys_tail)
-    return ys
+    return carry, ys
 
 
 def simulate(
@@ -235,6 +272,7 @@ def simulate(
     key=None,
     wrap_heading=True,
     checkpoint_every=None,
+    accumulate=None,
 ):
     """Simulate one robot under one controller (book: Euler at ``Ts``, heading wrapped).
 
@@ -260,10 +298,18 @@ def simulate(
         wrap_heading: wrap the robot's heading to ``[-π, π)`` after every step.
         checkpoint_every: if set, rematerialise the rollout in blocks of this many steps
             for reverse-mode gradients of long horizons (memory O(steps/block + block)).
+        accumulate: if set, reduce the run inside the scan instead of keeping its trajectory
+            (for costs and metrics of large batches: storing ``(steps, batch)`` trajectories
+            costs more than computing them). A hashable object (it is static under ``jit``)
+            with ``init(reference, t0, q0) -> acc``, ``update(acc, reference, k, t, q, u) ->
+            acc`` — called after step ``k`` with ``t = t[k+1]``, ``q = q[k+1]`` (the true
+            pose) and ``u = u[k]`` — and ``result(acc, dt) -> value``. See
+            :class:`diffwmr.metrics.Running` and :func:`tuning.objectives.cost_accumulator`.
 
     Returns:
         :class:`Rollout` with ``t`` (steps+1,), ``q`` (steps+1, 3), ``u`` (steps, 2); batched
-        ``q0`` adds its leading axes to ``q`` and ``u``.
+        ``q0`` adds its leading axes to ``q`` and ``u``. With ``accumulate``: a
+        :class:`Summary` ``(q, value)`` of the final pose and the accumulated result.
     """
     _check_args(model, controller, gains, q0, reference, dt, steps, integrator, noise, key)
     if checkpoint_every is not None and (
@@ -274,6 +320,17 @@ def simulate(
         raise ValueError(
             f"checkpoint_every must be None or a positive integer, got {checkpoint_every!r}"
         )
+    if accumulate is not None:
+        if not all(callable(getattr(accumulate, m, None)) for m in ("init", "update", "result")):
+            raise TypeError(
+                f"accumulate must have init, update and result methods, got {accumulate!r}"
+            )
+        try:
+            hash(accumulate)
+        except TypeError:
+            raise TypeError(
+                f"accumulate must be hashable (it is static under jit), got {accumulate!r}"
+            ) from None
     run = partial(
         _rollout,
         model,
@@ -291,11 +348,13 @@ def simulate(
         integrator=integrator,
         wrap_heading=bool(wrap_heading),
         checkpoint_every=None if checkpoint_every is None else int(checkpoint_every),
+        accumulate=accumulate,
     )
     q0 = jnp.asarray(q0)
     batch_dims = q0.ndim - 1
+    out_axes = Rollout(None, 0, 0) if accumulate is None else 0
     for _ in range(batch_dims):
-        run = jax.vmap(run, out_axes=Rollout(None, 0, 0))
+        run = jax.vmap(run, out_axes=out_axes)
     return run(q0)
 
 

@@ -82,3 +82,96 @@ def test_scenario_metrics_vmaps_like_a_loop():
         for a, b in zip(batched, one):
             np.testing.assert_array_equal(a[i], b)
     np.testing.assert_array_equal(batched.success, [False, True, False])
+
+
+def _tracking_run(**options):
+    from diffwmr import book
+
+    setup = book.example("3.9")
+    return setup, dict(dt=setup.dt, steps=300, **{**setup.options, **options})
+
+
+@pytest.mark.parametrize("checkpoint_every", [None, 70])
+def test_running_totals_equal_the_metrics_of_the_stored_rollout(checkpoint_every):
+    import diffwmr as dw
+
+    setup, options = _tracking_run(checkpoint_every=checkpoint_every)
+    u_max = (0.3, 0.5)  # the book's commands exceed these: the violation is not zero
+    q0 = jnp.asarray(setup.q0) + jnp.array([0.2, -0.1, 0.4])
+    args = (setup.model, setup.controller, setup.gains, q0)
+    r = dw.simulate(*args, setup.reference, **options)
+    s = dw.simulate(*args, setup.reference, accumulate=metrics.Running(u_max), **options)
+    tot, ref = s.value, setup.reference
+    e = metrics.errors(r, ref)
+    dt = setup.dt
+    expected = {
+        "ise_position": metrics.ise(r, ref),
+        "ise_heading": jnp.sum(e.heading**2) * dt,
+        "itae_position": metrics.itae(r, ref),
+        "itae_heading": jnp.sum(r.t * jnp.abs(e.heading)) * dt,
+        "final_position": metrics.final_pose_error(r, ref)[0],
+        "final_heading": metrics.final_pose_error(r, ref)[1],
+        "max_error": metrics.max_error(r, ref),
+        "effort": jnp.sum(r.u**2, axis=0) * dt,
+        "smoothness": jnp.sum(jnp.diff(r.u, axis=0) ** 2, axis=0) / dt,
+        "violation": metrics.violation(r, u_max),
+    }
+    assert float(tot.violation) > 0
+    for name, value in expected.items():
+        np.testing.assert_allclose(getattr(tot, name), value, rtol=1e-12, atol=1e-15, err_msg=name)
+    np.testing.assert_allclose(metrics.smoothness(r), jnp.sum(tot.smoothness), rtol=1e-12)
+    np.testing.assert_allclose(metrics.effort(r), jnp.sum(tot.effort), rtol=1e-12)
+    np.testing.assert_array_equal(s.q, r.q[-1])
+    assert bool(tot.finite)
+
+
+def test_running_totals_flag_a_non_finite_run_and_batch_like_a_loop():
+    import diffwmr as dw
+
+    setup, options = _tracking_run()
+    q0 = jnp.asarray(setup.q0)
+    q0 = jnp.stack([q0, q0 + 0.1, jnp.array([jnp.nan, 0.0, 0.0])])
+    # under jit the NaN start is not refused up front: it stands for a run that blew up
+    run = jax.jit(
+        lambda q: dw.simulate(
+            setup.model,
+            setup.controller,
+            setup.gains,
+            q,
+            setup.reference,
+            accumulate=metrics.Running(),
+            **options,
+        )
+    )
+    batched = run(q0)
+    np.testing.assert_array_equal(batched.value.finite, [True, True, False])
+    assert np.isnan(batched.value.max_error[2])
+    for i in range(2):
+        one = run(q0[i])
+        for a, b in zip(jax.tree_util.tree_leaves(batched), jax.tree_util.tree_leaves(one)):
+            np.testing.assert_allclose(a[i], b, rtol=1e-13)
+
+
+def test_running_accumulates_only_the_fields_asked_for():
+    import diffwmr as dw
+
+    setup, options = _tracking_run()
+    run = lambda acc: (
+        dw.simulate(
+            setup.model,
+            setup.controller,
+            setup.gains,
+            setup.q0,
+            setup.reference,
+            accumulate=acc,
+            **options,
+        ).value
+    )
+    everything, some = run(metrics.Running()), run(metrics.Running(fields=("ise_position",)))
+    assert everything.violation is None  # no u_max, no violation
+    assert some.ise_position == everything.ise_position
+    assert all(getattr(some, f) is None for f in metrics.Totals._fields if f != "ise_position")
+    with pytest.raises(ValueError, match="fields must be among"):
+        run(metrics.Running(fields=("ise",)))
+    with pytest.raises(ValueError, match="needs u_max"):
+        run(metrics.Running(fields=("violation",)))

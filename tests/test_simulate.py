@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 import diffwmr as dw
+from diffwmr import metrics
 from diffwmr.controllers import make
 from diffwmr.references import FigureEight, Pose
 from tests.test_references import figure_eight_closed_form
@@ -224,3 +225,13 @@ def test_checkpointed_rollout_equals_plain_in_value_and_gradient():
         assert np.allclose(a, b, rtol=1e-10)
     with pytest.raises(ValueError, match="checkpoint_every must be None or a positive integer"):
         cost(GAINS, 0)
+
+
+def test_accumulate_refuses_what_is_not_a_hashable_accumulator():
+    from diffwmr import book
+
+    setup = book.example("3.9")
+    with pytest.raises(TypeError, match="init, update and result"):
+        setup.run(accumulate=object())
+    with pytest.raises(TypeError, match="hashable"):
+        setup.run(accumulate=metrics.Running(fields=["ise_position"]))

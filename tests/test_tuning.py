@@ -266,12 +266,12 @@ def test_gradient_tuner_lowers_a_real_tracking_cost():
 
 
 def test_limit_violation_has_its_closed_form():
-    from diffwmr import Rollout
+    from diffwmr import Rollout, metrics
 
     u = jnp.array([[1.0, 0.0], [2.0, -3.0], [0.5, 0.5]])
     r = Rollout(t=jnp.arange(4) * 0.5, q=jnp.zeros((4, 3)), u=u)
     # |2| − 1.5 = 0.5 on v, |−3| − 1 = 2 on ω, over one step of 0.5 s
-    assert float(objectives.violation(r, (1.5, 1.0))) == pytest.approx((0.5**2 + 2.0**2) * 0.5)
+    assert float(metrics.violation(r, (1.5, 1.0))) == pytest.approx((0.5**2 + 2.0**2) * 0.5)
     with pytest.raises(ValueError, match="needs u_max"):
         objectives.check_objective(objectives.Objective(limit=1.0))
 

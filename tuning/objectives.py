@@ -85,39 +85,39 @@ def check_objective(objective):
         raise ValueError(f"u_max must be 2 numbers > 0, got {objective.u_max!r}")
 
 
-def violation(rollout, u_max):
-    """``∫ Σ max(|u_i| − u_max_i, 0)² dt``: how far the commands exceed ``u_max`` (2,)."""
-    excess = jnp.maximum(jnp.abs(rollout.u) - jnp.asarray(u_max, rollout.u.dtype), 0.0)
-    return jnp.sum(excess**2) * (rollout.t[1] - rollout.t[0])
+# the weight of the cost → the total it multiplies
+_WEIGHTED = {
+    "ise_position": "ise_position",
+    "ise_heading": "ise_heading",
+    "itae_position": "itae_position",
+    "itae_heading": "itae_heading",
+    "final_position": "final_position",
+    "final_heading": "final_heading",
+    "effort": "effort",
+    "smoothness": "smoothness",
+    "limit": "violation",
+}
 
 
-def terms(objective, rollout, reference):
-    """The weighted cost of one rollout (scalar) and whether it diverged (bool).
+def cost_accumulator(objective):
+    """The :class:`~diffwmr.metrics.Running` accumulator of the totals ``objective`` weighs
+    (only those: each costs a pass over the batch per step), plus the divergence checks."""
+    fields = [total for weight, total in _WEIGHTED.items() if getattr(objective, weight)]
+    u_max = tuple(float(x) for x in np.ravel(objective.u_max)) if objective.limit else None
+    return metrics.Running(u_max, tuple(fields) + ("max_error", "finite"))
 
-    The integrals are the rectangle sums of :mod:`diffwmr.metrics`.
-    """
-    o = objective
-    e = metrics.errors(rollout, reference)
-    dt = rollout.t[1] - rollout.t[0]
-    abs_heading = jnp.abs(e.heading)
-    cost = (
-        o.ise_position * jnp.sum(e.position**2) * dt
-        + o.ise_heading * jnp.sum(e.heading**2) * dt
-        + o.itae_position * jnp.sum(rollout.t * e.position) * dt
-        + o.itae_heading * jnp.sum(rollout.t * abs_heading) * dt
-        + o.final_position * e.position[-1]
-        + o.final_heading * abs_heading[-1]
-    )
-    if o.effort:
-        cost += o.effort * metrics.effort(rollout)
-    if o.smoothness:
-        cost += o.smoothness * metrics.smoothness(rollout)
-    if o.limit:
-        cost += o.limit * violation(rollout, o.u_max)
-    # one pass over the run: a NaN or inf pose makes the largest error NaN or inf, and a
-    # comparison with NaN is False, so `~(max <= bound)` flags non-finite runs as well
-    inside = jnp.max(e.position) <= o.bound
-    return cost, ~inside | ~jnp.isfinite(cost)
+
+def terms(objective, totals):
+    """The weighted cost of one run (scalar) and whether it diverged (bool), from its
+    :class:`~diffwmr.metrics.Totals` (accumulated inside the rollout's scan by
+    :func:`cost_accumulator`)."""
+    cost = jnp.zeros_like(totals.max_error)
+    for weight, total in _WEIGHTED.items():
+        if getattr(objective, weight):
+            cost = cost + getattr(objective, weight) * jnp.sum(getattr(totals, total))
+    # a NaN pose makes the largest error NaN, and a comparison with NaN is False
+    inside = totals.max_error <= objective.bound
+    return cost, ~inside | ~totals.finite | ~jnp.isfinite(cost)
 
 
 def scenario_cost(setup, objective):
@@ -127,12 +127,12 @@ def scenario_cost(setup, objective):
     the gradient of a regular one is the plain gradient (non-finite entries set to 0).
     """
     check_objective(objective)
+    accumulate = cost_accumulator(objective)
 
     def raw(gains, scenario):
-        rollout = scenarios.simulate_scenario(setup, gains, scenario)
         # a scenario may follow a perturbed reference; its errors are measured against it
-        reference = getattr(scenario, "reference", None)
-        return terms(objective, rollout, setup.reference if reference is None else reference)
+        totals = scenarios.simulate_scenario(setup, gains, scenario, accumulate=accumulate).value
+        return terms(objective, totals)
 
     @jax.custom_vjp
     def cost(gains, scenario):
