@@ -20,6 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import diffwmr as dw
+from diffwmr import metrics
 from diffwmr.references import FigureEight
 
 STEPS, DT = 1000, 0.033
@@ -54,10 +55,15 @@ def figure_eight_numpy(t):
 
 
 def rollout_numpy(q0, steps=STEPS, dt=DT, dtype=np.float32):
-    """Book 3.9 law vectorised over the batch with NumPy (float32)."""
+    """Book 3.9 law vectorised over the batch with NumPy (float32): final poses (n, 3) and
+    the ISE of the position error (n,)."""
     x, y, phi = (q0[:, i].astype(dtype) for i in range(3))
-    for k in range(steps):
+    ise = np.zeros_like(x)
+    for k in range(steps + 1):
         xr, yr, pr, vr, wr = (dtype(c) for c in figure_eight_numpy(k * dt))
+        ise += (xr - x) ** 2 + (yr - y) ** 2
+        if k == steps:
+            break
         c, s = np.cos(phi), np.sin(phi)
         ex = c * (xr - x) + s * (yr - y)
         ey = -s * (xr - x) + c * (yr - y)
@@ -67,15 +73,19 @@ def rollout_numpy(q0, steps=STEPS, dt=DT, dtype=np.float32):
         w = wr + dtype(G) * vr * ey + gain * ep
         x, y = x + dt * v * c, y + dt * v * s
         phi = (phi + dt * w + np.pi) % (2 * np.pi) - np.pi
-    return np.stack([x, y, phi], axis=-1)
+    return np.stack([x, y, phi], axis=-1), ise * dtype(dt)
 
 
 def rollout_python(q0, steps=STEPS, dt=DT):
-    """Book 3.9 law in plain Python, one scenario after another."""
+    """Book 3.9 law in plain Python, one scenario after another (final poses and ISE)."""
     out = []
     for x, y, phi in q0.tolist():
-        for k in range(steps):
+        ise = 0.0
+        for k in range(steps + 1):
             xr, yr, pr, vr, wr = (float(c) for c in figure_eight_python(k * dt))
+            ise += (xr - x) ** 2 + (yr - y) ** 2
+            if k == steps:
+                break
             c, s = math.cos(phi), math.sin(phi)
             ex = c * (xr - x) + s * (yr - y)
             ey = -s * (xr - x) + c * (yr - y)
@@ -85,7 +95,7 @@ def rollout_python(q0, steps=STEPS, dt=DT):
             w = wr + G * vr * ey + gain * ep
             x, y = x + dt * v * c, y + dt * v * s
             phi = (phi + dt * w + math.pi) % (2 * math.pi) - math.pi
-        out.append((x, y, phi))
+        out.append((x, y, phi, ise * dt))
     return np.array(out)
 
 
@@ -111,45 +121,58 @@ def law():
     return ctrl, ctrl.default_gains._replace(zeta=jnp.float32(ZETA), g=jnp.float32(G))
 
 
-def diffwmr_final_poses(steps=STEPS, **options):
+ISE = metrics.Running(fields=("ise_position",))
+
+
+def diffwmr_reduced(steps=STEPS, **options):
+    """Final poses and position ISE, reduced inside the scan (``accumulate``)."""
+    ctrl, _ = law()
+
+    def run(gains, q0):
+        s = dw.simulate(
+            dw.DiffDrive(), ctrl, gains, q0, FigureEight(), dt=DT, steps=steps,
+            accumulate=ISE, **options,
+        )  # fmt: skip
+        return s.q, s.value.ise_position
+
+    return jax.jit(run)
+
+
+def diffwmr_rollout(steps=STEPS):
+    """The whole trajectory (a :class:`~diffwmr.Rollout`, batch-major)."""
     ctrl, _ = law()
     return jax.jit(
-        lambda gains, q0: dw.simulate(
-            dw.DiffDrive(), ctrl, gains, q0, FigureEight(), dt=DT, steps=steps, **options
-        ).q[..., -1, :]
-    )
+        lambda gains, q0: dw.simulate(dw.DiffDrive(), ctrl, gains, q0, FigureEight(), dt=DT,
+                                      steps=steps)[1:]
+    )  # fmt: skip
 
 
 def tracking_cost(steps=STEPS, **options):
-    ctrl, _ = law()
-
-    def cost(gains, q0):
-        r = dw.simulate(
-            dw.DiffDrive(), ctrl, gains, q0, FigureEight(), dt=DT, steps=steps, **options
-        )
-        ref = jax.vmap(FigureEight().sample)(r.t)
-        return jnp.mean((r.q[..., 0] - ref.x) ** 2 + (r.q[..., 1] - ref.y) ** 2)
-
-    return cost
+    """Mean position ISE over the batch, accumulated inside the scan."""
+    run = diffwmr_reduced(steps, **options)
+    return lambda gains, q0: jnp.mean(run(gains, q0)[1])
 
 
 def bench_forward(batches, python_batch):
     _, gains = law()
-    run = diffwmr_final_poses()
+    reduced, rollout = diffwmr_reduced(), diffwmr_rollout()
     rows = []
     for n in batches:
         q0 = jnp.asarray(starts(n))
-        run(gains, q0).block_until_ready()
-        t_jax = _best_time(lambda: run(gains, q0))
-        rate = n * STEPS / t_jax
+        for run in (reduced, rollout):
+            jax.block_until_ready(run(gains, q0))
+        t_reduced = _best_time(lambda: reduced(gains, q0))
+        t_rollout = _best_time(lambda: rollout(gains, q0), repeats=1 if n > 4096 else 3)
         q0_np = starts(n)
         t_np = _best_time(lambda: rollout_numpy(q0_np), repeats=1 if n > 4096 else 3)
-        rows.append((n, rate, n * STEPS / t_np))
+        rows.append((n, n * STEPS / t_reduced, n * STEPS / t_rollout, n * STEPS / t_np))
     q0_py = starts(python_batch)
     t_py = _best_time(lambda: rollout_python(q0_py), repeats=1)
     py_rate = python_batch * STEPS / t_py
     # Same law, same numbers: the baselines are checks as well as timings.
-    agree = np.abs(np.asarray(run(gains, jnp.asarray(q0_py))) - rollout_numpy(q0_py)).max()
+    q, ise = reduced(gains, jnp.asarray(q0_py))
+    q_np, ise_np = rollout_numpy(q0_py)
+    agree = (np.abs(np.asarray(q) - q_np).max(), np.abs(np.asarray(ise) / ise_np - 1).max())
     return rows, py_rate, agree
 
 
@@ -212,8 +235,8 @@ def bench_flops(n):
     compiled = jax.jit(jax.vmap(one_step, in_axes=(0, None))).lower(q0, 1.0).compile()
     cost = compiled.cost_analysis()
     cost = cost[0] if isinstance(cost, list) else cost
-    run = diffwmr_final_poses()
-    run(gains, q0).block_until_ready()
+    run = diffwmr_reduced()
+    jax.block_until_ready(run(gains, q0))
     seconds = _best_time(lambda: run(gains, q0))
     return cost.get("flops", 0.0) / n, cost.get("transcendentals", 0.0) / n, n * STEPS / seconds
 
@@ -252,17 +275,24 @@ def main(argv=None):
     ]
     rows, py_rate, agree = bench_forward(batches, python_batch)
     lines += [
-        "| batch | diffwmr scenario-steps/s | NumPy-vectorised | × NumPy | × plain Python |",
-        "|---:|---:|---:|---:|---:|",
+        "Scenario-steps/s. *Reduced*: final pose and position ISE accumulated inside the scan "
+        "(`simulate(..., accumulate=metrics.Running(fields=('ise_position',)))`), the same "
+        "work as the NumPy and plain-Python baselines. *Rollout*: the whole trajectory "
+        "returned (`Rollout`, 5 floats per scenario-step written to memory).",
+        "",
+        "| batch | diffwmr reduced | diffwmr Rollout | NumPy-vectorised | reduced × NumPy "
+        "| reduced × plain Python | Rollout × NumPy |",
+        "|---:|---:|---:|---:|---:|---:|---:|",
     ]
-    for n, rate, np_rate in rows:
+    for n, rate, rollout_rate, np_rate in rows:
         lines.append(
-            f"| {n} | {rate:.3g} | {np_rate:.3g} | {rate / np_rate:.1f} | {rate / py_rate:.0f} |"
+            f"| {n} | {rate:.3g} | {rollout_rate:.3g} | {np_rate:.3g} | {rate / np_rate:.1f} "
+            f"| {rate / py_rate:.0f} | {rollout_rate / np_rate:.1f} |"
         )
     lines += [
         "",
         f"Plain Python: {py_rate:.3g} scenario-steps/s ({python_batch} scenarios); "
-        f"max |diffwmr − NumPy| final pose = {agree:.2e} (float32).",
+        f"diffwmr − NumPy: final pose {agree[0]:.1e}, ISE relative {agree[1]:.1e} (float32).",
         "",
     ]
 
