@@ -48,9 +48,8 @@ from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from diffwmr.actuators import Actuator
-from diffwmr.metrics import Criteria, ScenarioMetrics, errors, scenario_metrics
+from diffwmr.metrics import Criteria, RunningMetrics, ScenarioMetrics, errors
 from diffwmr.scenarios import ScenarioSpec, check, sample_one, simulate_scenario
-from diffwmr.simulate import Rollout
 
 METRICS = tuple(f for f in ScenarioMetrics._fields if f not in ("success", "diverged"))
 """The continuous per-scenario metrics that summaries describe."""
@@ -95,21 +94,18 @@ def _mesh(devices):
 def _study_fn(setup, spec, criteria, chunk, mesh):
     """A jitted ``(gains, seed, start) -> ScenarioMetrics`` of scenarios ``start … +chunk``."""
     scenarios = NamedSharding(mesh, P("scenarios"))
-
-    def metrics(rollout, scenario):
-        reference = setup.reference if scenario.reference is None else scenario.reference
-        return scenario_metrics(rollout, reference, criteria)
+    # The metrics are reduced inside the rollout's scan: storing (steps, chunk) trajectories
+    # and reducing them afterwards cost more than simulating them.
+    if criteria.u_max is not None:
+        criteria = criteria._replace(u_max=tuple(float(x) for x in np.ravel(criteria.u_max)))
+    accumulate = RunningMetrics(criteria)
 
     def chunk_fn(gains, seed, start):
         indices = jax.lax.with_sharding_constraint(start + jnp.arange(chunk), scenarios)
         batch = jax.vmap(lambda i: sample_one(spec, setup, seed, i))(indices)
-        # Rollouts stay time-major (steps, scenarios): the metrics reduce over time without
-        # first transposing every trajectory to scenario-major (measured 20 % of a chunk).
-        time_major = Rollout(None, 1, 1)
-        rollouts = jax.vmap(lambda s: simulate_scenario(setup, gains, s), out_axes=time_major)(
-            batch
-        )
-        return jax.vmap(metrics, in_axes=(time_major, 0))(rollouts, batch)
+        # a scenario may follow a perturbed reference: simulate_scenario measures against it
+        run = lambda s: simulate_scenario(setup, gains, s, accumulate=accumulate).value
+        return jax.vmap(run)(batch)
 
     # replicated outputs: every process of a multi-host run can read all of them
     return jax.jit(chunk_fn, out_shardings=NamedSharding(mesh, P()))

@@ -175,3 +175,31 @@ def test_running_accumulates_only_the_fields_asked_for():
         run(metrics.Running(fields=("ise",)))
     with pytest.raises(ValueError, match="needs u_max"):
         run(metrics.Running(fields=("violation",)))
+
+
+@pytest.mark.parametrize(
+    "criteria",
+    [
+        Criteria(),
+        Criteria(tolerance=0.02, settle_time=3.3, heading_tolerance=0.05, u_max=(0.5, 2.0)),
+        Criteria(tolerance=1e-4, settle_time=0.0, bound=0.25, u_max=(0.3, float("inf"))),
+    ],
+)
+def test_running_metrics_equal_the_metrics_of_the_stored_rollout(criteria):
+    import diffwmr as dw
+
+    setup, options = _tracking_run()
+    q0 = jnp.asarray(setup.q0) + jnp.array([[0.0, 0.0, 0.0], [0.3, -0.2, 1.0], [-0.4, 0.3, -2.5]])
+    args = (setup.model, setup.controller, setup.gains, q0, setup.reference)
+    stored = jax.vmap(
+        lambda r: metrics.scenario_metrics(r, setup.reference, criteria),
+        in_axes=(dw.Rollout(None, 0, 0),),
+    )(dw.simulate(*args, **options))
+    running = dw.simulate(*args, accumulate=metrics.RunningMetrics(criteria), **options).value
+    for name, a, b in zip(metrics.ScenarioMetrics._fields, running, stored):
+        np.testing.assert_allclose(a, b, rtol=1e-12, err_msg=name)
+    # the set-ups exercise both outcomes of success, settling and saturation
+    if criteria.u_max is not None:
+        assert np.any(stored.saturation_time > 0)
+    if criteria.bound == 0.25:
+        assert np.any(stored.diverged) and not np.all(stored.diverged)
