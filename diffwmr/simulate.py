@@ -304,7 +304,8 @@ def simulate(
             with ``init(reference, t0, q0) -> acc``, ``update(acc, reference, k, t, q, u) ->
             acc`` — called after step ``k`` with ``t = t[k+1]``, ``q = q[k+1]`` (the true
             pose) and ``u = u[k]`` — and ``result(acc, dt) -> value``. See
-            :class:`diffwmr.metrics.Running` and :func:`tuning.objectives.cost_accumulator`.
+            :class:`diffwmr.metrics.Running`, :class:`diffwmr.metrics.RunningMetrics` and
+            :func:`tuning.objectives.cost_accumulator`.
 
     Returns:
         :class:`Rollout` with ``t`` (steps+1,), ``q`` (steps+1, 3), ``u`` (steps, 2); batched

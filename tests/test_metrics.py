@@ -203,3 +203,23 @@ def test_running_metrics_equal_the_metrics_of_the_stored_rollout(criteria):
         assert np.any(stored.saturation_time > 0)
     if criteria.bound == 0.25:
         assert np.any(stored.diverged) and not np.all(stored.diverged)
+
+
+def test_accumulated_cost_gradient_matches_finite_differences_with_checkpoints(fd):
+    import diffwmr as dw
+
+    setup, options = _tracking_run(checkpoint_every=70)
+    q0 = jnp.asarray(setup.q0) + jnp.array([0.2, -0.1, 0.4])
+    acc = metrics.Running(fields=("ise_position", "smoothness"))
+
+    def cost(gains):
+        s = dw.simulate(setup.model, setup.controller, gains, q0, setup.reference,
+                        accumulate=acc, **options)  # fmt: skip
+        return s.value.ise_position + 1e-3 * jnp.sum(s.value.smoothness)
+
+    gains = jax.tree_util.tree_map(jnp.asarray, setup.gains)
+    grads = jax.jit(jax.grad(cost))(gains)
+    expected = fd(cost, gains)
+    for g, e in zip(jax.tree_util.tree_leaves(grads), jax.tree_util.tree_leaves(expected)):
+        np.testing.assert_allclose(g, e, rtol=1e-5)
+        assert abs(float(e)) > 1e-8
