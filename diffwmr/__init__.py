@@ -1,13 +1,17 @@
 """diffwmr: differentiable, jitted, vmapped wheeled-mobile-robot simulation and control
 (*Wheeled Mobile Robotics*, Klančar et al., 2017, chapter 3)."""
 
-from diffwmr import controllers, references
-from diffwmr._math import wrap_angle
-from diffwmr.actuators import Actuator
-from diffwmr.controllers import REGISTRY, Controller
-from diffwmr.models import Ackermann, DiffDrive
-from diffwmr.simulate import Noise, Rollout, Setup, Summary, simulate
-from diffwmr.velocity_profile import VelocityProfile, optimal_velocity_profile
+from diffwmr import _xla
+
+_xla.configure()  # before anything below can start JAX's backend
+
+from diffwmr import controllers, references  # noqa: E402
+from diffwmr._math import wrap_angle  # noqa: E402
+from diffwmr.actuators import Actuator  # noqa: E402
+from diffwmr.controllers import REGISTRY, Controller  # noqa: E402
+from diffwmr.models import Ackermann, DiffDrive  # noqa: E402
+from diffwmr.simulate import Noise, Rollout, Setup, Summary, simulate  # noqa: E402
+from diffwmr.velocity_profile import VelocityProfile, optimal_velocity_profile  # noqa: E402
 
 __all__ = [
     "REGISTRY",
