@@ -1,4 +1,6 @@
-"""Costs on one :class:`~diffwmr.Rollout` against its reference (vmap for batches).
+"""Costs on one :class:`~diffwmr.Rollout` against its reference (vmap for batches), and the
+same quantities reduced inside the rollout's scan (:class:`Running`, :class:`RunningMetrics`
+for ``simulate(..., accumulate=...)``), which large batches should prefer.
 
 Integrals are rectangle sums over the samples ``k = 0 … steps`` times ``dt``.
 """
