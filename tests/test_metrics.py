@@ -121,7 +121,8 @@ def test_running_totals_equal_the_metrics_of_the_stored_rollout(checkpoint_every
         np.testing.assert_allclose(getattr(tot, name), value, rtol=1e-12, atol=1e-15, err_msg=name)
     np.testing.assert_allclose(metrics.smoothness(r), jnp.sum(tot.smoothness), rtol=1e-12)
     np.testing.assert_allclose(metrics.effort(r), jnp.sum(tot.effort), rtol=1e-12)
-    np.testing.assert_array_equal(s.q, r.q[-1])
+    # the same law, compiled as another loop: equal to rounding (FMA contraction may differ)
+    np.testing.assert_allclose(s.q, r.q[-1], rtol=1e-13, atol=1e-14)
     assert bool(tot.finite)
 
 
@@ -169,7 +170,7 @@ def test_running_accumulates_only_the_fields_asked_for():
     )
     everything, some = run(metrics.Running()), run(metrics.Running(fields=("ise_position",)))
     assert everything.violation is None  # no u_max, no violation
-    assert some.ise_position == everything.ise_position
+    np.testing.assert_allclose(some.ise_position, everything.ise_position, rtol=1e-13)
     assert all(getattr(some, f) is None for f in metrics.Totals._fields if f != "ise_position")
     with pytest.raises(ValueError, match="fields must be among"):
         run(metrics.Running(fields=("ise",)))
