@@ -304,6 +304,8 @@ def scenario_metrics(rollout, reference, criteria=None):
 class RunningMetrics(NamedTuple):
     """The accumulator of :class:`ScenarioMetrics` for ``simulate(..., accumulate=...)``:
     the same metrics as :func:`scenario_metrics` of the stored run, reduced inside the scan.
+    The errors and finiteness come from :class:`Running`; settling, saturation and success
+    are folded in here.
 
     Attributes:
         criteria: :class:`Criteria` (hashable: ``u_max`` a tuple or ``None``).
@@ -311,35 +313,36 @@ class RunningMetrics(NamedTuple):
 
     criteria: Criteria = Criteria()
 
-    def _sample(self, reference, t, q, late):
+    @property
+    def _totals(self):
+        fields = ("ise_position", "final_position", "final_heading", "max_error", "finite")
+        return Running(fields=fields)
+
+    def _ok(self, t, q, reference, late):
+        """Inside the tolerance, or before the settle time (the success condition)."""
         c = self.criteria
         position, heading = _sample_errors(reference, t, q)
         inside = position <= c.tolerance
         if c.heading_tolerance is not None:
             inside = inside & (jnp.abs(heading) <= c.heading_tolerance)
-        return position, heading, inside | ~late
+        return position, inside | ~late
 
     def init(self, reference, t0, q0):
         c = self.criteria
-        position, heading, ok = self._sample(reference, t0, q0, t0 >= c.settle_time)
+        position, ok = self._ok(t0, q0, reference, t0 >= c.settle_time)
         return {
-            "count": jnp.ones_like(position),
-            "sum_e2": position**2,
-            "max_error": position,
-            "final_position": position,
-            "final_heading": jnp.abs(heading),
+            "totals": self._totals.init(reference, t0, q0),
+            "count": jnp.ones((), position.dtype),  # samples so far (the same for a batch)
             # samples 0 … settled−1 may lie outside the tolerance, none after
             "settled": jnp.where(position <= c.tolerance, 0, 1),
-            "saturated": jnp.zeros_like(position),
+            "saturated": jnp.zeros((), position.dtype),
             "ok": ok,
-            "within": position <= c.bound,
-            "finite": jnp.all(jnp.isfinite(q0)),
         }
 
     def update(self, acc, reference, k, t, q, u):
         c = self.criteria
         late = t >= c.settle_time - 1e-9 * t / (k + 1).astype(t.dtype)
-        position, heading, ok = self._sample(reference, t, q, late)
+        position, ok = self._ok(t, q, reference, late)
         saturated = acc["saturated"]
         if c.u_max is not None:
             hit = (jnp.abs(u[0]) >= c.u_max[0] * (1.0 - 1e-9)) | (
@@ -347,29 +350,23 @@ class RunningMetrics(NamedTuple):
             )
             saturated = saturated + hit
         return {
+            "totals": self._totals.update(acc["totals"], reference, k, t, q, u),
             "count": acc["count"] + 1.0,
-            "sum_e2": acc["sum_e2"] + position**2,
-            "max_error": jnp.maximum(acc["max_error"], position),
-            "final_position": position,
-            "final_heading": jnp.abs(heading),
             "settled": jnp.where(position <= c.tolerance, acc["settled"], k + 2),
             "saturated": saturated,
             "ok": acc["ok"] & ok,
-            "within": acc["within"] & (position <= c.bound),
-            "finite": acc["finite"]
-            & jnp.all(jnp.isfinite(q))
-            & jnp.isfinite(u[0])
-            & jnp.isfinite(u[1]),
         }
 
     def result(self, acc, dt):
-        gone = ~acc["finite"] | ~acc["within"]
-        outside_at_end = ~(acc["final_position"] <= self.criteria.tolerance)
+        totals = self._totals.result(acc["totals"], dt)
+        # max_error is NaN for a NaN pose, and a comparison with NaN is False
+        gone = ~totals.finite | ~(totals.max_error <= self.criteria.bound)
+        outside_at_end = ~(totals.final_position <= self.criteria.tolerance)
         return ScenarioMetrics(
-            rms_error=jnp.sqrt(acc["sum_e2"] / acc["count"]),
-            max_error=acc["max_error"],
-            final_position_error=acc["final_position"],
-            final_heading_error=acc["final_heading"],
+            rms_error=jnp.sqrt(totals.ise_position / (dt * acc["count"])),
+            max_error=totals.max_error,
+            final_position_error=totals.final_position,
+            final_heading_error=totals.final_heading,
             settling_time=jnp.where(outside_at_end, jnp.inf, acc["settled"] * dt),
             saturation_time=acc["saturated"] * dt,
             success=~gone & acc["ok"],

@@ -96,8 +96,6 @@ def _study_fn(setup, spec, criteria, chunk, mesh):
     scenarios = NamedSharding(mesh, P("scenarios"))
     # The metrics are reduced inside the rollout's scan: storing (steps, chunk) trajectories
     # and reducing them afterwards cost more than simulating them.
-    if criteria.u_max is not None:
-        criteria = criteria._replace(u_max=tuple(float(x) for x in np.ravel(criteria.u_max)))
     accumulate = RunningMetrics(criteria)
 
     def chunk_fn(gains, seed, start):
@@ -112,12 +110,15 @@ def _study_fn(setup, spec, criteria, chunk, mesh):
 
 
 def _criteria_for(criteria, spec, setup):
-    """``criteria`` with ``u_max`` taken from the actuator in use when not given."""
+    """``criteria`` with ``u_max`` taken from the actuator in use when not given, as a tuple
+    (the criteria are static, hence hashable, in the compiled study)."""
     criteria = Criteria() if criteria is None else criteria
-    if criteria.u_max is None:
+    u_max = criteria.u_max
+    if u_max is None:
         actuator = spec.actuator or setup.options.get("actuator")
-        if actuator is not None and actuator.u_max is not None:
-            criteria = criteria._replace(u_max=tuple(np.asarray(actuator.u_max, float).tolist()))
+        u_max = None if actuator is None else actuator.u_max
+    if u_max is not None:
+        criteria = criteria._replace(u_max=tuple(np.ravel(np.asarray(u_max, float)).tolist()))
     return criteria
 
 
