@@ -44,12 +44,18 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.sharding import Mesh, NamedSharding
+from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from diffwmr.actuators import Actuator
 from diffwmr.metrics import Criteria, RunningMetrics, ScenarioMetrics, errors
-from diffwmr.scenarios import ScenarioSpec, check, sample_one, simulate_scenario
+from diffwmr.scenarios import (
+    ScenarioSpec,
+    check,
+    sample_one,
+    scenario_sharding,
+    simulate_scenario,
+)
 
 METRICS = tuple(f for f in ScenarioMetrics._fields if f not in ("success", "diverged"))
 """The continuous per-scenario metrics that summaries describe."""
@@ -86,14 +92,9 @@ class Result(NamedTuple):
         return summarize(self, confidence, alpha)
 
 
-def _mesh(devices):
-    devices = jax.devices() if devices is None else list(devices)
-    return Mesh(np.array(devices), ("scenarios",))
-
-
-def _study_fn(setup, spec, criteria, chunk, mesh):
-    """A jitted ``(gains, seed, start) -> ScenarioMetrics`` of scenarios ``start … +chunk``."""
-    scenarios = NamedSharding(mesh, P("scenarios"))
+def _study_fn(setup, spec, criteria, chunk, scenarios):
+    """A jitted ``(gains, seed, start) -> ScenarioMetrics`` of scenarios ``start … +chunk``,
+    sharded as ``scenarios``."""
     # The metrics are reduced inside the rollout's scan: storing (steps, chunk) trajectories
     # and reducing them afterwards cost more than simulating them.
     accumulate = RunningMetrics(criteria)
@@ -106,7 +107,7 @@ def _study_fn(setup, spec, criteria, chunk, mesh):
         return jax.vmap(run)(batch)
 
     # replicated outputs: every process of a multi-host run can read all of them
-    return jax.jit(chunk_fn, out_shardings=NamedSharding(mesh, P()))
+    return jax.jit(chunk_fn, out_shardings=NamedSharding(scenarios.mesh, P()))
 
 
 def _criteria_for(criteria, spec, setup):
@@ -141,12 +142,12 @@ class Study:
         check(spec, setup)
         self.setup, self.n, self.seed = setup, int(n), int(seed)
         self.criteria = _criteria_for(criteria, spec, setup)
-        mesh = _mesh(devices)
-        n_dev = mesh.devices.size
+        sharding = scenario_sharding(devices)
+        n_dev = sharding.mesh.devices.size
         # equal chunks (little padding in the last), each a multiple of the device count
         per_chunk = math.ceil(self.n / math.ceil(self.n / chunk_size))
         self.chunk = n_dev * math.ceil(per_chunk / n_dev)
-        self.fn = _study_fn(setup, spec, self.criteria, self.chunk, mesh)
+        self.fn = _study_fn(setup, spec, self.criteria, self.chunk, sharding)
 
     def __call__(self, gains=None, progress=False):
         from tqdm.auto import tqdm

@@ -21,6 +21,8 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.sharding import Mesh, NamedSharding
+from jax.sharding import PartitionSpec as P
 
 from diffwmr.actuators import Actuator, Delay
 from diffwmr.models import DiffDrive
@@ -239,6 +241,22 @@ def sample(spec, setup, seed, n, start=0):
     check(spec, setup)
     indices = jnp.arange(start, start + n)
     return jax.jit(jax.vmap(lambda i: sample_one(spec, setup, seed, i)))(indices)
+
+
+def scenario_sharding(devices=None):
+    """The sharding of a scenario batch along its leading axis over a 1-D mesh (axis
+    ``"scenarios"``) of ``devices`` (default: ``jax.devices()``, every host's)."""
+    devices = jax.devices() if devices is None else list(devices)
+    return NamedSharding(Mesh(np.array(devices), ("scenarios",)), P("scenarios"))
+
+
+def shard(batch, sharding):
+    """``batch`` (a batched :class:`Scenario`, or any pytree of batched arrays) constrained
+    to ``sharding`` inside a traced function: each device simulates its share of the
+    scenarios. The leading axis need not divide evenly."""
+    return jax.tree_util.tree_map(
+        lambda x: jax.lax.with_sharding_constraint(x, sharding) if jnp.ndim(x) else x, batch
+    )
 
 
 def simulate_scenario(setup, gains, scenario, accumulate=None):
