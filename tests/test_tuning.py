@@ -1,6 +1,11 @@
 """Tuning building blocks: parametrisations, swarm, gradient tuner, guarded objectives."""
 
 import math
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
 from typing import NamedTuple
 
 import jax
@@ -210,11 +215,12 @@ def short_setup(steps=150):
     return book.example("3.9")._replace(steps=steps)
 
 
-def test_divergent_scenarios_cost_the_penalty_with_zero_finite_gradient():
+@pytest.mark.parametrize("mode", ["forward", "reverse"])
+def test_divergent_scenarios_cost_the_penalty_with_zero_finite_gradient(mode):
     setup = short_setup()
     batch = scenarios.sample(scenarios.ScenarioSpec(q0_box=(0.2, 0.2, 0.3)), setup, 0, 4)
     objective = objectives.Objective()
-    costs = objectives.batch_costs(setup, objective)
+    costs = objectives.batch_costs(setup, objective, gradient=mode)
     total = lambda g: jnp.sum(costs(g, batch))  # noqa: E731
     # K_x Ts ≫ 2: the discrete loop explodes to inf/NaN within the horizon
     wild = TrackingGains(zeta=jnp.asarray(400.0), g=jnp.asarray(85.0))
@@ -230,15 +236,46 @@ def test_divergent_scenarios_cost_the_penalty_with_zero_finite_gradient():
     assert float(objectives.aggregate(mixed, "mean")) > 300.0
 
 
-def test_objective_gradient_matches_finite_differences(fd):
+@pytest.mark.parametrize("mode", objectives.GRADIENT_MODES)
+def test_objective_gradient_matches_finite_differences(fd, mode):
     setup = short_setup(100)
     spec = scenarios.ScenarioSpec(q0_box=(0.2, 0.2, 0.3))
     batch = scenarios.sample(spec, setup, 1, 3)
     objective = objectives.Objective(ise_heading=0.1, itae_position=0.1, smoothness=1e-4)
     p = parametrize.parametrize(setup.gains, {"zeta": (0.1, 10.0, "log"), "g": (1.0, 1e3, "log")})
-    J = jax.jit(lambda th: objectives.objective_fn(setup, objective, batch)(p.gains(th)))
+    J_mode = objectives.objective_fn(setup, objective, batch, gradient=mode)
+    J = jax.jit(lambda th: J_mode(p.gains(th)))
     theta = p.theta(setup.gains)
     np.testing.assert_allclose(jax.grad(J)(theta), fd(J, theta), rtol=1e-5)
+
+
+def test_forward_and_reverse_gradients_agree_with_a_partly_divergent_batch():
+    setup = short_setup()
+    batch = scenarios.sample(scenarios.ScenarioSpec(q0_box=(0.2, 0.2, 0.3)), setup, 2, 6)
+    # a bound that some perturbed starts escape: costs mix penalties and regular values
+    objective = objectives.Objective(ise_heading=0.1, smoothness=1e-4, bound=0.2)
+    grads = {}
+    for mode in ("forward", "reverse"):
+        total = lambda g, mode=mode: jnp.sum(  # noqa: E731
+            objectives.batch_costs(setup, objective, mode)(g, batch)
+        )
+        value, grads[mode] = jax.jit(jax.value_and_grad(total))(setup.gains)
+        assert objective.divergence_cost < float(value) < 6 * objective.divergence_cost
+    for leaf_f, leaf_r in zip(grads["forward"], grads["reverse"]):
+        assert float(leaf_f) != 0.0
+        np.testing.assert_allclose(leaf_f, leaf_r, rtol=1e-10)
+
+
+def test_auto_gradient_is_forward_mode_for_few_float_gains_only():
+    few = TrackingGains(zeta=jnp.asarray(0.9), g=jnp.asarray(85.0))
+    many = {"w": jnp.zeros(objectives.FORWARD_MODE_MAX_GAINS + 1)}
+    assert objectives._forward_mode("auto", few)
+    assert not objectives._forward_mode("auto", many)
+    assert not objectives._forward_mode("auto", {"n": jnp.asarray(3)})
+    assert objectives._forward_mode("forward", many)
+    assert not objectives._forward_mode("reverse", few)
+    with pytest.raises(ValueError, match="gradient must be one of"):
+        objectives.scenario_cost(short_setup(), objectives.Objective(), gradient="adjoint")
 
 
 def test_scenario_sets_are_disjoint_and_fixed_by_the_seed():
@@ -286,3 +323,40 @@ def test_costs_are_measured_against_the_scenarios_own_reference():
     r = scenarios.simulate_scenario(setup, setup.gains, one)
     np.testing.assert_allclose(costs[0], metrics.ise(r, one.reference), rtol=1e-10)
     assert abs(float(metrics.ise(r, setup.reference)) - float(costs[0])) > 1e-3
+
+
+SHARDED_SCRIPT = textwrap.dedent(
+    """
+    import jax, numpy as np
+    jax.config.update("jax_enable_x64", True)
+    assert jax.device_count() == 2, jax.devices()
+    from tests.test_tuning import sharded_problem
+    value, grad = sharded_problem()
+    np.save(OUT, np.array([value, *grad]))
+    """
+)
+
+
+def sharded_problem(devices=None):
+    """Value and gradient of an objective over 7 scenarios (uneven over 2 devices)."""
+    setup = short_setup()
+    batch = scenarios.sample(scenarios.ScenarioSpec(q0_box=(0.2, 0.2, 0.3)), setup, 3, 7)
+    objective = objectives.Objective(ise_heading=0.1, aggregate="cvar", alpha=0.6)
+    J = objectives.objective_fn(setup, objective, batch, devices=devices)
+    value, grad = jax.jit(jax.value_and_grad(J))(setup.gains)
+    return float(value), [float(g) for g in grad]
+
+
+def test_objective_sharded_over_two_devices_equals_one(tmp_path):
+    out = tmp_path / "two.npy"
+    root = Path(__file__).resolve().parents[1]
+    env = dict(
+        os.environ,
+        XLA_FLAGS="--xla_force_host_platform_device_count=2",
+        JAX_PLATFORMS="cpu",
+        PYTHONPATH=str(root),
+    )
+    script = SHARDED_SCRIPT.replace("OUT", repr(str(out)))
+    subprocess.run([sys.executable, "-c", script], env=env, cwd=root, check=True, timeout=300)
+    value, grad = sharded_problem(devices=jax.devices()[:1])
+    np.testing.assert_allclose(np.load(out), [value, *grad], rtol=1e-12)

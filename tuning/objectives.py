@@ -21,6 +21,7 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.flatten_util import ravel_pytree
 
 from diffwmr import metrics, scenarios
 
@@ -120,13 +121,26 @@ def terms(objective, totals):
     return cost, ~inside | ~totals.finite | ~jnp.isfinite(cost)
 
 
-def scenario_cost(setup, objective):
+GRADIENT_MODES = ("auto", "forward", "reverse")
+FORWARD_MODE_MAX_GAINS = 8  # "auto": forward mode up to this many gain elements
+
+
+def scenario_cost(setup, objective, gradient="auto"):
     """``cost(gains, scenario) -> scalar``: the guarded cost of ``setup`` in one scenario.
 
     Divergent scenarios cost ``objective.divergence_cost`` with an exactly zero gradient;
     the gradient of a regular one is the plain gradient (non-finite entries set to 0).
+
+    ``gradient`` picks how that gradient is computed when the cost is reverse-differentiated
+    (``jax.grad``): ``"forward"`` pushes one tangent per gain element through the rollout's
+    scan alongside the value (no per-step residuals stored: memory flat in the horizon, and
+    ≈ 3× cheaper than reverse mode for 2 gains on the CPU), ``"reverse"`` runs the scan's
+    adjoint; ``"auto"`` is forward mode for at most :data:`FORWARD_MODE_MAX_GAINS` gain
+    elements, all floating point, and reverse mode otherwise.
     """
     check_objective(objective)
+    if gradient not in GRADIENT_MODES:
+        raise ValueError(f"gradient must be one of {GRADIENT_MODES}, got {gradient!r}")
     accumulate = cost_accumulator(objective)
 
     def raw(gains, scenario):
@@ -140,7 +154,10 @@ def scenario_cost(setup, objective):
         return jnp.where(diverged, objective.divergence_cost, value)
 
     def fwd(gains, scenario):
-        (value, diverged), grads = jax.value_and_grad(raw, has_aux=True)(gains, scenario)
+        if _forward_mode(gradient, gains):
+            (value, diverged), grads = _value_and_grad_forward(raw, gains, scenario)
+        else:
+            (value, diverged), grads = jax.value_and_grad(raw, has_aux=True)(gains, scenario)
         # select, not multiply: a NaN or inf gradient of a divergent run becomes exactly 0
         grads = jax.tree_util.tree_map(
             lambda g: jnp.where(diverged | ~jnp.isfinite(g), 0.0, g), grads
@@ -153,6 +170,30 @@ def scenario_cost(setup, objective):
 
     cost.defvjp(fwd, bwd)
     return cost
+
+
+def _forward_mode(gradient, gains):
+    """Whether ``gains`` get their gradient by forward mode (see :func:`scenario_cost`)."""
+    if gradient != "auto":
+        return gradient == "forward"
+    leaves = [jnp.asarray(x) for x in jax.tree_util.tree_leaves(gains)]
+    size = sum(x.size for x in leaves)
+    inexact = all(jnp.issubdtype(x.dtype, jnp.inexact) for x in leaves)
+    return inexact and 0 < size <= FORWARD_MODE_MAX_GAINS
+
+
+def _value_and_grad_forward(raw, gains, scenario):
+    """``((value, diverged), ∂value/∂gains)`` of ``raw(gains, scenario)`` by forward mode:
+    the rollout runs once, with one tangent per gain element (the unit vectors) vmapped
+    alongside it."""
+    flat, unravel = ravel_pytree(gains)
+
+    def push(tangent):
+        return jax.jvp(lambda x: raw(unravel(x), scenario), (flat,), (tangent,), has_aux=True)
+
+    units = jnp.eye(flat.size, dtype=flat.dtype)
+    value, slopes, diverged = jax.vmap(push, out_axes=(None, 0, None))(units)
+    return (value, diverged), unravel(slopes)
 
 
 def _zero_cotangent(tree):
@@ -182,18 +223,23 @@ def _tail(n, alpha):
     return max(1, math.ceil((1.0 - alpha) * n - 1e-9))
 
 
-def batch_costs(setup, objective):
-    """``costs(gains, batch) -> (n,)``: the guarded cost of every scenario of a batch."""
-    cost = scenario_cost(setup, objective)
+def batch_costs(setup, objective, gradient="auto"):
+    """``costs(gains, batch) -> (n,)``: the guarded cost of every scenario of a batch
+    (``gradient``: see :func:`scenario_cost`)."""
+    cost = scenario_cost(setup, objective, gradient)
     return jax.vmap(cost, in_axes=(None, 0))
 
 
-def objective_fn(setup, objective, batch):
-    """``J(gains) -> scalar``: the aggregated cost of ``gains`` over the scenario ``batch``."""
-    costs = batch_costs(setup, objective)
+def objective_fn(setup, objective, batch, gradient="auto", devices=None):
+    """``J(gains) -> scalar``: the aggregated cost of ``gains`` over the scenario ``batch``,
+    sharded along the scenarios over ``devices`` (default: ``jax.devices()``; see
+    :func:`~diffwmr.scenarios.scenario_sharding`). ``gradient``: see :func:`scenario_cost`."""
+    costs = batch_costs(setup, objective, gradient)
+    sharding = scenarios.scenario_sharding(devices)
 
     def J(gains):
-        return aggregate(costs(gains, batch), objective.aggregate, objective.alpha)
+        per_scenario = costs(gains, scenarios.shard(batch, sharding))
+        return aggregate(per_scenario, objective.aggregate, objective.alpha)
 
     return J
 
