@@ -7,6 +7,7 @@ _xla.configure()  # before anything below can start JAX's backend
 
 from diffwmr import controllers, references  # noqa: E402
 from diffwmr._math import wrap_angle  # noqa: E402
+from diffwmr._xla import use_every_core  # noqa: E402
 from diffwmr.actuators import Actuator  # noqa: E402
 from diffwmr.controllers import REGISTRY, Controller  # noqa: E402
 from diffwmr.models import Ackermann, DiffDrive  # noqa: E402
@@ -28,6 +29,7 @@ __all__ = [
     "optimal_velocity_profile",
     "references",
     "simulate",
+    "use_every_core",
     "wrap_angle",
 ]
 __version__ = "0.1.0"

@@ -1,4 +1,5 @@
-"""XLA:CPU setting applied when diffwmr is imported (before JAX starts its backend).
+"""XLA:CPU settings: one applied when diffwmr is imported (before JAX starts its backend),
+one the command line applies (:func:`use_every_core`).
 
 XLA:CPU runs a ``while`` loop kernel by kernel — one launch per fusion per step, ≈ 1 µs each —
 unless the loop's state is smaller than ``xla_cpu_small_while_loop_byte_threshold``; then the
@@ -11,6 +12,12 @@ not what they compute.
 The flag goes into ``XLA_FLAGS`` only if that does not already set
 ``xla_backend_extra_options``, and not at all with ``DIFFWMR_XLA_FLAGS=0``. It has no effect
 if JAX's backend was started before diffwmr was imported.
+
+A loop compiled as one kernel runs on one thread. :func:`use_every_core` asks XLA:CPU for one
+device per usable core, so that scenario batches sharded over ``jax.devices()`` (tuning
+objectives, Monte Carlo studies) run on every core: ≈ 1.7× on 2 cores
+(experiments/bench/NOTES.md). The ``diffwmr`` command does it; it is not done on import,
+because it changes ``jax.devices()`` for the whole process.
 """
 
 from __future__ import annotations
@@ -29,3 +36,30 @@ def configure(environ=os.environ):
     if environ.get("DIFFWMR_XLA_FLAGS", "1") == "0" or "xla_backend_extra_options" in flags:
         return
     environ["XLA_FLAGS"] = f"{flags} {FLAG}".strip()
+
+
+DEVICE_COUNT = "xla_force_host_platform_device_count"
+
+
+def use_every_core(environ=os.environ, cores=None):
+    """Ask XLA:CPU for one device per usable CPU core (``cores``, default: this process's
+    CPU affinity) by adding ``--xla_force_host_platform_device_count`` to ``XLA_FLAGS``,
+    unless ``XLA_FLAGS`` sets a device count or ``DIFFWMR_XLA_FLAGS=0``. Call it before
+    anything runs on JAX; later it could not take effect and raises RuntimeError. Returns
+    the device count asked for, or None. GPU and TPU back ends are unaffected."""
+    from jax._src import xla_bridge
+
+    if xla_bridge.backends_are_initialized():
+        raise RuntimeError(
+            "use_every_core() must be called before JAX starts its backend "
+            "(before the first JAX computation of the process)"
+        )
+    flags = environ.get("XLA_FLAGS", "")
+    if environ.get("DIFFWMR_XLA_FLAGS", "1") == "0" or DEVICE_COUNT in flags:
+        return None
+    if cores is None:
+        cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    if not cores or cores < 2:
+        return None
+    environ["XLA_FLAGS"] = f"{flags} --{DEVICE_COUNT}={cores}".strip()
+    return cores

@@ -6,6 +6,8 @@ import argparse
 import sys
 from pathlib import Path
 
+from diffwmr import _xla
+
 COMMANDS = {}
 
 
@@ -228,5 +230,12 @@ def main(argv=None):
     return 0
 
 
-if __name__ == "__main__":
+def entry():
+    """The ``diffwmr`` command: every CPU core in use (one XLA:CPU device each, see
+    :func:`diffwmr._xla.use_every_core`), then :func:`main`."""
+    _xla.use_every_core()
     sys.exit(main())
+
+
+if __name__ == "__main__":
+    entry()

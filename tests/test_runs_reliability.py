@@ -70,7 +70,16 @@ def killed_and_whole(tmp_path_factory):
     config = base / "small.toml"
     config.write_text(SMALL)
     killed, whole = base / "killed", base / "whole"
-    env = dict(os.environ, JAX_ENABLE_X64="1", JAX_PLATFORMS="cpu", PYTHONPATH=str(ROOT))
+    # the command would give itself a CPU device per core; this process has one, and the
+    # resumed run must end bit for bit where this one does (sums over scenarios sharded
+    # over two devices are added in another order)
+    env = dict(
+        os.environ,
+        JAX_ENABLE_X64="1",
+        JAX_PLATFORMS="cpu",
+        PYTHONPATH=str(ROOT),
+        XLA_FLAGS="--xla_force_host_platform_device_count=1",
+    )
     argv = [sys.executable, "-m", "diffwmr.cli", "tune", "--config", str(config)]
     proc = subprocess.Popen(
         [*argv, "--out", str(killed), "--no-progress"],

@@ -1,6 +1,8 @@
-"""The XLA:CPU setting diffwmr applies on import (diffwmr._xla)."""
+"""The XLA:CPU settings diffwmr applies on import and on the command line (diffwmr._xla)."""
 
 import os
+
+import pytest
 
 from diffwmr import _xla
 
@@ -24,3 +26,28 @@ def test_user_extra_options_and_the_opt_out_are_respected():
 
 def test_importing_diffwmr_configured_this_process():
     assert "xla_cpu_small_while_loop_byte_threshold" in os.environ.get("XLA_FLAGS", "")
+
+
+def test_every_core_gets_a_cpu_device_unless_the_user_chose(monkeypatch):
+    from jax._src import xla_bridge
+
+    # as in a process that has not run anything on JAX yet (this one has)
+    monkeypatch.setattr(xla_bridge, "backends_are_initialized", lambda: False)
+    env = {"XLA_FLAGS": _xla.FLAG}
+    assert _xla.use_every_core(env, cores=4) == 4
+    assert env["XLA_FLAGS"] == f"{_xla.FLAG} --xla_force_host_platform_device_count=4"
+    mine = {"XLA_FLAGS": "--xla_force_host_platform_device_count=1"}
+    assert _xla.use_every_core(mine, cores=4) is None
+    assert mine == {"XLA_FLAGS": "--xla_force_host_platform_device_count=1"}
+    off = {"DIFFWMR_XLA_FLAGS": "0"}
+    assert _xla.use_every_core(off, cores=4) is None and off == {"DIFFWMR_XLA_FLAGS": "0"}
+    one = {}
+    assert _xla.use_every_core(one, cores=1) is None and one == {}
+
+
+def test_every_core_is_refused_once_the_backend_runs(monkeypatch):
+    from jax._src import xla_bridge
+
+    monkeypatch.setattr(xla_bridge, "backends_are_initialized", lambda: True)
+    with pytest.raises(RuntimeError, match="before JAX starts its backend"):
+        _xla.use_every_core({}, cores=4)
