@@ -97,6 +97,9 @@ def throughput(n, repeats):
     result = study()  # compiles
     first = result.seconds
     jax_s = min(study().seconds for _ in range(repeats))
+    one_device = mc.Study(setup, spec, n, 0, crit, 8192, jax.devices()[:1])
+    one_device()
+    jax_one_s = min(one_device().seconds for _ in range(repeats))
 
     s = jax.device_get(sample(spec, setup, 0, n))
     args = dict(
@@ -126,6 +129,7 @@ def throughput(n, repeats):
         n=n,
         steps=steps,
         jax_s=jax_s,
+        jax_one_s=jax_one_s,
         jax_first_s=first,
         numpy_s=min(np_s),
         jax_rate=n * steps / jax_s,
@@ -166,11 +170,15 @@ def main(argv=None):
     args = p.parse_args(argv)
     if args.child:
         return memory_child(*args.child)
+    import diffwmr
+
+    diffwmr.use_every_core()  # as the diffwmr command does (before JAX starts)
     import jax
 
     tp = throughput(args.n, args.repeats)
     mem = [(memory(n, 8192), memory(n, n)) for n in args.memory_n]
     host = f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPU cores"
+    n_steps = tp["n"] * tp["steps"]
     lines = [
         "# Monte Carlo benchmark (`python -m experiments.bench.montecarlo`)",
         "",
@@ -183,7 +191,10 @@ def main(argv=None):
         "|---|---:|---:|---:|",
         f"| NumPy, vectorised over scenarios | {tp['numpy_s']:.2f} | "
         f"{tp['numpy_rate']:.3g} | 1.0 |",
-        f"| diffwmr.montecarlo.run (jit, chunks of 8192) | {tp['jax_s']:.2f} | "
+        f"| diffwmr.montecarlo.run (jit, chunks of 8192), 1 CPU device | {tp['jax_one_s']:.2f} | "
+        f"{n_steps / tp['jax_one_s']:.3g} | {tp['numpy_s'] / tp['jax_one_s']:.1f} |",
+        f"| diffwmr.montecarlo.run (jit, chunks of 8192), sharded over {jax.device_count()} "
+        f"CPU devices (the `diffwmr` command's default) | {tp['jax_s']:.2f} | "
         f"{tp['jax_rate']:.3g} | {tp['jax_rate'] / tp['numpy_rate']:.1f} |",
         "",
         f"First call including compilation: {tp['jax_first_s']:.2f} s. Largest difference of "

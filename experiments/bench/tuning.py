@@ -25,6 +25,9 @@ from pathlib import Path
 
 import jax
 
+import diffwmr  # noqa: E402
+
+diffwmr.use_every_core()  # as the diffwmr command does: one CPU device per core
 jax.config.update("jax_enable_x64", True)
 
 import jax.numpy as jnp  # noqa: E402
@@ -134,18 +137,24 @@ def bench_swarms(setup, batch, objective, param, particles, generations, rounds)
     score = jax.jit(fitness)
     fns, compile_s, missing = {}, {}, []
 
-    # ours: one lax.scan over the generations
+    # ours: one lax.scan over the generations, the scenarios sharded over every device
+    # (the objective's default) and over one device
     swarm = pso.pso(particles, lower, upper)
     params = pso.PSOParams(W, C1, C2)
     k_init, k_run = jax.random.split(jax.random.key(0))
+    J_one = objectives.objective_fn(setup, objective, batch, devices=jax.devices()[:1])
+    fitness_one = jax.vmap(lambda b: J_one(param.gains_from_box(b)))
 
-    def ours():
+    def ours(fitness=fitness):
         state = swarm.init(k_init, params)
         state, _ = pso.run(swarm, params, fitness, k_run, state, generations)
         return state.global_position
 
-    ours_name = "diffwmr + tuning.pso (jit, lax.scan)"
+    ours_name = f"diffwmr + tuning.pso (jit, lax.scan), {jax.device_count()} CPU devices"
     fns[ours_name], compile_s[ours_name] = compiled(ours)
+    if jax.device_count() > 1:
+        name = "diffwmr + tuning.pso (jit, lax.scan), 1 CPU device"
+        fns[name], compile_s[name] = compiled(lambda: ours(fitness_one))
 
     # evosax PSO, same fitness, ask/tell in a lax.scan; evosax has no bounds: we clip
     try:
@@ -212,14 +221,22 @@ def bench_swarms(setup, batch, objective, param, particles, generations, rounds)
 def bench_gradient(setup, batch, objective, param, steps, rounds):
     from scipy.optimize import minimize
 
-    J = objectives.objective_fn(setup, objective, batch)
-    loss = lambda th: J(param.gains(th))  # noqa: E731
-    settings = gradient.GradientSettings(steps=steps, learning_rate=0.05, chunk=steps, patience=0)
-    tuner = gradient.gradient_tuner(loss, settings)
-    state0 = tuner.init(param.theta(setup.gains))
-    start = time.perf_counter()
-    tuner.run.lower(state0, steps).compile()
-    compile_ours = time.perf_counter() - start
+    fns, compile_s, work, results = {}, {}, {}, {}
+    for mode in ("forward", "reverse"):
+        J = objectives.objective_fn(setup, objective, batch, gradient=mode)
+        settings = gradient.GradientSettings(
+            steps=steps, learning_rate=0.05, chunk=steps, patience=0
+        )
+        tuner = gradient.gradient_tuner(lambda th, J=J: J(param.gains(th)), settings)
+        state0 = tuner.init(param.theta(setup.gains))
+        start = time.perf_counter()
+        tuner.run.lower(state0, steps).compile()
+        name = f"diffwmr + tuning.gradient (Adam, {steps} steps, {mode}-mode gradients)"
+        compile_s[name] = time.perf_counter() - start
+        fns[name] = lambda tuner=tuner, state0=state0: tuner.run(state0, steps)[0]
+        work[name] = f"{steps} value+grad"
+        results[name] = tuner.result
+    ours_name = next(iter(fns))
     f_np = NumpyObjective(setup, batch, objective)
     lower, upper = param.box_bounds
     box0 = np.asarray(param.box(setup.gains))
@@ -232,26 +249,18 @@ def bench_gradient(setup, batch, objective, param, steps, rounds):
             bounds=list(zip(lower, upper)),
         )
 
-    ours_name = f"diffwmr + tuning.gradient (Adam, {steps} steps, value_and_grad)"
     sp_name = "scipy L-BFGS-B, finite differences, NumPy simulation"
-    fns = {ours_name: lambda: tuner.run(state0, steps)[0], sp_name: scipy_run}
+    fns[sp_name], compile_s[sp_name] = scipy_run, 0.0
     times, out = interleaved(fns, rounds)
+    J = objectives.objective_fn(setup, objective, batch)
     box_score = jax.jit(lambda b: J(param.gains_from_box(b)))
-    theta, _ = tuner.result(out[ours_name])
-    rows = {
-        ours_name: (
-            times[ours_name],
-            float(box_score(param.box_of_theta(theta))),
-            compile_ours,
-            f"{steps} value+grad",
-        ),
-        sp_name: (
-            times[sp_name],
-            float(box_score(jnp.asarray(out[sp_name].x))),
-            0.0,
-            f"{out[sp_name].nfev} evaluations",
-        ),
+    scores = {
+        name: float(box_score(param.box_of_theta(result(out[name])[0])))
+        for name, result in results.items()
     }
+    scores[sp_name] = float(box_score(jnp.asarray(out[sp_name].x)))
+    work[sp_name] = f"{out[sp_name].nfev} evaluations"
+    rows = {name: (times[name], scores[name], compile_s[name], work[name]) for name in fns}
     return rows, times[ours_name]
 
 
@@ -272,8 +281,10 @@ def main(argv=None):
         "# Tuning benchmarks",
         "",
         f"Example 3.9 law, {n} perturbed starts × {setup.steps} steps, float64, "
-        f"{platform.processor() or platform.machine()}, {jax.device_count()} "
-        f"{jax.default_backend()} device(s), jax {jax.__version__}. "
+        f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores as "
+        f"{jax.device_count()} {jax.default_backend()} device(s) (one per core, as the "
+        f"`diffwmr` command sets up; the objective shards its scenarios over them), "
+        f"jax {jax.__version__}. "
         f"Book gains (ζ = 0.9, g = 85): cost {book_cost:.6g}. Load average during the run "
         f"{os.getloadavg()[0]:.1f} (the machine is shared): each time is the best of "
         f"{rounds} interleaved rounds.",
