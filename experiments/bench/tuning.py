@@ -208,7 +208,7 @@ def bench_swarms(setup, batch, objective, param, particles, generations, rounds)
 
     times, out = interleaved(fns, rounds)
     rows = {
-        name: (times[name], float(score(jnp.asarray(out[name])[None])[0]), compile_s[name])
+        name: (times[name], float(score(np.asarray(out[name])[None])[0]), compile_s[name])
         for name in fns
     }
     rows.update(dict.fromkeys(missing))
@@ -255,7 +255,7 @@ def bench_gradient(setup, batch, objective, param, steps, rounds):
     J = objectives.objective_fn(setup, objective, batch)
     box_score = jax.jit(lambda b: J(param.gains_from_box(b)))
     scores = {
-        name: float(box_score(param.box_of_theta(result(out[name])[0])))
+        name: float(box_score(param.box_of_theta(np.asarray(result(out[name])[0]))))
         for name, result in results.items()
     }
     scores[sp_name] = float(box_score(jnp.asarray(out[sp_name].x)))
