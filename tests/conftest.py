@@ -30,3 +30,26 @@ def fd():
         return jax.tree_util.tree_unflatten(treedef, grads)
 
     return grad_fd
+
+
+@pytest.fixture
+def on_cpu_devices():
+    """``run(script, n)``: run the Python ``script`` in a fresh process whose XLA:CPU has
+    ``n`` devices, from the repository root (``tests`` importable)."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+
+    def run(script, n):
+        env = dict(
+            os.environ,
+            XLA_FLAGS=f"--xla_force_host_platform_device_count={n}",
+            JAX_PLATFORMS="cpu",
+            PYTHONPATH=str(root),
+        )
+        subprocess.run([sys.executable, "-c", script], env=env, cwd=root, check=True, timeout=300)
+
+    return run

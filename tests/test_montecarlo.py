@@ -2,11 +2,7 @@
 
 import json
 import math
-import os
-import subprocess
-import sys
 import textwrap
-from pathlib import Path
 from typing import NamedTuple
 
 import jax
@@ -21,7 +17,6 @@ from diffwmr.controllers.base import Controller
 from diffwmr.metrics import Criteria
 from diffwmr.scenarios import ScenarioSpec, sample
 
-ROOT = Path(__file__).resolve().parents[1]
 SETUP = book.example("3.9")._replace(steps=40)
 SPEC = ScenarioSpec(
     q0_box=(0.1, 0.1, 0.5),
@@ -141,16 +136,9 @@ SHARD_SCRIPT = textwrap.dedent(
 )
 
 
-def test_four_devices_give_the_numbers_of_one(tmp_path):
+def test_four_devices_give_the_numbers_of_one(tmp_path, on_cpu_devices):
     out = tmp_path / "four.npz"
-    env = dict(
-        os.environ,
-        XLA_FLAGS="--xla_force_host_platform_device_count=4",
-        JAX_PLATFORMS="cpu",
-        PYTHONPATH=str(ROOT),
-    )
-    script = SHARD_SCRIPT.replace("OUT", repr(str(out)))
-    subprocess.run([sys.executable, "-c", script], env=env, cwd=ROOT, check=True, timeout=300)
+    on_cpu_devices(SHARD_SCRIPT.replace("OUT", repr(str(out))), 4)
     four = np.load(out)
     one = mc.run(SETUP, SPEC, n=37, seed=5, criteria=CRIT, chunk_size=16, devices=jax.devices()[:1])
     np.testing.assert_array_equal(four["success"], one.success)

@@ -1,11 +1,7 @@
 """Tuning building blocks: parametrisations, swarm, gradient tuner, guarded objectives."""
 
 import math
-import os
-import subprocess
-import sys
 import textwrap
-from pathlib import Path
 from typing import NamedTuple
 
 import jax
@@ -347,16 +343,8 @@ def sharded_problem(devices=None):
     return float(value), [float(g) for g in grad]
 
 
-def test_objective_sharded_over_two_devices_equals_one(tmp_path):
+def test_objective_sharded_over_two_devices_equals_one(tmp_path, on_cpu_devices):
     out = tmp_path / "two.npy"
-    root = Path(__file__).resolve().parents[1]
-    env = dict(
-        os.environ,
-        XLA_FLAGS="--xla_force_host_platform_device_count=2",
-        JAX_PLATFORMS="cpu",
-        PYTHONPATH=str(root),
-    )
-    script = SHARDED_SCRIPT.replace("OUT", repr(str(out)))
-    subprocess.run([sys.executable, "-c", script], env=env, cwd=root, check=True, timeout=300)
+    on_cpu_devices(SHARDED_SCRIPT.replace("OUT", repr(str(out))), 2)
     value, grad = sharded_problem(devices=jax.devices()[:1])
     np.testing.assert_allclose(np.load(out), [value, *grad], rtol=1e-12)
