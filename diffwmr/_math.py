@@ -27,11 +27,15 @@ def wrap_angle(a):
     return jnp.where(w >= jnp.pi, w - 2.0 * jnp.pi, w)
 
 
-def safe_norm(x, y, eps=_TINY):
-    """``√(x² + y²)`` with gradient 0 (not NaN) at the origin."""
-    r2 = x * x + y * y
+def safe_sqrt(r2, eps=_TINY):
+    """``√r2`` of a squared length ``r2 ≥ 0``, with gradient 0 (not inf or NaN) at 0."""
     small = r2 < eps * eps
     return jnp.where(small, 0.0, jnp.sqrt(jnp.where(small, 1.0, r2)))
+
+
+def safe_norm(x, y, eps=_TINY):
+    """``√(x² + y²)`` with gradient 0 (not NaN) at the origin."""
+    return safe_sqrt(x * x + y * y, eps)
 
 
 def safe_atan2(y, x, eps=_TINY):

@@ -12,7 +12,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from diffwmr._math import safe_norm, wrap_angle
+from diffwmr._math import safe_sqrt, wrap_angle
 
 
 class Errors(NamedTuple):
@@ -55,15 +55,17 @@ class Totals(NamedTuple):
     finite: jax.Array
 
 
-# How each total folds one sample in: the pose terms at every sample k = 0 … steps
+# How each total folds one sample in: the pose terms at every sample k = 0 … steps, from
+# the squared position error d2 = e_pos² and the heading error h. The square root is taken
+# only by the terms that need it (the largest error: once, at the end).
 _POSE_TERMS = {
-    "ise_position": ("sum", lambda t, e, h: e * e),
-    "ise_heading": ("sum", lambda t, e, h: h * h),
-    "itae_position": ("sum", lambda t, e, h: t * e),
-    "itae_heading": ("sum", lambda t, e, h: t * jnp.abs(h)),
-    "final_position": ("last", lambda t, e, h: e),
-    "final_heading": ("last", lambda t, e, h: jnp.abs(h)),
-    "max_error": ("max", lambda t, e, h: e),
+    "ise_position": ("sum", lambda t, d2, h: d2),
+    "ise_heading": ("sum", lambda t, d2, h: h * h),
+    "itae_position": ("sum", lambda t, d2, h: t * safe_sqrt(d2)),
+    "itae_heading": ("sum", lambda t, d2, h: t * jnp.abs(h)),
+    "final_position": ("last", lambda t, d2, h: safe_sqrt(d2)),
+    "final_heading": ("last", lambda t, d2, h: jnp.abs(h)),
+    "max_error": ("max", lambda t, d2, h: d2),
 }
 _PER_DT = ("smoothness",)  # Σ Δu² / dt; the other sums are rectangle rules (× dt)
 _AS_IS = ("final_position", "final_heading", "max_error", "finite")
@@ -94,9 +96,9 @@ class Running(NamedTuple):
             raise ValueError(f"fields must be among {Totals._fields}, got {sorted(unknown)}")
         if "violation" in self and self.u_max is None:
             raise ValueError("the violation total needs u_max (2,), the allowed command magnitudes")
-        position, heading = _sample_errors(reference, t0, q0)
-        zero = jnp.zeros_like(position)
-        acc = {n: f(t0, position, heading) for n, (_, f) in _POSE_TERMS.items() if n in self}
+        d2, heading = _sample_squared_errors(reference, t0, q0)
+        zero = jnp.zeros_like(d2)
+        acc = {n: f(t0, d2, heading) for n, (_, f) in _POSE_TERMS.items() if n in self}
         acc.update({n: (zero, zero) for n in ("effort", "smoothness") if n in self})
         if "violation" in self:
             acc["violation"] = zero
@@ -112,12 +114,12 @@ class Running(NamedTuple):
         return name in self.fields
 
     def update(self, acc, reference, k, t, q, u):
-        position, heading = _sample_errors(reference, t, q)
+        d2, heading = _sample_squared_errors(reference, t, q)
         u = (u[0], u[1])
         new = {}
         for name, (fold, f) in _POSE_TERMS.items():
             if name in self:
-                value = f(t, position, heading)
+                value = f(t, d2, heading)
                 old = acc[name]
                 # max is NaN-propagating, like jnp.max over a stored trajectory
                 new[name] = {"sum": old + value, "last": value, "max": jnp.maximum(old, value)}[
@@ -144,6 +146,8 @@ class Running(NamedTuple):
             value = acc[name]
             if name in ("effort", "smoothness"):
                 value = jnp.stack(value)
+            if name == "max_error":  # the largest squared error (NaN-propagating)
+                value = safe_sqrt(value)
             if name in _AS_IS:
                 return value
             return value / dt if name in _PER_DT else value * dt
@@ -151,9 +155,16 @@ class Running(NamedTuple):
         return Totals(*(total(name) for name in Totals._fields))
 
 
-def _sample_errors(reference, t, q):
+def _sample_squared_errors(reference, t, q):
+    """``(e_pos², e_φ)`` of pose ``q`` against the reference at time ``t``."""
     ref = reference.sample(t)
-    return safe_norm(ref.x - q[0], ref.y - q[1]), wrap_angle(ref.phi - q[2])
+    dx, dy = ref.x - q[0], ref.y - q[1]
+    return dx * dx + dy * dy, wrap_angle(ref.phi - q[2])
+
+
+def _sample_errors(reference, t, q):
+    d2, heading = _sample_squared_errors(reference, t, q)
+    return safe_sqrt(d2), heading
 
 
 def _dt(rollout):
