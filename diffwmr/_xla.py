@@ -15,7 +15,7 @@ if JAX's backend was started before diffwmr was imported.
 
 A loop compiled as one kernel runs on one thread. :func:`use_every_core` asks XLA:CPU for one
 device per usable core, so that scenario batches sharded over ``jax.devices()`` (tuning
-objectives, Monte Carlo studies) run on every core: ≈ 1.4–1.7× on 2 cores
+objectives, Monte Carlo studies) run on every core: ≈ 1.8× on 2 cores
 (experiments/bench/NOTES.md). The ``diffwmr`` command does it; it is not done on import,
 because it changes ``jax.devices()`` for the whole process.
 """
