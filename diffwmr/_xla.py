@@ -30,12 +30,19 @@ FLAG = (
 )
 
 
+def _add_flag(environ, flag, unless):
+    """Append ``flag`` to ``XLA_FLAGS`` unless those mention ``unless`` or the user opted out
+    (``DIFFWMR_XLA_FLAGS=0``); whether it was added."""
+    flags = environ.get("XLA_FLAGS", "")
+    if environ.get("DIFFWMR_XLA_FLAGS", "1") == "0" or unless in flags:
+        return False
+    environ["XLA_FLAGS"] = f"{flags} {flag}".strip()
+    return True
+
+
 def configure(environ=os.environ):
     """Add :data:`FLAG` to ``XLA_FLAGS`` unless the user set extra options or opted out."""
-    flags = environ.get("XLA_FLAGS", "")
-    if environ.get("DIFFWMR_XLA_FLAGS", "1") == "0" or "xla_backend_extra_options" in flags:
-        return
-    environ["XLA_FLAGS"] = f"{flags} {FLAG}".strip()
+    _add_flag(environ, FLAG, unless="xla_backend_extra_options")
 
 
 DEVICE_COUNT = "xla_force_host_platform_device_count"
@@ -54,12 +61,8 @@ def use_every_core(environ=os.environ, cores=None):
             "use_every_core() must be called before JAX starts its backend "
             "(before the first JAX computation of the process)"
         )
-    flags = environ.get("XLA_FLAGS", "")
-    if environ.get("DIFFWMR_XLA_FLAGS", "1") == "0" or DEVICE_COUNT in flags:
-        return None
     if cores is None:
         cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
     if not cores or cores < 2:
         return None
-    environ["XLA_FLAGS"] = f"{flags} --{DEVICE_COUNT}={cores}".strip()
-    return cores
+    return cores if _add_flag(environ, f"--{DEVICE_COUNT}={cores}", unless=DEVICE_COUNT) else None

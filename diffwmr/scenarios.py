@@ -251,12 +251,10 @@ def scenario_sharding(devices=None):
 
 
 def shard(batch, sharding):
-    """``batch`` (a batched :class:`Scenario`, or any pytree of batched arrays) constrained
-    to ``sharding`` inside a traced function: each device simulates its share of the
-    scenarios. The leading axis need not divide evenly."""
-    return jax.tree_util.tree_map(
-        lambda x: jax.lax.with_sharding_constraint(x, sharding) if jnp.ndim(x) else x, batch
-    )
+    """``batch`` (a batched :class:`Scenario`: every leaf has the leading scenario axis)
+    constrained to ``sharding`` inside a traced function: each device simulates its share of
+    the scenarios. The leading axis need not divide evenly."""
+    return jax.tree_util.tree_map(lambda x: jax.lax.with_sharding_constraint(x, sharding), batch)
 
 
 def simulate_scenario(setup, gains, scenario, accumulate=None):

@@ -133,6 +133,7 @@ def throughput(n, repeats):
         jax_first_s=first,
         numpy_s=min(np_s),
         jax_rate=n * steps / jax_s,
+        jax_one_rate=n * steps / jax_one_s,
         numpy_rate=n * steps / min(np_s),
         max_abs_metric_diff=float(agree),
         success_rate=float(result.success.mean()),
@@ -178,7 +179,6 @@ def main(argv=None):
     tp = throughput(args.n, args.repeats)
     mem = [(memory(n, 8192), memory(n, n)) for n in args.memory_n]
     host = f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPU cores"
-    n_steps = tp["n"] * tp["steps"]
     lines = [
         "# Monte Carlo benchmark (`python -m experiments.bench.montecarlo`)",
         "",
@@ -192,7 +192,7 @@ def main(argv=None):
         f"| NumPy, vectorised over scenarios | {tp['numpy_s']:.2f} | "
         f"{tp['numpy_rate']:.3g} | 1.0 |",
         f"| diffwmr.montecarlo.run (jit, chunks of 8192), 1 CPU device | {tp['jax_one_s']:.2f} | "
-        f"{n_steps / tp['jax_one_s']:.3g} | {tp['numpy_s'] / tp['jax_one_s']:.1f} |",
+        f"{tp['jax_one_rate']:.3g} | {tp['jax_one_rate'] / tp['numpy_rate']:.1f} |",
         f"| diffwmr.montecarlo.run (jit, chunks of 8192), sharded over {jax.device_count()} "
         f"CPU devices (the `diffwmr` command's default) | {tp['jax_s']:.2f} | "
         f"{tp['jax_rate']:.3g} | {tp['jax_rate'] / tp['numpy_rate']:.1f} |",
