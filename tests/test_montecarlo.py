@@ -142,8 +142,11 @@ def test_four_devices_give_the_numbers_of_one(tmp_path, on_cpu_devices):
     four = np.load(out)
     one = mc.run(SETUP, SPEC, n=37, seed=5, criteria=CRIT, chunk_size=16, devices=jax.devices()[:1])
     np.testing.assert_array_equal(four["success"], one.success)
+    np.testing.assert_array_equal(four["diverged"], one.diverged)
+    # each scenario keeps its own numbers; XLA compiles the per-device programs separately and
+    # may round a sum of products (cos φ_ref cos φ + sin φ_ref sin φ) 1 ulp apart
     for f in mc.METRICS:
-        np.testing.assert_array_equal(four[f], one.metrics[f])
+        np.testing.assert_allclose(four[f], one.metrics[f], rtol=1e-12, atol=1e-14)
 
 
 def _write(path, text):

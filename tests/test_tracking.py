@@ -9,7 +9,7 @@ import pytest
 
 import diffwmr as dw
 from diffwmr import book, metrics
-from diffwmr.controllers import make, robot_frame_error
+from diffwmr.controllers import heading_error_cos, make, robot_frame_error
 from diffwmr.controllers import tracking as tr
 from diffwmr.poles import conjugate_pair
 from diffwmr.references import FigureEight, Pose, RefSample
@@ -64,6 +64,31 @@ def test_error_dynamics_helper_inverts_the_robot_frame_error():
     c, s = jnp.cos(phi), jnp.sin(phi)
     q = jnp.stack([-(c * e[0] - s * e[1]), -(s * e[0] + c * e[1]), phi])
     np.testing.assert_allclose(robot_frame_error(q, jnp.zeros(3)), e, atol=1e-15)
+
+
+def test_heading_error_cos_is_the_cosine_of_the_wrapped_heading_error():
+    # headings far outside [-π, π) and differences across the wrap at ±π
+    rng = np.random.default_rng(3)
+    phi = jnp.asarray(np.concatenate([rng.uniform(-20, 20, 500), [3.1, -3.1, 0.0]]))
+    phi_ref = jnp.asarray(np.concatenate([rng.uniform(-20, 20, 500), [-3.1, 3.1, 2 * np.pi]]))
+    q = jnp.stack([0.3 + 0 * phi, -0.2 + 0 * phi, phi], -1)
+    q_ref = jnp.stack([1.0 + 0 * phi, 0.5 + 0 * phi, phi_ref], -1)
+    got = jax.vmap(heading_error_cos)(q, q_ref)
+    # the identity is exact in real arithmetic; against cos(φ_ref − φ) in extended precision
+    # it is as accurate as the float64 sin and cos (cos of the wrapped, rounded difference
+    # loses up to |φ_ref − φ| · 2⁻⁵³ here)
+    exact = np.cos(np.asarray(phi_ref, np.longdouble) - np.asarray(phi, np.longdouble))
+    np.testing.assert_allclose(got, exact.astype(float), rtol=0, atol=1e-15)
+    direct = np.cos(np.asarray(jax.vmap(robot_frame_error)(q, q_ref))[:, 2])
+    np.testing.assert_allclose(got, direct, rtol=0, atol=1e-14)
+    d_phi, d_ref = jax.vmap(
+        jax.grad(
+            lambda a, b: heading_error_cos(jnp.stack([0.0, 0.0, a]), jnp.stack([0.0, 0.0, b])),
+            argnums=(0, 1),
+        )
+    )(phi, phi_ref)
+    np.testing.assert_allclose(d_phi, np.sin(phi_ref - phi), atol=1e-14)
+    np.testing.assert_allclose(d_ref, -np.sin(phi_ref - phi), atol=1e-14)
 
 
 # --- linear law: closed-loop poles --------------------------------------------------------

@@ -16,9 +16,18 @@ from diffwmr.controllers.base import (
     REGISTRY,
     Controller,
     NoState,
+    heading_error_cos,
     make,
     register,
     robot_frame_error,
 )
 
-__all__ = ["REGISTRY", "Controller", "NoState", "make", "register", "robot_frame_error"]
+__all__ = [
+    "REGISTRY",
+    "Controller",
+    "NoState",
+    "heading_error_cos",
+    "make",
+    "register",
+    "robot_frame_error",
+]

@@ -211,3 +211,14 @@ def robot_frame_error(q, q_ref):
     dx, dy = q_ref[0] - q[0], q_ref[1] - q[1]
     s, c = sincos(q[2])
     return jnp.stack([c * dx + s * dy, -s * dx + c * dy, wrap_angle(q_ref[2] - q[2])])
+
+
+def heading_error_cos(q, q_ref):
+    """``cos e_φ = cos φ_ref cos φ + sin φ_ref sin φ``: the cosine of the heading error of
+    :func:`robot_frame_error` by the difference identity (exact: the wrap of ``e_φ`` leaves its
+    cosine unchanged). Under ``jit`` the ``sincos φ`` is the one of the frame rotation, so a
+    law evaluates one ``sincos`` per scenario instead of two.
+    """
+    s, c = sincos(q[2])
+    s_ref, c_ref = sincos(q_ref[2])
+    return c_ref * c + s_ref * s

@@ -29,8 +29,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from diffwmr._math import cos, sinc
-from diffwmr.controllers.base import Controller, register, robot_frame_error, stateless_init
+from diffwmr._math import sinc
+from diffwmr.controllers.base import (
+    Controller,
+    heading_error_cos,
+    register,
+    robot_frame_error,
+    stateless_init,
+)
 from diffwmr.controllers.tracking import gain_schedule
 from diffwmr.references import FigureEight
 
@@ -156,6 +162,6 @@ def fuzzy_tracking():
         e = robot_frame_error(q, ref.pose)
         h = memberships(gains.omega_bounds, gains.z2_bounds, ref.omega, ref.v * sinc(e[2]))
         u_fb = -jnp.einsum("i,ijk,k->j", h, jnp.asarray(gains.K), e)
-        return jnp.stack([ref.v * cos(e[2]), ref.omega]) + u_fb, state
+        return jnp.stack([ref.v * heading_error_cos(q, ref.pose), ref.omega]) + u_fb, state
 
     return Controller(stateless_init, step, fuzzy_gains(), check=_check_fuzzy)

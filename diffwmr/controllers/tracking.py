@@ -37,6 +37,7 @@ from diffwmr.controllers.base import (
     check_option_choice,
     check_option_positive,
     check_positive,
+    heading_error_cos,
     register,
     robot_frame_error,
     stateless_init,
@@ -105,7 +106,7 @@ def _lyapunov_law(feedback, schedule, defaults, checks, constant=_constant):
         ref = reference.sample(t)
         e = robot_frame_error(q, ref.pose)
         K = gains_at(gains, ref)
-        v = ref.v * cos(e[2]) + K.Kx * e[0]
+        v = ref.v * heading_error_cos(q, ref.pose) + K.Kx * e[0]
         omega = ref.omega + feedback(gains, e, K)
         return jnp.stack([v, omega]), state
 
