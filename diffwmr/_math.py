@@ -110,10 +110,28 @@ def _horner(z, coefficients):
     return acc
 
 
-# Taylor coefficients of sin(r)/r − 1 and cos(r) − 1 in z = r² (|r| ≤ π/4 after reduction).
-_SIN64 = [(-1) ** n / math.factorial(2 * n + 1) for n in range(1, 9)]
-_COS64 = [(-1) ** n / math.factorial(2 * n) for n in range(1, 9)]
-_SIN32, _COS32 = _SIN64[:4], _COS64[:5]
+# Minimax coefficients of (sin r / r − 1)/z and (cos r − 1)/z in z = r² for |r| ≤ π/4 (after
+# reduction): fdlibm's __kernel_sin S1–S6 and __kernel_cos (−1/2, C1–C6) in float64, Cephes'
+# sinf/cosf in float32 — as accurate as Taylor series of 8 and 8 (4 and 5) terms, 3 (2) fewer.
+_SIN64 = [
+    -1.66666666666666324348e-01,
+    8.33333333332248946124e-03,
+    -1.98412698298579493134e-04,
+    2.75573137070700676789e-06,
+    -2.50507602534068634195e-08,
+    1.58969099521155010221e-10,
+]
+_COS64 = [
+    -0.5,
+    4.16666666666666019037e-02,
+    -1.38888888888741095749e-03,
+    2.48015872894767294178e-05,
+    -2.75573143513906633035e-07,
+    2.08757232129817482790e-09,
+    -1.13596475577881948265e-11,
+]
+_SIN32 = [-1.6666654611e-1, 8.3321608736e-3, -1.9515295891e-4]
+_COS32 = [-0.5, 4.166664568298827e-2, -1.388731625493765e-3, 2.443315711809948e-5]
 # π/2 split so that k·C1 and k·C2 are exact (fdlibm's pio2_1, pio2_2, pio2_2t; Cephes for f32).
 _PIO2_64 = (1.57079632673412561417e00, 6.07710050630396597660e-11, 2.02226624879595063154e-21)
 _PIO2_32 = (1.5703125, 4.837512969970703125e-4, 7.549789954891882e-8)
