@@ -295,10 +295,11 @@ def test_gradient_tuner_is_never_worse_than_its_start(p, start, lr, clip, steps,
 
 
 def _rounding(f):
-    """``f`` plus a few units in the last place: the tuners compile the loss in their own
-    programs, whose rounding may differ from a separate evaluation by an ulp or two."""
+    """``f`` plus rounding: the tuners compile the loss in their own programs, whose rounding
+    may differ from a separate evaluation by a few ulps of the loss's largest term (up to
+    ≈ 10³ here), which can be many ulps of ``f`` when the terms cancel."""
     f = float(f)
-    return f + 4 * np.spacing(abs(f))
+    return f + 1e-12 * (1.0 + abs(f))
 
 
 # --- NaN-free tuning steps ------------------------------------------------------------------------
