@@ -139,7 +139,7 @@ _PIO2_32 = (1.5703125, 4.837512969970703125e-4, 7.549789954891882e-8)
 
 @jax.custom_jvp
 def sincos(x):
-    """``(sin x, cos x)`` by Cody–Waite reduction to ``[-π/4, π/4]`` and Taylor polynomials."""
+    """``(sin x, cos x)`` by Cody–Waite reduction to ``[-π/4, π/4]`` and minimax polynomials."""
     x = _float(x)
     f64 = _is_f64(x)
     c1, c2, c3 = _PIO2_64 if f64 else _PIO2_32
