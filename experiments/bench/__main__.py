@@ -1,8 +1,8 @@
 """Run every benchmark and collect their tables: ``python -m experiments.bench`` (≈ 5 min).
 
-Each benchmark runs in its own process (the tuning one enables float64 for its baselines,
-the others measure float32) and writes its table next to itself; this runner concatenates
-them into ``experiments/bench/RESULTS.md`` — the tables the README quotes.
+Each benchmark runs in its own process (rollouts and Monte Carlo in float32, tuning once in
+float64 and once, its swarms only, in float32) and writes its table next to itself; this
+runner concatenates them into ``experiments/bench/RESULTS.md`` — the tables the README quotes.
 """
 
 from __future__ import annotations
@@ -13,7 +13,13 @@ import sys
 from pathlib import Path
 
 HERE = Path(__file__).parent
-BENCHMARKS = ("rollout", "montecarlo", "tuning")
+# name → (module arguments, the table it writes)
+BENCHMARKS = {
+    "rollout": ((), "rollout.md"),
+    "montecarlo": ((), "montecarlo.md"),
+    "tuning": ((), "tuning.md"),
+    "tuning_float32": (("--dtype", "float32"), "tuning_float32.md"),
+}
 
 
 def main(argv=None):
@@ -23,8 +29,10 @@ def main(argv=None):
     sections = []
     for name in args.only:
         print(f"== {name}", flush=True)
-        subprocess.run([sys.executable, "-m", f"experiments.bench.{name}"], check=True)
-        sections.append(f"## {name}\n\n" + (HERE / f"{name}.md").read_text().strip())
+        module_args, table = BENCHMARKS[name]
+        module = f"experiments.bench.{name.split('_')[0]}"
+        subprocess.run([sys.executable, "-m", module, *module_args], check=True)
+        sections.append(f"## {name}\n\n" + (HERE / table).read_text().strip())
     text = "# Benchmarks\n\n" + "\n\n".join(sections) + "\n"
     (HERE / "RESULTS.md").write_text(text)
     print(f"wrote {HERE / 'RESULTS.md'}")

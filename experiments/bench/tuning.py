@@ -6,11 +6,15 @@ The problem: the book's Example 3.9 law (linear tracking on the figure eight, Ts
 910 steps) with free ``(ζ, g)`` searched in ``(log ζ, log g)`` over ``ζ ∈ [0.1, 10]``,
 ``g ∈ [1, 1000]``; the default tuning objective (ISE of position + 0.01 ISE of heading +
 1e-6 smoothness, divergence penalised) averaged over perturbed starts. Every method's result
-is re-scored with the same diffwmr objective. All runs in float64, in this process; times are
-wall-clock seconds after compilation (compile times are listed apart), ratios are against
+is re-scored with the same diffwmr objective. All runs in one precision, in this process; times
+are wall-clock seconds after compilation (compile times are listed apart), ratios are against
 our implementation. Run:
 
-    python -m experiments.bench.tuning [--quick]
+    python -m experiments.bench.tuning [--quick]                  # float64: swarms and gradient
+    python -m experiments.bench.tuning --dtype float32 [--quick]  # the swarms in float32
+
+float32 is the precision ``diffwmr tune`` runs in; its NumPy objective for pyswarms is float32
+too. The gradient section runs only in float64: scipy's finite differences need it.
 """
 
 from __future__ import annotations
@@ -28,7 +32,6 @@ import jax
 import diffwmr  # noqa: E402
 
 diffwmr.use_every_core()  # as the diffwmr command does: one CPU device per core
-jax.config.update("jax_enable_x64", True)
 
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
@@ -37,7 +40,10 @@ from diffwmr import book, scenarios  # noqa: E402
 from tuning import gradient, objectives, parametrize, pso  # noqa: E402
 from tuning.run import _objective_schema  # noqa: E402
 
-OUT = Path(__file__).with_suffix(".md")
+OUT = {
+    "float64": Path(__file__).with_suffix(".md"),
+    "float32": Path(__file__).parent / "tuning_float32.md",
+}
 W, C1, C2 = 0.7298, 1.49618, 1.49618  # the same PSO coefficients for every swarm
 
 
@@ -58,18 +64,22 @@ def problem(n):
 
 
 class NumpyObjective:
-    """Example 3.9 rollouts of many gain sets × scenarios at once, NumPy-vectorised."""
+    """Example 3.9 rollouts of many gain sets × scenarios at once, NumPy-vectorised, in the
+    precision of the batch's starts."""
 
     def __init__(self, setup, batch, objective):
-        t = np.arange(setup.steps + 1) * setup.dt
-        ref = jax.vmap(setup.reference.sample)(jnp.asarray(t))
-        self.ref = {k: np.asarray(getattr(ref, k)) for k in ("x", "y", "phi", "v", "omega")}
         self.q0 = np.asarray(batch.q0)
+        self.dtype = self.q0.dtype
+        t = np.arange(setup.steps + 1) * setup.dt
+        ref = jax.vmap(setup.reference.sample)(jnp.asarray(t, self.dtype))
+        self.ref = {
+            k: np.asarray(getattr(ref, k), self.dtype) for k in ("x", "y", "phi", "v", "omega")
+        }
         self.dt, self.steps, self.o = setup.dt, setup.steps, objective
 
     def __call__(self, box):
         """Costs (p,) of the box points ``box`` (p, 2) = ``(log ζ, log g)``."""
-        box = np.atleast_2d(box)
+        box = np.atleast_2d(box).astype(self.dtype)
         zeta, g = np.exp(box[:, :1]), np.exp(box[:, 1:])  # (p, 1) against (1, n) scenarios
         q0 = self.q0[None]
         x, y, phi = (np.repeat(q0[..., i], len(box), 0) for i in range(3))
@@ -192,7 +202,8 @@ def bench_swarms(setup, batch, objective, param, particles, generations, rounds)
         logging.getLogger("pyswarms").setLevel(logging.ERROR)
         f_np = NumpyObjective(setup, batch, objective)
         check = param.box(setup.gains)[None]
-        np.testing.assert_allclose(f_np(np.asarray(check)), score(check), rtol=1e-8)
+        rtol = 1e-8 if f_np.dtype == np.float64 else 1e-4
+        np.testing.assert_allclose(f_np(np.asarray(check)), score(check), rtol=rtol)
 
         def pyswarms_run():
             np.random.seed(0)
@@ -267,7 +278,11 @@ def bench_gradient(setup, batch, objective, param, steps, rounds):
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--quick", action="store_true", help="small sizes (a smoke test)")
+    p.add_argument(
+        "--dtype", choices=tuple(OUT), default="float64", help="precision (float32: swarms only)"
+    )
     args = p.parse_args(argv)
+    jax.config.update("jax_enable_x64", args.dtype == "float64")
     n, particles, generations, steps = (32, 8, 4, 10) if args.quick else (200, 16, 15, 60)
     rounds = 1 if args.quick else 3
     setup, batch, objective, param = problem(n)
@@ -275,12 +290,10 @@ def main(argv=None):
     swarm_rows, t_swarm = bench_swarms(
         setup, batch, objective, param, particles, generations, rounds
     )
-    grad_rows, t_grad = bench_gradient(setup, batch, objective, param, steps, rounds)
-
     lines = [
-        "# Tuning benchmarks",
+        f"# Tuning benchmarks ({args.dtype})",
         "",
-        f"Example 3.9 law, {n} perturbed starts × {setup.steps} steps, float64, "
+        f"Example 3.9 law, {n} perturbed starts × {setup.steps} steps, {args.dtype}, "
         f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores as "
         f"{jax.device_count()} {jax.default_backend()} device(s) (one per core, as the "
         f"`diffwmr` command sets up; the objective shards its scenarios over them), "
@@ -304,22 +317,34 @@ def main(argv=None):
     lines += [
         "",
         "evosax's PSO has no box handling: its positions are clipped to the box before "
-        "evaluation. pyswarms uses its default periodic boundary handling.",
-        "",
-        "## Gradient tuner vs scipy",
-        "",
-        "| method | wall time [s] | time / ours | final cost | work | compile [s] |",
-        "|---|---|---|---|---|---|",
+        f"evaluation. pyswarms uses its default periodic boundary handling; its NumPy objective "
+        f"computes in {args.dtype}."
+        + (
+            " The same seed draws other starts in float32 than in float64 (JAX's random "
+            "numbers depend on the dtype), so the costs of the two tables differ."
+            if args.dtype == "float32"
+            else ""
+        ),
     ]
-    for name, (t, cost, comp, work) in grad_rows.items():
-        lines.append(
-            f"| {name} | {t:.3f} | {t / t_grad:.2f} | {cost:.6g} | {work} | {max(comp, 0):.2f} |"
-        )
+    if args.dtype == "float64":
+        grad_rows, t_grad = bench_gradient(setup, batch, objective, param, steps, rounds)
+        lines += [
+            "",
+            "## Gradient tuner vs scipy",
+            "",
+            "| method | wall time [s] | time / ours | final cost | work | compile [s] |",
+            "|---|---|---|---|---|---|",
+        ]
+        for name, (t, cost, comp, work) in grad_rows.items():
+            lines.append(
+                f"| {name} | {t:.3f} | {t / t_grad:.2f} | {cost:.6g} | {work} | "
+                f"{max(comp, 0):.2f} |"
+            )
     text = "\n".join(lines) + "\n"
     print(text)
     if not args.quick:
-        OUT.write_text(text)
-        print(f"wrote {OUT}")
+        OUT[args.dtype].write_text(text)
+        print(f"wrote {OUT[args.dtype]}")
 
 
 if __name__ == "__main__":
