@@ -74,11 +74,14 @@ def test_heading_error_cos_is_the_cosine_of_the_wrapped_heading_error():
     q = jnp.stack([0.3 + 0 * phi, -0.2 + 0 * phi, phi], -1)
     q_ref = jnp.stack([1.0 + 0 * phi, 0.5 + 0 * phi, phi_ref], -1)
     got = jax.vmap(heading_error_cos)(q, q_ref)
-    # the identity is exact in real arithmetic; against cos(φ_ref − φ) in extended precision
-    # it is as accurate as the float64 sin and cos (cos of the wrapped, rounded difference
-    # loses up to |φ_ref − φ| · 2⁻⁵³ here)
-    exact = np.cos(np.asarray(phi_ref, np.longdouble) - np.asarray(phi, np.longdouble))
-    np.testing.assert_allclose(got, exact.astype(float), rtol=0, atol=1e-15)
+    # the identity is exact in real arithmetic; against cos(φ_ref − φ) of the exact difference
+    # (hi + lo by Knuth's two-sum) it is as accurate as the float64 sin and cos, while cos of
+    # the rounded, wrapped difference loses up to |φ_ref − φ| · 2⁻⁵³ here
+    a, b = np.asarray(phi_ref), -np.asarray(phi)
+    hi = a + b
+    lo = (a - (hi - (hi - a))) + (b - (hi - a))
+    exact = np.cos(hi) - np.sin(hi) * lo
+    np.testing.assert_allclose(got, exact, rtol=0, atol=1e-15)
     direct = np.cos(np.asarray(jax.vmap(robot_frame_error)(q, q_ref))[:, 2])
     np.testing.assert_allclose(got, direct, rtol=0, atol=1e-14)
     d_phi, d_ref = jax.vmap(
