@@ -13,12 +13,12 @@ import sys
 from pathlib import Path
 
 HERE = Path(__file__).parent
-# name → (module arguments, the table it writes)
+# name → (module of experiments.bench, its arguments, the table it writes)
 BENCHMARKS = {
-    "rollout": ((), "rollout.md"),
-    "montecarlo": ((), "montecarlo.md"),
-    "tuning": ((), "tuning.md"),
-    "tuning_float32": (("--dtype", "float32"), "tuning_float32.md"),
+    "rollout": ("rollout", (), "rollout.md"),
+    "montecarlo": ("montecarlo", (), "montecarlo.md"),
+    "tuning": ("tuning", (), "tuning.md"),
+    "tuning_float32": ("tuning", ("--dtype", "float32"), "tuning_float32.md"),
 }
 
 
@@ -29,9 +29,10 @@ def main(argv=None):
     sections = []
     for name in args.only:
         print(f"== {name}", flush=True)
-        module_args, table = BENCHMARKS[name]
-        module = f"experiments.bench.{name.split('_')[0]}"
-        subprocess.run([sys.executable, "-m", module, *module_args], check=True)
+        module, module_args, table = BENCHMARKS[name]
+        subprocess.run(
+            [sys.executable, "-m", f"experiments.bench.{module}", *module_args], check=True
+        )
         sections.append(f"## {name}\n\n" + (HERE / table).read_text().strip())
     text = "# Benchmarks\n\n" + "\n\n".join(sections) + "\n"
     (HERE / "RESULTS.md").write_text(text)
