@@ -33,3 +33,36 @@ __all__ = [
     "wrap_angle",
 ]
 __version__ = "0.1.0"
+
+# Every public submodule is reachable as an attribute (``diffwmr.book.example("3.9")``),
+# imported on first use: the Monte Carlo engine, plots and configs cost nothing until then.
+SUBMODULES = (
+    "actuators",
+    "book",
+    "config",
+    "controllers",
+    "files",
+    "integrators",
+    "metrics",
+    "models",
+    "montecarlo",
+    "plot",
+    "poles",
+    "references",
+    "scenarios",
+    "simulate",
+    "validation",
+    "velocity_profile",
+)
+
+
+def __getattr__(name):
+    if name in SUBMODULES:
+        import importlib
+
+        return importlib.import_module(f"diffwmr.{name}")
+    raise AttributeError(f"module 'diffwmr' has no attribute {name!r}")
+
+
+def __dir__():
+    return sorted(set(globals()) | set(SUBMODULES))

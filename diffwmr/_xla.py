@@ -1,5 +1,5 @@
 """XLA:CPU settings: one applied when diffwmr is imported (before JAX starts its backend),
-one the command line applies (:func:`use_every_core`).
+two the command line applies (:func:`use_every_core`, :func:`use_compilation_cache`).
 
 XLA:CPU runs a ``while`` loop kernel by kernel — one launch per fusion per step, ≈ 1 µs each —
 unless the loop's state is smaller than ``xla_cpu_small_while_loop_byte_threshold``; then the
@@ -48,15 +48,25 @@ def configure(environ=os.environ):
 DEVICE_COUNT = "xla_force_host_platform_device_count"
 
 
+def backends_started():
+    """Whether JAX has started its backends. No public API tells, so this is the one place
+    that reads JAX's private ``xla_bridge``; where that is gone it answers False (the flags
+    may then silently not apply, never fail)."""
+    try:
+        from jax._src import xla_bridge
+
+        return bool(xla_bridge.backends_are_initialized())
+    except (ImportError, AttributeError):
+        return False
+
+
 def use_every_core(environ=os.environ, cores=None):
     """Ask XLA:CPU for one device per usable CPU core (``cores``, default: this process's
     CPU affinity) by adding ``--xla_force_host_platform_device_count`` to ``XLA_FLAGS``,
     unless ``XLA_FLAGS`` sets a device count or ``DIFFWMR_XLA_FLAGS=0``. Call it before
     anything runs on JAX; later it could not take effect and raises RuntimeError. Returns
     the device count asked for, or None. GPU and TPU back ends are unaffected."""
-    from jax._src import xla_bridge
-
-    if xla_bridge.backends_are_initialized():
+    if backends_started():
         raise RuntimeError(
             "use_every_core() must be called before JAX starts its backend "
             "(before the first JAX computation of the process)"
@@ -66,3 +76,19 @@ def use_every_core(environ=os.environ, cores=None):
     if not cores or cores < 2:
         return None
     return cores if _add_flag(environ, f"--{DEVICE_COUNT}={cores}", unless=DEVICE_COUNT) else None
+
+
+def use_compilation_cache(environ=os.environ):
+    """Turn on JAX's persistent compilation cache in ``$XDG_CACHE_HOME/diffwmr/jax``
+    (``~/.cache/diffwmr/jax``), so that a command run again skips its compiles; not with
+    ``DIFFWMR_COMPILATION_CACHE=0`` or when ``JAX_COMPILATION_CACHE_DIR`` is set (JAX then
+    uses that). Returns the directory, or None."""
+    if environ.get("DIFFWMR_COMPILATION_CACHE", "1") == "0" or "JAX_COMPILATION_CACHE_DIR" in environ:
+        return None
+    import jax
+
+    base = environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    path = os.path.join(base, "diffwmr", "jax")
+    jax.config.update("jax_compilation_cache_dir", path)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)
+    return path

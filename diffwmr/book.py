@@ -1,6 +1,6 @@
-"""The book's worked examples as ready set-ups (DESIGN.md contract: ``example(num)``).
+"""The book's worked examples (chapter 3) as ready set-ups: ``example(num)`` → :class:`Setup`.
 
-Each set-up follows EQUATIONS.md to the letter: forward Euler at the book's ``Ts``, one
+Each set-up follows the book's example code to the letter: forward Euler at the book's ``Ts``, one
 control step per sample of ``t = 0:Ts:T`` (``floor(T/Ts) + 1`` steps), the book's starts,
 goals, gains, saturations and flags.
 """
@@ -43,6 +43,18 @@ def example(num) -> Setup:
     if num not in EXAMPLES:
         raise ValueError(f"example must be one of {sorted(EXAMPLES, key=_order)}, got {num!r}")
     return EXAMPLES[num]()
+
+
+def closed_loop_example(num, where="example"):
+    """``example(num)`` when it is a closed-loop :class:`Setup` (not a planning example such
+    as 3.17); else ValueError naming the config key ``where`` and the examples allowed."""
+    setup = example(num)
+    if not isinstance(setup, Setup):
+        allowed = [k for k in sorted(EXAMPLES, key=_order) if isinstance(example(k), Setup)]
+        raise ValueError(
+            f"config key {where}: example {num} has no controller to simulate; one of {allowed}"
+        )
+    return setup
 
 
 def _order(num):

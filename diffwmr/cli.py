@@ -1,12 +1,17 @@
-"""The ``diffwmr`` command. Bad input gives one clear line on stderr and exit code 2."""
+"""The ``diffwmr`` command's framework and its simulation subcommands (``example``,
+``montecarlo``); the tuning package registers ``tune`` and ``identify`` on top
+(``diffwmr_tuning.cli``), so diffwmr never imports it. Bad input gives one clear line on
+stderr and exit code 2."""
 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
 
-from diffwmr import _xla
+import numpy as np
+
 
 COMMANDS = {}
 
@@ -81,121 +86,150 @@ def _montecarlo_configure(p):
 
     source = p.add_mutually_exclusive_group()
     source.add_argument(
-        "--config", help="TOML study config (sections study, scenarios, actuator, criteria)"
+        "--config", help="TOML study config (tables study, scenarios, criteria)"
     )
     source.add_argument(
         "--preset",
         choices=sorted(PRESETS),
-        help="a built-in study (default: 'default', 100 000 scenarios of Example 3.9)",
+        help="a built-in study of Example 3.9 under the standard conditions (default: "
+        "'default', 100 000 scenarios; 'quick': 2000)",
     )
-    p.add_argument("--gains", help='tuning result JSON {"controller": name, "gains": {...}}')
+    p.add_argument(
+        "--scenarios",
+        metavar="FILE",
+        help="TOML file whose [scenarios] and [criteria] replace the config's (the same "
+        "file diffwmr tune --scenarios reads)",
+    )
+    p.add_argument(
+        "--gains",
+        action="append",
+        metavar="RESULT.json",
+        help="gains from a tuning result.json; give it twice to compare two gain sets on the "
+        "same scenarios",
+    )
+    p.add_argument(
+        "--compare",
+        action="store_true",
+        help="compare the book gains with the one --gains on the same scenarios",
+    )
     p.add_argument("--n", type=int, help="number of scenarios (overrides the config)")
     p.add_argument("--seed", type=int, help="seed (overrides the config)")
     p.add_argument("--out", default="out/montecarlo", help="output directory")
+    p.add_argument(
+        "--force", action="store_true", help="write into an --out that holds another run's files"
+    )
     p.add_argument("--no-plots", action="store_true", help="skip fan.png and metrics.png")
+
+
+MONTECARLO_FILES = ("summary.json", "metrics.npz", "comparison.json")
+
+
+def check_out(out, files, force, resume=False):
+    """Refuse an output directory that holds another run's ``files`` (unless ``force`` or
+    ``resume``), or that cannot be written — before anything runs."""
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out} is a file, not a directory")
+    found = [f for f in files if (out / f).exists()]
+    if found and not (force or resume):
+        raise ValueError(
+            f"--out {out} holds another run's files ({', '.join(found)}); pass --force to "
+            "overwrite them, or choose another --out"
+        )
+    out.mkdir(parents=True, exist_ok=True)
+    if not os.access(out, os.W_OK):
+        raise PermissionError(f"--out {out} is not writable")
 
 
 @command("montecarlo", "Monte Carlo robustness study: summary.json, metrics.npz, plots")
 def run_montecarlo(args):
-    import json
-
     import jax
-    import numpy as np
 
+    from diffwmr import config as cfg
     from diffwmr import montecarlo as mc
+    from diffwmr.files import save_npz, write_json
 
     config = mc.load_config(args.config) if args.config else mc.PRESETS[args.preset or "default"]
-    study = mc.study_from_config(config)
+    tables = cfg.scenarios_file(args.scenarios) if args.scenarios else None
+    study = mc.study_from_config(config, tables)
     for flag in ("n", "seed"):
         if getattr(args, flag) is not None:
             study = study._replace(**{flag: getattr(args, flag)})
-    gains = mc.load_gains(args.gains, study) if args.gains else study.setup.gains
-    result = mc.run(
-        study.setup,
-        study.spec,
-        n=study.n,
-        seed=study.seed,
-        gains=gains,
-        criteria=study.criteria,
-        chunk_size=study.chunk_size,
-        progress=True,
+    given = args.gains or []
+    if len(given) > 2 or (args.compare and len(given) != 1):
+        raise ValueError("give --gains once (with --compare: book vs those) or twice (A vs B)")
+    runs = {Path(g).parent.name or g: mc.load_gains(g, study) for g in given}
+    if args.compare or not runs:
+        runs = {"book gains": study.setup.gains, **runs}
+    engine = mc.Study(
+        study.setup, study.spec, study.n, study.seed, study.criteria, study.chunk_size, None
     )
+    gains = {label: engine.gains(g) for label, g in runs.items()}
+    out = Path(args.out)
+    if jax.process_index() == 0:
+        check_out(out, MONTECARLO_FILES, args.force)
+    results = {label: engine(g, progress=True) for label, g in gains.items()}
     if jax.process_index() != 0:
         return
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    summary = {
-        "setup": study.setup.name,
-        "controller": study.controller_name,
-        "gains": {k: float(v) for k, v in gains._asdict().items()},
-        "devices": jax.device_count(),
-        "seconds": result.seconds,
-    } | result.summary()
-    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-    np.savez(
-        out / "metrics.npz",
-        index=np.arange(result.n_scenarios),
-        success=result.success,
-        diverged=result.diverged,
-        **result.metrics,
-    )
+    name = f"{study.setup.name} ({study.controller_name})"
+    for k, (label, result) in enumerate(results.items()):
+        suffix = "" if k == 0 else f"_{k + 1}"
+        summary = {
+            "setup": study.setup.name,
+            "controller": study.controller_name,
+            "gains_from": label,
+            "gains": gains[label]._asdict(),
+            "devices": jax.device_count(),
+            "seconds": result.seconds,
+        } | result.summary()
+        write_json(out / f"summary{suffix}.json", summary)
+        save_npz(
+            out / f"metrics{suffix}.npz",
+            index=np.arange(result.n_scenarios),
+            success=result.success,
+            diverged=result.diverged,
+            **result.metrics,
+        )
+        lo, hi = summary["success_ci"]
+        print(
+            f"{label}: {result.n_scenarios} scenarios of {name} in {result.seconds:.1f} s on "
+            f"{jax.device_count()} device(s): success {summary['success_rate']:.2%} "
+            f"[{lo:.2%}, {hi:.2%}], {summary['n_failures']} failures "
+            f"({summary['n_diverged']} diverged)"
+        )
+    if len(results) == 2:
+        (label_a, a), (label_b, b) = results.items()
+        comparison = mc.paired_comparison(a, b)
+        write_json(out / "comparison.json", {"a": label_a, "b": label_b} | comparison)
+        print(describe_comparison(comparison, label_a, label_b))
     if not args.no_plots:
-        mc.plot_study(result, study.setup, study.spec, out, gains=gains)
-    lo, hi = summary["success_ci"]
-    print(
-        f"{result.n_scenarios} scenarios of {study.setup.name} ({study.controller_name}) in "
-        f"{result.seconds:.1f} s on {jax.device_count()} device(s): success "
-        f"{summary['success_rate']:.2%} [{lo:.2%}, {hi:.2%}], {summary['n_failures']} failures "
-        f"({summary['n_diverged']} diverged); wrote {out}"
-    )
+        mc.plot_studies(
+            {label: (results[label], gains[label]) for label in results},
+            study.setup, study.spec, out, study=f"{study.n} scenarios of {name}",
+        )
+    print(f"wrote {out}")
+
+
+def describe_comparison(comparison, label_a, label_b):
+    """The printed lines of a paired comparison: the success difference with its interval,
+    each side's 95th-percentile error, and a warning for every headline metric that got worse."""
+    from diffwmr import montecarlo as mc
+
+    diff = comparison["success"]
+    lo, hi = diff["ci"]
+    ha, hb = comparison["a"], comparison["b"]
+    lines = [
+        f"paired comparison ({diff['n_pairs']} scenarios): success {label_b} − {label_a} = "
+        f"{diff['mean']:+.2%} [{lo:+.2%}, {hi:+.2%}]; p95 largest error "
+        f"{ha['p95_max_error']:.4g} m vs {hb['p95_max_error']:.4g} m; diverged "
+        f"{ha['n_diverged']} vs {hb['n_diverged']}"
+    ]
+    for sentence in mc.regressions(comparison, label_a, label_b):
+        lines.append(f"warning: {sentence}")
+    return "\n".join(lines)
 
 
 run_montecarlo.configure = _montecarlo_configure
-
-
-def _tune_configure(p):
-    source = p.add_mutually_exclusive_group()
-    source.add_argument("--config", help="TOML config file (see tuning.run)")
-    source.add_argument("--preset", help="built-in config: default (about a minute) or quick")
-    p.add_argument("--out", required=True, help="results directory")
-    p.add_argument(
-        "--resume",
-        action="store_true",
-        help="continue from DIR/checkpoint.npz (with no --config/--preset: DIR/config.json)",
-    )
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
-
-
-@command("tune", "tune a controller's gains over many scenarios: swarm and/or gradient")
-def run_tune(args):
-    import json
-
-    from tuning import run  # lazily: diffwmr never imports tuning at module level
-
-    saved = Path(args.out) / "config.json"
-    if args.resume and args.config is None and args.preset is None and saved.exists():
-        try:
-            config = run.resolve(json.loads(saved.read_text()))
-        except json.JSONDecodeError as err:
-            raise ValueError(
-                f"{saved} is corrupt ({err}); resume with --config or --preset"
-            ) from None
-    else:
-        config = run.load_config(args.config, args.preset)
-    try:
-        result = run.tune(config, args.out, resume=args.resume, progress=not args.no_progress)
-    except KeyboardInterrupt:
-        print(
-            f"interrupted: checkpoint saved in {args.out}; continue with --resume",
-            file=sys.stderr,
-        )
-        raise SystemExit(130) from None
-    print(f"{result['controller']} on example {result['example']} ({result['method']}):")
-    print(run.format_table(result))
-    print(f"wrote {args.out}/result.json, convergence.png and trajectories.png")
-
-
-run_tune.configure = _tune_configure
 
 
 class _Parser(argparse.ArgumentParser):
@@ -228,14 +262,3 @@ def main(argv=None):
         print(f"diffwmr {args.command}: error: {message}", file=sys.stderr)
         return 2
     return 0
-
-
-def entry():
-    """The ``diffwmr`` command: every CPU core in use (one XLA:CPU device each, see
-    :func:`diffwmr._xla.use_every_core`), then :func:`main`."""
-    _xla.use_every_core()
-    sys.exit(main())
-
-
-if __name__ == "__main__":
-    entry()

@@ -7,10 +7,12 @@ Integrals are rectangle sums over the samples ``k = 0 … steps`` times ``dt``.
 
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from diffwmr._math import safe_sqrt, wrap_angle
 
@@ -37,6 +39,8 @@ class Totals(NamedTuple):
         itae_position: ``∫ t e_pos dt`` (m·s²); itae_heading: ``∫ t |e_φ| dt`` (rad·s²).
         final_position: ``e_pos(T)`` (m); final_heading: ``|e_φ(T)|`` (rad).
         max_error: largest ``e_pos`` (m); NaN if a pose was NaN.
+        late_error: largest ``e_pos`` from the accumulator's ``settle_time`` on (m), the
+            error a success criterion judges (:class:`Criteria`).
         effort: (2,) ``∫ u_i² dt``; smoothness: (2,) ``Σ Δu_i² / dt``.
         violation: ``∫ Σ max(|u_i| − u_max_i, 0)² dt`` (0 without ``u_max``).
         finite: every pose and command was finite.
@@ -49,6 +53,7 @@ class Totals(NamedTuple):
     final_position: jax.Array
     final_heading: jax.Array
     max_error: jax.Array
+    late_error: jax.Array
     effort: jax.Array
     smoothness: jax.Array
     violation: jax.Array
@@ -68,7 +73,7 @@ _POSE_TERMS = {
     "max_error": ("max", lambda t, d2, h: d2),
 }
 _PER_DT = ("smoothness",)  # Σ Δu² / dt; the other sums are rectangle rules (× dt)
-_AS_IS = ("final_position", "final_heading", "max_error", "finite")
+_AS_IS = ("final_position", "final_heading", "max_error", "late_error", "finite")
 
 
 class Running(NamedTuple):
@@ -81,11 +86,13 @@ class Running(NamedTuple):
     Attributes:
         u_max: ``None`` or (2,) command magnitudes for ``violation`` (a hashable tuple).
         fields: the :class:`Totals` to accumulate (default: all, ``violation`` only with
-            ``u_max``); the others are ``None``.
+            ``u_max``, ``late_error`` only with ``settle_time``); the others are ``None``.
+        settle_time: the time (s) from which ``late_error`` counts.
     """
 
     u_max: tuple | None = None
     fields: tuple | None = None
+    settle_time: float | None = None
 
     # The accumulator is a dict of scalars, each command channel apart: a (2,) vector
     # carried through a batched loop is assembled by a concatenation that XLA:CPU scalarises.
@@ -96,6 +103,8 @@ class Running(NamedTuple):
             raise ValueError(f"fields must be among {Totals._fields}, got {sorted(unknown)}")
         if "violation" in self and self.u_max is None:
             raise ValueError("the violation total needs u_max (2,), the allowed command magnitudes")
+        if "late_error" in self and self.settle_time is None:
+            raise ValueError("the late_error total needs settle_time (s)")
         d2, heading = _sample_squared_errors(reference, t0, q0)
         zero = jnp.zeros_like(d2)
         acc = {n: f(t0, d2, heading) for n, (_, f) in _POSE_TERMS.items() if n in self}
@@ -106,11 +115,14 @@ class Running(NamedTuple):
             acc["finite"] = jnp.all(jnp.isfinite(q0))
         if "smoothness" in self:
             acc["u_prev"] = (zero, zero)
+        if "late_error" in self:
+            acc["late_error"] = jnp.where(t0 >= self.settle_time, d2, zero)
         return acc
 
     def __contains__(self, name):
         if self.fields is None:
-            return name != "violation" or self.u_max is not None
+            needs = {"violation": self.u_max, "late_error": self.settle_time}
+            return name not in needs or needs[name] is not None
         return name in self.fields
 
     def update(self, acc, reference, k, t, q, u):
@@ -137,6 +149,10 @@ class Running(NamedTuple):
         if "finite" in self:
             finite = jnp.all(jnp.isfinite(q)) & jnp.isfinite(u[0]) & jnp.isfinite(u[1])
             new["finite"] = acc["finite"] & finite
+        if "late_error" in self:
+            # t counts within rounding of the settle time as late (as Criteria judges it)
+            late = t >= self.settle_time - 1e-9 * t / (k + 1).astype(t.dtype)
+            new["late_error"] = jnp.maximum(acc["late_error"], jnp.where(late, d2, 0.0))
         return new
 
     def result(self, acc, dt):
@@ -146,7 +162,7 @@ class Running(NamedTuple):
             value = acc[name]
             if name in ("effort", "smoothness"):
                 value = jnp.stack(value)
-            if name == "max_error":  # the largest squared error (NaN-propagating)
+            if name in ("max_error", "late_error"):  # the largest squared error (NaN-propagating)
                 value = safe_sqrt(value)
             if name in _AS_IS:
                 return value
@@ -240,6 +256,9 @@ def saturation_time(rollout, u_max, rtol=1e-9):
 class Criteria(NamedTuple):
     """When a scenario succeeds, and when it diverges (plain numbers, not traced).
 
+    The defaults mean "the robot converged and stayed there": within 2 cm of the reference
+    from 5 s on, and never 2 m off.
+
     Attributes:
         tolerance: success needs the position error ``≤ tolerance`` (m) …
         settle_time: … at every sample from ``settle_time`` (s) to the end.
@@ -249,11 +268,29 @@ class Criteria(NamedTuple):
         u_max: (2,) saturation levels for :func:`saturation_time`, or ``None`` (not counted).
     """
 
-    tolerance: float = 0.05
-    settle_time: float = 0.0
+    tolerance: float = 0.02
+    settle_time: float = 5.0
     heading_tolerance: float | None = None
-    bound: float = 10.0
+    bound: float = 2.0
     u_max: tuple | None = None
+
+    def check(self, duration):
+        """Raise ValueError unless the criteria can be judged within a run of ``duration``
+        seconds: finite positive tolerances and bound, and a settle time within the run."""
+        for name in ("tolerance", "bound") + (
+            ("heading_tolerance",) if self.heading_tolerance is not None else ()
+        ):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+                raise ValueError(f"criteria.{name} must be a finite number > 0, got {value!r}")
+        settle = self.settle_time
+        if not (isinstance(settle, (int, float)) and math.isfinite(settle) and settle >= 0):
+            raise ValueError(f"criteria.settle_time must be a finite number >= 0 (s), got {settle!r}")
+        if settle > duration + 1e-9:
+            raise ValueError(
+                f"criteria.settle_time must be at most the run's duration {duration:.6g} s (a "
+                f"run cannot be judged after it ends), got {settle!r}"
+            )
 
 
 class ScenarioMetrics(NamedTuple):
@@ -269,6 +306,13 @@ class ScenarioMetrics(NamedTuple):
     diverged: jax.Array
 
 
+def divergence(max_error, finite, bound):
+    """Whether a run diverged — the one definition every module uses: a pose or command was
+    ever non-finite (``finite`` False), or the position error ever exceeded ``bound`` (m),
+    its largest value being ``max_error`` (NaN, from a NaN pose, counts as exceeded)."""
+    return ~finite | ~(max_error <= bound)
+
+
 def diverged(rollout, reference, bound):
     """Whether the run left ``bound`` (position error, m) or went non-finite anywhere."""
     return _diverged(rollout, errors(rollout, reference).position, bound)
@@ -276,7 +320,37 @@ def diverged(rollout, reference, bound):
 
 def _diverged(rollout, position, bound):
     finite = jnp.all(jnp.isfinite(rollout.q)) & jnp.all(jnp.isfinite(rollout.u))
-    return ~finite | ~jnp.all(position <= bound)
+    return divergence(jnp.max(position), finite, bound)
+
+
+def tail_count(n, alpha):
+    """How many of ``n`` values the CVaR at level ``alpha`` averages: ``⌈(1 − alpha) n⌉``
+    (at least one)."""
+    return max(1, math.ceil((1.0 - alpha) * n - 1e-9))
+
+
+def cvar(values, alpha=0.95, where=None):
+    """Conditional value at risk ``CVaR_α``: the mean of the worst (largest) ``⌈(1−α) n⌉``
+    of the ``n`` values along the last axis — the one definition every module uses.
+
+    ``where`` (JAX, may be traced): only the values where it is True count, ``n`` being
+    their number (0 when there is none). A NumPy array in gives a float, computed in
+    float64 on the host; a JAX array in gives a JAX array (differentiable).
+    """
+    if where is None and not isinstance(values, jax.Array):
+        values = np.sort(np.asarray(values, float), axis=-1)
+        return float(np.mean(values[..., -tail_count(values.shape[-1], alpha) :], axis=-1))
+    values = jnp.asarray(values)
+    if where is None:
+        k = tail_count(values.shape[-1], alpha)
+        return jnp.mean(jax.lax.top_k(values, k)[0], axis=-1)
+    count = jnp.sum(where, axis=-1)
+    k = jnp.maximum(1.0, jnp.ceil((1.0 - alpha) * count - 1e-9))
+    lowest = jnp.finfo(values.dtype).min
+    worst_first = -jnp.sort(-jnp.where(where, values, lowest), axis=-1)
+    taken = jnp.arange(values.shape[-1]) < k[..., None]
+    total = jnp.sum(jnp.where(taken, worst_first, 0.0), axis=-1)
+    return jnp.where(count > 0, total / k, 0.0)
 
 
 def scenario_metrics(rollout, reference, criteria=None):
@@ -370,8 +444,7 @@ class RunningMetrics(NamedTuple):
 
     def result(self, acc, dt):
         totals = self._totals.result(acc["totals"], dt)
-        # max_error is NaN for a NaN pose, and a comparison with NaN is False
-        gone = ~totals.finite | ~(totals.max_error <= self.criteria.bound)
+        gone = divergence(totals.max_error, totals.finite, self.criteria.bound)
         outside_at_end = ~(totals.final_position <= self.criteria.tolerance)
         return ScenarioMetrics(
             rms_error=jnp.sqrt(totals.ise_position / (dt * acc["count"])),

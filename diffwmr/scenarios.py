@@ -243,6 +243,27 @@ def sample(spec, setup, seed, n, start=0):
     return jax.jit(jax.vmap(lambda i: sample_one(spec, setup, seed, i)))(indices)
 
 
+def sample_at(spec, setup, seed, indices):
+    """The scenarios ``indices`` (k,) of the study ``(spec, setup, seed)``, batched."""
+    check(spec, setup)
+    indices = jnp.asarray(indices)
+    return jax.jit(jax.vmap(lambda i: sample_one(spec, setup, seed, i)))(indices)
+
+
+def replay(setup, gains, batch):
+    """Re-simulate a batch of scenarios (e.g. a study's worst ones, for plots): the
+    ``(Rollout, position errors (k, steps+1))`` of each, its errors measured against the
+    scenario's own reference — exactly the runs a study or a tuning objective measured."""
+    from diffwmr.metrics import errors
+
+    def one(gains, scenario):
+        rollout = simulate_scenario(setup, gains, scenario)
+        reference = setup.reference if scenario.reference is None else scenario.reference
+        return rollout, errors(rollout, reference).position
+
+    return jax.jit(jax.vmap(one, in_axes=(None, 0)))(gains, batch)
+
+
 def scenario_sharding(devices=None):
     """The sharding of a scenario batch along its leading axis over a 1-D mesh (axis
     ``"scenarios"``) of ``devices`` (default: ``jax.devices()``, every host's)."""

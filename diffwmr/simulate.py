@@ -1,4 +1,5 @@
-"""The rollout: one ``lax.scan`` of measure → control → actuate → integrate (DESIGN.md contract)."""
+"""The rollout: one ``lax.scan`` of measure → control → actuate → integrate (the contract of
+:class:`~diffwmr.controllers.Controller`, book ch. 3's simulation loop)."""
 
 from __future__ import annotations
 
@@ -13,7 +14,8 @@ import numpy as np
 
 from diffwmr import actuators
 from diffwmr._math import wrap_angle
-from diffwmr.controllers.base import Controller, check_gains_like
+from diffwmr.controllers.base import Controller
+from diffwmr.validation import check_gains_like, check_real_finite, is_concrete
 from diffwmr.integrators import INTEGRATORS, get_integrator
 
 
@@ -60,17 +62,13 @@ class Noise(NamedTuple):
     process: Any = None
 
 
-def _is_concrete(x):
-    return not any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree_util.tree_leaves(x))
-
-
 def _check_args(model, controller, gains, q0, reference, dt, steps, integrator, noise, key):
     if not isinstance(controller, Controller):
         raise TypeError(f"controller must be a diffwmr Controller, got {type(controller).__name__}")
     get_integrator(integrator)
     if isinstance(steps, bool) or not isinstance(steps, numbers.Integral) or steps < 1:
         raise ValueError(f"steps must be a positive integer, got {steps!r}")
-    if _is_concrete(dt):
+    if is_concrete(dt):
         dt_value = np.asarray(dt)
         if dt_value.shape != () or not np.isfinite(dt_value) or dt_value <= 0:
             raise ValueError(f"dt must be a positive, finite scalar (s), got {dt!r}")
@@ -79,12 +77,11 @@ def _check_args(model, controller, gains, q0, reference, dt, steps, integrator, 
                 f"dt={float(dt_value)} differs from the sampling time dt={controller.dt} "
                 "the controller was built for"
             )
-    if _is_concrete(q0):
+    if is_concrete(q0):
+        check_real_finite("q0", q0)
         q0_value = np.asarray(q0)
         if q0_value.ndim < 1 or q0_value.shape[-1] != 3:
             raise ValueError(f"q0 must have shape (3,) or (..., 3), got {q0_value.shape}")
-        if not np.all(np.isfinite(q0_value)):
-            raise ValueError(f"q0 must be finite, got {q0_value}")
     check_gains_like(gains, controller.default_gains)
     if not callable(getattr(reference, "sample", None)):
         raise TypeError(
@@ -96,17 +93,10 @@ def _check_args(model, controller, gains, q0, reference, dt, steps, integrator, 
             raise TypeError(
                 f"model must be a diffwmr model (DiffDrive, Ackermann), got {type(model).__name__}"
             )
-    if _is_concrete(gains):
-        for path, leaf in jax.tree_util.tree_leaves_with_path(gains):
-            if not np.all(np.isfinite(np.asarray(leaf, dtype=float))):
-                name = jax.tree_util.keystr(path)
-                raise ValueError(f"gains{name} must be finite, got {leaf!r}")
-        if controller.check is not None:
-            controller.check(gains)
-    if _is_concrete(model):
-        for path, leaf in jax.tree_util.tree_leaves_with_path(model):
-            if not np.all(np.isfinite(np.asarray(leaf, dtype=float))):
-                raise ValueError(f"model{jax.tree_util.keystr(path)} must be finite, got {leaf!r}")
+    if is_concrete(gains) and controller.check is not None:
+        controller.check(gains)
+    for name, tree in (("model", model), ("reference", reference)):
+        check_real_finite(name, tree, numbers_only=True)
     needs_key = noise is not None and any(x is not None for x in noise)
     if needs_key and key is None:
         raise ValueError("noise needs a PRNG key: pass key=jax.random.key(seed)")

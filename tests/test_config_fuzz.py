@@ -15,10 +15,11 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from diffwmr import book, cli
+from diffwmr import book
 from diffwmr import montecarlo as mc
 from diffwmr.controllers import REGISTRY
-from tuning import run
+from tuning import cli, run
+from tuning import config as tuning_config
 
 FUZZ = settings(
     max_examples=120, deadline=None, suppress_health_check=[HealthCheck.too_slow], database=None
@@ -56,7 +57,7 @@ def toml_dumps(config):
 
 # --- strategies ----------------------------------------------------------------------------------
 
-NAMES = sorted(REGISTRY) + sorted(book.EXAMPLES) + list(run.METHODS) + ["mean", "cvar", "log"]
+NAMES = sorted(REGISTRY) + sorted(book.EXAMPLES) + list(tuning_config.METHODS) + ["mean", "cvar", "log"]
 NUMBERS = st.one_of(
     st.integers(-(2**63), 2**63 - 1),
     st.integers(-3, 40),
@@ -208,7 +209,7 @@ def _cli(argv):
     err = io.StringIO()
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr(run, "tune", _stop_tune)
-        mp.setattr(mc, "run", _stop_montecarlo)
+        mp.setattr(mc.Study, "__call__", _stop_montecarlo)
         with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
             try:
                 code = cli.main(argv)

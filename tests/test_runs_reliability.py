@@ -23,8 +23,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from diffwmr import cli
-from tuning import gradient, pso, run
+from tuning import checkpoint, cli, gradient, pso, run
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -64,7 +63,7 @@ def _comparable(result):
 
 @pytest.fixture(scope="module")
 def killed_and_whole(tmp_path_factory):
-    """A ``python -m diffwmr.cli tune`` subprocess SIGKILLed at a random delay after its first
+    """A ``python -m tuning.cli tune`` subprocess SIGKILLed at a random delay after its first
     checkpoint, while this process runs the same config uninterrupted."""
     base = tmp_path_factory.mktemp("kill")
     config = base / "small.toml"
@@ -80,7 +79,7 @@ def killed_and_whole(tmp_path_factory):
         PYTHONPATH=str(ROOT),
         XLA_FLAGS="--xla_force_host_platform_device_count=1",
     )
-    argv = [sys.executable, "-m", "diffwmr.cli", "tune", "--config", str(config)]
+    argv = [sys.executable, "-m", "tuning.cli", "tune", "--config", str(config)]
     proc = subprocess.Popen(
         [*argv, "--out", str(killed), "--no-progress"],
         cwd=ROOT,
@@ -119,7 +118,7 @@ def killed_and_whole(tmp_path_factory):
 
 def test_a_run_killed_at_a_random_moment_resumes_to_the_uninterrupted_result(killed_and_whole):
     killed, whole, printed, what = killed_and_whole
-    meta, _ = run._load_meta(killed / "checkpoint.npz", _small_hash(whole))
+    meta, _ = checkpoint.load(killed / "checkpoint.npz", _small_hash(whole))
     assert meta["phase"] in ("pso", "gradient", "done"), what
     code, resumed_printed = _quiet(["tune", "--out", str(killed), "--resume", "--no-progress"])
     assert code == 0, what
@@ -127,7 +126,7 @@ def test_a_run_killed_at_a_random_moment_resumes_to_the_uninterrupted_result(kil
     reference = json.loads((whole / "result.json").read_text())
     assert _comparable(resumed) == _comparable(reference), what  # floats compared exactly
     assert (
-        resumed["gains"] == reference["gains"] and resumed["final_cost"] == reference["final_cost"]
+        resumed["gains"] == reference["gains"] and resumed["train"] == reference["train"]
     )
     assert resumed_printed == printed.replace(str(whole), str(killed))
 
@@ -201,8 +200,9 @@ def test_a_checkpoint_of_another_config_is_refused(killed_and_whole, tmp_path):
 
 def test_a_crash_inside_a_save_leaves_the_previous_checkpoint(tmp_path, monkeypatch):
     path = tmp_path / "checkpoint.npz"
-    meta = {"format": run.FORMAT, "config_hash": "h"}
-    run._save(path, meta, {"s": (np.arange(3.0),)})
+    meta = {"format": checkpoint.FORMAT, "config_hash": "h", "phase": "pso", "result": None,
+            "history": []}
+    checkpoint.save(path, meta, {"pso": (np.arange(3.0),)})
     before = path.read_bytes()
 
     def crash(src, dst):
@@ -210,19 +210,16 @@ def test_a_crash_inside_a_save_leaves_the_previous_checkpoint(tmp_path, monkeypa
 
     monkeypatch.setattr(os, "replace", crash)
     with pytest.raises(OSError, match="between write and rename"):
-        run._save(path, {**meta, "more": 1}, {"s": (np.arange(5.0),)})
+        checkpoint.save(path, {**meta, "more": 1}, {"pso": (np.arange(5.0),)})
     assert path.read_bytes() == before  # the reader never sees a half-written file
-    loaded, arrays = run._load_meta(path, "h")
+    loaded, arrays = checkpoint.load(path, "h")
     assert loaded == meta
-    np.testing.assert_array_equal(arrays["s/0"], np.arange(3.0))
+    np.testing.assert_array_equal(arrays["pso/0"], np.arange(3.0))
     monkeypatch.undo()
     run.write_atomic(tmp_path / "result.json", '{"a": 1}')
     assert json.loads((tmp_path / "result.json").read_text()) == {"a": 1}
-    assert sorted(p.name for p in tmp_path.iterdir()) == [
-        "checkpoint.npz",
-        "checkpoint.npz.tmp",
-        "result.json",
-    ]
+    # the crashed save removed its temporary file
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["checkpoint.npz", "result.json"]
 
 
 # --- the tuners never return worse than their start -----------------------------------------------

@@ -202,8 +202,17 @@ def test_aggregates_have_their_closed_forms():
     assert float(objectives.aggregate(costs, "cvar", 0.0)) == 5.5
     grad = jax.grad(lambda c: objectives.aggregate(c, "cvar", 0.7))(costs)
     np.testing.assert_allclose(grad, [0] * 7 + [1 / 3] * 3)
-    stats = objectives.summary(costs, objectives.Objective(aggregate="cvar", alpha=0.8))
-    assert stats["cost"] == stats["cvar"] == 9.5 and stats["diverged"] == 0.0
+    stats = objectives.summary(
+        costs, jnp.zeros(10, bool), objectives.Objective(aggregate="cvar", alpha=0.8)
+    )
+    assert stats["cvar"] == 9.5 and stats["mean"] == 5.5 and stats["n_diverged"] == 0
+    # with flags: the aggregates of the regular scenarios only
+    flags = costs > 8.0
+    assert float(objectives.aggregate(costs, "mean", where=~flags)) == 4.5
+    assert float(objectives.aggregate(costs, "worst", where=~flags)) == 8.0
+    assert float(objectives.aggregate(costs, "cvar", 0.75, where=~flags)) == 7.5  # worst 2 of 8
+    stats = objectives.summary(costs, flags, objectives.Objective())
+    assert stats["n_diverged"] == 2 and stats["worst"] == 8.0
 
 
 def short_setup(steps=150):
@@ -212,24 +221,43 @@ def short_setup(steps=150):
 
 
 @pytest.mark.parametrize("mode", ["forward", "reverse"])
-def test_divergent_scenarios_cost_the_penalty_with_zero_finite_gradient(mode):
+def test_divergent_scenarios_are_flagged_with_zero_finite_gradient(mode):
     setup = short_setup()
     batch = scenarios.sample(scenarios.ScenarioSpec(q0_box=(0.2, 0.2, 0.3)), setup, 0, 4)
     objective = objectives.Objective()
     costs = objectives.batch_costs(setup, objective, gradient=mode)
-    total = lambda g: jnp.sum(costs(g, batch))  # noqa: E731
+    total = lambda g: jnp.sum(costs(g, batch)[0])  # noqa: E731
     # K_x Ts ≫ 2: the discrete loop explodes to inf/NaN within the horizon
     wild = TrackingGains(zeta=jnp.asarray(400.0), g=jnp.asarray(85.0))
     value, grad = jax.jit(jax.value_and_grad(total))(wild)
-    assert float(value) == 4 * objective.divergence_cost
-    assert float(grad.zeta) == 0.0 and float(grad.g) == 0.0
-    # escaping the bound counts as divergence too
+    assert bool(jnp.all(costs(wild, batch)[1]))  # every scenario flagged from the rollout
+    assert float(value) == 0.0 and float(grad.zeta) == 0.0 and float(grad.g) == 0.0
+    # escaping the bound counts as divergence too: the score counts it first
     tight = objective._replace(bound=1e-3)
     J = jax.jit(objectives.objective_fn(setup, tight, batch))
-    assert float(J(setup.gains)) == tight.divergence_cost
-    # CVaR and the worst case see a single divergent scenario, the mean does not hide it
-    mixed = jnp.array([0.01, 0.02, objective.divergence_cost])
-    assert float(objectives.aggregate(mixed, "mean")) > 300.0
+    assert objectives.decode(J(setup.gains)) == (4, 0.0)
+
+
+def test_more_divergence_never_scores_better_whatever_the_weights():
+    """A hostile trial: with a large effort weight, gains that diverge everywhere cost a
+    fixed 1e3 each, less than the book gains' finite 18083 — and were reported as an
+    improvement. The score counts the diverged scenarios first."""
+    setup = short_setup()
+    batch = scenarios.sample(scenarios.ScenarioSpec(q0_box=(0.2, 0.2, 0.3)), setup, 0, 4)
+    heavy = objectives.Objective(effort=1000.0)
+    J = jax.jit(objectives.objective_fn(setup, heavy, batch))
+    wild = TrackingGains(zeta=jnp.asarray(400.0), g=jnp.asarray(85.0))
+    book_n, book_cost = objectives.decode(J(setup.gains))
+    assert book_n == 0 and book_cost > 1e3  # a finite cost above the old fixed penalty
+    assert objectives.decode(J(wild))[0] == 4
+    assert float(J(wild)) > float(J(setup.gains))
+    # one diverged scenario more always outweighs any finite cost, and decode inverts score
+    costs = jnp.array([1e9, 1.0, 2.0])
+    worse = objectives.score(costs, jnp.array([False, True, False]))
+    better = objectives.score(costs, jnp.array([False, False, False]))
+    assert float(worse) > float(better)
+    n, cost = objectives.decode(worse)
+    assert n == 1 and cost == pytest.approx((1e9 + 2.0) / 2, rel=1e-6)
 
 
 @pytest.mark.parametrize("mode", objectives.GRADIENT_MODES)
@@ -252,11 +280,10 @@ def test_forward_and_reverse_gradients_agree_with_a_partly_divergent_batch():
     objective = objectives.Objective(ise_heading=0.1, smoothness=1e-4, bound=0.2)
     grads = {}
     for mode in ("forward", "reverse"):
-        total = lambda g, mode=mode: jnp.sum(  # noqa: E731
-            objectives.batch_costs(setup, objective, mode)(g, batch)
-        )
+        costs = objectives.batch_costs(setup, objective, mode)
+        total = lambda g, costs=costs: jnp.sum(costs(g, batch)[0])  # noqa: E731
         value, grads[mode] = jax.jit(jax.value_and_grad(total))(setup.gains)
-        assert objective.divergence_cost < float(value) < 6 * objective.divergence_cost
+        assert 0 < int(jnp.sum(costs(setup.gains, batch)[1])) < 6 and float(value) > 0
     for leaf_f, leaf_r in zip(grads["forward"], grads["reverse"]):
         assert float(leaf_f) != 0.0
         np.testing.assert_allclose(leaf_f, leaf_r, rtol=1e-10)
@@ -280,7 +307,8 @@ def test_scenario_sets_are_disjoint_and_fixed_by_the_seed():
     a = objectives.split(spec, setup, 3, 5, 4)
     b = objectives.split(spec, setup, 3, 5, 4)
     np.testing.assert_array_equal(a.train.q0, b.train.q0)
-    np.testing.assert_array_equal(a.validation.q0, scenarios.sample(spec, setup, 3, 4, 5).q0)
+    start = objectives.TUNING_INDICES + 5  # disjoint from a study's scenarios 0, 1, …
+    np.testing.assert_array_equal(a.validation.q0, scenarios.sample(spec, setup, 3, 4, start).q0)
     assert a.train.q0.shape == (5, 3) and a.validation.q0.shape == (4, 3)
     assert not np.any(np.all(np.isclose(a.train.q0[:, None], a.validation.q0[None]), -1))
 
@@ -314,7 +342,7 @@ def test_costs_are_measured_against_the_scenarios_own_reference():
 
     setup = short_setup()
     batch = scenarios.sample(scenarios.ScenarioSpec(reference={"x0": 0.3}), setup, 0, 2)
-    costs = jax.jit(objectives.batch_costs(setup, objectives.Objective()))(setup.gains, batch)
+    costs, _ = jax.jit(objectives.batch_costs(setup, objectives.Objective()))(setup.gains, batch)
     one = jax.tree_util.tree_map(lambda x: x[0], batch)
     r = scenarios.simulate_scenario(setup, setup.gains, one)
     np.testing.assert_allclose(costs[0], metrics.ise(r, one.reference), rtol=1e-10)

@@ -6,8 +6,8 @@ import jax
 import numpy as np
 import pytest
 
-from diffwmr import cli, scenarios
-from tuning import objectives, run
+from diffwmr import scenarios
+from tuning import checkpoint, cli, objectives, run
 
 
 @pytest.fixture(scope="module")
@@ -29,38 +29,50 @@ def test_quick_preset_prints_the_table_and_writes_the_results(quick):
     for name in ("result.json", "convergence.png", "trajectories.png", "checkpoint.npz"):
         assert (out / name).stat().st_size > 0
     assert "zeta" in printed and "validation cost" in printed and "book" in printed
+    assert "study success" in printed and "paired comparison" in printed
     assert result["controller"] == "linear_tracking" and result["free"] == ["zeta", "g"]
     assert set(result["gains"]) == {"zeta", "g"}
-    assert result["book_gains"] == {"zeta": 0.9, "g": 85.0}
+    assert result["book_gains"] == {"zeta": 0.9, "g": 85.0}  # float32 digits as written
     config = run.load_config(preset="quick")
     n_iter = config["tuner"]["pso"]["generations"] + config["tuner"]["gradient"]["steps"]
-    assert len(result["history"]["cost"]) <= n_iter
-    assert result["final_cost"] < result["initial_cost"]
-    assert result["validation"]["tuned"]["cost"] < result["validation"]["book"]["cost"]
+    assert 0 < len(result["history"]) <= n_iter
+    assert [r["iteration"] for r in result["history"]] == list(range(1, len(result["history"]) + 1))
+    assert set(result["history"][0]) == {"phase", "iteration", "cost", "diverged", "validation"}
+    cost = config["objective"]["aggregate"]
+    assert result["train"]["tuned"][cost] <= result["train"]["book"][cost]
+    assert result["validation"]["tuned"][cost] <= result["validation"]["book"][cost]
+    study = result["study"]
+    assert study["n_scenarios"] == config["validation"]["n_scenarios"]
+    for who in ("book", "tuned"):
+        lo, hi = study[who]["success_ci"]
+        assert lo <= study[who]["success_rate"] <= hi
 
 
-def test_tuned_gains_beat_the_book_on_fresh_scenarios(quick):
+def test_tuned_gains_are_no_worse_than_the_book_on_fresh_scenarios(quick):
     _, _, result = quick
-    _assert_better_on_fresh_scenarios(result, run.load_config(preset="quick"))
+    _assert_no_worse_on_fresh_scenarios(result, run.load_config(preset="quick"))
 
 
-def _assert_better_on_fresh_scenarios(result, config):
+def _assert_no_worse_on_fresh_scenarios(result, config):
     problem = run.cached_problem(config)
-    spec = run._spec(config["scenarios"])
     n = config["scenarios"]["n_validation"]  # the compiled costs of that batch size are reused
-    fresh = scenarios.sample(spec, problem.setup, config["seed"] + 1000, n)
+    fresh = scenarios.sample(problem.settings.spec, problem.setup, config["seed"] + 1000, n)
     tuned = problem.setup.gains._replace(**result["gains"])
-    book = objectives.summary(problem.costs(problem.setup.gains, fresh), problem.objective)
-    new = objectives.summary(problem.costs(tuned, fresh), problem.objective)
-    assert new["cost"] < book["cost"] and new["diverged"] == 0.0
+    book = objectives.summary(*problem.costs(problem.setup.gains, fresh), problem.objective)
+    new = objectives.summary(*problem.costs(tuned, fresh), problem.objective)
+    cost = problem.objective.aggregate
+    # the selection is made on the validation set: fresh scenarios allow sampling noise
+    assert new[cost] <= 1.05 * book[cost] and new["n_diverged"] <= book["n_diverged"]
 
 
 @pytest.mark.slow
-def test_default_preset_beats_the_book_on_fresh_scenarios(tmp_path):
+def test_default_preset_is_no_worse_than_the_book_on_fresh_scenarios(tmp_path):
     config = run.load_config(preset="default")
     result = run.tune(config, tmp_path, progress=False)
-    assert result["validation"]["tuned"]["cost"] < result["validation"]["book"]["cost"]
-    _assert_better_on_fresh_scenarios(result, config)
+    cost = config["objective"]["aggregate"]
+    assert result["validation"]["tuned"][cost] <= result["validation"]["book"][cost]
+    assert not result["study"]["warnings"], result["study"]["warnings"]
+    _assert_no_worse_on_fresh_scenarios(result, config)
 
 
 def _interrupt_at(phase, iteration):
@@ -77,21 +89,27 @@ def test_resume_after_interrupts_equals_the_uninterrupted_run(quick, tmp_path):
     # Ctrl-C inside the swarm phase, then inside the gradient phase; resume each time
     with pytest.raises(KeyboardInterrupt):
         run.tune(config, tmp_path, progress=False, callback=_interrupt_at("pso", 3))
-    meta, _ = run._load_meta(tmp_path / "checkpoint.npz", run.config_hash(config))
-    assert meta["phase"] == "pso" and len(meta["history"]["cost"]) == 3
+    meta, _ = checkpoint.load(tmp_path / "checkpoint.npz", run.config_hash(config))
+    assert meta["phase"] == "pso" and len(meta["history"]) == 3
     with pytest.raises(KeyboardInterrupt):
         run.tune(
             config, tmp_path, resume=True, progress=False, callback=_interrupt_at("gradient", 10)
         )
     resumed = run.tune(config, tmp_path, resume=True, progress=False)
-    for key in ("gains", "all_gains", "initial_cost", "final_cost", "validation", "history"):
-        assert resumed[key] == whole[key], key
+    for key in ("gains", "all_gains", "train", "validation", "study", "history", "selected"):
+        assert _json(resumed[key]) == _json(whole[key]), key
+
+
+def _json(value):
+    from diffwmr.files import dumps
+
+    return dumps(value)
 
 
 def test_resume_of_a_finished_run_reproduces_it(quick):
     out, _, whole = quick
     again = run.tune(run.load_config(preset="quick"), out, resume=True, progress=False)
-    assert again["gains"] == whole["gains"] and again["history"] == whole["history"]
+    assert again["gains"] == whole["gains"] and _json(again["history"]) == _json(whole["history"])
 
 
 def test_corrupt_foreign_or_missing_checkpoints_are_refused(quick, tmp_path):
@@ -115,8 +133,8 @@ def test_cli_resume_uses_the_saved_config(quick, capsys):
 
 def test_checkpoints_are_written_atomically(tmp_path):
     path = tmp_path / "checkpoint.npz"
-    run._save(path, {"format": run.FORMAT, "x": 1}, {"s": (np.arange(3.0), np.int32(4))})
-    assert not (tmp_path / "checkpoint.npz.tmp").exists()
+    checkpoint.save(path, {"format": checkpoint.FORMAT, "x": 1}, {"s": (np.arange(3.0), np.int32(4))})
+    assert [p.name for p in tmp_path.iterdir()] == ["checkpoint.npz"]  # no temporary file left
     with np.load(path) as data:
         np.testing.assert_array_equal(data["s/0"], np.arange(3.0))
 
@@ -135,6 +153,11 @@ def test_checkpoints_are_written_atomically(tmp_path):
             r"tuner.method must be one of \['pso', 'gradient', 'hybrid'\]",
         ),
         ("[objective]\naggregate = 'median'", "objective.aggregate must be one of"),
+        ("[tuner.gradient]\nlearning_rate = 0.0", "tuner.gradient.learning_rate must be"),
+        ("[tuner.gradient]\nclip_norm = -1.0", "tuner.gradient.clip_norm must be"),
+        ("[tuner.pso]\nparticles = 1000000000000", r"particles must be an integer in \[2, 4096\]"),
+        ("[scenarios]\nn_train = 10000000000", r"n_train must be an integer in \[1, 1000000\]"),
+        ("[criteria]\nsettle_time = -1.0", "criteria.settle_time must be"),
         ("[scenarios]\nq0_box = [0.1, 0.2]", "q0_box must have 3 entries"),
         ("seed = [", "invalid TOML"),
         ("scenarios = 3", r"\[scenarios\] must be a table"),

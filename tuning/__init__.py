@@ -1,21 +1,25 @@
-"""Automatic gain tuning on top of diffwmr (diffwmr never imports it).
+"""Automatic gain tuning on top of diffwmr (diffwmr never imports it). Installed as
+``diffwmr_tuning``; in a clone of the repository it is also importable as ``tuning``.
 
-Modules: :mod:`tuning.parametrize` (free gains, bounds, pole designs), :mod:`tuning.objectives`
-(scenario-batched costs, CVaR, divergence penalty), :mod:`tuning.pso` (particle swarm,
-init/ask/tell), :mod:`tuning.gradient` (optax), :mod:`tuning.run` (configs, results,
-checkpoints; ``diffwmr tune``).
+Modules: :mod:`~diffwmr_tuning.parametrize` (free gains, bounds, pole designs),
+:mod:`~diffwmr_tuning.objectives` (scenario-batched costs, CVaR, the lexicographic divergence
+score), :mod:`~diffwmr_tuning.pso` (particle swarm, init/ask/tell),
+:mod:`~diffwmr_tuning.gradient` (optax), and a run's pieces: :mod:`~diffwmr_tuning.config`,
+:mod:`~diffwmr_tuning.problem`, :mod:`~diffwmr_tuning.loop`,
+:mod:`~diffwmr_tuning.checkpoint`, :mod:`~diffwmr_tuning.report`, :mod:`~diffwmr_tuning.run`
+(``diffwmr tune``) and :mod:`~diffwmr_tuning.cli`.
 
 Example:
-    >>> import tuning
+    >>> import diffwmr_tuning as tuning
     >>> result = tuning.tune(tuning.load_config(preset="quick"), "runs/quick")
     >>> print(tuning.format_table(result))
 """
 
-from tuning.gradient import GradientSettings
-from tuning.objectives import Objective
-from tuning.parametrize import Free
-from tuning.pso import PSOParams
-from tuning.run import format_table, load_config, tune
+from .gradient import GradientSettings
+from .objectives import Objective
+from .parametrize import Free
+from .pso import PSOParams
+from .run import format_table, load_config, tune
 
 __all__ = [
     "Free",

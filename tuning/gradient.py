@@ -17,6 +17,8 @@ import jax
 import jax.numpy as jnp
 import optax
 
+from diffwmr.validation import check_option_int, check_option_positive
+
 
 class GradientSettings(NamedTuple):
     """Settings of the gradient tuner.
@@ -156,15 +158,10 @@ def gradient_tuner(loss, settings=None, validation_loss=None, opt=None):
 
 def _check(settings):
     for name in ("steps", "chunk"):
-        value = getattr(settings, name)
-        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-            raise ValueError(f"{name} must be a positive integer, got {value!r}")
-    if not settings.learning_rate > 0:
-        raise ValueError(f"learning_rate must be > 0, got {settings.learning_rate}")
-    if not settings.clip_norm > 0:
-        raise ValueError(f"clip_norm must be > 0, got {settings.clip_norm}")
-    if settings.patience < 0:
-        raise ValueError(f"patience must be >= 0, got {settings.patience}")
+        check_option_int(name, getattr(settings, name))
+    check_option_int("patience", settings.patience, 0)
+    check_option_positive("learning_rate", settings.learning_rate)
+    check_option_positive("clip_norm", settings.clip_norm)
 
 
 def minimize(loss, theta0, settings=None, validation_loss=None, callback=None):

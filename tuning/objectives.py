@@ -3,14 +3,20 @@
 The cost of gains ``k`` in one scenario is a weighted sum of :mod:`diffwmr.metrics` terms
 
     ``J = w_ise ISE_pos + w_iseφ ISE_φ + w_itae ITAE_pos + w_itaeφ ITAE_φ
-    + w_fp |e_pos(T)| + w_fφ |e_φ(T)| + w_u effort + w_du smoothness + w_lim violation``,
+    + w_fp |e_pos(T)| + w_fφ |e_φ(T)| + w_late max_{t ≥ t_s} e_pos + w_u effort
+    + w_du smoothness + w_lim violation``,
 
 ``violation = ∫ Σ max(|u_i| − u_max_i, 0)² dt`` (commands beyond the allowed limits). A scenario
-*diverges* when its rollout is non-finite or its position error ever exceeds ``bound``; its
-cost is then the finite ``divergence_cost`` and its gradient exactly zero (never NaN), so a
-divergent scenario is never averaged away and never poisons a gradient. Scenario costs are
-aggregated by their mean, their CVaR at level ``alpha`` (mean of the worst ``1 − alpha``
-fraction) or the worst case.
+*diverges* when its rollout is non-finite or its position error ever exceeds ``bound``
+(:func:`diffwmr.metrics.divergence`, a flag carried from the rollout, never inferred from a
+cost); its gradient is then exactly zero (never NaN).
+
+The regular scenarios' costs are aggregated by their mean, their CVaR at level ``alpha``
+(mean of the worst ``1 − alpha`` fraction) or the worst case, into ``J ≥ 0``. What a tuner
+minimises is the lexicographic *score* ``n_diverged + J / (1 + J)``: the diverged count
+first, then the cost (``J / (1 + J) < 1`` is increasing in ``J``), so no gain set with more
+diverged scenarios ever scores better, whatever the weights (:func:`score`,
+:func:`decode`). Its gradient is that of ``J`` scaled by ``1 / (1 + J)²``.
 """
 
 from __future__ import annotations
@@ -38,6 +44,8 @@ class Objective(NamedTuple):
         itae_heading: weight of ``∫ t |e_φ| dt`` (rad·s²).
         final_position: weight of the final position error (m) — pose laws.
         final_heading: weight of the final heading error (rad) — pose laws.
+        late_error: weight of the largest position error from ``settle_time`` on (m): the
+            error a success criterion (:class:`~diffwmr.metrics.Criteria`) judges.
         effort: weight of ``∫ (v² + ω²) dt``.
         smoothness: weight of ``∫ |u̇|² dt``.
         limit: weight of the limit violation ``∫ Σ max(|u_i| − u_max_i, 0)² dt``.
@@ -45,7 +53,7 @@ class Objective(NamedTuple):
         aggregate: ``"mean"``, ``"cvar"`` or ``"worst"``.
         alpha: CVaR level in ``[0, 1)``: the mean of the worst ``1 − alpha`` of the scenarios.
         bound: a position error above this (m) counts as divergence.
-        divergence_cost: the finite cost of a divergent scenario.
+        settle_time: from when ``late_error`` counts (s).
     """
 
     ise_position: float = 1.0
@@ -54,6 +62,7 @@ class Objective(NamedTuple):
     itae_heading: float = 0.0
     final_position: float = 0.0
     final_heading: float = 0.0
+    late_error: float = 0.0
     effort: float = 0.0
     smoothness: float = 0.0
     limit: float = 0.0
@@ -61,7 +70,7 @@ class Objective(NamedTuple):
     aggregate: str = "mean"
     alpha: float = 0.9
     bound: float = 5.0
-    divergence_cost: float = 1e3
+    settle_time: float = 5.0
 
 
 def check_objective(objective):
@@ -72,9 +81,9 @@ def check_objective(objective):
         raise ValueError(f"alpha must lie in [0, 1), got {objective.alpha}")
     if not objective.bound > 0:
         raise ValueError(f"bound must be > 0 (m), got {objective.bound}")
-    if not (math.isfinite(objective.divergence_cost) and objective.divergence_cost > 0):
-        raise ValueError(f"divergence_cost must be finite and > 0, got {objective.divergence_cost}")
-    for name in Objective._fields[:9]:
+    if not (math.isfinite(objective.settle_time) and objective.settle_time >= 0):
+        raise ValueError(f"settle_time must be finite and >= 0 (s), got {objective.settle_time}")
+    for name in WEIGHTS:
         value = getattr(objective, name)
         if not (math.isfinite(value) and value >= 0):
             raise ValueError(f"weight {name} must be finite and >= 0, got {value}")
@@ -86,7 +95,7 @@ def check_objective(objective):
         raise ValueError(f"u_max must be 2 numbers > 0, got {objective.u_max!r}")
 
 
-# the weight of the cost → the total it multiplies
+# the weight of the cost → the total it multiplies (WEIGHTS: their names)
 _WEIGHTED = {
     "ise_position": "ise_position",
     "ise_heading": "ise_heading",
@@ -94,10 +103,12 @@ _WEIGHTED = {
     "itae_heading": "itae_heading",
     "final_position": "final_position",
     "final_heading": "final_heading",
+    "late_error": "late_error",
     "effort": "effort",
     "smoothness": "smoothness",
     "limit": "violation",
 }
+WEIGHTS = tuple(_WEIGHTED)
 
 
 def cost_accumulator(objective):
@@ -105,7 +116,8 @@ def cost_accumulator(objective):
     (only those: each costs a pass over the batch per step), plus the divergence checks."""
     fields = [total for weight, total in _WEIGHTED.items() if getattr(objective, weight)]
     u_max = tuple(float(x) for x in np.ravel(objective.u_max)) if objective.limit else None
-    return metrics.Running(u_max, tuple(fields) + ("max_error", "finite"))
+    settle = float(objective.settle_time) if objective.late_error else None
+    return metrics.Running(u_max, tuple(fields) + ("max_error", "finite"), settle)
 
 
 def terms(objective, totals):
@@ -116,9 +128,8 @@ def terms(objective, totals):
     for weight, total in _WEIGHTED.items():
         if getattr(objective, weight):
             cost = cost + getattr(objective, weight) * jnp.sum(getattr(totals, total))
-    # a NaN pose makes the largest error NaN, and a comparison with NaN is False
-    inside = totals.max_error <= objective.bound
-    return cost, ~inside | ~totals.finite | ~jnp.isfinite(cost)
+    diverged = metrics.divergence(totals.max_error, totals.finite, objective.bound)
+    return cost, diverged | ~jnp.isfinite(cost)
 
 
 GRADIENT_MODES = ("auto", "forward", "reverse")
@@ -126,10 +137,10 @@ FORWARD_MODE_MAX_GAINS = 8  # "auto": forward mode up to this many gain elements
 
 
 def scenario_cost(setup, objective, gradient="auto"):
-    """``cost(gains, scenario) -> scalar``: the guarded cost of ``setup`` in one scenario.
-
-    Divergent scenarios cost ``objective.divergence_cost`` with an exactly zero gradient;
-    the gradient of a regular one is the plain gradient (non-finite entries set to 0).
+    """``cost(gains, scenario) -> (cost, diverged)``: the cost of ``setup`` in one scenario
+    and whether it diverged. A diverged scenario's cost is 0 with an exactly zero gradient
+    (it counts through ``diverged``, see :func:`score`); the gradient of a regular one is the
+    plain gradient (non-finite entries set to 0).
 
     ``gradient`` picks how that gradient is computed when the cost is reverse-differentiated
     (``jax.grad``): ``"forward"`` pushes one tangent per gain element through the rollout's
@@ -151,7 +162,7 @@ def scenario_cost(setup, objective, gradient="auto"):
     @jax.custom_vjp
     def cost(gains, scenario):
         value, diverged = raw(gains, scenario)
-        return jnp.where(diverged, objective.divergence_cost, value)
+        return jnp.where(diverged, 0.0, value), diverged
 
     def fwd(gains, scenario):
         if _forward_mode(gradient, gains):
@@ -162,10 +173,11 @@ def scenario_cost(setup, objective, gradient="auto"):
         grads = jax.tree_util.tree_map(
             lambda g: jnp.where(diverged | ~jnp.isfinite(g), 0.0, g), grads
         )
-        return jnp.where(diverged, objective.divergence_cost, value), (grads, scenario)
+        return (jnp.where(diverged, 0.0, value), diverged), (grads, scenario)
 
-    def bwd(residual, ct):
+    def bwd(residual, cts):
         grads, scenario = residual
+        ct = cts[0]
         return jax.tree_util.tree_map(lambda g: ct * g, grads), _zero_cotangent(scenario)
 
     cost.defvjp(fwd, bwd)
@@ -206,40 +218,54 @@ def _zero_cotangent(tree):
     return jax.tree_util.tree_map(zero, tree)
 
 
-def aggregate(costs, how="mean", alpha=0.9):
+def aggregate(costs, how="mean", alpha=0.9, where=None):
     """Aggregate scenario costs (n,): ``"mean"``, ``"cvar"`` (mean of the worst
-    ``⌈(1 − alpha) n⌉``) or ``"worst"`` (the maximum)."""
-    if how == "mean":
-        return jnp.mean(costs)
-    if how == "worst":
-        return jnp.max(costs)
+    ``⌈(1 − alpha) n⌉``, :func:`diffwmr.metrics.cvar`) or ``"worst"`` (the maximum); with
+    ``where``, of the costs where it is True only (0 when there is none)."""
+    if how not in AGGREGATES:
+        raise ValueError(f"aggregate must be one of {AGGREGATES}, got {how!r}")
+    costs = jnp.asarray(costs)
     if how == "cvar":
-        return jnp.mean(jax.lax.top_k(costs, _tail(costs.shape[-1], alpha))[0], axis=-1)
-    raise ValueError(f"aggregate must be one of {AGGREGATES}, got {how!r}")
+        return metrics.cvar(costs, alpha, where)
+    if where is None:
+        return jnp.mean(costs) if how == "mean" else jnp.max(costs)
+    if how == "mean":
+        return jnp.sum(jnp.where(where, costs, 0.0)) / jnp.maximum(jnp.sum(where), 1)
+    return jnp.max(jnp.where(where, costs, 0.0))  # costs are >= 0
 
 
-def _tail(n, alpha):
-    """How many of ``n`` scenarios the CVaR at level ``alpha`` averages: ``⌈(1 − alpha) n⌉``."""
-    return max(1, math.ceil((1.0 - alpha) * n - 1e-9))
+def score(costs, diverged, how="mean", alpha=0.9):
+    """The lexicographic score ``n_diverged + J / (1 + J)`` of a batch: ``J`` the aggregate
+    of the regular scenarios' ``costs`` (n,), ``diverged`` (n,) the flags (module docstring)."""
+    J = aggregate(costs, how, alpha, where=~diverged)
+    return jnp.sum(diverged).astype(J.dtype) + J / (1.0 + J)
+
+
+def decode(value):
+    """``(n_diverged, J)`` of a :func:`score` (floats; the inverse of ``n + J / (1 + J)``)."""
+    value = float(value)
+    n = math.floor(value)
+    fraction = value - n
+    return n, fraction / (1.0 - fraction) if fraction < 1.0 else math.inf
 
 
 def batch_costs(setup, objective, gradient="auto"):
-    """``costs(gains, batch) -> (n,)``: the guarded cost of every scenario of a batch
-    (``gradient``: see :func:`scenario_cost`)."""
+    """``costs(gains, batch) -> ((n,) costs, (n,) diverged)`` of every scenario of a batch
+    (see :func:`scenario_cost`)."""
     cost = scenario_cost(setup, objective, gradient)
     return jax.vmap(cost, in_axes=(None, 0))
 
 
 def objective_fn(setup, objective, batch, gradient="auto", devices=None):
-    """``J(gains) -> scalar``: the aggregated cost of ``gains`` over the scenario ``batch``,
+    """``J(gains) -> scalar``: the :func:`score` of ``gains`` over the scenario ``batch``,
     sharded along the scenarios over ``devices`` (default: ``jax.devices()``; see
     :func:`~diffwmr.scenarios.scenario_sharding`). ``gradient``: see :func:`scenario_cost`."""
     costs = batch_costs(setup, objective, gradient)
     sharding = scenarios.scenario_sharding(devices)
 
     def J(gains):
-        per_scenario = costs(gains, scenarios.shard(batch, sharding))
-        return aggregate(per_scenario, objective.aggregate, objective.alpha)
+        per_scenario, diverged = costs(gains, scenarios.shard(batch, sharding))
+        return score(per_scenario, diverged, objective.aggregate, objective.alpha)
 
     return J
 
@@ -251,27 +277,38 @@ class ScenarioSets(NamedTuple):
     validation: Any
 
 
+TUNING_INDICES = 2**30
+"""Tuning sets are scenarios ``2**30 …`` of their seed: a Monte Carlo study, which counts
+from 0, never tests on the scenarios the gains were tuned on."""
+
+
 def split(spec, setup, seed, n_train, n_validation):
-    """Scenario sets of the study ``(spec, setup, seed)``: scenarios ``0 … n_train−1`` train,
-    the next ``n_validation`` validate — disjoint, and fixed by ``seed``."""
+    """Scenario sets of the study ``(spec, setup, seed)``: scenarios ``2**30 …`` train, the
+    next ``n_validation`` validate — disjoint, fixed by ``seed``, and disjoint from the
+    scenarios ``0 … 2**30 − 1`` that a Monte Carlo study of the same seed draws."""
     if n_train < 1 or n_validation < 1:
         raise ValueError(f"need n_train >= 1 and n_validation >= 1, got {n_train}, {n_validation}")
     # scenario i depends on (spec, setup, seed, i) alone: one batch, sliced
-    both = scenarios.sample(spec, setup, seed, n_train + n_validation)
+    both = scenarios.sample(spec, setup, seed, n_train + n_validation, start=TUNING_INDICES)
     return ScenarioSets(
         train=jax.tree_util.tree_map(lambda x: x[:n_train], both),
         validation=jax.tree_util.tree_map(lambda x: x[n_train:], both),
     )
 
 
-def summary(costs, objective):
-    """Statistics of the scenario costs (n,): the objective's aggregate and the mean, CVaR,
-    worst case and fraction of divergent scenarios (floats; computed in NumPy)."""
-    costs = np.asarray(costs, dtype=float)
-    stats = {
-        "mean": float(np.mean(costs)),
-        "cvar": float(np.mean(np.sort(costs)[::-1][: _tail(costs.size, objective.alpha)])),
-        "worst": float(np.max(costs)),
-        "diverged": float(np.mean(costs >= objective.divergence_cost)),
+def summary(costs, diverged, objective):
+    """Statistics of a batch's scenario costs (n,) and divergence flags (n,): the count of
+    diverged scenarios and, over the regular ones, the ``mean``, ``cvar`` (at the
+    objective's ``alpha``) and ``worst`` cost (floats, computed in NumPy; ``None`` when every
+    scenario diverged). The objective's own aggregate is the entry named by its
+    ``aggregate``."""
+    costs, diverged = np.asarray(costs, dtype=float), np.asarray(diverged, dtype=bool)
+    regular = costs[~diverged]
+    stats = {"n_scenarios": int(costs.size), "n_diverged": int(diverged.sum())}
+    if regular.size == 0:
+        return stats | {"mean": None, "cvar": None, "worst": None}
+    return stats | {
+        "mean": float(np.mean(regular)),
+        "cvar": metrics.cvar(regular, objective.alpha),
+        "worst": float(np.max(regular)),
     }
-    return {"cost": stats[objective.aggregate], **stats}

@@ -58,7 +58,7 @@ class IntegralState(NamedTuple):
     integral: Any
 
 
-@register("orientation")
+@register("orientation", tunable=("K",))
 def orientation(drive="diff", wrap_error=True):
     """P orientation law toward the reference heading ``φ_ref(t)``.
 
@@ -85,7 +85,7 @@ def _check_k1k2(gains):
     check_positive(gains, "K1", "K2")
 
 
-@register("orientation_pi")
+@register("orientation_pi", tunable=("K1", "K2"))
 def orientation_pi(dt, drive="diff", wrap_error=True):
     """Second-order (PI) orientation law: ``ω = K1 e_φ + K2 ∫ e_φ dt`` (book 3.4; α for 3.7).
 
@@ -116,7 +116,7 @@ class ForwardGains(NamedTuple):
     K: Any = 1.0
 
 
-@register("forward_motion")
+@register("forward_motion", tunable=("K",))
 def forward_motion(v_max=math.inf):
     """Forward-motion law alone (book 3.9): ``v = min(K D, v_max)``, ``ω = 0``.
 

@@ -82,7 +82,7 @@ def _check_gains(gains):
     check_nonnegative(gains, "Ki", "Kd")
 
 
-@register("line_segments")
+@register("line_segments", tunable=("K1", "K2"))
 def line_segments(temperature=None, pid=False, dt=None):
     """Follow the polyline ``T_1 … T_n`` of ``reference.points`` (a
     :class:`~diffwmr.references.Waypoints`) segment by segment (book 3.2.3, Fig. 3.13).

@@ -71,7 +71,7 @@ def _check_reference_position(gains):
     check_nonnegative(gains, "D_stop")
 
 
-@register("reference_position")
+@register("reference_position", tunable=("K1", "K2"))
 def reference_position(
     drive="diff",
     upgraded=False,
@@ -175,7 +175,7 @@ def intermediate_target(reference_sample, r):
     return ref.x - r * cos(ref.phi), ref.y - r * sin(ref.phi)
 
 
-@register("intermediate_point")
+@register("intermediate_point", tunable=("Kv", "Kw"))
 def intermediate_point(temperature=None):
     """Reference pose via an intermediate point (book 3.2.3, Fig. 3.4, Example 3.3).
 
@@ -231,7 +231,7 @@ def _check_intermediate_direction(gains):
     check_positive(gains, "Kv", "Kw", "r")
 
 
-@register("intermediate_direction")
+@register("intermediate_direction", tunable=("Kv", "Kw"))
 def intermediate_direction(temperature=None):
     """Reference pose via an intermediate direction (book 3.2.3, Fig. 3.7, Example 3.4).
 

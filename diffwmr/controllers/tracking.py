@@ -129,7 +129,7 @@ def _linear_feedback(gains, e, K):
     return K.Ky * e[1] + K.Kphi * e[2]
 
 
-@register("linear_tracking")
+@register("linear_tracking", tunable=("zeta", "g"), bounds={"zeta": (0.1, 10.0), "g": (1.0, 1000.0)})
 def linear_tracking(schedule="scheduled"):
     """Linear tracking law (book Example 3.9): ``ω = ω_ref + K_y e_y + K_φ e_φ``.
 
@@ -158,7 +158,7 @@ def _nonlinear_feedback(gains, e, K):
     return K.Ky * sinc(e[2]) * e[1] + K.Kphi * e[2]
 
 
-@register("nonlinear_tracking")
+@register("nonlinear_tracking", tunable=("zeta", "g"))
 def nonlinear_tracking(schedule="scheduled"):
     """Nonlinear tracking law (book Example 3.10):
     ``ω = ω_ref + g v_ref (sin e_φ / e_φ) e_y + K_φ e_φ``.
@@ -190,7 +190,7 @@ def _periodic_feedback(gains, e, K):
     return K.Ky * cos(0.5 * e[2]) ** 4 * e[1] + K.Kphi * sin(e[2])
 
 
-@register("periodic_tracking")
+@register("periodic_tracking", tunable=("zeta", "g"))
 def periodic_tracking(schedule="scheduled"):
     """Periodic tracking law (book Example 3.11):
     ``ω = ω_ref + g v_ref cos⁴(e_φ/2) e_y + K_φ sin e_φ``.
@@ -270,7 +270,7 @@ def _four_state_feedback(gains, e, K):
     return K.Ky * e[1] * shape**2 + K.Kphi * e_s * shape ** (2 * gains.n)
 
 
-@register("four_state_tracking")
+@register("four_state_tracking", tunable=("zeta", "g"))
 def four_state_tracking(schedule="scheduled"):
     """Four-state tracking law (book Example 3.12): with ``e_s = sin e_φ``,
     ``e_c = cos e_φ − 1``: ``ω = ω_ref + g v_ref e_y (1 + e_c/a)² + K_s e_s (1 + e_c/a)^{2n}``,
@@ -308,7 +308,7 @@ def _check_moving_point(gains):
     check_positive(gains, "K_v", "K_phi")
 
 
-@register("moving_point")
+@register("moving_point", tunable=("K_v", "K_phi"))
 def moving_point(drive="ackermann", v_max=0.8):
     """Chase the moving reference point ``(x_r(t), y_r(t))`` (book Example 3.7, law 3.13).
 
@@ -383,7 +383,7 @@ def _check_feedback_linearization(gains):
     check_positive(gains, "k1", "k2", "k3", "k4")
 
 
-@register("feedback_linearization")
+@register("feedback_linearization", tunable=("k1", "k2", "k3", "k4"))
 def feedback_linearization(dt, v_min=1e-3):
     """Feedback linearisation with pole placement (book 3.24–3.34, Example 3.8).
 

@@ -113,7 +113,10 @@ class NumpyObjective:
             cost = o.ise_position * ise_p * dt + o.ise_heading * ise_h * dt
             cost = cost + o.smoothness * rough / dt
             bad = ~np.isfinite(cost) | ~(worst <= o.bound)
-        return np.where(bad, o.divergence_cost, cost).mean(axis=1)
+        # the lexicographic score of tuning.objectives: diverged count, then mean cost
+        regular = np.where(bad, 0.0, cost)
+        mean = regular.sum(axis=1) / np.maximum((~bad).sum(axis=1), 1)
+        return bad.sum(axis=1) + mean / (1.0 + mean)
 
 
 def interleaved(fns, rounds):
@@ -286,7 +289,7 @@ def main(argv=None):
     n, particles, generations, steps = (32, 8, 4, 10) if args.quick else (200, 16, 15, 60)
     rounds = 1 if args.quick else 3
     setup, batch, objective, param = problem(n)
-    book_cost = float(objectives.objective_fn(setup, objective, batch)(setup.gains))
+    book_cost = objectives.decode(objectives.objective_fn(setup, objective, batch)(setup.gains))[1]
     swarm_rows, t_swarm = bench_swarms(
         setup, batch, objective, param, particles, generations, rounds
     )
@@ -313,6 +316,7 @@ def main(argv=None):
             lines.append(f"| {name} | – | – | – | – |")
             continue
         t, cost, comp = row
+        cost = objectives.decode(cost)[1]  # the score's cost (no scenario diverges here)
         lines.append(f"| {name} | {t:.3f} | {t / t_swarm:.2f} | {cost:.6g} | {comp:.2f} |")
     lines += [
         "",
@@ -336,6 +340,7 @@ def main(argv=None):
             "|---|---|---|---|---|---|",
         ]
         for name, (t, cost, comp, work) in grad_rows.items():
+            cost = objectives.decode(cost)[1]
             lines.append(
                 f"| {name} | {t:.3f} | {t / t_grad:.2f} | {cost:.6g} | {work} | "
                 f"{max(comp, 0):.2f} |"

@@ -121,27 +121,39 @@ def many_starts_figure(num, path, n=8, radius=2.5):
         [goal.x + radius * np.cos(angles), goal.y + radius * np.sin(angles), angles + np.pi / 2], -1
     )
     r = setup.run(q0=q0)
-    fig, ax = plt.subplots(figsize=(6, 6))
+    q_end = np.asarray(r.q[:, -1])
+    missed = np.hypot(q_end[:, 0] - goal.x, q_end[:, 1] - goal.y) > GOAL_REACHED
+    fig, ax = plt.subplots(figsize=(6.5, 6.5))
     for k in range(n):
         q = np.asarray(r.q[k])
-        ax.plot(q[:, 0], q[:, 1], lw=1.1, color=f"C{k % 10}")
+        style = ":" if missed[k] else "-"
+        label = f"start {k}" + (" — misses the goal" if missed[k] else "")
+        ax.plot(q[:, 0], q[:, 1], style, lw=1.1, color=f"C{k % 10}", label=label)
         _pose_arrow(ax, q0[k], f"C{k % 10}", scale=0.3)
-    ax.plot(goal.x, goal.y, "kx", ms=10, mew=2)
+    ax.plot(goal.x, goal.y, "kx", ms=10, mew=2, label="goal")
     _pose_arrow(ax, (goal.x, goal.y, goal.phi), "k", scale=0.4)
-    lim = radius + 1.0  # a start the law loses (Example 3.3's phase 1 missing the goal) leaves
-    ax.set(
-        xlabel="x [m]",
-        ylabel="y [m]",
-        aspect="equal",
-        xlim=(goal.x - lim, goal.x + lim),
-        ylim=(goal.y - lim, goal.y + lim),
-        title=f"Example {num}'s law from {n} starts",
-    )
+    xy = np.asarray(r.q[..., :2]).reshape(-1, 2)  # every path in frame, with a margin
+    lo, hi = xy.min(0), xy.max(0)
+    margin = 0.08 * float(np.max(hi - lo)) + 0.3
+    title = f"Example {num}'s law from {n} starts"
+    if missed.any():
+        title += f"\n{missed.sum()} miss the goal (dotted): {MISSED_WHY.get(num, 'see the text')}"
+    ax.set(xlabel="x [m]", ylabel="y [m]", aspect="equal",
+           xlim=(lo[0] - margin, hi[0] + margin), ylim=(lo[1] - margin, hi[1] + margin))
+    ax.set_title(title, fontsize=9)
     ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return r
+
+
+GOAL_REACHED = 0.05  # m: a start whose final distance to the goal is larger misses it
+MISSED_WHY = {
+    "3.3": "the law switches to the goal heading once the intermediate point is passed, "
+    "and from these starts it is passed far from the goal",
+}
 
 
 def main(argv=None):
@@ -161,9 +173,14 @@ def main(argv=None):
         q = np.asarray(r.q[:, -1])
         D = np.hypot(q[:, 0] - goal.x, q[:, 1] - goal.y)
         e = np.abs(dw.wrap_angle(goal.phi - q[:, 2]))
+        reached = D <= GOAL_REACHED
         print(
-            f"Example {num}'s law from 8 starts: final D ≤ {D.max():.4f} m, "
-            f"|e_φ| ≤ {e.max():.4f} rad"
+            f"Example {num}'s law from 8 starts: {reached.sum()} reach the goal (final D ≤ "
+            f"{D[reached].max() if reached.any() else float('nan'):.4f} m, |e_φ| ≤ "
+            f"{e[reached].max() if reached.any() else float('nan'):.4f} rad)"
+            + (f"; starts {np.flatnonzero(~reached).tolist()} miss it (final D = "
+               f"{', '.join(f'{d:.2f}' for d in D[~reached])} m): {MISSED_WHY.get(num, '')}"
+               if (~reached).any() else "")
         )
     print(f"wrote the figures to {out}")
 

@@ -1,0 +1,367 @@
+"""The one configuration layer of ``diffwmr montecarlo`` and ``diffwmr tune``: a declared
+schema engine, the TOML reader, and the tables both commands share.
+
+A schema is a dict of :class:`Leaf` declarations (and nested dicts for sub-tables).
+:func:`resolve` checks a raw dict (parsed TOML, or ``config.json`` of a run) against it and
+fills in the defaults: an unknown key, a value of the wrong kind or out of its range is a
+one-line ``ValueError`` naming the key path (``scenarios.delay``) and what it allows. The
+commands then turn the resolved dict into typed settings once (``prepare``), and nothing
+downstream reads the raw dict.
+
+Shared tables: ``[scenarios]`` (the distribution of :class:`~diffwmr.scenarios.ScenarioSpec`,
+with its ``[scenarios.actuator]``) and ``[criteria]`` (:class:`~diffwmr.metrics.Criteria`).
+:data:`STANDARD_SCENARIOS` and :data:`STANDARD_CRITERIA` are the conditions that ``tune``
+trains on and ``montecarlo`` tests by default — one robot, one set of conditions.
+"""
+
+from __future__ import annotations
+
+import copy
+import inspect
+import math
+import numbers
+import tomllib
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+from diffwmr.validation import echo
+
+SEED_LIMIT = 2**32
+
+
+class Leaf(NamedTuple):
+    """One config value: its ``kind``, ``default`` (``None``: absent), and what it allows.
+
+    Attributes:
+        kind: ``"int"``, ``"float"``, ``"str"``, ``"bool"``, ``"vector"`` (a list of
+            numbers), ``"table"`` (checked downstream), ``"number_or_table"``.
+        default: the value when the key is absent (``None``: absent).
+        allowed: the error text of what it allows, e.g. ``"an integer in [1, 10000000]"``.
+        test: a predicate on a value of the right kind (``None``: any).
+        choices: for a ``"str"``: the values allowed; for a ``"vector"``: ``("inf",)`` when
+            infinite entries are allowed.
+        length: for a ``"vector"``: the number of entries.
+    """
+
+    kind: str
+    default: Any = None
+    allowed: str = ""
+    test: Callable | None = None
+    choices: tuple = ()
+    length: int | None = None
+
+
+def is_number(x):
+    """A real number that is not a bool."""
+    return isinstance(x, numbers.Real) and not isinstance(x, bool)
+
+
+def integer(default=None, low=0, high=None):
+    """An integer in ``[low, high]`` (``high=None``: no upper bound)."""
+    allowed = f"an integer >= {low}" if high is None else f"an integer in [{low}, {high}]"
+    return Leaf("int", default, allowed, lambda v: v >= low and (high is None or v <= high))
+
+
+def number(default=None, low=None, high=None, strict=False, unit=""):
+    """A finite number ``> low`` (``strict``) or ``>= low``, and ``<= high``."""
+    parts = []
+    if low is not None:
+        parts.append(f"{'>' if strict else '>='} {low}")
+    if high is not None:
+        parts.append(f"<= {high}")
+    allowed = "a finite number" + (" " + " and ".join(parts) if parts else "")
+    allowed += f" ({unit})" if unit else ""
+
+    def test(v):
+        above = low is None or (v > low if strict else v >= low)
+        return above and (high is None or v <= high)
+
+    return Leaf("float", default, allowed, test)
+
+
+def text(default=None, choices=()):
+    """A string, one of ``choices`` if given."""
+    return Leaf("str", default, f"one of {list(choices)}" if choices else "a string", None, choices)
+
+
+def vector(length, default=None, low=None, strict=False, integral=False, unit="",
+           infinite_ok=False, allowed=None):
+    """A list of ``length`` finite numbers (``inf`` too if ``infinite_ok``; integers if
+    ``integral``), each ``>= low`` (``> low`` if ``strict``); ``allowed``: the error text."""
+    what = "integers" if integral else ("numbers" if infinite_ok else "finite numbers")
+    bound = "" if low is None else f" {'>' if strict else '>='} {low}"
+    if allowed is None:
+        allowed = f"{length} {what}{bound}" + (f" ({unit})" if unit else "")
+
+    def test(v):
+        if integral and not all(isinstance(x, numbers.Integral) for x in v):
+            return False
+        if integral and length == 2 and v[0] > v[1]:
+            return False
+        return low is None or all((x > low) if strict else (x >= low) for x in v)
+
+    return Leaf("vector", default, allowed, test, choices=("inf",) if infinite_ok else (),
+                length=length)
+
+
+def table(default=None):
+    """A free-form table, checked where it is used (gains bounds, factory options …)."""
+    return Leaf("table", default, "a table")
+
+
+def show_key(key):
+    """A config key as an error message prints it: as written, or quoted when it holds
+    characters that are not printable (so that the message stays one line)."""
+    key = str(key)
+    if len(key) > 60:
+        return echo(key, 60)
+    return key if key.isprintable() else repr(key)
+
+
+def resolve(config, schema, where=""):
+    """Check ``config`` (a dict) against ``schema`` and fill in the defaults.
+
+    Raises:
+        ValueError: an unknown key (naming the allowed ones), a value of the wrong kind, a
+            non-finite number or a value out of its range — naming the key path.
+    """
+    if not isinstance(config, dict):
+        raise ValueError(f"config [{where.rstrip('.') or 'top level'}] must be a table")
+    unknown = sorted(set(config) - set(schema), key=str)
+    if unknown:
+        key = unknown[0]
+        if not where and isinstance(config[key], dict):
+            raise ValueError(
+                f"unknown config section [{show_key(key)}]; allowed: {', '.join(schema)}"
+            )
+        table_name = f" in [{where.rstrip('.')}]" if where else ""
+        raise ValueError(
+            f"unknown config key {where}{show_key(key)}; "
+            f"allowed keys{table_name}: {', '.join(schema)}"
+        )
+    out = {}
+    for key, spec in schema.items():
+        name = where + key
+        if isinstance(spec, dict):
+            value = config.get(key)
+            if value is None and isinstance(spec, OptionalTable):
+                out[key] = None
+            else:
+                out[key] = resolve({} if value is None else value, spec, name + ".")
+        else:
+            out[key] = check_leaf(name, spec, config.get(key, copy.deepcopy(spec.default)))
+    return out
+
+
+class OptionalTable(dict):
+    """A sub-table schema that is absent (``None``) unless the config gives it."""
+
+
+def optional(schema):
+    """A sub-table that is absent (``None``) unless the config gives it."""
+    return OptionalTable(schema)
+
+
+def check_leaf(name, spec, value):
+    """``value`` of the config key ``name`` checked against its :class:`Leaf` (a float
+    comes back as a float; ``None`` stays absent)."""
+    if value is None:
+        return None
+    kind = spec.kind
+    wrong = None
+    if kind == "int":
+        if isinstance(value, bool) or not isinstance(value, int):
+            wrong = "an integer"
+    elif kind == "float":
+        if not is_number(value) or not math.isfinite(value):
+            wrong = "a number (finite)"
+        else:
+            value = float(value)
+    elif kind == "str":
+        if not isinstance(value, str):
+            wrong = "a string"
+        elif spec.choices and value not in spec.choices:
+            wrong = f"one of {list(spec.choices)}"
+    elif kind == "bool":
+        if not isinstance(value, bool):
+            wrong = "true or false"
+    elif kind == "vector":
+        finite = (lambda v: not math.isnan(v)) if spec.choices == ("inf",) else math.isfinite
+        ok = isinstance(value, list) and all(is_number(v) and finite(v) for v in value)
+        if not ok:
+            wrong = spec.allowed or "a list of numbers"
+        elif spec.length is not None and len(value) != spec.length:
+            raise ValueError(
+                f"config key {name} must have {spec.length} entries ({spec.allowed}), got "
+                f"{echo(value)}"
+            )
+    elif kind == "table":
+        if not isinstance(value, dict):
+            wrong = "a table"
+    elif kind == "number_or_table":
+        if not ((is_number(value) and math.isfinite(value)) or isinstance(value, dict)):
+            wrong = "a number or a table"
+    if wrong is None and spec.test is not None and not spec.test(value):
+        wrong = spec.allowed
+    if wrong is not None:
+        raise ValueError(f"config key {name} must be {wrong}, got {echo(value)}")
+    return value
+
+
+def load_toml(path):
+    """The dict of a TOML file; ValueError naming the file for anything unreadable: not
+    UTF-8 (binary, UTF-16), invalid TOML, or nested too deeply."""
+    with open(path, "rb") as f:
+        data = f.read()
+    if data.startswith((b"\xff\xfe", b"\xfe\xff")):
+        raise ValueError(f"{path}: is UTF-16 encoded; save it as UTF-8")
+    if b"\x00" in data:
+        raise ValueError(f"{path}: is not a text file (it holds NUL bytes); a TOML config is UTF-8")
+    try:
+        source = data.decode("utf-8")
+    except UnicodeDecodeError as err:
+        raise ValueError(f"{path}: is not UTF-8 text (byte {err.start}); save it as UTF-8") from None
+    try:
+        return tomllib.loads(source)
+    except tomllib.TOMLDecodeError as err:
+        raise ValueError(f"{path}: invalid TOML: {err}") from None
+    except RecursionError:
+        raise ValueError(f"{path}: its tables or arrays are nested too deeply") from None
+
+
+def check_options(name, options, where):
+    """Raise ValueError unless every key of ``options`` is an argument of controller
+    ``name``'s factory (naming the unknown key ``where.key`` and the accepted ones)."""
+    from diffwmr.controllers import REGISTRY
+
+    if name not in REGISTRY:
+        raise ValueError(f"controller must be one of {sorted(REGISTRY)}, got {echo(name)}")
+    accepted = inspect.signature(REGISTRY[name]).parameters
+    unknown = sorted(set(options) - set(accepted), key=str)
+    if unknown:
+        raise ValueError(
+            f"unknown config key {where}.{show_key(unknown[0])}; "
+            f"{name} accepts: {', '.join(accepted) or 'nothing'}"
+        )
+
+
+def build_controller(name, options, setup, where):
+    """The controller ``name`` built with the factory ``options`` (checked) for ``setup``:
+    a law that needs the sampling time gets the set-up's ``dt`` unless the options give it,
+    and must then give the same. Returns the set-up with that controller and its book gains.
+    """
+    from diffwmr.controllers import REGISTRY, make
+
+    options = dict(options)
+    check_options(name, options, where)
+    if "dt" in inspect.signature(REGISTRY[name]).parameters and "dt" not in options:
+        options["dt"] = setup.dt
+    controller = make(name, **options)
+    if controller.dt is not None and not math.isclose(controller.dt, setup.dt):
+        raise ValueError(
+            f"config key {where}.dt must be the sampling time {setup.dt} s of the set-up, "
+            f"got {controller.dt}"
+        )
+    if controller.command == "ackermann" and setup.model.command != "ackermann":
+        raise ValueError(
+            f"config key {where}: {name} with these options commands a steering angle, but "
+            f"the set-up {setup.name} drives a {type(setup.model).__name__}"
+        )
+    if controller == setup.controller:
+        return setup
+    return setup._replace(controller=controller, gains=controller.default_gains)
+
+
+# --- the shared tables ----------------------------------------------------------------------
+
+STANDARD_SCENARIOS = {
+    "q0_box": [0.3, 0.3, 2.0],
+    "measurement_std": [0.01, 0.01, 0.02],
+    "slip_std": [0.05, 0.05],
+    "delay": [0, 6],
+    "actuator": {"u_max": [0.6, 6.0]},
+}
+"""The conditions ``diffwmr tune`` trains on and ``diffwmr montecarlo`` tests when a
+``[scenarios]`` key is not given: starts ±0.3 m, ±2 rad off the reference, 1 cm / 0.02 rad
+measurement noise, 5 % wheel slip, an actuator delay of 0–6 steps, the saturation
+|v| ≤ 0.6 m/s, |ω| ≤ 6 rad/s, and the model's standard mismatch (:data:`STANDARD_MISMATCH`)."""
+
+STANDARD_MISMATCH = {"DiffDrive": {"L": 0.1, "r": 0.05}, "Ackermann": {"d": 0.1}}
+"""Relative half-widths of the plant's parameters when ``scenarios.mismatch`` is not given:
+±10 % track width and ±5 % wheel radius, or ±10 % wheelbase (``mismatch = 0``: none)."""
+
+STANDARD_CRITERIA = {"tolerance": 0.02, "settle_time": 5.0, "bound": 2.0}
+"""Success: within 2 cm of the reference from 5 s on; diverged: ever 2 m off (or non-finite)."""
+
+ACTUATOR = {
+    "u_max": vector(2, STANDARD_SCENARIOS["actuator"]["u_max"], 0, True, infinite_ok=True,
+                    unit="m/s, rad/s; inf: no limit"),
+    "rate_max": vector(2, low=0, strict=True, infinite_ok=True, unit="per s; inf: no limit"),
+    "tau": vector(2, low=0, unit="s"),
+}
+
+SCENARIOS = {
+    "q0_box": vector(3, STANDARD_SCENARIOS["q0_box"], 0, unit="m, m, rad"),
+    "q0_std": vector(3, low=0, unit="m, m, rad"),
+    "measurement_std": vector(3, STANDARD_SCENARIOS["measurement_std"], 0, unit="m, m, rad"),
+    "slip_std": vector(2, STANDARD_SCENARIOS["slip_std"], 0),
+    "process_std": vector(3, low=0, unit="m/√s, m/√s, rad/√s"),
+    "mismatch": Leaf("number_or_table", None, "a number or a table {parameter = half-width}"),
+    "delay": vector(2, STANDARD_SCENARIOS["delay"], 0, integral=True,
+                    allowed="[lo, hi] integers with 0 <= lo <= hi (steps)"),
+    "reference": table(),
+    "actuator": ACTUATOR,
+}
+
+CRITERIA = {
+    "tolerance": number(STANDARD_CRITERIA["tolerance"], 0, strict=True, unit="m"),
+    "settle_time": number(STANDARD_CRITERIA["settle_time"], 0, unit="s"),
+    "heading_tolerance": number(None, 0, strict=True, unit="rad"),
+    "bound": number(STANDARD_CRITERIA["bound"], 0, strict=True, unit="m"),
+}
+
+
+def scenario_spec(table_, setup):
+    """The :class:`~diffwmr.scenarios.ScenarioSpec` of a resolved ``[scenarios]`` table for
+    ``setup`` (its model's :data:`STANDARD_MISMATCH` when the table gives none)."""
+    from diffwmr.actuators import Actuator
+    from diffwmr.scenarios import ScenarioSpec
+
+    fields = {}
+    for name in ScenarioSpec._fields:
+        value = table_.get(name)
+        if name == "mismatch" and value is None:
+            value = STANDARD_MISMATCH.get(type(setup.model).__name__, 0.0)
+        if value is None:
+            continue
+        if name == "actuator":
+            value = Actuator(**{k: tuple(v) for k, v in value.items() if v is not None})
+        elif isinstance(value, list):
+            value = tuple(value)
+        fields[name] = value
+    return ScenarioSpec(**fields)
+
+
+def criteria(table_):
+    """The :class:`~diffwmr.metrics.Criteria` of a resolved ``[criteria]`` table."""
+    from diffwmr.metrics import Criteria
+
+    return Criteria(**{k: v for k, v in table_.items() if v is not None})
+
+
+def scenarios_file(path):
+    """The ``[scenarios]`` and ``[criteria]`` tables of a scenarios file (``--scenarios``),
+    resolved; a file may hold either or both, and nothing else."""
+    raw = load_toml(path)
+    unknown = sorted(set(raw) - {"scenarios", "criteria"}, key=str)
+    if unknown:
+        raise ValueError(
+            f"{path}: unknown table [{show_key(unknown[0])}]; a scenarios file holds "
+            "[scenarios] and [criteria]"
+        )
+    out = {}
+    if "scenarios" in raw:
+        out["scenarios"] = resolve(raw["scenarios"], SCENARIOS, "scenarios.")
+    if "criteria" in raw:
+        out["criteria"] = resolve(raw["criteria"], CRITERIA, "criteria.")
+    return out

@@ -1,0 +1,117 @@
+"""Files a run writes: atomic, strict JSON, float digits of their precision.
+
+Every file of a results directory (``result.json``, ``summary.json``, ``metrics.npz``,
+checkpoints, plots) is written by :func:`write_atomic`: a unique temporary file in the same
+directory (created exclusively, never through a link), synced, renamed over the target, and
+the directory synced — a reader, a resumed run or a power cut sees the old file or the new
+one, never a torn one, and two runs never share a temporary file.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import math
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+
+def write_atomic(path, data):
+    """Write ``data`` (bytes or str) to ``path`` atomically (see the module docstring).
+
+    Raises:
+        OSError: naming ``path`` (no space left, a read-only directory …); the temporary
+            file is removed and ``path`` is left as it was.
+    """
+    path = Path(path)
+    data = data.encode() if isinstance(data, str) else data
+    # mkstemp opens with O_CREAT | O_EXCL (and O_NOFOLLOW where the OS has it): a name
+    # planted in advance, or a symbolic link, is never written through
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except OSError as err:
+        Path(tmp).unlink(missing_ok=True)
+        raise OSError(err.errno, f"could not write {path}: {err.strerror or err}") from None
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    directory = os.open(path.parent, os.O_RDONLY)
+    try:
+        os.fsync(directory)
+    finally:
+        os.close(directory)
+
+
+def save_figure(fig, path, dpi=110):
+    """Save a matplotlib figure to ``path`` atomically (PNG) and close it."""
+    import matplotlib.pyplot as plt
+
+    buffer = io.BytesIO()
+    try:
+        fig.savefig(buffer, format="png", dpi=dpi)
+    finally:
+        plt.close(fig)
+    write_atomic(path, buffer.getvalue())
+
+
+def save_npz(path, **arrays):
+    """Write NumPy ``arrays`` to ``path`` (``.npz``) atomically."""
+    buffer = io.BytesIO()
+    np.savez(buffer, **arrays)
+    write_atomic(path, buffer.getvalue())
+
+
+def plain(value):
+    """``value`` as plain JSON data: NumPy and JAX scalars and arrays become floats, ints,
+    bools and lists; a float32 number keeps only its meaningful digits (``0.9``, not
+    ``0.8999999761581421``); tuples become lists and dict keys strings."""
+    if isinstance(value, dict):
+        return {str(k): plain(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [plain(v) for v in value]
+    if isinstance(value, (bool, np.bool_)):
+        return bool(value)
+    if isinstance(value, (int, np.integer)):
+        return int(value)
+    if isinstance(value, float):
+        return value
+    if isinstance(value, np.floating) or (hasattr(value, "dtype") and hasattr(value, "shape")):
+        array = np.asarray(value)
+        if array.ndim:
+            return [plain(v) for v in array]
+        if array.dtype == np.bool_:
+            return bool(array)
+        if np.issubdtype(array.dtype, np.integer):
+            return int(array)
+        # str of a NumPy float is its shortest round-tripping decimal in its own precision
+        return float(str(array.dtype.type(array[()])))
+    return value
+
+
+def dumps(value):
+    """Strict JSON text of ``value`` (:func:`plain` first). NaN and infinity are not JSON:
+    they are written as ``null``."""
+    return json.dumps(_finite_or_null(plain(value)), indent=2, allow_nan=False) + "\n"
+
+
+def _finite_or_null(value):
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {k: _finite_or_null(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_finite_or_null(v) for v in value]
+    return value
+
+
+def write_json(path, value):
+    """Write ``value`` as strict JSON (:func:`dumps`) to ``path`` atomically."""
+    write_atomic(path, dumps(value))

@@ -1,0 +1,150 @@
+"""Monte Carlo study configs: a declaration in the config layer (:mod:`diffwmr.config`), the
+built-in presets, and tuning results read as gains.
+
+A TOML study config::
+
+    [study]
+    example = "3.9"            # the book's set-up: nominal plant, reference, horizon, gains
+    controller = "linear_tracking"   # optional: another law of the registry …
+    controller_options = {}          # … and its factory's options
+    n_scenarios = 10000
+    seed = 0
+    chunk_size = 8192
+    [scenarios]                # the table diffwmr tune reads too (diffwmr.config.SCENARIOS)
+    q0_box = [0.3, 0.3, 2.0]
+    measurement_std = [0.01, 0.01, 0.02]
+    slip_std = [0.05, 0.05]
+    mismatch = { L = 0.1, r = 0.05 }
+    delay = [0, 6]
+    [scenarios.actuator]
+    u_max = [0.6, 6.0]
+    [criteria]                 # success and divergence (diffwmr.config.CRITERIA)
+    tolerance = 0.02
+    settle_time = 5.0
+    bound = 2.0
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any, NamedTuple
+
+from diffwmr import config as cfg
+from diffwmr.metrics import Criteria
+from diffwmr.montecarlo.study import MAX_SCENARIOS
+from diffwmr.scenarios import ScenarioSpec, check
+from diffwmr.validation import echo, gains_from
+
+SCHEMA = {
+    "study": {
+        "example": cfg.text("3.9"),
+        "controller": cfg.text(),
+        "controller_options": cfg.table(),
+        "n_scenarios": cfg.integer(10_000, 1, MAX_SCENARIOS),
+        "seed": cfg.integer(0, 0, cfg.SEED_LIMIT - 1),
+        "chunk_size": cfg.integer(8192, 1, MAX_SCENARIOS),
+    },
+    "scenarios": cfg.SCENARIOS,
+    "actuator": cfg.optional({k: v._replace(default=None) for k, v in cfg.ACTUATOR.items()}),
+    "criteria": cfg.CRITERIA,
+}
+
+PRESETS = {
+    # the standard conditions (diffwmr.config.STANDARD_SCENARIOS, STANDARD_CRITERIA)
+    "quick": {"study": {"example": "3.9", "n_scenarios": 2000, "seed": 0}},
+    "default": {"study": {"example": "3.9", "n_scenarios": 100_000, "seed": 0}},
+}
+
+
+class StudyConfig(NamedTuple):
+    """A study as read from a config: the set-up, its controller's registry name, the
+    scenario spec, criteria, ``n``, ``seed`` and ``chunk_size``."""
+
+    setup: Any
+    controller_name: str
+    spec: ScenarioSpec
+    criteria: Criteria
+    n: int
+    seed: int
+    chunk_size: int
+
+
+def resolve(config):
+    """A study config (a dict, e.g. parsed TOML) checked against :data:`SCHEMA`, defaults
+    filled in; ValueError naming the first unknown key or wrong value."""
+    if not isinstance(config, dict):
+        raise ValueError("a Monte Carlo config must be a table")
+    config = cfg.resolve(config, SCHEMA)
+    old = config.pop("actuator")
+    if old is not None:  # deprecated: the old place of [scenarios.actuator]
+        given = {k: v for k, v in old.items() if v is not None}
+        config["scenarios"]["actuator"] = {**config["scenarios"]["actuator"], **given}
+    return config
+
+
+def validate_config(config):
+    """Raise ValueError naming the first unknown key or wrongly typed value of ``config``."""
+    resolve(config)
+
+
+def load_config(path):
+    """Read and check a TOML study config (see the module docstring, :data:`PRESETS`)."""
+    return resolve(cfg.load_toml(path))
+
+
+def study_from_config(config, scenarios=None):
+    """The :class:`StudyConfig` of a config dict; ``scenarios``: the tables of a scenarios
+    file (:func:`diffwmr.config.scenarios_file`) that replace the config's."""
+    from diffwmr import book
+
+    config = resolve(config)
+    config.update(scenarios or {})
+    study = config["study"]
+    setup = book.closed_loop_example(study["example"], "study.example")
+    if study["controller"] is not None:
+        setup = cfg.build_controller(
+            study["controller"], study["controller_options"] or {}, setup,
+            "study.controller_options",
+        )
+    elif study["controller_options"] is not None:
+        raise ValueError("config key study.controller_options needs study.controller")
+    spec = cfg.scenario_spec(config["scenarios"], setup)
+    check(spec, setup)
+    criteria = cfg.criteria(config["criteria"])
+    criteria.check(setup.steps * setup.dt)
+    return StudyConfig(
+        setup=setup,
+        controller_name=setup.controller.name,
+        spec=spec,
+        criteria=criteria,
+        n=study["n_scenarios"],
+        seed=study["seed"],
+        chunk_size=study["chunk_size"],
+    )
+
+
+def read_json(path, what):
+    """The JSON object of file ``path``; ValueError naming it when it is unreadable."""
+    try:
+        data = json.loads(Path(path).read_text(encoding="utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise ValueError(f"{path}: not a valid JSON {what}: {err}") from None
+    if not isinstance(data, dict):
+        raise ValueError(f"{path}: a {what} must be a JSON object")
+    return data
+
+
+def load_gains(path, study):
+    """Gains from a tuning result ``{"controller": name, "gains": {field: value}}`` (numbers
+    or lists, e.g. ``mpc_tracking``'s ``R``); refuses another controller's result, unknown
+    fields and non-finite values (missing fields keep the set-up's)."""
+    data = read_json(path, "tuning result")
+    if not isinstance(data.get("gains"), dict):
+        raise ValueError(f'{path}: expected {{"controller": name, "gains": {{field: value}}}}')
+    if data.get("controller") != study.controller_name:
+        raise ValueError(
+            f"{path} holds gains of controller {echo(data.get('controller'))}, but the study's "
+            f"controller is {study.controller_name!r}"
+        )
+    return gains_from(data["gains"], study.setup.gains, where=f"{path}: gains")

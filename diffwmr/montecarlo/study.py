@@ -1,0 +1,271 @@
+"""The study engine: a set-up, a scenario distribution and gains → per-scenario metrics, on
+one device or sharded across many.
+
+Scenario ``i`` is drawn from ``fold_in(key(seed), i)`` (:mod:`diffwmr.scenarios`), simulated
+and reduced to :class:`~diffwmr.metrics.ScenarioMetrics` on the device; only those scalars
+come back. Studies run in chunks of ``chunk_size`` scenarios (constant device memory; the
+host keeps 8 numbers per scenario), the next chunk dispatched while the last is copied back.
+Every chunk is sharded along the scenario axis over a 1-D :class:`jax.sharding.Mesh` of all
+devices (``NamedSharding(mesh, P("scenarios"))``), so the same call uses one CPU, eight GPUs,
+or several hosts. Results do not depend on the chunk size or on the number of devices.
+
+Example:
+    >>> from diffwmr import book, montecarlo
+    >>> from diffwmr.scenarios import ScenarioSpec
+    >>> spec = ScenarioSpec(q0_box=(0.1, 0.1, 0.3), measurement_std=(0.005, 0.005, 0.01))
+    >>> result = montecarlo.run(book.example("3.9"), spec, n=10_000, seed=0)
+    >>> result.summary()["success_rate"], result.failures[:5]
+
+Several hosts (one process per host, each seeing its local accelerators): start every
+process with the same script and arguments, and before anything else call::
+
+    jax.distributed.initialize(coordinator_address="host0:1234",
+                               num_processes=N, process_id=RANK)
+
+(on SLURM or Cloud TPU ``jax.distributed.initialize()`` finds these by itself). Then
+``jax.devices()`` lists the devices of every host, :func:`run` builds its mesh over all of
+them, each host computes its shard of every chunk, and the metrics are all-gathered, so every
+process returns the same :class:`Result`; write files from ``jax.process_index() == 0`` only
+(the CLI does).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import NamedSharding
+from jax.sharding import PartitionSpec as P
+
+from diffwmr.metrics import Criteria, RunningMetrics, ScenarioMetrics
+from diffwmr.scenarios import ScenarioSpec, check, sample_one, scenario_sharding, simulate_scenario
+from diffwmr.validation import check_memory, check_option_int, gains_from
+
+METRICS = tuple(f for f in ScenarioMetrics._fields if f not in ("success", "diverged"))
+"""The continuous per-scenario metrics that summaries describe."""
+
+
+class Result(NamedTuple):
+    """Per-scenario outcomes of a study, as NumPy arrays indexed by scenario.
+
+    Attributes:
+        n_scenarios: number of scenarios ``n``.
+        seed: the study's seed.
+        metrics: ``{name: (n,) array}`` for every name in :data:`METRICS`.
+        success: (n,) bool.
+        diverged: (n,) bool (always a failure).
+        criteria: the :class:`~diffwmr.metrics.Criteria` applied.
+        seconds: wall time of the study (s).
+    """
+
+    n_scenarios: int
+    seed: int
+    metrics: dict
+    success: np.ndarray
+    diverged: np.ndarray
+    criteria: Criteria
+    seconds: float
+
+    @property
+    def failures(self):
+        """Indices of every failed scenario (diverged ones included), ascending."""
+        return np.flatnonzero(~self.success)
+
+    def summary(self, confidence=0.95, alpha=0.95):
+        """Statistics of the study as a JSON-ready dict (see
+        :func:`diffwmr.montecarlo.stats.summarize`)."""
+        from diffwmr.montecarlo.stats import summarize
+
+        return summarize(self, confidence, alpha)
+
+
+def _study_fn(setup, spec, criteria, chunk, scenarios):
+    """A jitted ``(gains, seed, start) -> ScenarioMetrics`` of scenarios ``start … +chunk``,
+    sharded as ``scenarios``."""
+    # The metrics are reduced inside the rollout's scan: storing (steps, chunk) trajectories
+    # and reducing them afterwards cost more than simulating them.
+    accumulate = RunningMetrics(criteria)
+
+    def chunk_fn(gains, seed, start):
+        indices = jax.lax.with_sharding_constraint(start + jnp.arange(chunk), scenarios)
+        batch = jax.vmap(lambda i: sample_one(spec, setup, seed, i))(indices)
+        # a scenario may follow a perturbed reference: simulate_scenario measures against it
+        run = lambda s: simulate_scenario(setup, gains, s, accumulate=accumulate).value
+        return jax.vmap(run)(batch)
+
+    # replicated outputs: every process of a multi-host run can read all of them
+    return jax.jit(chunk_fn, out_shardings=NamedSharding(scenarios.mesh, P()))
+
+
+def _criteria_for(criteria, spec, setup):
+    """``criteria`` with ``u_max`` taken from the actuator in use when not given, as a tuple
+    (the criteria are static, hence hashable, in the compiled study)."""
+    criteria = Criteria() if criteria is None else criteria
+    u_max = criteria.u_max
+    if u_max is None:
+        actuator = spec.actuator or setup.options.get("actuator")
+        u_max = None if actuator is None else actuator.u_max
+    if u_max is not None:
+        criteria = criteria._replace(u_max=tuple(np.ravel(np.asarray(u_max, float)).tolist()))
+    return criteria
+
+
+MAX_SCENARIOS = 10**9  # scenario indices are 32-bit; a study beyond this is refused
+
+
+def _check_run_args(n, chunk_size, seed):
+    check_option_int("n", n, 1, MAX_SCENARIOS)
+    check_option_int("chunk_size", chunk_size, 1, MAX_SCENARIOS)
+    check_option_int("seed", seed, 0, 2**32 - 1)
+
+
+class Study:
+    """A study compiled once: ``Study(setup, spec, n, seed, criteria, chunk_size, devices)``,
+    then ``study(gains, progress=False)`` → :class:`Result`, for as many gain sets as wanted
+    without recompiling (arguments as in :func:`run`)."""
+
+    def __init__(self, setup, spec, n, seed, criteria, chunk_size, devices):
+        spec = ScenarioSpec() if spec is None else spec
+        _check_run_args(n, chunk_size, seed)
+        check_memory(f"a study of {n} scenarios", int(n) * 8 * (len(METRICS) + 1))
+        check(spec, setup)
+        self.setup, self.spec, self.n, self.seed = setup, spec, int(n), int(seed)
+        self.criteria = _criteria_for(criteria, spec, setup)
+        self.criteria.check(setup.steps * setup.dt)
+        sharding = scenario_sharding(devices)
+        n_dev = sharding.mesh.devices.size
+        # equal chunks (little padding in the last), each a multiple of the device count
+        per_chunk = math.ceil(self.n / math.ceil(self.n / chunk_size))
+        self.chunk = n_dev * math.ceil(per_chunk / n_dev)
+        self.fn = _study_fn(setup, spec, self.criteria, self.chunk, sharding)
+
+    def gains(self, gains=None):
+        """The law's gains from ``gains`` (its NamedTuple, a mapping of its fields as in
+        ``result.json``, or ``None``: the set-up's), checked."""
+        default = self.setup.gains
+        gains = default if gains is None else gains_from(gains, default)
+        if self.setup.controller.check is not None:
+            self.setup.controller.check(gains)
+        # one dtype for every gain set, so that they all share the compiled study
+        dtype = jnp.result_type(float)
+        return jax.tree_util.tree_map(
+            lambda x: jnp.asarray(x, dtype) if jnp.issubdtype(jnp.result_type(x), jnp.inexact)
+            else x,
+            gains,
+        )
+
+    def __call__(self, gains=None, progress=False):
+        from tqdm.auto import tqdm
+
+        gains = self.gains(gains)
+        out = {f: np.empty(self.n) for f in METRICS}
+        out["success"] = np.empty(self.n, bool)
+        out["diverged"] = np.empty(self.n, bool)
+        starts = range(0, self.n, self.chunk)
+        bar = tqdm(
+            total=self.n,
+            unit="scenario",
+            unit_scale=True,
+            disable=not progress or jax.process_index() != 0,
+            desc="Monte Carlo",
+        )
+        tic = time.perf_counter()
+        seed = jnp.asarray(self.seed, jnp.uint32)
+        pending = None
+        for start in [*starts, None]:
+            launched = None if start is None else (start, self.fn(gains, seed, start))
+            if pending is not None:
+                first, metrics = pending
+                count = min(self.chunk, self.n - first)
+                for f, values in zip(ScenarioMetrics._fields, jax.device_get(metrics)):
+                    out[f][first : first + count] = values[:count]
+                bar.update(count)
+            pending = launched
+        bar.close()
+        return Result(
+            n_scenarios=self.n,
+            seed=self.seed,
+            metrics={f: out[f] for f in METRICS},
+            success=out["success"],
+            diverged=out["diverged"],
+            criteria=self.criteria,
+            seconds=time.perf_counter() - tic,
+        )
+
+
+def run(
+    setup,
+    spec=None,
+    *,
+    n,
+    seed=0,
+    gains=None,
+    criteria=None,
+    chunk_size=8192,
+    devices=None,
+    progress=False,
+):
+    """Run a Monte Carlo study of ``setup`` under the scenario distribution ``spec``.
+
+    Args:
+        setup: the nominal :class:`~diffwmr.Setup` (controller, plant, reference, horizon).
+        spec: a :class:`~diffwmr.scenarios.ScenarioSpec` (default: no variation).
+        n: number of scenarios.
+        seed: the study's seed; scenario ``i`` depends only on ``(seed, i)``.
+        gains: the controller's gains: its NamedTuple or a mapping of its fields (e.g. the
+            ``"gains"`` of a tuning ``result.json``); default: the set-up's.
+        criteria: :class:`~diffwmr.metrics.Criteria` of success and divergence (default:
+            within 2 cm from 5 s on, diverged beyond 2 m); its ``u_max`` defaults to the
+            saturation of the actuator in use. A settle time beyond the run is refused.
+        chunk_size: scenarios per chunk (rounded up to a multiple of the device count); it
+            bounds the device memory and does not change the results; the study runs in
+            equal chunks of at most this size.
+        devices: the devices to shard over (default: ``jax.devices()``, every host's).
+        progress: show a tqdm progress bar.
+    Returns:
+        :class:`Result`.
+    """
+    return Study(setup, spec, n, seed, criteria, chunk_size, devices)(gains, progress)
+
+
+
+
+def rollouts(setup, spec, indices, gains=None, seed=0):
+    """Re-simulate the scenarios ``indices`` (k,) of a study: ``(Rollout, position errors)``
+    batched over k — exactly the runs the study measured (:func:`diffwmr.scenarios.replay`)."""
+    from diffwmr.scenarios import replay, sample_at
+
+    spec = ScenarioSpec() if spec is None else spec
+    gains = setup.gains if gains is None else gains_from(gains, setup.gains)
+    return replay(setup, gains, sample_at(spec, setup, seed, indices))
+
+
+def compare(
+    setup,
+    spec,
+    gains_a,
+    gains_b,
+    *,
+    n,
+    seed=0,
+    criteria=None,
+    chunk_size=8192,
+    devices=None,
+    progress=False,
+    confidence=0.95,
+):
+    """Run both gain sets on the same ``n`` scenarios (e.g. book vs tuned) and compare them
+    (gains as in :func:`run`).
+
+    Returns:
+        ``(result_a, result_b, paired_comparison(result_a, result_b))``.
+    """
+    from diffwmr.montecarlo.stats import paired_comparison
+
+    study = Study(setup, spec, n, seed, criteria, chunk_size, devices)
+    a, b = study(gains_a, progress), study(gains_b, progress)
+    return a, b, paired_comparison(a, b, confidence)

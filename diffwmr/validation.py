@@ -1,0 +1,273 @@
+"""Every input check of the library, in one place: concrete values, configuration numbers,
+gains, and the conversion of gains given as a mapping (e.g. a tuning ``result.json``).
+
+Checks run on concrete values only (:func:`is_concrete`): under ``jit``, ``grad`` or ``vmap``
+a value is a tracer and is checked where it is concrete, before tracing. Each raises
+``ValueError`` (a value out of range) or ``TypeError`` (a value of the wrong kind) naming the
+argument and what it allows.
+"""
+
+from __future__ import annotations
+
+import math
+import numbers
+import os
+from collections.abc import Mapping
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+ECHO_LIMIT = 200  # characters of a refused value an error message repeats
+
+
+def is_concrete(tree):
+    """Whether no leaf of ``tree`` is a tracer (its values can be checked now)."""
+    return not any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree_util.tree_leaves(tree))
+
+
+def echo(value, limit=ECHO_LIMIT):
+    """``repr(value)`` for an error message, cut to ``limit`` characters (a huge array or
+    table in a config must not produce a huge message)."""
+    text = repr(value)
+    return text if len(text) <= limit else f"{text[: limit - 25]}… ({len(text)} characters)"
+
+
+def _is_real(value):
+    return isinstance(value, numbers.Real) and not isinstance(value, bool)
+
+
+# --- static configuration numbers ----------------------------------------------------------
+
+
+def check_option_positive(name, value, unit="", infinite_ok=False):
+    """A static configuration number: real, > 0 and finite (or ``inf`` if ``infinite_ok``).
+
+    Returns it as a float; raises TypeError (not a number) or ValueError naming ``name``.
+    """
+    allowed = "a number > 0" + (" (inf: no limit)" if infinite_ok else ", finite")
+    allowed += f" ({unit})" if unit else ""
+    real = _is_real(value)
+    if not real or not value > 0 or (math.isinf(value) and not infinite_ok):
+        raise (ValueError if real else TypeError)(f"{name} must be {allowed}, got {echo(value)}")
+    return float(value)
+
+
+def check_option_nonnegative(name, value):
+    """A static configuration number: real, finite and ≥ 0; returned as a float."""
+    real = _is_real(value)
+    if not real or not (math.isfinite(value) and value >= 0):
+        raise (ValueError if real else TypeError)(
+            f"{name} must be a finite number >= 0, got {echo(value)}"
+        )
+    return float(value)
+
+
+def check_option_int(name, value, minimum=1, maximum=None):
+    """A static configuration integer in ``[minimum, maximum]`` (a bool or float is refused)."""
+    allowed = "a positive integer" if minimum == 1 else f"an integer >= {minimum}"
+    if maximum is not None:
+        allowed = f"an integer in [{minimum}, {maximum}]"
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
+        raise TypeError(f"{name} must be {allowed}, got {echo(value)}")
+    if value < minimum or (maximum is not None and value > maximum):
+        raise ValueError(f"{name} must be {allowed}, got {echo(value)}")
+    return int(value)
+
+
+def check_option_choice(name, value, choices):
+    """A static configuration option that must be one of ``choices`` (e.g. ``drive``)."""
+    if not any(isinstance(value, type(c)) and value == c for c in choices):
+        raise ValueError(f"{name} must be one of {tuple(choices)}, got {echo(value)}")
+    return value
+
+
+def check_option_flag(name, value):
+    """A static configuration flag: True or False (a string such as ``"no"`` is refused)."""
+    if not isinstance(value, (bool, np.bool_)):
+        raise TypeError(f"{name} must be True or False, got {echo(value)}")
+    return bool(value)
+
+
+def check_option_temperature(temperature):
+    """The ``temperature`` of a switching law: None (hard switch) or a finite number > 0."""
+    if temperature is None:
+        return None
+    real = _is_real(temperature)
+    if not real or not 0 < temperature < math.inf:
+        raise (ValueError if real else TypeError)(
+            f"temperature must be None (hard switch) or a finite number > 0, got "
+            f"{echo(temperature)}"
+        )
+    return float(temperature)
+
+
+# --- arrays and gains ----------------------------------------------------------------------
+
+
+def check_real_finite(name, tree, numbers_only=False):
+    """Refuse complex, non-numeric, NaN or infinite leaves of a concrete ``tree`` (tracers
+    pass), naming the leaf as ``name`` plus its path. ``numbers_only``: leaves that are not
+    numbers or arrays (a reference's function, say) are not checked."""
+    if not is_concrete(tree):
+        return
+    for path, leaf in jax.tree_util.tree_leaves_with_path(tree):
+        if numbers_only and not isinstance(leaf, (numbers.Number, np.ndarray, np.generic, jax.Array)):
+            continue
+        where = name + jax.tree_util.keystr(path)
+        if isinstance(leaf, (str, bytes)):
+            raise TypeError(f"{where} must be a number or an array, got {echo(leaf)}")
+        array = np.asarray(leaf)
+        if np.iscomplexobj(array):
+            raise TypeError(f"{where} must be real, got a complex value {echo(leaf)}")
+        if array.dtype == object or not (
+            np.issubdtype(array.dtype, np.number) or array.dtype == bool
+        ):
+            raise TypeError(f"{where} must be numeric, got {echo(leaf)}")
+        if not np.all(np.isfinite(array)):
+            raise ValueError(f"{where} must be finite, got {echo(leaf)}")
+
+
+def _refused(value, ok):
+    """Whether a concrete gain value fails ``ok`` anywhere (NaN fails); False for a tracer."""
+    if not is_concrete(value):
+        return False
+    return bool(np.any(~ok(np.asarray(value, dtype=float))))
+
+
+def check_positive(gains, *fields):
+    """Raise ValueError unless every named gain field is > 0 (concrete values only)."""
+    for field in fields:
+        value = getattr(gains, field)
+        if _refused(value, lambda x: x > 0):
+            raise ValueError(f"gain {field} must be > 0, got {echo(value)}")
+
+
+def check_nonnegative(gains, *fields):
+    """Raise ValueError unless every named gain field is >= 0 (concrete values only)."""
+    for field in fields:
+        value = getattr(gains, field)
+        if _refused(value, lambda x: x >= 0):
+            raise ValueError(f"gain {field} must be >= 0, got {echo(value)}")
+
+
+def gain_check(positive=(), nonnegative=(), extra=None):
+    """A law's declarative gain check: ``check(gains)`` raising ValueError unless the fields
+    ``positive`` are > 0 and ``nonnegative`` ≥ 0, then ``extra(gains)`` if given."""
+
+    def check(gains):
+        check_positive(gains, *positive)
+        check_nonnegative(gains, *nonnegative)
+        if extra is not None:
+            extra(gains)
+
+    return check
+
+
+def check_gains_like(gains, default, prefix="gains"):
+    """Raise TypeError/ValueError unless ``gains`` has the fields of the law's ``default``
+    gains, each real, finite and of the same shape (a batch of gains is simulated by
+    ``jax.vmap``)."""
+    fields = getattr(default, "_fields", None)
+    if fields is None:
+        return
+    missing = [f for f in fields if not hasattr(gains, f)]
+    if missing:
+        raise TypeError(
+            f"{prefix} must be a {type(default).__name__} with fields {fields} (the law's "
+            f"default_gains), got {type(gains).__name__} without {tuple(missing)}"
+        )
+    for field in fields:
+        value, expected = getattr(gains, field), getattr(default, field)
+        name = f"{prefix}.{field}"
+        if hasattr(expected, "_fields"):
+            check_gains_like(value, expected, name)
+            continue
+        if isinstance(value, (str, bytes, bool)) or value is None:
+            raise TypeError(f"{name} must be a number or an array, got {echo(value)}")
+        if is_concrete(value):
+            check_real_finite(name, value)
+        try:
+            array = jnp.asarray(value)
+        except Exception as err:  # noqa: BLE001 - whatever jnp cannot make an array of
+            raise TypeError(f"{name} must be a number or an array, got {echo(value)}") from err
+        if not jnp.issubdtype(array.dtype, jnp.number):
+            raise TypeError(f"{name} must be numeric, got dtype {array.dtype}")
+        if array.shape != jnp.shape(jnp.asarray(expected)):
+            raise ValueError(
+                f"{name} must have shape {jnp.shape(jnp.asarray(expected))}, got {array.shape} "
+                "(simulate a batch of gains with jax.vmap)"
+            )
+
+
+def gains_from(value, default, where="gains"):
+    """The law's gains from ``value``: its gains NamedTuple as it is, or a mapping of field
+    names to numbers or (nested) lists — e.g. ``result.json``'s ``"gains"`` — over the
+    ``default`` gains (fields not named keep their default). Every field is then checked by
+    :func:`check_gains_like` (real, finite, the default's shape).
+
+    Raises:
+        TypeError: ``value`` is neither; ValueError: an unknown field, a wrong shape or a
+            non-finite value.
+    """
+    if isinstance(value, type(default)):
+        gains = value
+    elif isinstance(value, Mapping):
+        fields = default._fields
+        unknown = sorted(set(value) - set(fields), key=str)
+        if unknown:
+            raise ValueError(
+                f"{where}: unknown gains {echo(unknown)}; {type(default).__name__} has "
+                f"{list(fields)}"
+            )
+        converted = {}
+        for field, v in value.items():
+            name = f"{where}.{field}"
+            expected = getattr(default, field)
+            if hasattr(expected, "_fields"):
+                converted[field] = gains_from(v, expected, name)
+                continue
+            if isinstance(v, (bool, str, bytes)) or v is None:
+                raise TypeError(f"{name} must be a number or a list of numbers, got {echo(v)}")
+            try:
+                array = np.asarray(v)
+            except (TypeError, ValueError) as err:
+                raise TypeError(f"{name} must be a number or a list of numbers") from err
+            check_real_finite(name, array)
+            dtype = np.asarray(expected).dtype
+            converted[field] = array.astype(dtype if np.issubdtype(dtype, np.inexact) else float)
+        gains = default._replace(**converted)
+    else:
+        raise TypeError(
+            f"{where} must be a {type(default).__name__} or a mapping of its fields "
+            f"{list(default._fields)}, got {type(value).__name__}"
+        )
+    check_gains_like(gains, default, where)
+    return gains
+
+
+def available_memory():
+    """Bytes of memory this process can still take (Linux ``MemAvailable``; else the
+    physical memory), or ``None`` when unknown."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    try:
+        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
+def check_memory(what, needed):
+    """Raise ValueError when ``what`` needs more than the memory available (bytes), saying
+    both — before anything is allocated."""
+    available = available_memory()
+    if available is not None and needed > available:
+        raise ValueError(
+            f"{what} needs about {needed / 2**30:.3g} GiB of memory; this machine has "
+            f"{available / 2**30:.3g} GiB available"
+        )

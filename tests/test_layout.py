@@ -1,0 +1,63 @@
+"""The house rules that a reader relies on: the layering (experiments → tuning → diffwmr,
+never the reverse), modules small enough to read in one sitting, and docstrings that cite
+what is in the repository."""
+
+import ast
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+LAYERS = {"diffwmr": 0, "tuning": 1, "diffwmr_tuning": 1, "experiments": 2}
+
+
+def _imports(path):
+    """Top-level package names ``path`` imports (relative imports stay in its package)."""
+    tree = ast.parse(path.read_text(), str(path))
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            yield from (alias.name.split(".")[0] for alias in node.names)
+        elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+            yield node.module.split(".")[0]
+
+
+def _sources(package):
+    return sorted((ROOT / package).rglob("*.py"))
+
+
+@pytest.mark.parametrize("package", ["diffwmr", "tuning", "experiments"])
+def test_no_module_imports_a_layer_above_its_own(package):
+    own = LAYERS[package]
+    upward = [
+        f"{path.relative_to(ROOT)} imports {name}"
+        for path in _sources(package)
+        for name in _imports(path)
+        if LAYERS.get(name, -1) > own
+    ]
+    assert not upward, upward
+
+
+def test_the_layering_check_sees_an_upward_import(tmp_path):
+    module = tmp_path / "m.py"
+    module.write_text("def f():\n    from tuning import run\n")  # lazily, inside a function
+    assert "tuning" in set(_imports(module))
+
+
+@pytest.mark.parametrize("package", ["diffwmr", "tuning"])
+def test_modules_are_small_enough_to_read_in_one_sitting(package):
+    long = {
+        str(p.relative_to(ROOT)): n
+        for p in _sources(package)
+        if (n := len(p.read_text().splitlines())) > 460
+    }
+    assert not long, long
+
+
+def test_code_cites_no_file_outside_the_repository():
+    cited = [
+        str(p.relative_to(ROOT))
+        for package in ("diffwmr", "tuning", "experiments")
+        for p in _sources(package)
+        if "DESIGN.md" in p.read_text() or "EQUATIONS.md" in p.read_text()
+    ]
+    assert not cited, cited

@@ -1,0 +1,133 @@
+"""Checkpoints of a tuning run: one ``.npz`` holding the metadata (JSON) and the leaves of the
+state's pytrees, written atomically (:func:`diffwmr.files.write_atomic`).
+
+A checkpoint is read defensively: a file that is not a small zip of the expected entries is
+refused as corrupt before anything is decompressed; metadata of another format or config, or
+of unknown phases or history, is refused before anything is written; every restored leaf must
+have the template's shape and dtype and be finite.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import math
+import re
+import zipfile
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from diffwmr.files import write_atomic
+
+FORMAT = 2  # the checkpoint format version (2: history as records, lexicographic scores)
+PHASES = ("pso", "gradient", "done")
+RESULTS = (None, "box", "theta")
+MAX_BYTES = 256 * 2**20  # the largest uncompressed checkpoint read
+_ENTRY = re.compile(r"(meta|(pso|gradient|result)/[0-9]{1,4})\.npy")
+
+
+def save(path, meta, trees):
+    """Write ``meta`` (JSON) and the pytrees' leaves (``{label: tree}``) to ``path``."""
+    arrays = {"meta": np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)}
+    for label, tree in trees.items():
+        for i, leaf in enumerate(jax.tree_util.tree_leaves(tree)):
+            arrays[f"{label}/{i}"] = np.asarray(leaf)
+    buffer = io.BytesIO()
+    np.savez(buffer, **arrays)
+    write_atomic(path, buffer.getvalue())
+
+
+def _corrupt(path, why):
+    return ValueError(f"checkpoint {path} is corrupt ({why}); delete it or run without --resume")
+
+
+def load(path, digest):
+    """``(meta, arrays)`` of the checkpoint at ``path`` written for config hash ``digest``.
+
+    Raises:
+        ValueError: corrupt or unreadable (naming why), of another format or config, or with
+            metadata this version cannot continue from.
+    """
+    try:
+        with zipfile.ZipFile(path) as archive:
+            infos = archive.infolist()
+            for info in infos:
+                if not _ENTRY.fullmatch(info.filename):
+                    raise _corrupt(path, f"unexpected entry {info.filename[:60]!r}")
+            if sum(info.file_size for info in infos) > MAX_BYTES:
+                raise _corrupt(path, f"it would unpack to more than {MAX_BYTES >> 20} MiB")
+        with np.load(path, allow_pickle=False) as data:
+            meta = json.loads(bytes(data["meta"]).decode())
+            arrays = {k: data[k] for k in data.files if k != "meta"}
+    except ValueError as err:
+        if str(err).startswith("checkpoint "):
+            raise
+        raise _corrupt(path, f"{type(err).__name__}: {err}") from None
+    # whatever a torn or garbled file makes the readers raise (zip, npy header, JSON, UTF-8)
+    except Exception as err:  # noqa: BLE001
+        raise _corrupt(path, f"{type(err).__name__}: {err}") from None
+    if not isinstance(meta, dict):
+        raise _corrupt(path, "its metadata is not a JSON object")
+    if meta.get("format") != FORMAT:
+        raise ValueError(
+            f"checkpoint {path} has format {meta.get('format')!r}, this version writes "
+            f"{FORMAT}; run without --resume"
+        )
+    if meta.get("config_hash") != digest:
+        raise ValueError(
+            f"checkpoint {path} was written for another config (hash {meta.get('config_hash')}, "
+            f"this config {digest}); resume with the same config and precision, or use a new --out"
+        )
+    _check_meta(path, meta)
+    return meta, arrays
+
+
+def _check_meta(path, meta):
+    if meta.get("phase") not in PHASES or meta.get("result") not in RESULTS:
+        raise _corrupt(path, f"unknown phase {meta.get('phase')!r} or result {meta.get('result')!r}")
+    history = meta.get("history")
+    if not isinstance(history, list):
+        raise _corrupt(path, "its history is not a list")
+    for i, record in enumerate(history):
+        ok = (
+            isinstance(record, dict)
+            and record.get("phase") in PHASES[:2]
+            and record.get("iteration") == i + 1
+            and _finite(record.get("cost"))
+            and isinstance(record.get("diverged"), int)
+            and (record.get("validation") is None or _finite(record["validation"].get("cost")))
+        )
+        if not ok:
+            raise _corrupt(path, f"history record {i} is malformed")
+
+
+def _finite(x):
+    return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+
+
+def restore(path, arrays, label, template):
+    """The pytree ``label`` of a checkpoint, shaped as ``template``; ValueError unless every
+    leaf is there with the template's shape and dtype, and finite."""
+    leaves, treedef = jax.tree_util.tree_flatten(template)
+    restored = []
+    for i, leaf in enumerate(leaves):
+        key = f"{label}/{i}"
+        leaf = np.asarray(leaf)
+        stored = arrays.get(key)
+        if stored is None or stored.shape != leaf.shape or stored.dtype != leaf.dtype:
+            raise ValueError(
+                f"checkpoint {path} does not match this run ({label} state leaf {i}); "
+                "resume with the same config, or use a new --out"
+            )
+        if np.issubdtype(stored.dtype, np.floating):
+            # +inf marks a loss not measured yet, as in a fresh state; nothing else may be
+            unmeasured = np.isposinf(stored) & np.isposinf(leaf)
+            if not np.all(np.isfinite(stored) | unmeasured):
+                raise _corrupt(path, f"{label} state leaf {i} holds NaN or infinite values")
+        restored.append(jnp.asarray(stored))
+    if f"{label}/{len(leaves)}" in arrays:
+        raise ValueError(f"checkpoint {path} does not match this run ({label} state has more leaves)")
+    return jax.tree_util.tree_unflatten(treedef, restored)
+

@@ -1,0 +1,99 @@
+"""The ``diffwmr`` command with the tuning subcommands: ``tune`` (and ``identify``) added to
+diffwmr's own (:mod:`diffwmr.cli`). The console script starts here, so that diffwmr itself
+never imports the tuning package."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+from diffwmr import _xla
+from diffwmr.cli import check_out, command, describe_comparison, main
+
+TUNE_FILES = ("result.json", "checkpoint.npz", "config.json")
+
+
+def _tune_configure(p):
+    source = p.add_mutually_exclusive_group()
+    source.add_argument("--config", help="TOML tuning config (see the README)")
+    source.add_argument(
+        "--preset",
+        help="built-in config: 'default' (1000 scenarios, about a minute on two cores) or "
+        "'quick' (a smoke run)",
+    )
+    p.add_argument(
+        "--scenarios",
+        metavar="FILE",
+        help="TOML file whose [scenarios] and [criteria] replace the config's (the same file "
+        "diffwmr montecarlo --scenarios reads)",
+    )
+    p.add_argument("--out", required=True, help="results directory")
+    p.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue from DIR/checkpoint.npz (with no --config/--preset: DIR/config.json)",
+    )
+    p.add_argument(
+        "--force", action="store_true", help="write into an --out that holds another run's files"
+    )
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+
+@command("tune", "tune a controller's gains over many scenarios: swarm and/or gradient")
+def run_tune(args):
+    from diffwmr import config as cfg
+
+    from . import config as tuning_config
+    from .run import format_table, tune
+
+    saved = Path(args.out) / "config.json"
+    if args.resume and args.config is None and args.preset is None and saved.exists():
+        try:
+            config = tuning_config.resolve(json.loads(saved.read_text()))
+        except (json.JSONDecodeError, UnicodeDecodeError) as err:
+            raise ValueError(
+                f"{saved} is corrupt ({err}); resume with --config or --preset"
+            ) from None
+    else:
+        config = tuning_config.load_config(args.config, args.preset)
+    if args.scenarios:
+        config = tuning_config.with_scenarios(config, cfg.scenarios_file(args.scenarios))
+    from .problem import prepare
+
+    prepare(config)  # every check before anything is written
+    check_out(args.out, TUNE_FILES, args.force, args.resume)
+    ckpt = Path(args.out) / "checkpoint.npz"
+    try:
+        result = tune(config, args.out, resume=args.resume, progress=not args.no_progress)
+    except KeyboardInterrupt:
+        if ckpt.exists():
+            message = f"interrupted: checkpoint saved in {ckpt}; continue with --resume"
+        else:
+            message = "interrupted before the first checkpoint; nothing to resume"
+        print(message, file=sys.stderr)
+        raise SystemExit(130) from None
+    print(f"{result['controller']} on example {result['example']} ({result['method']}):")
+    print(format_table(result))
+    study = result["study"]
+    if study is not None:
+        comparison = {"a": study["book"], "b": study["tuned"],
+                      "success": {**study["success_difference"], "n_pairs": study["n_scenarios"]},
+                      "confidence": 0.95}
+        print(describe_comparison(comparison, "book gains", "tuned gains"))
+    print(f"wrote {args.out}/result.json, convergence.png and trajectories.png")
+
+
+run_tune.configure = _tune_configure
+
+
+def entry():
+    """The ``diffwmr`` console script: every CPU core in use and the persistent compilation
+    cache on (:mod:`diffwmr._xla`), then the command line."""
+    _xla.use_every_core()
+    _xla.use_compilation_cache()
+    sys.exit(main())
+
+
+if __name__ == "__main__":
+    entry()

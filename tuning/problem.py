@@ -1,0 +1,159 @@
+"""What a tuning config describes: the nominal set-up, the free gains, the objective and the
+scenario sets — checked in full (:func:`prepare`) before anything is written or traced, then
+built with its compiled pieces (:func:`build`, memoised by :func:`cached_problem`)."""
+
+from __future__ import annotations
+
+import collections
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from diffwmr import book, scenarios
+from diffwmr import config as cfg
+from diffwmr.validation import check_memory
+from . import objectives, parametrize
+from .config import config_hash
+
+# Rough bytes per scenario of a batched rollout's working set (carry, noise keys, totals),
+# for the memory estimate of the swarm's evaluation of every particle at once.
+BYTES_PER_ROLLOUT = 2048
+
+
+class Settings(NamedTuple):
+    """A config turned into typed settings: the nominal ``setup`` (with the law's book gains
+    in one float dtype), the free-gain ``param``, the ``objective``, the scenario ``spec``
+    and the validation study's ``criteria``."""
+
+    setup: Any
+    param: Any
+    objective: Any
+    spec: Any
+    criteria: Any
+
+
+class Problem(NamedTuple):
+    """A built config: its :class:`Settings`, the scenario ``sets``, the two batched score
+    functions and the jitted ``costs(gains, batch) -> (costs, diverged)`` of every
+    scenario."""
+
+    settings: Settings
+    sets: Any
+    train: Any
+    validation: Any
+    costs: Any
+
+    setup = property(lambda self: self.settings.setup)
+    param = property(lambda self: self.settings.param)
+    objective = property(lambda self: self.settings.objective)
+
+
+def prepare(config):
+    """The :class:`Settings` of a resolved config: everything that needs no tracing,
+    checked — the law fits the plant, bounds and objective are consistent, the counts fit in
+    memory.
+
+    Raises:
+        ValueError, TypeError: naming the config key at fault and what it allows.
+    """
+    setup = book.closed_loop_example(config["example"], "example")
+    setup = cfg.build_controller(
+        config["controller"], config["controller_options"], setup, "controller_options"
+    )
+    # arrays of one dtype, so that the book's and the tuned gains share compiled functions
+    dtype = jnp.result_type(float)
+    setup = setup._replace(
+        gains=jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), setup.gains)
+    )
+    if config["pole_design"] != "none":
+        _check_gain_tables(config["gains"] or {})
+        param = parametrize.poles(type(setup.gains), config["pole_design"], config["gains"])
+    else:
+        param = _free_gains(config["gains"], setup.controller, setup.gains)
+    objective = objectives.Objective(**config["objective"])
+    objectives.check_objective(objective)
+    if config["tuner"]["method"] != "gradient":
+        param.box_bounds  # noqa: B018 - the swarm needs finite bounds: refuse others now
+    spec = cfg.scenario_spec(config["scenarios"], setup)
+    scenarios.check(spec, setup)
+    criteria = cfg.criteria(config["criteria"])
+    criteria.check(setup.steps * setup.dt)
+    counts = config["scenarios"]
+    particles = config["tuner"]["pso"]["particles"] if config["tuner"]["method"] != "gradient" else 1
+    check_memory(
+        f"tuning over {counts['n_train']} scenarios with {particles} particles at once",
+        BYTES_PER_ROLLOUT * (particles * counts["n_train"] + counts["n_validation"]),
+    )
+    return Settings(setup, param, objective, spec, criteria)
+
+
+def build(config):
+    """The :class:`Problem` of a resolved config (checked by :func:`prepare` first)."""
+    settings = prepare(config)
+    setup, objective = settings.setup, settings.objective
+    counts = config["scenarios"]
+    sets = objectives.split(
+        settings.spec, setup, config["seed"], counts["n_train"], counts["n_validation"]
+    )
+    train = objectives.objective_fn(setup, objective, sets.train)
+    validation = objectives.objective_fn(setup, objective, sets.validation)
+    costs = jax.jit(objectives.batch_costs(setup, objective))
+    return Problem(settings, sets, train, validation, costs)
+
+
+def cached_problem(config):
+    """:func:`build`, memoised for the few most recent configs (with their compiled pieces)."""
+    return cached(config_hash(config), "problem", lambda: build(config))
+
+
+def _free_gains(free, controller, gains):
+    """The parametrization of the ``[gains]`` table, or of the law's tunable gains (its
+    ``bounds``, else a decade either side of the book's value, on a log scale)."""
+    if free is None:
+        bounds = dict(controller.bounds)
+        free = {}
+        for name in controller.tunable:
+            if name in bounds:
+                lo, hi = bounds[name]
+            else:
+                # the book value as written (str of a float32 is its shortest decimal)
+                value = float(str(np.asarray(getattr(gains, name))[()]))
+                lo, hi = value / 10, value * 10
+            free[name] = {"lo": lo, "hi": hi, "scale": "log"}
+    if not free:
+        raise ValueError(
+            f"config table [gains] must name the free gains of {controller.name} among "
+            f"{list(gains._fields)}"
+        )
+    _check_gain_tables(free)
+    return parametrize.parametrize(gains, free)
+
+
+def _check_gain_tables(free):
+    for key, bounds in free.items():
+        if not isinstance(bounds, dict):
+            raise ValueError(
+                f"config key gains.{cfg.show_key(key)} must be a table {{lo, hi, scale}}"
+            )
+        for field in ("lo", "hi"):
+            if field in bounds and not cfg.is_number(bounds[field]):
+                raise ValueError(f"config key gains.{cfg.show_key(key)}.{field} must be a number")
+
+
+# Compiled pieces of recent configs, so that running (or resuming) the same config again in
+# one process reuses them instead of recompiling.
+_CACHE: collections.OrderedDict = collections.OrderedDict()
+_CACHE_SIZE = 4
+
+
+def cached(digest, name, make):
+    """``make()`` memoised under ``(digest, name)`` for the most recent configs."""
+    store = _CACHE.setdefault(digest, {})
+    _CACHE.move_to_end(digest)
+    while len(_CACHE) > _CACHE_SIZE:
+        _CACHE.popitem(last=False)
+    if name not in store:
+        store[name] = make()
+    return store[name]
