@@ -83,7 +83,8 @@ def use_compilation_cache(environ=os.environ):
     (``~/.cache/diffwmr/jax``), so that a command run again skips its compiles; not with
     ``DIFFWMR_COMPILATION_CACHE=0`` or when ``JAX_COMPILATION_CACHE_DIR`` is set (JAX then
     uses that). Returns the directory, or None."""
-    if environ.get("DIFFWMR_COMPILATION_CACHE", "1") == "0" or "JAX_COMPILATION_CACHE_DIR" in environ:
+    off = environ.get("DIFFWMR_COMPILATION_CACHE", "1") == "0"
+    if off or "JAX_COMPILATION_CACHE_DIR" in environ:
         return None
     import jax
 

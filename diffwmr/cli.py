@@ -12,7 +12,6 @@ from pathlib import Path
 
 import numpy as np
 
-
 COMMANDS = {}
 
 
@@ -200,7 +199,7 @@ def run_montecarlo(args):
     if len(results) == 2:
         (label_a, a), (label_b, b) = results.items()
         comparison = mc.paired_comparison(a, b)
-        write_json(out / "comparison.json", {"a": label_a, "b": label_b} | comparison)
+        write_json(out / "comparison.json", {"label_a": label_a, "label_b": label_b} | comparison)
         print(describe_comparison(comparison, label_a, label_b))
     if not args.no_plots:
         mc.plot_studies(

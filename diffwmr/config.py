@@ -84,8 +84,16 @@ def text(default=None, choices=()):
     return Leaf("str", default, f"one of {list(choices)}" if choices else "a string", None, choices)
 
 
-def vector(length, default=None, low=None, strict=False, integral=False, unit="",
-           infinite_ok=False, allowed=None):
+def vector(
+    length,
+    default=None,
+    low=None,
+    strict=False,
+    integral=False,
+    unit="",
+    infinite_ok=False,
+    allowed=None,
+):
     """A list of ``length`` finite numbers (``inf`` too if ``infinite_ok``; integers if
     ``integral``), each ``>= low`` (``> low`` if ``strict``); ``allowed``: the error text."""
     what = "integers" if integral else ("numbers" if infinite_ok else "finite numbers")
@@ -100,8 +108,9 @@ def vector(length, default=None, low=None, strict=False, integral=False, unit=""
             return False
         return low is None or all((x > low) if strict else (x >= low) for x in v)
 
-    return Leaf("vector", default, allowed, test, choices=("inf",) if infinite_ok else (),
-                length=length)
+    return Leaf(
+        "vector", default, allowed, test, choices=("inf",) if infinite_ok else (), length=length
+    )
 
 
 def table(default=None):
@@ -220,7 +229,9 @@ def load_toml(path):
     try:
         source = data.decode("utf-8")
     except UnicodeDecodeError as err:
-        raise ValueError(f"{path}: is not UTF-8 text (byte {err.start}); save it as UTF-8") from None
+        raise ValueError(
+            f"{path}: is not UTF-8 text (byte {err.start}); save it as UTF-8"
+        ) from None
     try:
         return tomllib.loads(source)
     except tomllib.TOMLDecodeError as err:
@@ -294,8 +305,14 @@ STANDARD_CRITERIA = {"tolerance": 0.02, "settle_time": 5.0, "bound": 2.0}
 """Success: within 2 cm of the reference from 5 s on; diverged: ever 2 m off (or non-finite)."""
 
 ACTUATOR = {
-    "u_max": vector(2, STANDARD_SCENARIOS["actuator"]["u_max"], 0, True, infinite_ok=True,
-                    unit="m/s, rad/s; inf: no limit"),
+    "u_max": vector(
+        2,
+        STANDARD_SCENARIOS["actuator"]["u_max"],
+        0,
+        True,
+        infinite_ok=True,
+        unit="m/s, rad/s; inf: no limit",
+    ),
     "rate_max": vector(2, low=0, strict=True, infinite_ok=True, unit="per s; inf: no limit"),
     "tau": vector(2, low=0, unit="s"),
 }
@@ -307,8 +324,13 @@ SCENARIOS = {
     "slip_std": vector(2, STANDARD_SCENARIOS["slip_std"], 0),
     "process_std": vector(3, low=0, unit="m/√s, m/√s, rad/√s"),
     "mismatch": Leaf("number_or_table", None, "a number or a table {parameter = half-width}"),
-    "delay": vector(2, STANDARD_SCENARIOS["delay"], 0, integral=True,
-                    allowed="[lo, hi] integers with 0 <= lo <= hi (steps)"),
+    "delay": vector(
+        2,
+        STANDARD_SCENARIOS["delay"],
+        0,
+        integral=True,
+        allowed="[lo, hi] integers with 0 <= lo <= hi (steps)",
+    ),
     "reference": table(),
     "actuator": ACTUATOR,
 }

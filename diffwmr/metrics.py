@@ -285,7 +285,9 @@ class Criteria(NamedTuple):
                 raise ValueError(f"criteria.{name} must be a finite number > 0, got {value!r}")
         settle = self.settle_time
         if not (isinstance(settle, (int, float)) and math.isfinite(settle) and settle >= 0):
-            raise ValueError(f"criteria.settle_time must be a finite number >= 0 (s), got {settle!r}")
+            raise ValueError(
+                f"criteria.settle_time must be a finite number >= 0 (s), got {settle!r}"
+            )
         if settle > duration + 1e-9:
             raise ValueError(
                 f"criteria.settle_time must be at most the run's duration {duration:.6g} s (a "

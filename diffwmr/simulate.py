@@ -15,8 +15,8 @@ import numpy as np
 from diffwmr import actuators
 from diffwmr._math import wrap_angle
 from diffwmr.controllers.base import Controller
-from diffwmr.validation import check_gains_like, check_real_finite, is_concrete
 from diffwmr.integrators import INTEGRATORS, get_integrator
+from diffwmr.validation import check_gains_like, check_real_finite, is_concrete
 
 
 class Rollout(NamedTuple):

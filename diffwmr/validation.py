@@ -112,7 +112,9 @@ def check_real_finite(name, tree, numbers_only=False):
     if not is_concrete(tree):
         return
     for path, leaf in jax.tree_util.tree_leaves_with_path(tree):
-        if numbers_only and not isinstance(leaf, (numbers.Number, np.ndarray, np.generic, jax.Array)):
+        if numbers_only and not isinstance(
+            leaf, (numbers.Number, np.ndarray, np.generic, jax.Array)
+        ):
             continue
         where = name + jax.tree_util.keystr(path)
         if isinstance(leaf, (str, bytes)):

@@ -57,7 +57,8 @@ def toml_dumps(config):
 
 # --- strategies ----------------------------------------------------------------------------------
 
-NAMES = sorted(REGISTRY) + sorted(book.EXAMPLES) + list(tuning_config.METHODS) + ["mean", "cvar", "log"]
+NAMES = sorted(REGISTRY) + sorted(book.EXAMPLES) + list(tuning_config.METHODS)
+NAMES += ["mean", "cvar", "log"]
 NUMBERS = st.one_of(
     st.integers(-(2**63), 2**63 - 1),
     st.integers(-3, 40),

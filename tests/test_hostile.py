@@ -94,8 +94,13 @@ def test_json_is_strict_and_floats_keep_their_precision_digits(tmp_path):
 
 # --- checkpoints --------------------------------------------------------------------------
 
-META = {"format": checkpoint.FORMAT, "config_hash": "h", "phase": "pso", "result": None,
-        "history": []}
+META = {
+    "format": checkpoint.FORMAT,
+    "config_hash": "h",
+    "phase": "pso",
+    "result": None,
+    "history": [],
+}
 
 
 def _saved(tmp_path, meta=META, trees=None):
@@ -181,22 +186,30 @@ def test_a_settle_time_beyond_the_run_is_refused_not_counted_a_success():
 def test_settle_time_beyond_the_run_in_a_config_exits_2(tmp_path):
     path = tmp_path / "study.toml"
     path.write_text("[criteria]\nsettle_time = 1e6\n")
-    _one_line_error(["montecarlo", "--config", str(path), "--out", str(tmp_path / "o")],
-                    "settle_time must be at most the run's duration")
+    _one_line_error(
+        ["montecarlo", "--config", str(path), "--out", str(tmp_path / "o")],
+        "settle_time must be at most the run's duration",
+    )
     assert not (tmp_path / "o").exists()
 
 
 def test_a_law_that_does_not_fit_the_plant_fails_before_anything_is_written(tmp_path):
     path = tmp_path / "car.toml"
-    path.write_text('controller = "reference_position"\n[controller_options]\ndrive = "ackermann"\n')
-    _one_line_error(["tune", "--config", str(path), "--out", str(tmp_path / "o")],
-                    "commands a steering angle")
+    path.write_text(
+        'controller = "reference_position"\n[controller_options]\ndrive = "ackermann"\n'
+    )
+    _one_line_error(
+        ["tune", "--config", str(path), "--out", str(tmp_path / "o")], "commands a steering angle"
+    )
     assert not (tmp_path / "o").exists()
     study = tmp_path / "car_mc.toml"
-    study.write_text('[study]\ncontroller = "reference_position"\n'
-                     'controller_options = { drive = "ackermann" }\n')
-    _one_line_error(["montecarlo", "--config", str(study), "--out", str(tmp_path / "m")],
-                    "commands a steering angle")
+    study.write_text(
+        '[study]\ncontroller = "reference_position"\ncontroller_options = { drive = "ackermann" }\n'
+    )
+    _one_line_error(
+        ["montecarlo", "--config", str(study), "--out", str(tmp_path / "m")],
+        "commands a steering angle",
+    )
 
 
 @pytest.mark.parametrize(
@@ -217,8 +230,10 @@ def test_tuning_configs_fail_up_front_with_one_line(tmp_path, toml, match):
 
 
 def test_a_huge_study_is_refused_with_its_memory_need(tmp_path):
-    _one_line_error(["montecarlo", "--preset", "quick", "--n", str(10**12), "--out",
-                     str(tmp_path)], "n must be an integer in [1, 1000000000]")
+    _one_line_error(
+        ["montecarlo", "--preset", "quick", "--n", str(10**12), "--out", str(tmp_path)],
+        "n must be an integer in [1, 1000000000]",
+    )
     with pytest.raises(ValueError, match="needs about .* GiB of memory; this machine has"):
         mc.Study(book.example("3.9"), None, 10**9, 0, None, 8192, None)
 
@@ -251,15 +266,17 @@ def test_unreadable_configs_name_the_file_and_the_problem(tmp_path):
 def test_deep_nesting_gives_one_line_not_a_recursion_traceback(tmp_path):
     path = tmp_path / "deep.toml"
     path.write_text("a = " + "[" * 5000 + "]" * 5000 + "\n")
-    _one_line_error(["tune", "--config", str(path), "--out", str(tmp_path / "o")],
-                    "nested too deeply")
+    _one_line_error(
+        ["tune", "--config", str(path), "--out", str(tmp_path / "o")], "nested too deeply"
+    )
 
 
 def test_a_huge_value_is_echoed_cut_short(tmp_path):
     path = tmp_path / "big.toml"
     path.write_text("[scenarios]\nq0_box = [" + ", ".join(["0.1"] * 200_000) + "]\n")
-    err = _one_line_error(["tune", "--config", str(path), "--out", str(tmp_path / "o")],
-                          "q0_box must have 3 entries")
+    err = _one_line_error(
+        ["tune", "--config", str(path), "--out", str(tmp_path / "o")], "q0_box must have 3 entries"
+    )
     assert len(err) < 600
 
 
@@ -268,11 +285,13 @@ def test_a_huge_value_is_echoed_cut_short(tmp_path):
 
 def _simulate(**kw):
     c = dw.controllers.make("linear_tracking")
-    args = dict(model=dw.DiffDrive(), gains=c.default_gains, q0=[1.1, 0.8, 0.0],
-                reference=FigureEight())
+    args = dict(
+        model=dw.DiffDrive(), gains=c.default_gains, q0=[1.1, 0.8, 0.0], reference=FigureEight()
+    )
     args.update(kw)
-    return dw.simulate(args["model"], c, args["gains"], args["q0"], args["reference"],
-                       dt=0.033, steps=5)
+    return dw.simulate(
+        args["model"], c, args["gains"], args["q0"], args["reference"], dt=0.033, steps=5
+    )
 
 
 def test_non_finite_reference_parameters_are_refused_not_simulated_to_nan():
@@ -309,7 +328,10 @@ def test_vector_gains_of_a_result_reach_a_study_of_a_law_that_needs_the_sampling
     study = mc.study_from_config(mc.load_config(path))  # the law gets the set-up's Ts
     assert study.setup.controller.dt == study.setup.dt
     result = tmp_path / "result.json"
-    result.write_text(json.dumps({"controller": "mpc_tracking",
-                                  "gains": {"Q": [1.0, 30.0, 0.2], "R": [2e-3, 1e-3]}}))
+    result.write_text(
+        json.dumps(
+            {"controller": "mpc_tracking", "gains": {"Q": [1.0, 30.0, 0.2], "R": [2e-3, 1e-3]}}
+        )
+    )
     gains = mc.load_gains(result, study)
     np.testing.assert_allclose(gains.R, [2e-3, 1e-3])

@@ -74,7 +74,12 @@ def test_diverging_scenarios_are_counted_and_indexed_never_dropped():
     setup = SETUP._replace(controller=_flaky_controller(), gains=(), q0=(1.1, 0.9, phi0))
     spec = ScenarioSpec(q0_box=(0.05, 0.0, 0.0))
     result = mc.run(
-        setup, spec, n=50, seed=0, criteria=Criteria(tolerance=0.2, settle_time=0.0, bound=1.0), chunk_size=16
+        setup,
+        spec,
+        n=50,
+        seed=0,
+        criteria=Criteria(tolerance=0.2, settle_time=0.0, bound=1.0),
+        chunk_size=16,
     )
     x0 = np.asarray(sample(spec, setup, 0, 50).q0[:, 0])
     expected = np.flatnonzero((x0 > 1.13) | (x0 < 1.07))

@@ -133,7 +133,8 @@ def test_cli_resume_uses_the_saved_config(quick, capsys):
 
 def test_checkpoints_are_written_atomically(tmp_path):
     path = tmp_path / "checkpoint.npz"
-    checkpoint.save(path, {"format": checkpoint.FORMAT, "x": 1}, {"s": (np.arange(3.0), np.int32(4))})
+    meta = {"format": checkpoint.FORMAT, "x": 1}
+    checkpoint.save(path, meta, {"s": (np.arange(3.0), np.int32(4))})
     assert [p.name for p in tmp_path.iterdir()] == ["checkpoint.npz"]  # no temporary file left
     with np.load(path) as data:
         np.testing.assert_array_equal(data["s/0"], np.arange(3.0))

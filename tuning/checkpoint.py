@@ -86,7 +86,9 @@ def load(path, digest):
 
 def _check_meta(path, meta):
     if meta.get("phase") not in PHASES or meta.get("result") not in RESULTS:
-        raise _corrupt(path, f"unknown phase {meta.get('phase')!r} or result {meta.get('result')!r}")
+        raise _corrupt(
+            path, f"unknown phase {meta.get('phase')!r} or result {meta.get('result')!r}"
+        )
     history = meta.get("history")
     if not isinstance(history, list):
         raise _corrupt(path, "its history is not a list")
@@ -128,6 +130,7 @@ def restore(path, arrays, label, template):
                 raise _corrupt(path, f"{label} state leaf {i} holds NaN or infinite values")
         restored.append(jnp.asarray(stored))
     if f"{label}/{len(leaves)}" in arrays:
-        raise ValueError(f"checkpoint {path} does not match this run ({label} state has more leaves)")
+        raise ValueError(
+            f"checkpoint {path} does not match this run ({label} state has more leaves)"
+        )
     return jax.tree_util.tree_unflatten(treedef, restored)
-

@@ -36,6 +36,7 @@ import json
 import jax.numpy as jnp
 
 from diffwmr import config as cfg
+
 from . import gradient, objectives, parametrize, pso
 
 METHODS = ("pso", "gradient", "hybrid")

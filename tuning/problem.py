@@ -14,6 +14,7 @@ import numpy as np
 from diffwmr import book, scenarios
 from diffwmr import config as cfg
 from diffwmr.validation import check_memory
+
 from . import objectives, parametrize
 from .config import config_hash
 
@@ -81,7 +82,9 @@ def prepare(config):
     criteria = cfg.criteria(config["criteria"])
     criteria.check(setup.steps * setup.dt)
     counts = config["scenarios"]
-    particles = config["tuner"]["pso"]["particles"] if config["tuner"]["method"] != "gradient" else 1
+    particles = (
+        config["tuner"]["pso"]["particles"] if config["tuner"]["method"] != "gradient" else 1
+    )
     check_memory(
         f"tuning over {counts['n_train']} scenarios with {particles} particles at once",
         BYTES_PER_ROLLOUT * (particles * counts["n_train"] + counts["n_validation"]),

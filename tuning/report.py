@@ -26,6 +26,7 @@ import numpy as np
 
 from diffwmr import montecarlo, scenarios
 from diffwmr.files import save_figure
+
 from . import objectives
 
 
@@ -111,7 +112,9 @@ def format_table(result):
     study = result["study"]
     if study is not None:
         n = study["n_scenarios"]
-        rows.append((f"study success ({n} scenarios)", *(_rate(study[w]) for w in ("book", "tuned"))))
+        rows.append(
+            (f"study success ({n} scenarios)", *(_rate(study[w]) for w in ("book", "tuned")))
+        )
         rows.append(("study p95 largest error [m]", *(_p95(study[w]) for w in ("book", "tuned"))))
         rows.append(("study diverged", *(str(study[w]["n_diverged"]) for w in ("book", "tuned"))))
     widths = [max(len(r[k]) for r in rows) for k in range(3)]
@@ -151,17 +154,39 @@ def plots(out, problem, tuned, result):
     aggregate = result["config"]["objective"]["aggregate"]
     history = result["history"]
     fig, ax = plt.subplots(figsize=(7.5, 4.2))
-    for phase, label, color in (("pso", "swarm: best (train)", "C1"), ("gradient", "gradient: train", "C0")):
+    for phase, label, color in (
+        ("pso", "swarm: best (train)", "C1"),
+        ("gradient", "gradient: train", "C0"),
+    ):
         points = [(r["iteration"], r["cost"]) for r in history if r["phase"] == phase]
         if points:
             ax.plot(*zip(*points), color=color, label=label)
-        checks = [(r["iteration"], r["validation"]["cost"]) for r in history
-                  if r["phase"] == phase and r["validation"] is not None]
+        checks = [
+            (r["iteration"], r["validation"]["cost"])
+            for r in history
+            if r["phase"] == phase and r["validation"] is not None
+        ]
         if checks:
-            ax.plot(*zip(*checks), "o", ms=4, color=color, mfc="white", label=f"{label.split(':')[0]}: validation")
-    ax.axhline(result["train"]["book"][aggregate] or np.nan, color="k", ls="--", lw=1,
-               label="book gains (train)")
-    ax.set(xlabel="iteration (generation, then gradient step)", ylabel=f"cost ({aggregate})", yscale="log")
+            ax.plot(
+                *zip(*checks),
+                "o",
+                ms=4,
+                color=color,
+                mfc="white",
+                label=f"{label.split(':')[0]}: validation",
+            )
+    ax.axhline(
+        result["train"]["book"][aggregate] or np.nan,
+        color="k",
+        ls="--",
+        lw=1,
+        label="book gains (train)",
+    )
+    ax.set(
+        xlabel="iteration (generation, then gradient step)",
+        ylabel=f"cost ({aggregate})",
+        yscale="log",
+    )
     ax.set_title(f"Tuning {result['controller']} (example {result['example']})")
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0))
@@ -172,8 +197,10 @@ def plots(out, problem, tuned, result):
     costs, diverged = (np.asarray(x) for x in problem.costs(setup.gains, batch))
     picks = np.argsort(np.where(diverged, np.inf, costs))[-3:][::-1]  # the book gains' worst
     chosen = jax.tree_util.tree_map(lambda x: x[picks], batch)
-    runs = {who: scenarios.replay(setup, gains, chosen)
-            for who, gains in (("book", setup.gains), ("tuned", tuned))}
+    runs = {
+        who: scenarios.replay(setup, gains, chosen)
+        for who, gains in (("book", setup.gains), ("tuned", tuned))
+    }
     fig, (ax_path, ax_err) = plt.subplots(1, 2, figsize=(13, 5.2))
     t = np.arange(setup.steps + 1) * setup.dt
     from diffwmr.plot import reference_path
@@ -191,12 +218,23 @@ def plots(out, problem, tuned, result):
     ax_path.set(xlabel="x [m]", ylabel="y [m]", aspect="equal", title="paths (dots: starts)")
     ax_path.grid(alpha=0.3)
     ax_path.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.12), ncol=3)
-    ax_err.set(xlabel="t [s]", ylabel="position error [m]", yscale="log",
-               title="position error: book (dashed) vs tuned (solid)")
+    criteria = problem.settings.criteria
+    ax_err.axhline(criteria.tolerance, color="k", ls=":", lw=1)
+    ax_err.axvline(criteria.settle_time, color="k", ls="-.", lw=1)
+    ax_err.text(criteria.settle_time, criteria.tolerance, " success: below the dotted line "
+                "after the dash-dotted one", fontsize=7, va="bottom")
+    ax_err.set(
+        xlabel="t [s]",
+        ylabel="position error [m]",
+        yscale="log",
+        title="position error: book (dashed) vs tuned (solid)",
+    )
     ax_err.grid(alpha=0.3, which="both")
     ax_err.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.12), ncol=3)
     tuned_text = ", ".join(f"{k} = {_fmt(v, 4)}" for k, v in result["gains"].items())
-    fig.suptitle(f"{result['controller']}, tuned {tuned_text}: the book gains' 3 worst validation scenarios",
-                 fontsize=10)
+    fig.suptitle(
+        f"{result['controller']}, tuned {tuned_text}: the book gains' 3 worst validation scenarios",
+        fontsize=10,
+    )
     fig.tight_layout()
     save_figure(fig, out / "trajectories.png")

@@ -21,6 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from diffwmr.files import dumps, write_atomic, write_json
+
 from . import checkpoint, loop
 from .config import PRESETS, SCHEMA, config_hash, load_config, resolve
 from .problem import Problem, build, cached, cached_problem, prepare
@@ -92,14 +93,20 @@ def tune(config, out, resume=False, progress=True, callback=None):
             raise FileNotFoundError(f"no checkpoint {ckpt} to resume; run without --resume")
         meta, arrays = checkpoint.load(ckpt, digest)
     else:
-        meta = {"format": checkpoint.FORMAT, "config_hash": digest, "phase": phases[0],
-                "result": None, "history": []}
+        meta = {
+            "format": checkpoint.FORMAT,
+            "config_hash": digest,
+            "phase": phases[0],
+            "result": None,
+            "history": [],
+        }
     problem = cached_problem(config)
     if not resume:
         out.mkdir(parents=True, exist_ok=True)
         write_atomic(out / "config.json", dumps(config))
-    total = sum(tuner["pso"]["generations"] if p == "pso" else tuner["gradient"]["steps"]
-                for p in phases)
+    total = sum(
+        tuner["pso"]["generations"] if p == "pso" else tuner["gradient"]["steps"] for p in phases
+    )
     bar = _Bar(total, len(meta["history"]), progress)
     key = jax.random.fold_in(jax.random.key(config["seed"]), 7)
     start = time.perf_counter()
@@ -114,19 +121,28 @@ def tune(config, out, resume=False, progress=True, callback=None):
     try:
         best = None
         if meta["phase"] == "pso":
-            phase, init = cached(digest, "pso", lambda: loop.swarm_phase(problem, tuner["pso"], key))
+            phase, init = cached(
+                digest, "pso", lambda: loop.swarm_phase(problem, tuner["pso"], key)
+            )
             state = init()
             if arrays:
                 state = checkpoint.restore(ckpt, arrays, "pso", state)
             else:
                 checkpoint.save(ckpt, meta, phase.trees(state))  # iteration 0
             done = loop.run_phase(
-                phase, loop.Progress(state, meta["history"]),
-                saver({"phase": "pso"}, phase.trees), tuner["checkpoint_every"], bar, callback,
+                phase,
+                loop.Progress(state, meta["history"]),
+                saver({"phase": "pso"}, phase.trees),
+                tuner["checkpoint_every"],
+                bar,
+                callback,
             )
             best = done.state.global_position
-            meta.update(result="box", phase="gradient" if "gradient" in phases else "done",
-                        history=done.history)
+            meta.update(
+                result="box",
+                phase="gradient" if "gradient" in phases else "done",
+                history=done.history,
+            )
             checkpoint.save(ckpt, meta, {"result": best})
             arrays = {}
         elif meta["result"] is not None:
@@ -149,8 +165,11 @@ def tune(config, out, resume=False, progress=True, callback=None):
             else:
                 checkpoint.save(ckpt, {**meta, "phase": "gradient"}, phase.trees(state))
             done = loop.run_phase(
-                phase, loop.Progress(state, meta["history"]),
-                saver({"phase": "gradient"}, phase.trees), tuner["checkpoint_every"], bar,
+                phase,
+                loop.Progress(state, meta["history"]),
+                saver({"phase": "gradient"}, phase.trees),
+                tuner["checkpoint_every"],
+                bar,
                 callback,
             )
             best = grad_tuner.result(done.state)[0]
@@ -168,8 +187,9 @@ def tune(config, out, resume=False, progress=True, callback=None):
         design, selected = param.template, "book"
     tuned = param.gains_of(design)
     comparison = validation_study(config, problem, tuned, progress)
-    result = report(config, problem, design, meta["history"], time.perf_counter() - start,
-                    comparison)
+    result = report(
+        config, problem, design, meta["history"], time.perf_counter() - start, comparison
+    )
     result["selected"] = selected
     write_json(out / "result.json", result)
     plots(out, problem, tuned, result)

@@ -129,7 +129,9 @@ def _linear_feedback(gains, e, K):
     return K.Ky * e[1] + K.Kphi * e[2]
 
 
-@register("linear_tracking", tunable=("zeta", "g"), bounds={"zeta": (0.1, 10.0), "g": (1.0, 1000.0)})
+@register(
+    "linear_tracking", tunable=("zeta", "g"), bounds={"zeta": (0.1, 10.0), "g": (1.0, 1000.0)}
+)
 def linear_tracking(schedule="scheduled"):
     """Linear tracking law (book Example 3.9): ``ω = ω_ref + K_y e_y + K_φ e_φ``.
 

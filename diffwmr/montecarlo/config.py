@@ -104,7 +104,9 @@ def study_from_config(config, scenarios=None):
     setup = book.closed_loop_example(study["example"], "study.example")
     if study["controller"] is not None:
         setup = cfg.build_controller(
-            study["controller"], study["controller_options"] or {}, setup,
+            study["controller"],
+            study["controller_options"] or {},
+            setup,
             "study.controller_options",
         )
     elif study["controller_options"] is not None:

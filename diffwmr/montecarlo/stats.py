@@ -11,6 +11,7 @@ import numpy as np
 from diffwmr.metrics import cvar
 from diffwmr.montecarlo.study import METRICS
 
+
 def _z(confidence):
     if not 0 < confidence < 1:
         raise ValueError(f"confidence must be in (0, 1), got {confidence!r}")
