@@ -4,6 +4,12 @@ A model is a NamedTuple of physical parameters with pure methods, so its paramet
 differentiated and vmapped (a batch of robots with different wheelbases in one call). The
 class attribute ``command`` names the input the plant takes: ``"unicycle"`` for ``(v, ω)``,
 ``"ackermann"`` for ``(v, α)``.
+
+A robot built differently from its nominal model (unequal wheels, another track width,
+a steering offset) is one of these models with its optional fields set: a
+:class:`DiffDrive`'s ``r_right``/``r_left`` (inside a :class:`WheelMismatch`, which turns the
+nominal model's commands into the plant's motion), an :class:`Ackermann`'s ``speed_scale``,
+``steer_gain``, ``steer_offset``. An optional field left ``None`` is absent from the pytree.
 """
 
 from __future__ import annotations
@@ -21,15 +27,31 @@ _STILL = 1e-6  # |v| below which a car cannot turn: the steering for a yaw rate 
 class DiffDrive(NamedTuple):
     """Differential drive (book eq. 2.2): ``ẋ = v cos φ``, ``ẏ = v sin φ``, ``φ̇ = ω``.
 
+    The kinematics depend only on the body velocity; the wheel radii matter where wheel
+    rates become motion (:meth:`from_wheel_rates`, :class:`WheelMismatch`).
+
     Attributes:
         L: track width, distance between the wheels (m).
-        r: wheel radius (m).
+        r: wheel radius (m), of both wheels unless ``r_right``/``r_left`` are set.
+        r_right, r_left: radii of the right and left wheel (m); ``None``: ``r``. Unequal
+            radii are UMBmark's wheel-diameter error ``E_d = r_right / r_left`` (Borenstein
+            & Feng 1996).
     """
 
     L: float = 0.2
     r: float = 0.03
+    r_right: float | None = None
+    r_left: float | None = None
 
     command = "unicycle"
+
+    @property
+    def radii(self):
+        """``(r_right, r_left)`` (m), ``r`` where unset."""
+        return (
+            self.r if self.r_right is None else self.r_right,
+            self.r if self.r_left is None else self.r_left,
+        )
 
     def derivative(self, q, u):
         """Pose derivative. ``q``: (3,) pose (m, m, rad); ``u``: (2,) ``(v, ω)`` (m/s, rad/s)."""
@@ -44,6 +66,17 @@ class DiffDrive(NamedTuple):
         """``(v, ω) = ((v_R + v_L)/2, (v_R − v_L)/L)`` (book 2.2)."""
         return 0.5 * (v_right + v_left), (v_right - v_left) / self.L
 
+    def wheel_rates(self, v, omega):
+        """Wheel angular speeds ``(ω_R, ω_L) = ((v ± ωL/2) / r_{R,L})`` (rad/s) for ``(v, ω)``."""
+        v_right, v_left = self.wheel_speeds(v, omega)
+        r_right, r_left = self.radii
+        return v_right / r_right, v_left / r_left
+
+    def from_wheel_rates(self, w_right, w_left):
+        """``(v, ω)`` of wheel angular speeds (rad/s): rim speeds ``r_{R,L} ω_{R,L}`` (book 2.2)."""
+        r_right, r_left = self.radii
+        return self.from_wheel_speeds(r_right * w_right, r_left * w_left)
+
     def from_unicycle(self, u):
         """The command this plant takes for a unicycle command ``(v, ω)``: itself."""
         return u
@@ -53,24 +86,64 @@ class DiffDrive(NamedTuple):
         return u
 
 
+class WheelMismatch(NamedTuple):
+    """A differential drive built differently from the controller's model (book 2.2).
+
+    The command ``(v, ω)`` is turned into wheel rates with the ``nominal`` model (its track
+    width and radii), and the ``plant``'s wheels turn those rates into its motion:
+    ``ω_{R,L} = (v ± ω L_n/2) / r_{n}``, ``(v_p, ω_p) = ((r_R ω_R + r_L ω_L)/2,
+    (r_R ω_R − r_L ω_L)/L_p)``.
+    """
+
+    nominal: DiffDrive
+    plant: DiffDrive
+
+    command = "unicycle"
+
+    def derivative(self, q, u):
+        """Pose derivative of the plant for the commanded ``u`` (2,) ``(v, ω)``."""
+        v, omega = self.plant.from_wheel_rates(*self.nominal.wheel_rates(u[0], u[1]))
+        return self.plant.derivative(q, jnp.stack([v, omega]))
+
+    def from_unicycle(self, u):
+        return u
+
+    def limit(self, u):
+        return self.plant.limit(u)
+
+
 class Ackermann(NamedTuple):
     """Rear-wheel bicycle (book eq. 2.19): ``ẋ = v cos φ``, ``ẏ = v sin φ``, ``φ̇ = (v/d) tan α``.
 
     Attributes:
         d: axle distance, the wheelbase (m).
-        alpha_max: steering limit ``|α| ≤ alpha_max`` (rad), applied by :meth:`limit`.
+        alpha_max: steering limit ``|α| ≤ alpha_max`` (rad) on the command, applied by
+            :meth:`limit`.
+        speed_scale: the car moves at ``speed_scale · v`` for the command ``v`` (wheel slip,
+            a wrong wheel radius); ``None``: 1.
+        steer_gain, steer_offset: the wheels steer to ``steer_gain · α + steer_offset``
+            (rad) for the command ``α``; ``None``: 1 and 0.
     """
 
     d: float = 0.1
     alpha_max: float = math.pi / 4
+    speed_scale: float | None = None
+    steer_gain: float | None = None
+    steer_offset: float | None = None
 
     command = "ackermann"
 
     def derivative(self, q, u):
         """Pose derivative. ``q``: (3,) pose; ``u``: (2,) ``(v, α)`` (m/s, rad)."""
-        v = u[0]
+        v, alpha = u[0], u[1]
+        if self.speed_scale is not None:
+            v = self.speed_scale * v
+        if self.steer_gain is not None:
+            alpha = self.steer_gain * alpha
+        if self.steer_offset is not None:
+            alpha = alpha + self.steer_offset
         s, c = sincos(q[2])
-        return jnp.stack([v * c, v * s, v / self.d * tan(u[1])])
+        return jnp.stack([v * c, v * s, v / self.d * tan(alpha)])
 
     def steering(self, v, omega):
         """Structural equivalence: the steering ``α = arctan(d ω / v)`` that gives yaw rate ω.

@@ -25,7 +25,7 @@ from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from diffwmr.actuators import Actuator, Delay
-from diffwmr.models import DiffDrive
+from diffwmr.models import DiffDrive, WheelMismatch
 from diffwmr.simulate import Noise
 
 
@@ -77,33 +77,6 @@ class Scenario(NamedTuple):
     actuator: Any = None
 
 
-class WheelMismatch(NamedTuple):
-    """A differential drive built differently from the controller's model (book 2.2).
-
-    The command ``(v, ω)`` is turned into wheel rates with the ``nominal`` track width and
-    radius, and the ``plant``'s wheels turn that into its motion:
-    ``v_{R,L} = (r_p / r_n)(v ± ω L_n/2)``, ``(v_p, ω_p) = ((v_R + v_L)/2, (v_R − v_L)/L_p)``.
-    """
-
-    nominal: DiffDrive
-    plant: DiffDrive
-
-    command = "unicycle"
-
-    def derivative(self, q, u):
-        """Pose derivative of the plant for the commanded ``u`` (2,) ``(v, ω)``."""
-        scale = self.plant.r / self.nominal.r
-        v_right, v_left = self.nominal.wheel_speeds(u[0], u[1])
-        v, omega = self.plant.from_wheel_speeds(scale * v_right, scale * v_left)
-        return self.plant.derivative(q, jnp.stack([v, omega]))
-
-    def from_unicycle(self, u):
-        return u
-
-    def limit(self, u):
-        return self.plant.limit(u)
-
-
 def _vector(name, value, n):
     value = np.asarray(value, dtype=float)
     if value.shape != (n,) or not np.all(np.isfinite(value)) or np.any(value < 0):
@@ -118,9 +91,16 @@ def _fields_of(tree, what):
     return fields
 
 
+def _perturbed_fields(model):
+    """The plant's parameters a mismatch may perturb: its fields that are set (an identified
+    :class:`WheelMismatch` plant: those of its ``plant``)."""
+    model = model.plant if isinstance(model, WheelMismatch) else model
+    return [f for f in _fields_of(model, "the model") if getattr(model, f) is not None]
+
+
 def _mismatch(spec, model):
     """``{field: h}`` of the plant parameters to perturb (validated)."""
-    fields = _fields_of(model, "the model")
+    fields = _perturbed_fields(model)
     if isinstance(spec.mismatch, numbers.Real):
         spreads = dict.fromkeys(fields, float(spec.mismatch))
     elif isinstance(spec.mismatch, dict):
@@ -196,14 +176,19 @@ def sample_one(spec, setup, seed, index):
     spreads = _mismatch(spec, nominal)
     model = nominal
     if spreads:
-        draws = jax.random.uniform(k_model, (len(nominal._fields),), dtype, -1.0, 1.0)
-        model = type(nominal)(
-            *(
-                jnp.asarray(getattr(nominal, f), dtype) * (1.0 + spreads.get(f, 0.0) * draw)
-                for f, draw in zip(nominal._fields, draws)
-            )
+        identified = isinstance(nominal, WheelMismatch)
+        base = nominal.plant if identified else nominal
+        fields = _perturbed_fields(base)
+        draws = jax.random.uniform(k_model, (len(fields),), dtype, -1.0, 1.0)
+        model = base._replace(
+            **{
+                f: jnp.asarray(getattr(base, f), dtype) * (1.0 + spreads.get(f, 0.0) * draw)
+                for f, draw in zip(fields, draws)
+            }
         )
-        if isinstance(nominal, DiffDrive):
+        if identified:
+            model = WheelMismatch(nominal.nominal, model)
+        elif isinstance(nominal, DiffDrive):
             model = WheelMismatch(nominal, model)
 
     reference = None
