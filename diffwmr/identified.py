@@ -1,0 +1,223 @@
+"""Identified plants: the robot a system identification fitted to logged runs (``model.json``).
+
+A differential drive's identified plant is a :class:`~diffwmr.models.WheelMismatch`: the
+robot turns a command ``(v, ω)`` into wheel rates with its ``nominal`` track width and
+radius, and its real wheels (``r_right``, ``r_left``, track width ``L``) move it. An
+Ackermann plant is an :class:`~diffwmr.Ackermann` with its wheelbase ``d``, ``speed_scale``,
+``steer_gain`` and ``steer_offset``. Both take the actuator's first-order time constant
+``tau`` (s, both channels) and transport delay ``delay`` (control steps).
+
+``model.json``::
+
+    {"model": "diff_drive" | "ackermann",
+     "params": {name: value},     # every parameter of PARAMETERS[model] (fixed ones nominal)
+     "std": {name: σ},            # Laplace σ of the fitted ones (delay: null, an integer)
+     "nominal": {name: value},    # the model the robot's commands were computed with
+     "free": [names], "rms_position": m, "rms_heading": rad, "logs": [{...}, ...]}
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from typing import Any, NamedTuple
+
+import numpy as np
+
+from diffwmr.actuators import Actuator
+from diffwmr.models import MODELS, DiffDrive, WheelMismatch
+
+PARAMETERS = {
+    "diff_drive": ("r_right", "r_left", "L", "tau", "delay"),
+    "ackermann": ("d", "speed_scale", "steer_gain", "steer_offset", "tau", "delay"),
+}
+"""The identifiable parameters of each model (units: m, m, m, s, steps; m, 1, 1, rad, s, steps)."""
+
+
+class Identified(NamedTuple):
+    """An identified plant.
+
+    Attributes:
+        name: ``"diff_drive"`` or ``"ackermann"``.
+        model: the plant (a :class:`WheelMismatch` or an :class:`Ackermann`).
+        actuator: its :class:`~diffwmr.Actuator` (``tau``, ``delay``).
+        nominal: the nominal model the controller believes in.
+        params: name → value of every parameter; std: name → σ of the fitted ones.
+    """
+
+    name: str
+    model: Any
+    actuator: Any
+    nominal: Any
+    params: dict
+    std: dict
+
+
+def defaults(name, nominal):
+    """Every parameter of model ``name`` at its nominal value (no lag, no delay)."""
+    if name == "diff_drive":
+        r_right, r_left = nominal.radii
+        return {"r_right": r_right, "r_left": r_left, "L": nominal.L, "tau": 0.0, "delay": 0}
+    return {
+        "d": nominal.d,
+        "speed_scale": 1.0 if nominal.speed_scale is None else nominal.speed_scale,
+        "steer_gain": 1.0 if nominal.steer_gain is None else nominal.steer_gain,
+        "steer_offset": 0.0 if nominal.steer_offset is None else nominal.steer_offset,
+        "tau": 0.0,
+        "delay": 0,
+    }
+
+
+def plant(name, params, nominal):
+    """``(model, actuator)`` of the parameters ``params`` (name → value; missing: nominal).
+
+    Values may be traced (the identification differentiates through this); ``delay`` may be
+    an integer or a :class:`~diffwmr.actuators.Delay`.
+    """
+    p = {**defaults(name, nominal), **params}
+    if name == "diff_drive":
+        model = WheelMismatch(
+            nominal, nominal._replace(L=p["L"], r_right=p["r_right"], r_left=p["r_left"])
+        )
+    else:
+        model = nominal._replace(
+            d=p["d"],
+            speed_scale=p["speed_scale"],
+            steer_gain=p["steer_gain"],
+            steer_offset=p["steer_offset"],
+        )
+    return model, Actuator(tau=p["tau"], delay=p["delay"])
+
+
+def nominal_model(name, values):
+    """The nominal :class:`DiffDrive` or :class:`Ackermann` of ``{field: value}``."""
+    if name not in MODELS:
+        raise ValueError(f"model must be one of {sorted(MODELS)}, got {name!r}")
+    cls = MODELS[name]
+    unknown = sorted(set(values) - set(cls._fields))
+    if unknown:
+        raise ValueError(f"nominal {name} has no fields {unknown}; it has {list(cls._fields)}")
+    for key, value in values.items():
+        if value is not None and not _finite(value):
+            raise ValueError(f"nominal {key} must be a finite number, got {value!r}")
+    model = cls(**values)
+    positive = ("L", "r") if cls is DiffDrive else ("d", "alpha_max")
+    for key in positive:
+        if not getattr(model, key) > 0:
+            raise ValueError(f"nominal {key} must be > 0, got {getattr(model, key)!r}")
+    return model
+
+
+def _finite(x):
+    return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+
+
+def _nominal_dict(nominal):
+    return {f: getattr(nominal, f) for f in nominal._fields if getattr(nominal, f) is not None}
+
+
+def save_model(path, name, params, std, nominal, free, rms_position, rms_heading, logs, **extra):
+    """Write ``model.json`` (the schema above); ``extra`` adds further top-level entries."""
+    data = {
+        "model": name,
+        "params": {k: _number(v) for k, v in params.items()},
+        "std": {k: None if v is None else float(v) for k, v in std.items()},
+        "nominal": {k: float(v) for k, v in _nominal_dict(nominal).items()},
+        "free": list(free),
+        "rms_position": float(rms_position),
+        "rms_heading": float(rms_heading),
+        "logs": list(logs),
+        **extra,
+    }
+    with open(path, "w") as fh:
+        json.dump(data, fh, indent=2)
+        fh.write("\n")
+
+
+def _number(v):
+    return int(v) if isinstance(v, (int, np.integer)) else float(v)
+
+
+def load_model(path):
+    """The :class:`Identified` plant of a ``model.json``; ValueError naming a bad entry."""
+    try:
+        with open(path) as fh:
+            data = json.load(fh)
+    except (OSError, json.JSONDecodeError) as err:
+        raise ValueError(f"{path}: cannot read an identified model: {err}") from None
+    if not isinstance(data, dict):
+        raise ValueError(f"{path}: an identified model must be a JSON object")
+    name = data.get("model")
+    if name not in PARAMETERS:
+        raise ValueError(f"{path}: model must be one of {sorted(PARAMETERS)}, got {name!r}")
+    for key in ("params", "std", "nominal"):
+        if not isinstance(data.get(key), dict):
+            raise ValueError(f"{path}: {key!r} must be an object of name: value")
+    try:
+        nominal = nominal_model(name, data["nominal"])
+    except ValueError as err:
+        raise ValueError(f"{path}: {err}") from None
+    params = data["params"]
+    unknown = sorted(set(params) - set(PARAMETERS[name]))
+    if unknown:
+        raise ValueError(f"{path}: unknown params {unknown}; {name} has {list(PARAMETERS[name])}")
+    for key, value in params.items():
+        if not _finite(value):
+            raise ValueError(f"{path}: params[{key!r}] must be a finite number, got {value!r}")
+        if key == "delay" and not (isinstance(value, int) and value >= 0):
+            raise ValueError(f"{path}: params['delay'] must be an integer ≥ 0 (steps), got {value}")
+        if key in ("r_right", "r_left", "L", "d") and not value > 0:
+            raise ValueError(f"{path}: params[{key!r}] must be > 0, got {value}")
+        if key == "tau" and not value >= 0:
+            raise ValueError(f"{path}: params['tau'] must be ≥ 0 (s), got {value}")
+    std = {k: v for k, v in data["std"].items() if v is not None}
+    for key, value in std.items():
+        if key not in params or not _finite(value) or value < 0:
+            raise ValueError(f"{path}: std[{key!r}] must be a finite σ ≥ 0 of a parameter")
+    params = {**defaults(name, nominal), **params}
+    model, actuator = plant(name, params, nominal)
+    return Identified(name, model, actuator, nominal, params, std)
+
+
+def apply(setup, identified):
+    """``setup`` with the identified plant as its nominal plant.
+
+    The controller keeps the set-up's model (``controller_model``); the set-up's actuator
+    keeps its saturation and rate limit and takes the identified ``tau`` and ``delay``.
+    """
+    base = setup.options.get("controller_model", setup.model)
+    if not isinstance(base, MODELS[identified.name]):
+        raise ValueError(
+            f"the set-up's model is a {type(base).__name__}; the identified model is a "
+            f"{identified.name}"
+        )
+    actuator = setup.options.get("actuator") or Actuator()
+    actuator = actuator._replace(tau=identified.actuator.tau, delay=identified.actuator.delay)
+    options = {**setup.options, "controller_model": base, "actuator": actuator}
+    return setup._replace(model=identified.model, options=options)
+
+
+def mismatch_from_std(identified, k):
+    """A :class:`~diffwmr.scenarios.ScenarioSpec` ``mismatch`` ``{field: h}`` of ``±k σ``
+    about the identified plant, ``h = k σ / value`` (a uniform spread: its σ is ``k σ/√3``).
+
+    Covers the model's fitted fields (``r_right``, ``r_left``, ``L``; ``d``, ``speed_scale``,
+    ``steer_gain``); ``steer_offset``, ``tau`` and ``delay`` are not relative model fields.
+    """
+    if not (_finite(k) and k >= 0):
+        raise ValueError(f"k must be a finite number ≥ 0 (standard deviations), got {k!r}")
+    fields = {
+        "diff_drive": ("r_right", "r_left", "L"),
+        "ackermann": ("d", "speed_scale", "steer_gain"),
+    }
+    out = {}
+    for name in fields[identified.name]:
+        if name in identified.std:
+            h = k * identified.std[name] / abs(identified.params[name])
+            if not h < 1:
+                raise ValueError(
+                    f"mismatch of {name}: k σ = {k * identified.std[name]:.3g} "
+                    f"is not below its value {identified.params[name]:.3g}"
+                )
+            out[name] = h
+    return out
