@@ -131,7 +131,7 @@ def read_log(path, model="diff_drive", nominal=None):
     return Log(name, data["t"], q, np.stack([np.asarray(a), np.asarray(b)], axis=1))
 
 
-def replay(model, actuator, q0, u, dt, substeps=10):
+def replay(model, actuator, q0, u, dt, substeps=4):
     """Poses (n+1, 3) of the plant driven open-loop from ``q0`` by the commands ``u`` (n, 2),
     each held over ``dt`` (n,) s (a zero ``dt`` holds the state: padding); the actuator
     acts once per interval, the plant is integrated by RK4 over ``substeps`` sub-steps."""
@@ -258,8 +258,8 @@ def fit(
     nominal=None,
     free=None,
     max_delay=5,
-    substeps=10,
-    iterations=40,
+    substeps=4,
+    iterations=30,
     starts=None,
     known=None,
 ):
