@@ -225,31 +225,37 @@ def _residuals(model, nominal, data, unknowns, fixed, delay, max_delay, weights,
 
 def _levenberg_marquardt(residual, theta, iterations):
     """``iterations`` Levenberg–Marquardt steps (Marquardt's diagonal scaling) from
-    ``theta``; a step that makes the cost larger or non-finite is refused (λ × 4)."""
-
-    def cost_of(r):
-        c = 0.5 * jnp.sum(r * r)
-        return jnp.where(jnp.isfinite(c), c, jnp.inf)
+    ``theta``. Each iteration evaluates the residuals and their ``jacfwd`` Jacobian once, at
+    the trial point; a trial whose cost is not lower (or not finite) is refused (λ × 4) and
+    the next step taken from the best point (λ / 3 on success)."""
 
     def step(state, _):
-        theta, lam, cost = state
-        jac, r = jax.jacfwd(lambda th: (residual(th),) * 2, has_aux=True)(theta)
-        jac = jnp.where(jnp.isfinite(jac), jac, 0.0)
-        h = jac.T @ jac
-        d = jnp.diag(h) + 1e-30
-        delta = -jnp.linalg.solve(h + lam * jnp.diag(d), jac.T @ jnp.where(jnp.isfinite(r), r, 0))
-        new = theta + delta
-        new_cost = cost_of(residual(new))
-        ok = new_cost < cost
-        return (
-            jnp.where(ok, new, theta),
-            jnp.where(ok, lam / 3, lam * 4),
-            jnp.where(ok, new_cost, cost),
-        ), None
+        trial, best, lam, best_cost, best_jac, best_r = state
+        jac, r = jax.jacfwd(lambda th: (residual(th),) * 2, has_aux=True)(trial)
+        cost = 0.5 * jnp.sum(r * r)
+        ok = jnp.isfinite(cost) & jnp.all(jnp.isfinite(jac)) & (cost < best_cost)
+        best = jnp.where(ok, trial, best)
+        best_cost = jnp.where(ok, cost, best_cost)
+        best_jac = jnp.where(ok, jac, best_jac)
+        best_r = jnp.where(ok, r, best_r)
+        lam = jnp.where(ok, lam / 3, lam * 4)
+        h = best_jac.T @ best_jac
+        damped = h + lam * jnp.diag(jnp.diag(h) + 1e-30)
+        trial = best - jnp.linalg.solve(damped, best_jac.T @ best_r)
+        return (trial, best, lam, best_cost, best_jac, best_r), None
 
-    init = (theta, jnp.asarray(1e-3, theta.dtype), cost_of(residual(theta)))
-    (theta, _, cost), _ = jax.lax.scan(step, init, None, length=iterations)
-    return theta, cost
+    m = jax.eval_shape(residual, theta).shape[0]
+    inf = jnp.asarray(jnp.inf, theta.dtype)
+    init = (
+        theta,
+        theta,
+        jnp.asarray(1e-3, theta.dtype),
+        inf,
+        jnp.zeros((m, theta.size), theta.dtype),
+        jnp.zeros(m, theta.dtype),
+    )
+    (_, best, _, cost, _, _), _ = jax.lax.scan(step, init, None, length=iterations)
+    return best, cost
 
 
 def fit(
@@ -320,12 +326,13 @@ def fit(
     for _ in range(2):  # then weights from the first pass's noise σ
         thetas, cost = prog.solve(thetas, delays, weights, *args)
         best = _best(cost)
-        unknowns, predicted, sigma = prog.evaluate(thetas[best], delays[best[0]], *args)
-        sigma = tuple(max(float(x), _FLOOR) for x in sigma)
+        unknowns, predicted, noise, jac, r = prog.evaluate(
+            thetas[best], delays[best[0]], weights, *args
+        )
+        sigma = tuple(max(float(x), _FLOOR) for x in noise)
         weights = jnp.asarray([sigma[0], sigma[0], sigma[1]], dtype)
     delay = int(delays[best[0]])
     delay_cost = {int(d): float(c) for d, c in zip(delays, jnp.min(cost, axis=1))}
-    jac, r = prog.jacobian(unknowns, delays[best[0]], weights, *args)
     dof = 3 * float(jnp.sum(data.mask)) - jac.shape[1]
     cov = _covariance(jac, float(jnp.sum(r * r)) / max(dof, 1.0), _labels(unknowns, len(logs)))
     std = ravel_pytree(unknowns)[1](jnp.sqrt(jnp.diag(jnp.asarray(cov))))
@@ -370,7 +377,6 @@ class _Program(NamedTuple):
     to_theta: Any
     solve: Any
     evaluate: Any
-    jacobian: Any
 
 
 @functools.lru_cache(maxsize=16)
@@ -389,24 +395,20 @@ def _program(model, names, n_logs, max_delay, substeps, iterations):
             lambda th: residual(param.gains(th), delay, weights, *args)[0], theta, iterations
         )
 
-    def evaluate(theta, delay, *args):
+    def evaluate(theta, delay, weights, *args):
+        """The unknowns, replayed poses, noise σ and the Jacobian of the residuals with
+        respect to the unknowns' values (not ``theta``) at ``theta``."""
         values = param.gains(theta)
-        _, predicted = residual(values, delay, jnp.ones(3), *args)
-        return values, predicted, _noise(predicted, args[2])
-
-    def jacobian(values, delay, weights, *args):
         flat, unravel = ravel_pytree(values)
-        r = lambda x: residual(unravel(x), delay, weights, *args)[0]
-        return jax.jacfwd(r)(flat), r(flat)
+        jac, (r, predicted) = jax.jacfwd(
+            lambda x: (lambda out: (out[0], out))(residual(unravel(x), delay, weights, *args)),
+            has_aux=True,
+        )(flat)
+        return values, predicted, _noise(predicted, args[2]), jac, r
 
     nested = jax.vmap(jax.vmap(one, (0, None, None, None, None, None)), (0, 0) + (None,) * 4)
     return _Program(
-        unknowns,
-        param.size,
-        jax.jit(jax.vmap(param.theta)),
-        jax.jit(nested),
-        jax.jit(evaluate),
-        jax.jit(jacobian),
+        unknowns, param.size, jax.jit(jax.vmap(param.theta)), jax.jit(nested), jax.jit(evaluate)
     )
 
 

@@ -76,15 +76,8 @@ def plot(fit, logs, path):
     for i, log in enumerate(logs):
         ax = fig.add_subplot(grid[0, i * width : (i + 1) * width])
         k = len(log.t)
-        ax.plot(log.q[:, 0], log.q[:, 1], ".", ms=2, color="0.55", label="logged")
-        ax.plot(
-            fit.predicted[i, :k, 0],
-            fit.predicted[i, :k, 1],
-            "-",
-            lw=1.2,
-            color="C3",
-            label="fitted",
-        )
+        ax.plot(log.q[:, 0], log.q[:, 1], "-", lw=4, color="0.75", label="logged")
+        ax.plot(*fit.predicted[i, :k, :2].T, "--", lw=1.0, color="C3", label="fitted")
         ax.set(title=log.name, xlabel="x (m)", ylabel="y (m)", aspect="equal")
         ax.margins(0.08)
     fig.legend(*ax.get_legend_handles_labels(), loc="outside upper right", ncols=2)
@@ -231,10 +224,11 @@ def demo(out, seed=0):
     correction = umbmark(ends["square_cw.csv"], ends["square_ccw.csv"], DiffDrive())
     write(fit, logs, out)
     print(format_table(fit, DEMO_TRUTH, correction))
+    e_d = DEMO_TRUTH["r_right"] / DEMO_TRUTH["r_left"]
+    e_b = DEMO_TRUTH["L"] / DiffDrive().L
     print(
-        f"UMBmark: E_d = {correction['E_d']:.5f} (truth {0.0306 / 0.0297:.5f}), "
-        f"E_b = {correction['E_b']:.5f} (truth {0.206 / 0.2:.5f}); it sees no lag, delay "
-        "or mean radius"
+        f"UMBmark: E_d = {correction['E_d']:.5f} (truth {e_d:.5f}), E_b = "
+        f"{correction['E_b']:.5f} (truth {e_b:.5f}); it sees no lag, delay or mean radius"
     )
     print(
         f"{len(logs)} logs, {sum(len(g.t) for g in logs)} samples, "
