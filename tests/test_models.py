@@ -92,3 +92,43 @@ def test_ackermann_steering_is_finite_with_finite_gradient_at_standstill():
     car = dw.Ackermann()
     g = jax.grad(lambda v, w: car.steering(v, w), argnums=(0, 1))(0.0, 1.0)
     assert np.isfinite(car.steering(0.0, 1.0)) and all(np.isfinite(x) for x in g)
+
+
+def test_unequal_wheels_closed_form_and_round_trip():
+    m = dw.DiffDrive(L=0.25, r=0.03, r_right=0.031, r_left=0.029)
+    w_right, w_left = m.wheel_rates(0.4, 1.2)
+    assert np.isclose(w_right, (0.4 + 0.15) / 0.031) and np.isclose(w_left, (0.4 - 0.15) / 0.029)
+    v, w = m.from_wheel_rates(w_right, w_left)
+    assert np.isclose(v, 0.4, rtol=1e-14) and np.isclose(w, 1.2, rtol=1e-14)
+    v, w = m.from_wheel_rates(10.0, 10.0)  # equal rates, unequal wheels: a left curve
+    assert np.isclose(v, 0.3) and np.isclose(w, 10.0 * 0.002 / 0.25)
+    assert dw.DiffDrive().radii == (0.03, 0.03)
+    assert len(jax.tree_util.tree_leaves(dw.DiffDrive())) == 2  # unset radii are no leaves
+
+
+def test_wheel_mismatch_with_unequal_wheels():
+    nominal = dw.DiffDrive(L=0.2, r=0.03)
+    plant = dw.DiffDrive(L=0.21, r=0.03, r_right=0.0306, r_left=0.0297)
+    u = jnp.array([0.4, 1.5])
+    q = jnp.array([0.0, 0.0, 0.3])
+    wr, wl = (0.4 + 1.5 * 0.1) / 0.03, (0.4 - 1.5 * 0.1) / 0.03
+    v, omega = (0.0306 * wr + 0.0297 * wl) / 2, (0.0306 * wr - 0.0297 * wl) / 0.21
+    expected = [v * np.cos(0.3), v * np.sin(0.3), omega]
+    got = dw.models.WheelMismatch(nominal, plant).derivative(q, u)
+    np.testing.assert_allclose(got, expected, rtol=1e-12)
+
+
+def test_ackermann_speed_scale_and_steering_gain_and_offset():
+    q = jnp.array([0.0, 0.0, 0.4])
+    u = jnp.array([0.5, 0.2])
+    car = dw.Ackermann(d=0.3)
+    np.testing.assert_array_equal(
+        car._replace(speed_scale=1.0, steer_gain=1.0, steer_offset=0.0).derivative(q, u),
+        car.derivative(q, u),
+    )
+    got = car._replace(speed_scale=0.9, steer_gain=1.1, steer_offset=0.02).derivative(q, u)
+    v, alpha = 0.45, 1.1 * 0.2 + 0.02
+    np.testing.assert_allclose(
+        got, [v * np.cos(0.4), v * np.sin(0.4), v / 0.3 * np.tan(alpha)], rtol=1e-12
+    )
+    assert len(jax.tree_util.tree_leaves(car)) == 2
