@@ -12,6 +12,11 @@ Jacobians, from a small grid of starts. The integer delay is searched over ``0 �
 noise σ (position, heading) is estimated from the first fit's residuals and the fit repeated
 with those weights; σ of the parameters is the Laplace approximation
 ``cov = s² (JᵀJ)⁻¹`` at the optimum (``s²`` the residual variance per degree of freedom).
+
+Command scales per channel (slip): a differential drive's per-wheel scales are its effective
+rolling radii ``r_right``, ``r_left`` (slip included), and a ``(v, ω)`` scale would be the
+mean radius and the track width again, so they are not separate parameters (they could not
+be told apart); a car's are ``speed_scale`` and ``steer_gain``.
 """
 
 from __future__ import annotations
