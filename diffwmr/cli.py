@@ -111,6 +111,17 @@ def _montecarlo_configure(p):
         action="store_true",
         help="compare the book gains with the one --gains on the same scenarios",
     )
+    p.add_argument(
+        "--model",
+        metavar="MODEL.json",
+        help="an identified plant (diffwmr identify) as the nominal plant",
+    )
+    p.add_argument(
+        "--mismatch-from-std",
+        type=float,
+        metavar="K",
+        help="with --model: the plant mismatch is ±K σ of the identified parameters",
+    )
     p.add_argument("--n", type=int, help="number of scenarios (overrides the config)")
     p.add_argument("--seed", type=int, help="seed (overrides the config)")
     p.add_argument("--out", default="out/montecarlo", help="output directory")
@@ -149,8 +160,11 @@ def run_montecarlo(args):
     from diffwmr.files import save_npz, write_json
 
     config = mc.load_config(args.config) if args.config else mc.PRESETS[args.preset or "default"]
+    from diffwmr import identified
+
     tables = cfg.scenarios_file(args.scenarios) if args.scenarios else None
-    study = mc.study_from_config(config, tables)
+    model = identified.load_model(args.model) if args.model else None
+    study = mc.study_from_config(config, tables, model, args.mismatch_from_std)
     for flag in ("n", "seed"):
         if getattr(args, flag) is not None:
             study = study._replace(**{flag: getattr(args, flag)})

@@ -297,9 +297,14 @@ STANDARD_SCENARIOS = {
 measurement noise, 5 % wheel slip, an actuator delay of 0–6 steps, the saturation
 |v| ≤ 0.6 m/s, |ω| ≤ 6 rad/s, and the model's standard mismatch (:data:`STANDARD_MISMATCH`)."""
 
-STANDARD_MISMATCH = {"DiffDrive": {"L": 0.1, "r": 0.05}, "Ackermann": {"d": 0.1}}
+STANDARD_MISMATCH = {
+    "DiffDrive": {"L": 0.1, "r": 0.05},
+    "WheelMismatch": {"L": 0.1, "r_right": 0.05, "r_left": 0.05},  # an identified plant
+    "Ackermann": {"d": 0.1},
+}
 """Relative half-widths of the plant's parameters when ``scenarios.mismatch`` is not given:
-±10 % track width and ±5 % wheel radius, or ±10 % wheelbase (``mismatch = 0``: none)."""
+±10 % track width and ±5 % wheel radius (each wheel's, for an identified plant), or ±10 %
+wheelbase (``mismatch = 0``: none)."""
 
 STANDARD_CRITERIA = {"tolerance": 0.02, "settle_time": 5.0, "bound": 2.0}
 """Success: within 2 cm of the reference from 5 s on; diverged: ever 2 m off (or non-finite)."""
@@ -345,7 +350,8 @@ CRITERIA = {
 
 def scenario_spec(table_, setup):
     """The :class:`~diffwmr.scenarios.ScenarioSpec` of a resolved ``[scenarios]`` table for
-    ``setup`` (its model's :data:`STANDARD_MISMATCH` when the table gives none)."""
+    ``setup`` (its model's :data:`STANDARD_MISMATCH` when the table gives none; the
+    actuator fields the table does not give are the set-up's, its delay aside)."""
     from diffwmr.actuators import Actuator
     from diffwmr.scenarios import ScenarioSpec
 
@@ -357,7 +363,10 @@ def scenario_spec(table_, setup):
         if value is None:
             continue
         if name == "actuator":
-            value = Actuator(**{k: tuple(v) for k, v in value.items() if v is not None})
+            # what the table does not say, the set-up's actuator keeps (an identified lag)
+            own = setup.options.get("actuator") or Actuator()
+            given = {k: tuple(v) for k, v in value.items() if v is not None}
+            value = own._replace(**given)
         elif isinstance(value, list):
             value = tuple(value)
         fields[name] = value

@@ -143,8 +143,14 @@ def load_model(path):
     try:
         with open(path) as fh:
             data = json.load(fh)
-    except (OSError, json.JSONDecodeError) as err:
+    except (OSError, json.JSONDecodeError, UnicodeDecodeError) as err:
         raise ValueError(f"{path}: cannot read an identified model: {err}") from None
+    return from_dict(data, path)
+
+
+def from_dict(data, path="model"):
+    """The :class:`Identified` plant of a ``model.json``'s contents (``path`` names it in
+    errors); ValueError naming a bad entry."""
     if not isinstance(data, dict):
         raise ValueError(f"{path}: an identified model must be a JSON object")
     name = data.get("model")

@@ -1,6 +1,8 @@
 """System identification (tuning.identify) and identified plants (diffwmr.identified)."""
 
 import argparse
+import contextlib
+import io
 import json
 
 import jax
@@ -322,3 +324,52 @@ def test_identified_plant_without_mismatch_is_the_nominal_one():
         ).q
     )
     np.testing.assert_allclose(run(plant, act), run(NOMINAL, None), rtol=1e-14, atol=1e-15)
+
+
+def test_model_json_reaches_tune_and_montecarlo_through_the_command(noiseless_fit, tmp_path):
+    """log → identify → tune → study: the identified plant is the nominal plant of both, and
+    its σ sets the study's mismatch (--mismatch-from-std)."""
+    from diffwmr import montecarlo as mc
+    from tuning import cli
+    from tuning import config as tuning_config
+    from tuning import problem as tuning_problem
+
+    identify_cli.write(noiseless_fit, LOGS, tmp_path)
+    path = tmp_path / "model.json"
+    plant = identified.load_model(path)
+    # tune: the model's contents become part of the config (a resume needs no file)
+    config = tuning_config.load_config(preset="quick")
+    config = tuning_config.resolve({**config, "model": json.loads(path.read_text())})
+    settings = tuning_problem.prepare(config)
+    assert isinstance(settings.setup.model, dw.models.WheelMismatch)
+    np.testing.assert_allclose(settings.setup.model.plant.r_right, plant.params["r_right"])
+    assert settings.setup.options["actuator"].tau == pytest.approx(plant.params["tau"])
+    # the standard mismatch perturbs each wheel of an identified plant
+    assert set(settings.spec.mismatch) == {"L", "r_right", "r_left"}
+    study = mc.study_from_config(mc.PRESETS["quick"], model=plant, mismatch_from_std=3.0)
+    assert study.spec.mismatch == identified.mismatch_from_std(plant, 3.0)
+    assert study.setup.model == settings.setup.model
+    with pytest.raises(ValueError, match="needs --model"):
+        mc.study_from_config(mc.PRESETS["quick"], mismatch_from_std=3.0)
+    # the command line: one small study of the identified plant
+    out = tmp_path / "mc"
+    err = io.StringIO()
+    with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(err):
+        code = cli.main(
+            [
+                "montecarlo",
+                "--preset",
+                "quick",
+                "--n",
+                "8",
+                "--model",
+                str(path),
+                "--mismatch-from-std",
+                "3",
+                "--no-plots",
+                "--out",
+                str(out),
+            ]
+        )
+    assert code == 0, err.getvalue()
+    assert json.loads((out / "summary.json").read_text())["n_scenarios"] == 8

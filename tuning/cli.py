@@ -28,6 +28,11 @@ def _tune_configure(p):
         help="TOML file whose [scenarios] and [criteria] replace the config's (the same file "
         "diffwmr montecarlo --scenarios reads)",
     )
+    p.add_argument(
+        "--model",
+        metavar="MODEL.json",
+        help="an identified plant (diffwmr identify) as the nominal plant to tune for",
+    )
     p.add_argument("--out", required=True, help="results directory")
     p.add_argument(
         "--resume",
@@ -59,6 +64,10 @@ def run_tune(args):
         config = tuning_config.load_config(args.config, args.preset)
     if args.scenarios:
         config = tuning_config.with_scenarios(config, cfg.scenarios_file(args.scenarios))
+    if args.model:
+        from diffwmr.montecarlo.config import read_json
+
+        config = tuning_config.resolve({**config, "model": read_json(args.model, "model")})
     from .problem import prepare
 
     prepare(config)  # every check before anything is written
@@ -85,6 +94,25 @@ def run_tune(args):
 
 
 run_tune.configure = _tune_configure
+
+
+@command(
+    "identify",
+    "fit the plant to logged runs: wheel radii, track width, actuator lag and delay",
+)
+def run_identify(args):
+    from . import identify_cli
+
+    identify_cli.main(args)
+
+
+def _identify_configure(p):
+    from . import identify_cli
+
+    identify_cli.configure(p)
+
+
+run_identify.configure = _identify_configure
 
 
 def entry():

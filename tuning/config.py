@@ -76,6 +76,7 @@ SCHEMA = {
     "controller": cfg.text("linear_tracking"),
     "example": cfg.text("3.9"),
     "controller_options": cfg.table({}),
+    "model": cfg.table(),  # an identified plant (model.json's contents): the nominal plant
     "gains": cfg.table(),
     "pole_design": cfg.text("none", ("none",) + parametrize.POLE_DESIGNS),
     "scenarios": {

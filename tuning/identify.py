@@ -35,7 +35,8 @@ from diffwmr import actuators, identified
 from diffwmr._math import wrap_angle
 from diffwmr.actuators import Delay
 from diffwmr.integrators import rk4
-from tuning.parametrize import Free, parametrize
+
+from .parametrize import Free, parametrize
 
 MIN_SAMPLES = 5
 COMMANDS = {

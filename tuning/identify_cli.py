@@ -20,7 +20,8 @@ from diffwmr.book import example
 from diffwmr.controllers import make
 from diffwmr.controllers.path import LineSegmentsGains
 from diffwmr.models import DiffDrive
-from tuning import identify
+
+from . import identify
 
 SQUARE = 4.0  # UMBmark's square side (m)
 DT = 0.05  # demo sample time (s)

@@ -11,7 +11,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from diffwmr import book, scenarios
+from diffwmr import book, identified, scenarios
 from diffwmr import config as cfg
 from diffwmr.validation import check_memory
 
@@ -60,6 +60,8 @@ def prepare(config):
         ValueError, TypeError: naming the config key at fault and what it allows.
     """
     setup = book.closed_loop_example(config["example"], "example")
+    if config["model"] is not None:
+        setup = identified.apply(setup, identified.from_dict(config["model"], "config key model"))
     setup = cfg.build_controller(
         config["controller"], config["controller_options"], setup, "controller_options"
     )

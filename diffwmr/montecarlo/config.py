@@ -93,15 +93,23 @@ def load_config(path):
     return resolve(cfg.load_toml(path))
 
 
-def study_from_config(config, scenarios=None):
+def study_from_config(config, scenarios=None, model=None, mismatch_from_std=None):
     """The :class:`StudyConfig` of a config dict; ``scenarios``: the tables of a scenarios
-    file (:func:`diffwmr.config.scenarios_file`) that replace the config's."""
-    from diffwmr import book
+    file (:func:`diffwmr.config.scenarios_file`) that replace the config's; ``model``: an
+    identified plant (:func:`diffwmr.identified.load_model`) as the nominal plant, whose
+    σ times ``mismatch_from_std`` then sets the plant mismatch, if given."""
+    from diffwmr import book, identified
 
     config = resolve(config)
     config.update(scenarios or {})
     study = config["study"]
     setup = book.closed_loop_example(study["example"], "study.example")
+    if model is not None:
+        setup = identified.apply(setup, model)
+        if mismatch_from_std is not None:
+            config["scenarios"]["mismatch"] = identified.mismatch_from_std(model, mismatch_from_std)
+    elif mismatch_from_std is not None:
+        raise ValueError("--mismatch-from-std needs --model (the identified plant and its σ)")
     if study["controller"] is not None:
         setup = cfg.build_controller(
             study["controller"],
