@@ -270,8 +270,8 @@ def build_controller(name, options, setup, where):
     controller = make(name, **options)
     if controller.dt is not None and not math.isclose(controller.dt, setup.dt):
         raise ValueError(
-            f"config key {where}.dt must be the sampling time {setup.dt} s of the set-up, "
-            f"got {controller.dt}"
+            f"config key {where}.dt must be the sampling time {setup.dt} s of example "
+            f"{setup.name}, got {controller.dt}"
         )
     if controller.command == "ackermann" and setup.model.command != "ackermann":
         raise ValueError(

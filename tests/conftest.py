@@ -1,7 +1,15 @@
+from pathlib import Path
+
 import jax
 import pytest
 
 jax.config.update("jax_enable_x64", True)
+# Compiled programs are shared across tests (and runs) through JAX's persistent cache: many
+# tests build the same rollouts as fresh closures, which the in-memory cache cannot match.
+jax.config.update(
+    "jax_compilation_cache_dir", str(Path(__file__).resolve().parents[1] / ".pytest_cache" / "jax")
+)
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.1)
 
 
 @pytest.fixture

@@ -269,18 +269,35 @@ def test_the_toml_writer_round_trips():
 @pytest.mark.parametrize(
     "command, toml, message",
     [
-        ("tune", "seed = 18446744073709551615", r"seed must be in \[0, 2\*\*32\)"),
-        ("tune", "seed = -1", r"seed must be in \[0, 2\*\*32\)"),
-        ("tune", "[tuner.pso]\nparticles = 1", "tuner.pso.particles must be >= 2"),
+        ("tune", "seed = 18446744073709551615", r"seed must be an integer in \[0, 4294967295\]"),
+        ("tune", "seed = -1", r"seed must be an integer in \[0, 4294967295\]"),
+        (
+            "tune",
+            "[tuner.pso]\nparticles = 1",
+            r"tuner.pso.particles must be an integer in \[2, 4096\]",
+        ),
         ("tune", "[tuner.pso]\ninertia = nan", r"tuner.pso.inertia must be a number \(finite\)"),
-        ("tune", "[tuner.gradient]\nchunk = 0", "tuner.gradient.chunk must be >= 1"),
-        ("tune", "[tuner]\ncheckpoint_every = -1", "tuner.checkpoint_every must be >= 0"),
-        ("tune", "[scenarios]\nn_validation = 0", "scenarios.n_validation must be >= 1"),
+        (
+            "tune",
+            "[tuner.gradient]\nchunk = 0",
+            r"tuner.gradient.chunk must be an integer in \[1, ",
+        ),
+        (
+            "tune",
+            "[tuner]\ncheckpoint_every = -1",
+            r"tuner.checkpoint_every must be an integer in \[0, ",
+        ),
+        (
+            "tune",
+            "[scenarios]\nn_validation = 0",
+            r"scenarios.n_validation must be an integer in \[1, ",
+        ),
         ("tune", "[scenarios]\nactuator = {u_max = 3}", r"scenarios.actuator.u_max must be 2"),
         (
             "tune",
             "[scenarios]\nactuator = {foo = [1, 2]}",
-            r"unknown config key scenarios.actuator.foo; allowed: \['rate_max', 'tau', 'u_max'\]",
+            r"unknown config key scenarios.actuator.foo; allowed keys in "
+            r"\[scenarios.actuator\]: u_max, rate_max, tau",
         ),
         ("tune", 'example = "3.17"', r"example: example 3.17 has no controller.*'3.9'"),
         (
@@ -289,7 +306,11 @@ def test_the_toml_writer_round_trips():
             "unknown config key controller_options.k; orientation accepts: drive",
         ),
         ("tune", "[scenarios]\nreference = {ax = nan}", r"reference\['ax'\] must be a finite"),
-        ("tune", "[objective]\nlimit = 1.0\nu_max = [nan, 1]", "u_max must be 2 numbers > 0"),
+        (
+            "tune",
+            "[objective]\nlimit = 1.0\nu_max = [nan, 1]",
+            "objective.u_max must be 2 finite numbers > 0",
+        ),
         (
             "montecarlo",
             "[scenarios]\ndelay = [0, 1000000000000]",
@@ -309,10 +330,14 @@ def test_the_toml_writer_round_trips():
         ),
         ("montecarlo", "[study]\nexample = '3.17'", "study.example: example 3.17 has no contr"),
         ("montecarlo", "[study]\nseed = 4294967296", r"study.seed must be an integer in \[0"),
-        ("montecarlo", "[criteria]\ntolerance = -1.0", "criteria.tolerance must be a number > 0"),
-        ("montecarlo", "[criteria]\nbound = inf", "criteria.bound must be a number > 0.*finite"),
+        (
+            "montecarlo",
+            "[criteria]\ntolerance = -1.0",
+            "criteria.tolerance must be a finite number > 0",
+        ),
+        ("montecarlo", "[criteria]\nbound = inf", r"criteria.bound must be a number \(finite\)"),
         ("montecarlo", "[actuator]\nu_max = [-1, 2]", "actuator.u_max must be 2 numbers > 0"),
-        ("montecarlo", "[actuator]\ntau = [nan, 0]", "actuator.tau must be 2 numbers ≥ 0"),
+        ("montecarlo", "[actuator]\ntau = [nan, 0]", "actuator.tau must be 2 finite numbers >= 0"),
     ],
 )
 def test_named_bad_configs_are_one_clear_line(tmp_path, command, toml, message):

@@ -183,9 +183,7 @@ def test_montecarlo_compares_two_gain_sets_on_the_same_scenarios(tmp_path):
     assert comparison["success"]["rate_b"] == tuned_summary["success_rate"]
     assert tuned_summary["gains"] == {"zeta": 0.6, "g": 300.0}
     # these gains are worse than the book's (g = 300 saturates and chatters under noise)
-    assert (
-        comparison["b"] == "tuned" and tuned_summary["success_rate"] < book_summary["success_rate"]
-    )
+    assert tuned_summary["success_rate"] < book_summary["success_rate"]
     assert (
         "paired comparison (48 scenarios)" in printed
         and "warning: lower success rate with tuned" in printed
