@@ -19,6 +19,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from diffwmr.validation import is_concrete
+
 
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
@@ -78,7 +80,7 @@ def _as_delay(delay):
         )
     if not isinstance(max_steps, numbers.Integral) or max_steps < 0:
         raise ValueError(f"Delay.max_steps must be a non-negative integer, got {max_steps!r}")
-    if not isinstance(steps, jax.core.Tracer):
+    if is_concrete(steps):
         value = np.asarray(steps)
         if np.any(value < 0) or np.any(value > max_steps) or np.any(value != np.round(value)):
             raise ValueError(f"delay must be an integer in [0, {max_steps}] steps, got {steps!r}")

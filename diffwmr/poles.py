@@ -12,19 +12,16 @@ Example:
 
 from __future__ import annotations
 
-import jax
 import jax.numpy as jnp
 import numpy as np
+
+from diffwmr.validation import is_concrete
 
 
 def conjugate_pair(re, im):
     """The complex-conjugate pole pair ``re ± i·im`` as a (2,) complex array (1/s)."""
     re, im = jnp.asarray(re), jnp.asarray(im)
     return jnp.stack([re + 1j * im, re - 1j * im])
-
-
-def _concrete(x):
-    return not isinstance(x, jax.core.Tracer)
 
 
 def characteristic_polynomial(poles):
@@ -44,7 +41,7 @@ def characteristic_polynomial(poles):
     coeffs = jnp.poly(poles)  # 1-D input: the roots' polynomial, never a matrix's eigenvalues
     if not jnp.iscomplexobj(coeffs):
         return coeffs
-    if _concrete(coeffs):
+    if is_concrete(coeffs):
         c = np.asarray(coeffs)
         if np.any(np.abs(c.imag) > 1e-9 * np.maximum(1.0, np.abs(c.real))):
             raise ValueError(
@@ -98,7 +95,7 @@ def place(A, b, poles):
     for _ in range(n - 1):
         columns.append(A @ columns[-1])
     C = jnp.stack(columns, axis=1)
-    if _concrete(C) and np.linalg.matrix_rank(np.asarray(C)) < n:
+    if is_concrete(C) and np.linalg.matrix_rank(np.asarray(C)) < n:
         raise ValueError("(A, b) is not controllable: its controllability matrix is singular")
     coeffs = characteristic_polynomial(poles)
     eye = jnp.eye(n, dtype=A.dtype)

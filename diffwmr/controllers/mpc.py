@@ -43,6 +43,7 @@ from diffwmr.controllers.base import (
     robot_frame_error,
     stateless_init,
 )
+from diffwmr.validation import is_concrete
 
 
 class MPCGains(NamedTuple):
@@ -60,10 +61,8 @@ class MPCGains(NamedTuple):
 
 
 def _concrete(x):
-    try:
-        return np.asarray(x, dtype=float)
-    except Exception:  # a tracer: checked where it is concrete
-        return None
+    """``x`` as a float array, or ``None`` for a tracer (checked where it is concrete)."""
+    return np.asarray(x, dtype=float) if is_concrete(x) else None
 
 
 def _check_mpc(gains):

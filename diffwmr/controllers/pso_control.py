@@ -40,6 +40,7 @@ from diffwmr.controllers.base import (
     register,
     robot_frame_error,
 )
+from diffwmr.validation import is_concrete
 
 
 class PSOGains(NamedTuple):
@@ -59,10 +60,9 @@ class PSOState(NamedTuple):
 
 def _check_pso(gains):
     for name, size in (("Q", 3), ("R", 2)):
-        try:
-            value = np.asarray(getattr(gains, name), dtype=float)
-        except Exception:  # a tracer: checked where it is concrete
+        if not is_concrete(getattr(gains, name)):  # checked where it is concrete
             continue
+        value = np.asarray(getattr(gains, name), dtype=float)
         if value.shape[-1:] != (size,) or np.any(value < 0):
             raise ValueError(f"gain {name} must be {size} weights >= 0, got {value!r}")
 
