@@ -125,9 +125,7 @@ def test_a_run_killed_at_a_random_moment_resumes_to_the_uninterrupted_result(kil
     resumed = json.loads((killed / "result.json").read_text())
     reference = json.loads((whole / "result.json").read_text())
     assert _comparable(resumed) == _comparable(reference), what  # floats compared exactly
-    assert (
-        resumed["gains"] == reference["gains"] and resumed["train"] == reference["train"]
-    )
+    assert resumed["gains"] == reference["gains"] and resumed["train"] == reference["train"]
     assert resumed_printed == printed.replace(str(whole), str(killed))
 
 
@@ -200,8 +198,13 @@ def test_a_checkpoint_of_another_config_is_refused(killed_and_whole, tmp_path):
 
 def test_a_crash_inside_a_save_leaves_the_previous_checkpoint(tmp_path, monkeypatch):
     path = tmp_path / "checkpoint.npz"
-    meta = {"format": checkpoint.FORMAT, "config_hash": "h", "phase": "pso", "result": None,
-            "history": []}
+    meta = {
+        "format": checkpoint.FORMAT,
+        "config_hash": "h",
+        "phase": "pso",
+        "result": None,
+        "history": [],
+    }
     checkpoint.save(path, meta, {"pso": (np.arange(3.0),)})
     before = path.read_bytes()
 
@@ -310,7 +313,7 @@ def test_a_gradient_step_and_a_swarm_generation_run_under_debug_nans():
             # the nominal start lies on the divergence bound (5 m from the goal): some
             # scenarios diverge (the penalty path), some do not (the plain gradient)
             "scenarios": {"n_train": 4, "n_validation": 2, "q0_box": [0.2, 0.2, 0.3]},
-            "objective": {"smoothness": 1e-3},
+            "objective": {"smoothness": 1e-3, "bound": 5.0},
         }
     )
     problem = run.build(config)
@@ -326,8 +329,10 @@ def test_a_gradient_step_and_a_swarm_generation_run_under_debug_nans():
         s0 = pso.place(swarm.init(key, pso.PSOParams()), param.box(param.template)[None])
         s1, (best, mean) = pso.run(swarm, pso.PSOParams(), fitness, key, s0, 1)
         assert np.isfinite(float(best[0])) and np.isfinite(float(mean[0]))
-    costs = np.asarray(problem.costs(problem.setup.gains, problem.sets.train))
-    assert np.any(costs >= 1e3) and np.any(costs < 1e3), costs
+    costs, diverged = (
+        np.asarray(x) for x in problem.costs(problem.setup.gains, problem.sets.train)
+    )
+    assert np.any(diverged) and np.any(~diverged), (costs, diverged)
 
 
 # --- Monte Carlo: diverged scenarios are failures, reported by index ------------------------------
