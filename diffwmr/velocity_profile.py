@@ -7,18 +7,26 @@ tangential ``a_t = (x'x'' + y'y'')/√(x'² + y'²) u̇² + √(x'² + y'²) ü`
     ``(a_t/a_t,max)² + (a_r/a_r,max)² ≤ 1``,
 
 and optionally ``|v| ≤ v_max``, the wheel speeds of a differential drive
-``|v| (1 + |κ| L/2) ≤ v_wheel,max``, and given start/end speeds. At each turn point (a local
-maximum of ``|κ|``) the speed is the limit ``√(a_r,max/|κ|)`` (or the lower speed limit there);
-from every turn point the largest tangential acceleration the ellipse leaves,
+``|v| (1 + |κ| L/2) ≤ v_wheel,max``, and given start/end speeds. These limits give the
+maximum-speed curve ``u̇²_max(u)`` (radial limit ``√(a_r,max/|κ|)``, infinite where ``κ = 0``).
+The book's construction integrates, from each turn point (a local maximum of ``|κ|``), the
+largest tangential acceleration the ellipse leaves,
 
     ``ü = ±a_t,max √(1/(x'² + y'²) − (x'² + y'²) κ² u̇⁴/a_r,max²) − (x'x'' + y'y'')/(x'² + y'²) u̇²``,
 
-is integrated forward (+) and backward (−) until the speed limit binds (the piece reaches the
-maximum-speed curve where that curve falls in the direction of integration); the profile is
-the pointwise minimum of all pieces and of the maximum-speed curve, and ``t(u)`` follows.
+forward (+) and backward (−), and takes the pointwise minimum. Here that minimum is computed
+as two sweeps over the whole grid, so that no stretch is left bounded only by the curve: a
+forward (accelerating) sweep from the start clipped to the maximum-speed curve, then a
+backward (braking) sweep from the end clipped to the forward one. Every switch point of the
+book's construction is where the sweeps touch the curve, and the result is the same
+minimum; ``t(u)`` follows.
 
-This is a planning tool, not a controller: it runs once, in NumPy (float64), by forward Euler
-in ``u`` on ``w = u̇²`` (``dw/du = 2ü``) with the step of the book's example. The result is a
+This is a planning tool, not a controller: it runs once, in float64 (a ``lax.scan`` per sweep),
+in ``u`` on ``w = u̇²`` (``dw/du = 2ü``) with the step of the book's example. Each step takes
+the constant ``ü`` the ellipse allows at both of its ends (a short fixed-point iteration for
+the far end), so the returned samples, with constant ``ü`` between them, keep the ellipse up
+to ``O(step²)`` and the speed and wheel limits exactly; the total time is first order in
+``step``, slightly above the optimum (Example 3.17: +0.03 % at 0.001). The result is a
 :class:`VelocityProfile`, a time-parametrised reference (a pytree with ``sample(t)`` like
 :mod:`diffwmr.references`), so every tracking controller can follow it.
 """
@@ -49,9 +57,9 @@ class VelocityProfile:
         u: (n,) the grid of the path parameter. u_dot: (n,) ``u̇`` on it (1/s).
         t: (n,) the time at each grid point (s), ``t[0] = 0``.
         curvature: (n,) ``κ(u)`` (1/m). speed: (n,) ``v(u)`` (m/s).
-        turn_index: (m,) grid indices of the turn points.
-        pieces: (p, n) ``u̇(u)`` of every integrated piece (NaN outside it): for each turn
-            point its forward then its backward piece, then the start and end pieces if given.
+        turn_index: (m,) grid indices of the turn points (the local maxima of ``|κ|``).
+        pieces: (2, n) ``u̇(u)`` of the maximum-speed curve (``inf`` where unbounded) and of
+            the forward sweep under it; ``u_dot`` is the backward sweep under the forward one.
     """
 
     def __init__(self, path, params, u, u_dot, t, curvature, speed, turn_index, pieces):
@@ -136,38 +144,40 @@ def _turn_points(abs_kappa, rtol=1e-9):
     return np.flatnonzero(peak & ~inner)
 
 
-def _integrate(w0, starts, direction, geom, w_cap, du, a_r_max, a_t_max):
-    """Pieces ``w = u̇²`` (one per start index, all at once) in ``direction`` (+1 forward:
-    accelerating; −1 backward: decelerating when seen forward in time); NaN where undefined.
+@jax.jit
+def _scan_pass(w0, w_cap, s2, dot, kappa, du, a_r_max, a_t_max):
+    def slope(w, s2_k, dot_k, kappa_k):  # dw/du = 2ü at the ellipse's largest a_t
+        radial = s2_k * kappa_k * w / a_r_max
+        a_t = a_t_max * jnp.sqrt(jnp.maximum(0.0, 1.0 - radial * radial) / s2_k)
+        return 2.0 * (a_t - dot_k / s2_k * w)
 
-    Args:
-        w0: (m,) initial ``u̇²`` (clipped to the limit); starts: (m,) grid indices.
-    Returns:
-        (m, n) pieces.
+    def advance(w, point):
+        here, there, cap_next = point[:3], point[3:6], point[6]
+        finite = jnp.isfinite(w)
+        w = jnp.where(finite, w, 0.0)
+        start = slope(w, *here)
+        nxt = w + du * start
+        for _ in range(3):  # the slope allowed at both ends: a fixed point for w_{k+1}
+            nxt = w + du * jnp.minimum(start, slope(jnp.clip(nxt, 0.0, cap_next), *there))
+        nxt = jnp.minimum(jnp.where(finite, jnp.maximum(nxt, 0.0), jnp.inf), cap_next)
+        return nxt, nxt
+
+    points = (s2[:-1], dot[:-1], kappa[:-1], s2[1:], dot[1:], kappa[1:], w_cap[1:])
+    _, rest = jax.lax.scan(advance, w0, jnp.stack(points, axis=1))
+    return jnp.concatenate([w0[None], rest])
+
+
+def _pass(w_first, w_cap, s2, dot, kappa, du, a_r_max, a_t_max):
+    """One sweep of ``w = u̇²`` along the arrays, each step with the largest constant ``ü``
+    the ellipse leaves at both ends, clipped to ``w_cap``.
+
+    Forward in ``u`` this is the accelerating pass; the braking pass is the same on the
+    reversed arrays with ``dot`` negated (a decelerating piece seen backward in ``u``).
+    Returns the (n,) pass (``inf`` where nothing bounds it).
     """
-    s2, dot, kappa = geom
-    n, m = len(s2), len(starts)
-    out = np.full((m, n), np.nan)
-    w = np.full(m, np.nan)
-    order = range(n) if direction > 0 else range(n - 1, -1, -1)
-    for k in order:
-        begin = starts == k
-        w[begin] = np.minimum(w0[begin], w_cap[k])
-        out[:, k] = w
-        nxt = k + direction
-        if not 0 <= nxt < n:
-            break
-        radial = s2[k] * kappa[k] * w / a_r_max
-        a_t = a_t_max * np.sqrt(np.maximum(0.0, 1.0 - radial * radial) / s2[k])
-        udd = direction * a_t - dot[k] / s2[k] * w
-        w = np.maximum(0.0, w + 2.0 * direction * du * udd)
-        on_limit = w >= w_cap[nxt]
-        w = np.where(on_limit, w_cap[nxt], w)
-        # the limit falls faster than an accelerating piece may follow: it binds, the piece ends
-        bound = on_limit & (w_cap[nxt] < w_cap[k])
-        out[bound, nxt] = w[bound]
-        w[bound] = np.nan
-    return out
+    with jax.enable_x64(True):  # planning is float64 whatever the global setting
+        args = (min(w_first, w_cap[0]), w_cap, s2, dot, kappa, du, a_r_max, a_t_max)
+        return np.asarray(_scan_pass(*(jnp.asarray(a, dtype=jnp.float64) for a in args)))
 
 
 def optimal_velocity_profile(
@@ -202,8 +212,9 @@ def optimal_velocity_profile(
     Returns:
         :class:`VelocityProfile`.
     Raises:
-        ValueError: bad limits, a singular path, or a profile unbounded somewhere (a straight
-            stretch with no speed limit to bound it).
+        ValueError: bad limits, a singular path, a profile unbounded somewhere (a straight
+            stretch with no speed limit to bound it), or no feasible profile (``v_start``
+            above the limit or too fast to brake in time, ``v_end`` out of reach).
     """
     for name, value in (("a_r_max", a_r_max), ("a_t_max", a_t_max), ("step", step)):
         if not value > 0:
@@ -237,25 +248,30 @@ def optimal_velocity_profile(
     if wheel_speed_max is not None:
         v_cap = np.minimum(v_cap, wheel_speed_max / (1.0 + 0.5 * abs_k * track_width))
     w_cap = v_cap**2 / s2
-    geom = (s2, dx * ddx + dy * ddy, kappa)
+    dot = dx * ddx + dy * ddy
 
     turns = _turn_points(abs_k)
-    args = (geom, w_cap, du, a_r_max, a_t_max)
-    pieces = []
-    for direction, extra in ((1, v_start), (-1, v_end)):
-        starts = turns if extra is None else np.append(turns, 0 if direction > 0 else n - 1)
-        w0 = w_cap[starts]
-        if extra is not None:
-            w0[-1] = extra**2 / s2[starts[-1]]
-        pieces.append(_integrate(w0, starts, direction, *args))
-    # rows: forward and backward piece of each turn point, then the start and end pieces
-    forward, backward = pieces
-    m = len(turns)
-    paired = np.stack([forward[:m], backward[:m]], axis=1).reshape(2 * m, n)
-    pieces = np.concatenate([paired, forward[m:], backward[m:]])
-    w = np.minimum(
-        w_cap, np.nanmin(np.where(np.isnan(pieces), np.inf, pieces), axis=0, initial=np.inf)
-    )
+    limits = (du, a_r_max, a_t_max)
+    w_start = w_cap[0] if v_start is None else v_start**2 / s2[0]
+    if w_start > w_cap[0] * (1.0 + 1e-9):
+        raise ValueError(
+            f"v_start = {v_start!r} m/s exceeds the speed limit at u_start "
+            f"({np.sqrt(w_cap[0] * s2[0]):.6g} m/s): no feasible profile"
+        )
+    forward = _pass(w_start, w_cap, s2, dot, kappa, *limits)
+    w_end = forward[-1] if v_end is None else v_end**2 / s2[-1]
+    if w_end > forward[-1] * (1.0 + 1e-9):
+        raise ValueError(
+            f"v_end = {v_end!r} m/s is out of reach: at most "
+            f"{np.sqrt(forward[-1] * s2[-1]):.6g} m/s at u_end within the limits, "
+            "no feasible profile"
+        )
+    w = _pass(w_end, forward[::-1], s2[::-1], -dot[::-1], kappa[::-1], *limits)[::-1]
+    if v_start is not None and w[0] < w_start * (1.0 - 1e-9):
+        raise ValueError(
+            f"v_start = {v_start!r} m/s is too fast to brake in time within the limits "
+            f"(at most {np.sqrt(w[0] * s2[0]):.6g} m/s at u_start): no feasible profile"
+        )
     if not np.all(np.isfinite(w)):
         raise ValueError(
             "the speed is unbounded somewhere on the path (no curvature, no speed limit): "
@@ -275,7 +291,7 @@ def optimal_velocity_profile(
         kappa,
         u_dot * np.sqrt(s2),
         turns,
-        np.sqrt(pieces),
+        np.sqrt(np.stack([w_cap, forward])),
     )
 
 
@@ -303,14 +319,13 @@ class ProfileProblem(NamedTuple):
             self.u_end,
             a_r_max=self.a_r_max,
             a_t_max=self.a_t_max,
-            step=self.step,
-            **{**self.options, **overrides},
+            **{"step": self.step, **self.options, **overrides},
         )
 
 
 def plot_velocity_profile(profile, title=None, path=None):
-    """Book-style figure of a profile: the path coloured by speed, ``u̇(u)`` with every piece
-    and the turn points, and ``v(t)``, ``ω(t)``.
+    """Book-style figure of a profile: the path coloured by speed, ``u̇(u)`` with the
+    maximum-speed curve, the sweeps and the turn points, and ``v(t)``, ``ω(t)``.
 
     Returns:
         The matplotlib figure (written to ``path`` if given).
@@ -330,11 +345,12 @@ def plot_velocity_profile(profile, title=None, path=None):
     ax.set(xlabel="x [m]", ylabel="y [m]", aspect="equal", title="path")
     ax.legend(fontsize=8)
     ax = axes[0, 1]
-    for j, piece in enumerate(np.asarray(p.pieces)):
-        ax.plot(u, piece, lw=0.8, color=f"C{j // 2 % 10}", ls="-" if j % 2 == 0 else "--")
-    ax.plot(u, p.u_dot, "k", lw=1.8, label="profile (pointwise minimum)")
+    cap, forward = np.asarray(p.pieces)
+    ax.plot(u, cap, "C3:", lw=1.2, label="maximum-speed curve")
+    ax.plot(u, forward, "C0--", lw=1.0, label="forward (accelerating) sweep")
+    ax.plot(u, p.u_dot, "k", lw=1.8, label="profile (backward sweep under it)")
     ax.plot(u[turns], np.asarray(p.u_dot)[turns], "rx", ms=8)
-    ax.set(xlabel="u", ylabel="u̇ [1/s]", title="pieces: forward (—) and backward (--)")
+    ax.set(xlabel="u", ylabel="u̇ [1/s]", title="the limit and the two sweeps")
     ax.set_ylim(0, 1.5 * np.max(p.u_dot))
     ax.legend(fontsize=8)
     ts = np.linspace(0.0, float(p.total_time), 2001)

@@ -1,8 +1,9 @@
 """Book-style figures for the optimal velocity profile (book 3.4, Example 3.17).
 
-The ``u̇(u)`` pieces integrated forward and backward from every turn point, their pointwise
-minimum, ``v(t)`` and ``ω(t)``; then the same path with a speed limit, a differential drive's
-wheel-speed limit and a start/stop at rest, and a tracking controller following the profile.
+The maximum-speed curve ``u̇(u)``, the forward (accelerating) sweep under it and the backward
+(braking) sweep under that, which is the profile, ``v(t)`` and ``ω(t)``; then the same path
+with a speed limit, a differential drive's wheel-speed limit and a start/stop at rest, and a
+tracking controller following the profile.
 
 Usage:
     python -m experiments.book.section_3_4 --out out/profile
@@ -38,7 +39,7 @@ def main(argv=None):
     k = np.abs(profile.curvature[profile.turn_index])
     print(f"Example 3.17: total time {float(profile.total_time):.4f} s")
     for u, kappa, v in zip(profile.u[profile.turn_index], k, profile.speed[profile.turn_index]):
-        print(f"  turn point u = {u:.3f}: |κ| = {kappa:.3f} 1/m, v = {v:.4f} = √(4/|κ|) m/s")
+        print(f"  turn point u = {u:.3f}: |κ| = {kappa:.3f} 1/m, v = {v:.4f} ≈ √(4/|κ|) m/s")
     print(f"  speed range {profile.speed.min():.3f} … {profile.speed.max():.3f} m/s")
 
     limited = problem.run(v_max=1.5, v_start=0.0, v_end=0.0, wheel_speed_max=1.6, track_width=0.2)
