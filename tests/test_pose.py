@@ -57,12 +57,15 @@ def numpy_example_3_3():
     phase = [0]
 
     def law(q, k):
-        if phase[0] == 0 and np.hypot(*(target - q[:2])) < d_tol:
+        # as the book's code: this step reads the phase the previous steps set; the step that
+        # first finds the point nearer than d_tol still steers to it and sets phase 1
+        current = phase[0]
+        if np.hypot(*(target - q[:2])) < d_tol:
             phase[0] = 1
         D = np.hypot(*(goal - q[:2]))
         if D < d_tol:
             return 0.0, 0.0
-        if phase[0] == 0:
+        if current == 0:
             e = wrap(math.atan2(target[1] - q[1], target[0] - q[0]) - q[2])
         else:
             e = wrap(0.0 - q[2])
@@ -187,7 +190,9 @@ def final_errors(rollout):
 
 
 AROUND = ((-3.0, 3.0), (-3.0, 3.0), (-np.pi, np.pi))
-BEHIND = ((-3.0, -1.5), (-1.0, 1.0), (-np.pi / 3, np.pi / 3))  # where Example 3.3's law works
+# where Example 3.3's law works: with the book's one-step-late switch to the goal heading, 1 and
+# 4 (Ackermann) of 1000 starts at 1.5 … 1.6 m behind and 0.95 … 0.99 m beside the goal miss it
+BEHIND = ((-3.0, -1.7), (-0.8, 0.8), (-np.pi / 3, np.pi / 3))
 CASES = {
     # law, config, gains, start region, final D bound, final heading bound
     "reference_position": ("reference_position", {"upgraded": True}, {"D_stop": 0.02}, AROUND),

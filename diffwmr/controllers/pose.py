@@ -180,10 +180,11 @@ def intermediate_point(temperature=None):
     """Reference pose via an intermediate point (book 3.2.3, Fig. 3.4, Example 3.3).
 
     ``x_t = x_ref − r cos φ_ref``, ``y_t = y_ref − r sin φ_ref``. Phase 0 steers to the
-    intermediate point, ``e_φ = wrap(atan2(y_t − y, x_t − x) − φ)``; the law switches to phase 1
-    once that point is nearer than ``d_tol`` (checked before the control of that step) and
-    stays there; phase 1 steers to the goal heading, ``e_φ = wrap(φ_ref − φ)``. Throughout
-    ``v = Kv D``, ``ω = Kw e_φ``, and the command is zero while ``D < d_tol``.
+    intermediate point, ``e_φ = wrap(atan2(y_t − y, x_t − x) − φ)``; the step that first finds
+    that point nearer than ``d_tol`` still steers to it and sets phase 1, which the next steps
+    read (as the book's code: the switch sets a state); phase 1 steers to the goal heading,
+    ``e_φ = wrap(φ_ref − φ)``. Throughout ``v = Kv D``, ``ω = Kw e_φ``, and the command is
+    zero while ``D < d_tol``.
 
     Args:
         temperature: None for the hard phase switch and stop rule; > 0 blends both by
@@ -203,7 +204,7 @@ def intermediate_point(temperature=None):
         phase = _latch(state.phase, gains.d_tol - d_t, temperature)
         e_point = wrap_angle(safe_atan2(yt - q[1], xt - q[0]) - q[2])
         e_goal = wrap_angle(ref.phi - q[2])
-        e = _blend(phase, e_goal, e_point)
+        e = _blend(state.phase, e_goal, e_point)  # the phase set by the earlier steps
         moving = switch(D - gains.d_tol, temperature)
         return moving * jnp.stack([gains.Kv * D, gains.Kw * e]), PhaseState(phase)
 
