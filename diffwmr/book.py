@@ -114,7 +114,8 @@ def _example_3_7():
 @book_example("3.8")
 def _example_3_8():
     """Feedback linearisation, poles ``−2 ± i`` on both axes, start ``(x_r(0) + 0.05,
-    y_r(0) − 0.1, 0)``; the ``v`` integrator starts at ``v_ref(0)`` (the controller's init)."""
+    y_r(0) − 0.1, 0)``; as the book's code, the velocity states start at ``(ẋ_r(0), ẏ_r(0))``
+    and the ``v`` integrator at ``v_ref(0)`` (the controller's default ``start``)."""
     from diffwmr.controllers import make
     from diffwmr.controllers.tracking import feedback_linearization_gains
     from diffwmr.poles import conjugate_pair

@@ -215,17 +215,61 @@ def test_feedback_linearization_errors_decay_at_the_placed_poles():
             assert abs(slope - lam[i].real) < 0.05 * abs(lam[i].real)
 
 
-def test_feedback_linearization_integrator_starts_at_v_ref_and_updates_before_use():
+def numpy_example_3_8(steps=910, Ts=0.033, k=(5.0, 4.0, 5.0, 4.0)):
+    """Example 3.8 as the book's code runs it, step by step: the velocity states of the
+    linearised model start at the reference's ``(ẋ_r(0), ẏ_r(0))`` and the ``v`` integrator
+    at their norm; each step updates ``v`` before applying it; after the robot moved, the
+    velocity states are ``(v cos φ, v sin φ)`` with that ``v`` and the new heading."""
+    a, w1, w2 = 0.7, 2 * np.pi / 30, 4 * np.pi / 30
+
+    def reference(t):  # x_r = 1.1 + 0.7 sin(2πt/30), y_r = 0.9 + 0.7 sin(4πt/30)
+        return (
+            np.array([1.1 + a * np.sin(w1 * t), 0.9 + a * np.sin(w2 * t)]),
+            np.array([a * w1 * np.cos(w1 * t), a * w2 * np.cos(w2 * t)]),
+            np.array([-a * w1**2 * np.sin(w1 * t), -a * w2**2 * np.sin(w2 * t)]),
+        )
+
+    _, vel, _ = reference(0.0)
+    x, y, phi = 1.1 + 0.05, 0.9 - 0.1, 0.0
+    dx, dy = vel
+    v = math.hypot(dx, dy)
+    qs, us = [(x, y, phi)], []
+    for i in range(steps):
+        r, dr, ddr = reference(i * Ts)
+        u1 = ddr[0] + k[0] * (r[0] - x) + k[1] * (dr[0] - dx)
+        u2 = ddr[1] + k[2] * (r[1] - y) + k[3] * (dr[1] - dy)
+        F = np.array([[math.cos(phi), -v * math.sin(phi)], [math.sin(phi), v * math.cos(phi)]])
+        v_dot, omega = np.linalg.solve(F, [u1, u2])
+        v = v + Ts * v_dot
+        us.append((v, omega))
+        x, y, phi = x + Ts * v * math.cos(phi), y + Ts * v * math.sin(phi), phi + Ts * omega
+        dx, dy = v * math.cos(phi), v * math.sin(phi)
+        qs.append((x, y, phi))
+    return np.array(qs), np.array(us)
+
+
+def test_example_3_8_matches_the_books_code_step_by_step():
+    setup = book.example("3.8")
+    r = setup.run()
+    q_ref, u_ref = numpy_example_3_8()
+    assert r.q.shape == q_ref.shape
+    diff = np.asarray(r.q) - q_ref
+    diff[:, 2] = (diff[:, 2] + np.pi) % (2 * np.pi) - np.pi  # the simulator wraps φ
+    assert np.max(np.abs(diff)) < 1e-9
+    assert np.max(np.abs(np.asarray(r.u) - u_ref)) < 1e-9
+
+
+def test_feedback_linearization_first_step_uses_the_references_velocity():
     setup = book.example("3.8")
     ctrl, gains = setup.controller, setup.gains
     q0 = jnp.asarray(setup.q0)
     state = ctrl.init(gains, q0, REF)
-    assert float(state.v) == pytest.approx(float(REF.sample(0.0).v))
-    u, state1 = ctrl.step(gains, state, q0, REF, 0.0)
     ref = REF.sample(0.0)
-    u1 = ref.ddx + 5 * (ref.x - q0[0]) + 4 * (ref.dx - state.v)  # φ = 0
-    u2 = ref.ddy + 5 * (ref.y - q0[1]) + 4 * (ref.dy - 0.0)
-    assert float(u[0]) == pytest.approx(float(state.v + 0.033 * u1))
+    assert float(state.v) == pytest.approx(float(ref.v))
+    u, state1 = ctrl.step(gains, state, q0, REF, 0.0)
+    u1 = ref.ddx + 5 * (ref.x - q0[0]) + 4 * (ref.dx - ref.dx)  # velocity states = ṙ_ref(0)
+    u2 = ref.ddy + 5 * (ref.y - q0[1]) + 4 * (ref.dy - ref.dy)
+    assert float(u[0]) == pytest.approx(float(state.v + 0.033 * u1))  # φ = 0
     assert float(u[1]) == pytest.approx(float(u2 / state.v))
     assert float(state1.v) == float(u[0])
 
@@ -236,7 +280,8 @@ def test_feedback_linearization_is_finite_at_standstill():
     goal = Pose(1.0, 1.0, 0.0)
 
     def command(v, gains):
-        u, _ = ctrl.step(gains, tr.SpeedState(v), jnp.zeros(3), goal, 0.0)
+        state = tr.SpeedState(v, jnp.zeros(2), 0.0)
+        u, _ = ctrl.step(gains, state, jnp.zeros(3), goal, 0.0)
         return u
 
     u = command(0.0, gains)

@@ -374,9 +374,18 @@ def feedback_linearization_gains(poles_x, poles_y=None):
 
 
 class SpeedState(NamedTuple):
-    """The state of the ``v̇`` integrator: the speed ``v`` applied at the last step (m/s)."""
+    """The state of the linearised model between steps.
+
+    Attributes:
+        v: the ``v̇`` integrator: the speed applied at the last step (m/s).
+        velocity: (2,) velocity states ``(ẋ, ẏ)`` carried to the next step (m/s), used where
+            ``carried`` is 1; where it is 0 they are ``v (cos φ, sin φ)`` of the measured ``φ``.
+        carried: 1 before the first step (the states start at the reference's), then 0.
+    """
 
     v: Any
+    velocity: Any
+    carried: Any
 
 
 def _check_feedback_linearization(gains):
@@ -384,16 +393,17 @@ def _check_feedback_linearization(gains):
 
 
 @register("feedback_linearization")
-def feedback_linearization(dt, v_min=1e-3):
+def feedback_linearization(dt, v_min=1e-3, start="reference"):
     """Feedback linearisation with pole placement (book 3.24–3.34, Example 3.8).
 
     With ``F = [[cos φ, −v sin φ], [sin φ, v cos φ]]``, ``[ẍ; ÿ] = F [v̇; ω]``. The new inputs
-    ``u1 = ẍ_r + k1 (x_r − x) + k2 (ẋ_r − ẋ)``, ``u2 = ÿ_r + k3 (y_r − y) + k4 (ẏ_r − ẏ)``, with
-    ``ẋ = v cos φ``, ``ẏ = v sin φ`` from the measured heading and the integrator's ``v``, give
+    ``u1 = ẍ_r + k1 (x_r − x) + k2 (ẋ_r − ẋ)``, ``u2 = ÿ_r + k3 (y_r − y) + k4 (ẏ_r − ẏ)`` give
     ``[v̇; ω] = F⁻¹ u``: ``v̇ = cos φ u1 + sin φ u2``, ``ω = (−sin φ u1 + cos φ u2)/v``. Each
-    step first updates the integrator, ``v ← v + dt v̇``, then applies ``(v, ω)``. Every error
-    axis then obeys ``ë + k2 ė + k1 e = 0`` (resp. ``k4, k3``). The integrator starts at
-    ``v_ref(0)`` (Example 3.8).
+    step first updates the integrator, ``v ← v + dt v̇``, then applies ``(v, ω)``; the velocity
+    states of the next step are ``(ẋ, ẏ) = v (cos φ, sin φ)`` with that ``v`` and the heading
+    measured then. Every error axis then obeys ``ë + k2 ė + k1 e = 0`` (resp. ``k4, k3``).
+    As the book's code (Example 3.8), the velocity states start at the reference's
+    ``(ẋ_r(0), ẏ_r(0))`` and the integrator at their norm ``v_ref(0)``.
 
     ``F`` is singular at ``v = 0``: where ``|v| < v_min`` (m/s) the division in ``ω`` uses
     ``±v_min`` (the sign of ``v``, ``+`` at 0), so ``ω`` stays bounded, finite in value and
@@ -402,27 +412,37 @@ def feedback_linearization(dt, v_min=1e-3):
     Args:
         dt: the sampling time of the ``v`` integrator (s).
         v_min: speed below which ``F⁻¹`` is regularised (m/s), > 0.
+        start: ``"reference"`` (the book's) or ``"heading"``: the first step's velocity
+            states are ``v_ref(0) (cos φ0, sin φ0)`` along the robot's measured heading, as
+            every later step's.
     """
     check_option_positive("dt", dt, "s")
     check_option_positive("v_min", v_min, "m/s")
+    check_option_choice("start", start, ("reference", "heading"))
 
     def init(gains, q0, reference):
         del gains
         q0 = jnp.asarray(q0)
-        return SpeedState(jnp.asarray(reference.sample(jnp.zeros((), q0.dtype)).v, q0.dtype))
+        ref = reference.sample(jnp.zeros((), q0.dtype))
+        velocity = jnp.stack([ref.dx, ref.dy]).astype(q0.dtype)
+        carried = jnp.asarray(1.0 if start == "reference" else 0.0, q0.dtype)
+        return SpeedState(jnp.asarray(ref.v, q0.dtype), velocity, carried)
 
     def step(gains, state, q, reference, t):
         ref = reference.sample(t)
         c, s = cos(q[2]), sin(q[2])
         v = state.v
-        u1 = ref.ddx + gains.k1 * (ref.x - q[0]) + gains.k2 * (ref.dx - v * c)
-        u2 = ref.ddy + gains.k3 * (ref.y - q[1]) + gains.k4 * (ref.dy - v * s)
+        w = state.carried
+        dx = w * state.velocity[0] + (1.0 - w) * v * c
+        dy = w * state.velocity[1] + (1.0 - w) * v * s
+        u1 = ref.ddx + gains.k1 * (ref.x - q[0]) + gains.k2 * (ref.dx - dx)
+        u2 = ref.ddy + gains.k3 * (ref.y - q[1]) + gains.k4 * (ref.dy - dy)
         v_dot = c * u1 + s * u2
         slow = jnp.abs(v) < v_min
         v_div = jnp.where(slow, jnp.where(v < 0, -v_min, v_min), v)
         omega = (c * u2 - s * u1) / v_div
         v = v + dt * v_dot
-        return jnp.stack([v, omega]), SpeedState(v)
+        return jnp.stack([v, omega]), SpeedState(v, state.velocity, jnp.zeros_like(w))
 
     return Controller(
         init,
