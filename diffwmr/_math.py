@@ -222,7 +222,8 @@ def _arctan_jvp(primals, tangents):
 
 @jax.custom_jvp
 def arctan2(y, x):
-    """``atan2(y, x)`` in ``[-π, π]``, vectorisable; ``atan2(±0, −1) = ±π`` as in NumPy."""
+    """``atan2(y, x)`` in ``[-π, π]``, vectorisable; ``atan2(±0, −1) = ±π`` as in NumPy;
+    ``atan2(0, 0) = 0`` with gradient 0 (finite in every derivative)."""
     y, x = _float(y), _float(x)
     ax, ay = jnp.abs(x), jnp.abs(y)
     swap = ay > ax
@@ -236,5 +237,9 @@ def arctan2(y, x):
 
 @arctan2.defjvp
 def _arctan2_jvp(primals, tangents):
+    """``(x dy − y dx)/(x² + y²)``, and 0 at the origin (where the angle has no derivative;
+    0 keeps e.g. a weighted circular mean of cancelling vectors finite)."""
     (y, x), (dy, dx) = primals, tangents
-    return arctan2(y, x), (x * dy - y * dx) / (x * x + y * y)
+    r2 = x * x + y * y
+    off = r2 > 0
+    return arctan2(y, x), jnp.where(off, (x * dy - y * dx) / jnp.where(off, r2, 1.0), 0.0)

@@ -96,3 +96,23 @@ def test_vectorisable_trigonometry_has_exact_derivatives():
     assert np.isclose(gy, -0.8 / 0.73) and np.isclose(gx, -0.3 / 0.73)
     second = jax.grad(jax.grad(lambda v: sincos(v)[0]))(0.4)
     assert np.isclose(second, -np.sin(0.4))
+
+
+def test_arctan2_is_finite_at_the_origin_and_unchanged_elsewhere():
+    with jax.debug_nans(True):
+        assert float(arctan2(0.0, 0.0)) == 0.0
+        grads = jax.grad(arctan2, argnums=(0, 1))(0.0, 0.0)
+        assert [float(g) for g in grads] == [0.0, 0.0]
+        assert np.all(np.asarray(jax.jacfwd(arctan2, argnums=(0, 1))(0.0, 0.0)) == 0.0)
+        hess = jax.hessian(arctan2, argnums=(0, 1))(0.0, 0.0)
+        assert np.all(np.isfinite(np.asarray(hess)))
+    yy, xx = (a.ravel() for a in np.meshgrid(np.linspace(-2, 2, 41), np.linspace(-2, 2, 41)))
+    keep = np.hypot(yy, xx) > 0
+    yy, xx = jnp.asarray(yy[keep]), jnp.asarray(xx[keep])
+    ours = jax.vmap(jax.grad(arctan2, argnums=(0, 1)))(yy, xx)
+    ref = jax.vmap(jax.grad(jnp.arctan2, argnums=(0, 1)))(yy, xx)
+    for a, b in zip(ours, ref):
+        assert np.allclose(a, b, rtol=1e-14, atol=1e-15)
+    second = jax.vmap(jax.hessian(arctan2, argnums=(0, 1)))(yy, xx)
+    second_ref = jax.vmap(jax.hessian(jnp.arctan2, argnums=(0, 1)))(yy, xx)
+    assert np.allclose(np.asarray(second), np.asarray(second_ref), rtol=1e-13, atol=1e-13)

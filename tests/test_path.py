@@ -204,3 +204,21 @@ def test_check_names_the_bad_gain():
             ctrl.check(ctrl.default_gains._replace(**{field: -1.0}))
     with pytest.raises(ValueError, match="gain Ki must be >= 0"):
         ctrl.check(ctrl.default_gains._replace(Ki=-1.0))
+
+
+def test_soft_switch_circular_mean_is_finite_where_the_weighted_vectors_cancel():
+    """The weighted mean heading error is atan2(Σ w sin e, Σ w cos e); where the weighted unit
+    vectors cancel (here: weights all 0) it is atan2(0, 0) = 0, finite in value and gradient."""
+    ctrl = make("line_segments", temperature=0.05)
+    ref = Waypoints(jnp.array([[0.0, 0.0], [2.0, 0.0], [2.0, 2.0]]))
+    state = ctrl.init(ctrl.default_gains, jnp.array([1.0, 0.5, 0.3]), ref)
+    state = state._replace(segment=jnp.zeros_like(state.segment))
+
+    def omega(q, gains):
+        return ctrl.step(gains, state, q, ref, 0.0)[0][1]
+
+    with jax.debug_nans(True):
+        value = omega(jnp.array([1.0, 0.5, 0.3]), ctrl.default_gains)
+        grads = jax.grad(omega, argnums=(0, 1))(jnp.array([1.0, 0.5, 0.3]), ctrl.default_gains)
+    assert float(value) == 0.0
+    assert all(np.all(np.asarray(g) == 0.0) for g in jax.tree_util.tree_leaves(grads))

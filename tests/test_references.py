@@ -61,3 +61,16 @@ def test_goals_and_stopping_reference_are_finite_in_value_and_gradient():
         lambda p: Trajectory(stopping.fn, p).sample(np.pi / 2).omega,
     ):
         assert np.isfinite(f(1.0)) and np.isfinite(jax.grad(f)(1.0))
+
+
+def test_waypoints_with_a_repeated_last_point_are_finite_in_value_and_gradient():
+    """The last segment has zero length: its heading is atan2(0, 0) = 0, gradient 0."""
+    points = jnp.array([[0.0, 0.0], [1.0, 2.0], [1.0, 2.0]])
+    with jax.debug_nans(True):
+        phi = Waypoints(points).sample(0.0).phi
+        grad = jax.grad(lambda p: Waypoints(p).sample(0.0).phi)(points)
+    assert float(phi) == 0.0 and np.all(np.asarray(grad) == 0.0)
+    fine = jnp.array([[0.0, 0.0], [1.0, 2.0], [3.0, 3.0]])  # elsewhere: −Δy/|Δ|², Δx/|Δ|²
+    grad = jax.grad(lambda p: Waypoints(p).sample(0.0).phi)(fine)
+    np.testing.assert_allclose(grad[2], [-1 / 5, 2 / 5], rtol=1e-14)
+    np.testing.assert_allclose(grad[1], [1 / 5, -2 / 5], rtol=1e-14)
