@@ -1,5 +1,6 @@
 """Takagi–Sugeno fuzzy tracking (book 3.3): sector memberships, vertex laws, vertex poles,
-closed-loop tracking of the figure eight."""
+closed-loop tracking of the figure eight, exact premise bounds, and the common quadratic
+Lyapunov function of parallel distributed compensation (Tanaka–Wang LMIs)."""
 
 import jax
 import jax.numpy as jnp
@@ -11,8 +12,12 @@ from diffwmr import metrics
 from diffwmr.controllers import make
 from diffwmr.controllers.fuzzy import (
     FuzzyGains,
+    common_lyapunov,
     linear_vertex_gains,
     memberships,
+    pdc_conditions,
+    pdc_design,
+    premise_bounds,
     vertex_model,
     vertices,
 )
@@ -99,3 +104,107 @@ def test_bad_bounds_are_refused():
     g = make("fuzzy_tracking").default_gains
     with pytest.raises(ValueError, match="gain z2_bounds must be"):
         run(g._replace(z2_bounds=np.array([0.3, 0.1])), steps=2)
+
+
+# --- premise bounds and the PDC certificate -----------------------------------------------
+
+A_FIG, W1, W2 = 0.7, 2 * np.pi / 30, 4 * np.pi / 30
+
+
+def figure_eight_omega(t):
+    """``ω_ref`` of x_r = 1.1 + 0.7 sin(2πt/30), y_r = 0.9 + 0.7 sin(4πt/30), in closed form."""
+    dx, dy = A_FIG * W1 * np.cos(W1 * t), A_FIG * W2 * np.cos(W2 * t)
+    ddx, ddy = -A_FIG * W1**2 * np.sin(W1 * t), -A_FIG * W2**2 * np.sin(W2 * t)
+    return (dx * ddy - dy * ddx) / (dx * dx + dy * dy)
+
+
+def test_premise_bounds_are_the_exact_extrema_of_the_figure_eight():
+    from scipy.optimize import minimize_scalar
+
+    omega_bounds, z2_bounds = premise_bounds(FigureEight(), 30.0)
+    dense = figure_eight_omega(np.linspace(0.0, 30.0, 300001))
+    k = int(np.argmax(dense))
+    best = minimize_scalar(
+        lambda t: -figure_eight_omega(t),
+        bounds=(k * 1e-4 - 1e-4, k * 1e-4 + 1e-4),
+        method="bounded",
+        options={"xatol": 1e-12},
+    )
+    omega_max = -best.fun
+    assert omega_max >= dense.max()
+    # the sampled extremum (2001 samples) was 7e-5 too narrow
+    np.testing.assert_allclose(omega_bounds, [-omega_max, omega_max], rtol=1e-12)
+    v_max = A_FIG * np.hypot(W1, W2)  # at t = 0 (and 15, 30)
+    np.testing.assert_allclose(z2_bounds, [0.0, v_max], rtol=1e-13)
+    _, narrow = premise_bounds(FigureEight(), 30.0, heading_error_max=np.pi / 2)
+    # v² = a²W1² (c² + 4(2c² − 1)²), c = cos(W1 t): least at c² = 15/32, v² = a²W1² 31/64
+    v_min = A_FIG * W1 * np.sqrt(31.0) / 8.0
+    np.testing.assert_allclose(narrow, [v_min * 2 / np.pi, v_max], rtol=1e-12)
+    with pytest.raises(ValueError, match="heading_error_max must be in"):
+        premise_bounds(FigureEight(), 30.0, heading_error_max=4.0)
+
+
+def test_pdc_conditions_match_generalised_eigenvalues_and_certify_a_lyapunov_solution():
+    from scipy.linalg import eigh, solve_continuous_lyapunov
+
+    # four equal vertices: P from the Lyapunov equation is a certificate, λ from (G, P)
+    w_b, z_b = np.array([0.4, 0.4]), np.array([0.2, 0.2])
+    K = np.asarray(linear_vertex_gains(jnp.array([0.4, 0.5]), jnp.array([0.2, 0.3])))[[0] * 4]
+    A, B = (np.asarray(m) for m in vertex_model(jnp.asarray(0.4), jnp.asarray(0.2)))
+    closed = A - B @ K[0]
+    P = solve_continuous_lyapunov(closed.T, -np.eye(3))
+    lam = pdc_conditions(w_b, z_b, K, P)
+    expected = eigh(closed.T @ P + P @ closed, P, eigvals_only=True).max()
+    np.testing.assert_allclose(lam, expected, rtol=1e-10)
+    assert expected < 0
+    # a P that is no certificate: the identity for the book's gains
+    w_b, z_b = premise_bounds(FigureEight(), 30.0, heading_error_max=np.pi / 2)
+    assert pdc_conditions(w_b, z_b, linear_vertex_gains(w_b, z_b), np.eye(3)).max() > 0
+    with pytest.raises(np.linalg.LinAlgError):
+        pdc_conditions(w_b, z_b, linear_vertex_gains(w_b, z_b), -np.eye(3))
+
+
+def test_no_gains_have_a_common_lyapunov_function_on_the_full_premise_range():
+    """With ``z_2 ∈ [0, v_max]`` (``|e_φ| ≤ π``) the blend at ``ω_ref = 0, z_2 = 0`` leaves
+    ``ė_y = 0`` whatever the gains: the closed loop has the eigenvalue 0, so no ``P`` gives
+    ``V̇ < 0`` (a solver-free proof)."""
+    w_b, z_b = premise_bounds(FigureEight(), 30.0)
+    assert z_b[0] == 0.0 and np.isclose(w_b[0], -w_b[1])
+    h = np.asarray(memberships(w_b, z_b, 0.0, 0.0))
+    A = sum(
+        hi * np.asarray(vertex_model(*map(jnp.asarray, zi))[0])
+        for hi, zi in zip(h, np.asarray(vertices(FuzzyGains(w_b, z_b, None))))
+    )
+    B = np.asarray(vertex_model(jnp.asarray(0.0), jnp.asarray(0.0))[1])
+    rng = np.random.default_rng(0)
+    for K in [np.asarray(linear_vertex_gains(w_b, z_b))] + [rng.normal(size=(4, 2, 3))] * 3:
+        closed = A - B @ np.einsum("i,ijk->jk", h, K)
+        assert np.min(np.abs(np.linalg.eigvals(closed))) < 1e-12
+
+
+def test_common_lyapunov_for_the_books_gains():
+    pytest.importorskip("cvxpy")
+    w_b, z_b = premise_bounds(FigureEight(), 30.0)
+    assert common_lyapunov(w_b, z_b, linear_vertex_gains(w_b, z_b)) is None
+    w_b, z_b = premise_bounds(FigureEight(), 30.0, heading_error_max=np.pi / 2)
+    P = common_lyapunov(w_b, z_b, linear_vertex_gains(w_b, z_b))
+    assert P is not None and np.linalg.eigvalsh(P).min() > 0.999
+    assert pdc_conditions(w_b, z_b, linear_vertex_gains(w_b, z_b), P).max() < -2e-3 * 0.999
+
+
+@pytest.mark.parametrize("decay_rate", [0.05, 0.2])
+def test_pdc_design_has_a_certificate_checked_by_eigenvalues(decay_rate):
+    pytest.importorskip("cvxpy")
+    w_b, z_b = premise_bounds(FigureEight(), 30.0, heading_error_max=np.pi / 2)
+    K, P = pdc_design(w_b, z_b, decay_rate=decay_rate)
+    assert K.shape == (4, 2, 3) and np.linalg.eigvalsh(P).min() > 0
+    lam = pdc_conditions(w_b, z_b, K, P)
+    assert lam.max() < -2 * decay_rate * (1 - 1e-6)
+    for (w, z), Ki in zip(np.asarray(vertices(FuzzyGains(w_b, z_b, None))), K):  # vertex loops
+        A, B = vertex_model(jnp.asarray(w), jnp.asarray(z))
+        assert np.linalg.eigvals(np.asarray(A) - np.asarray(B) @ Ki).real.max() < -decay_rate
+    r = run(FuzzyGains(w_b, z_b, K))  # and the designed law tracks the figure eight
+    e = np.asarray(metrics.errors(r, FigureEight()).position)
+    assert np.all(np.isfinite(e)) and e[len(e) // 2 :].max() < 0.05
+    with pytest.raises(ValueError, match="no PDC gains"):
+        pdc_design(*premise_bounds(FigureEight(), 30.0), decay_rate=0.05)

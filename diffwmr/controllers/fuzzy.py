@@ -109,18 +109,59 @@ def linear_vertex_gains(omega_bounds, z2_bounds, zeta=0.9, g=85.0):
     return jax.vmap(one)(z)
 
 
-def premise_bounds(reference, T, samples=2001):
+@jax.jit
+def _newton_extrema(reference, t0, lo, hi, field):
+    """Newton's steps on ``f'(t) = 0`` from each ``t0`` (kept in ``[lo, hi]``), ``f`` the
+    reference's ``ω_ref`` (``field`` 0) or ``v_ref`` (1); returns ``f`` at the results."""
+
+    def value(t, i):
+        s = reference.sample(t)
+        return jnp.where(i == 0, s.omega, s.v)
+
+    def refine(t, a, b, i):
+        slope = lambda s: jax.jvp(lambda r: value(r, i), (s,), (jnp.ones_like(s),))[1]  # noqa: E731
+        for _ in range(6):
+            d1, d2 = jax.jvp(slope, (t,), (jnp.ones_like(t),))
+            step = jnp.where(d2 != 0, d1 / jnp.where(d2 != 0, d2, 1.0), 0.0)
+            t = jnp.clip(t - step, a, b)
+        return value(t, i)
+
+    return jax.vmap(refine)(t0, lo, hi, field)
+
+
+def premise_bounds(reference, T, samples=2001, heading_error_max=np.pi):
     """Sector bounds of the premise variables over a reference on ``[0, T]``.
 
-    ``ω_ref`` ranges over its sampled minimum and maximum; ``z_2 = v_ref sin e_φ/e_φ`` over
-    ``[0, max v_ref]`` (``sin e_φ/e_φ ∈ [0, 1]`` for ``|e_φ| ≤ π``; forward references).
+    ``ω_ref`` ranges over its exact minimum and maximum (the best of ``samples`` samples,
+    refined by Newton's steps on the reference's own derivatives within one sample spacing);
+    ``z_2 = v_ref sin e_φ/e_φ`` over ``[min v_ref · sinc(e_max), max v_ref]``, the extrema
+    refined alike (``sin e_φ/e_φ ∈ [sinc(e_max), 1]`` for ``|e_φ| ≤ e_max``; forward
+    references). With the default ``e_max = π`` that is ``[0, max v_ref]``, where no gains
+    have a common quadratic Lyapunov function (see :func:`pdc_design`); a smaller ``e_max``
+    (e.g. ``π/2``) restricts the law's guarantee to heading errors within it.
+
+    Args:
+        heading_error_max: ``e_max`` (rad), in ``(0, π]``.
 
     Returns:
         ``(omega_bounds, z2_bounds)``, two (2,) NumPy arrays.
     """
-    ref = jax.jit(jax.vmap(reference.sample))(jnp.linspace(0.0, T, samples))
-    omega, v = np.asarray(ref.omega), np.asarray(ref.v)
-    return np.array([omega.min(), omega.max()]), np.array([min(0.0, v.min()), v.max()])
+    if not 0 < heading_error_max <= np.pi:
+        raise ValueError(f"heading_error_max must be in (0, π] rad, got {heading_error_max!r}")
+    ts = np.linspace(0.0, T, samples)
+    ref = jax.jit(jax.vmap(reference.sample))(jnp.asarray(ts))
+    series = np.stack([np.asarray(ref.omega), np.asarray(ref.v)])
+    field, sign = np.array([0, 0, 1, 1]), np.array([-1.0, 1.0, -1.0, 1.0])
+    k = np.argmax(sign[:, None] * series[field], axis=1)
+    h = ts[1] - ts[0]
+    lo, hi = np.maximum(ts[k] - h, 0.0), np.minimum(ts[k] + h, T)
+    refined = np.asarray(_newton_extrema(reference, ts[k], lo, hi, field))
+    # Newton may end on a saddle or the other extremum: keep whichever is more extreme
+    best = sign * np.maximum(sign * refined, sign * series[field, k])
+    e = heading_error_max
+    sinc_max = 0.0 if e == np.pi else np.sin(e) / e
+    lower = best[2] * sinc_max if best[2] > 0 else best[2]
+    return best[:2], np.array([lower, best[3]])
 
 
 def fuzzy_gains(reference=None, T=30.0, zeta=0.9, g=85.0):
@@ -130,6 +171,135 @@ def fuzzy_gains(reference=None, T=30.0, zeta=0.9, g=85.0):
     omega_bounds, z2_bounds = premise_bounds(reference, T)
     K = linear_vertex_gains(jnp.asarray(omega_bounds), jnp.asarray(z2_bounds), zeta, g)
     return FuzzyGains(omega_bounds, z2_bounds, np.asarray(K))
+
+
+# --- a common quadratic Lyapunov function: the LMIs of parallel distributed compensation ---
+
+
+def _vertex_models(omega_bounds, z2_bounds):
+    z = np.asarray(vertices(FuzzyGains(jnp.asarray(omega_bounds), jnp.asarray(z2_bounds), None)))
+    models = [vertex_model(jnp.asarray(w), jnp.asarray(v)) for w, v in z]
+    return [np.asarray(A, float) for A, _ in models], np.asarray(models[0][1], float)
+
+
+def _pairs():
+    return [(i, i) for i in range(4)] + [(i, j) for i in range(4) for j in range(i + 1, 4)]
+
+
+def pdc_conditions(omega_bounds, z2_bounds, K, P):
+    """The parallel-distributed-compensation stability conditions (Tanaka–Wang) at ``P``.
+
+    For the closed loop ``ė = Σ_i Σ_j h_i h_j (A_i − B K_j) e`` and ``V = eᵀ P e``, with
+    ``G_ij = (A_i − B K_j)ᵀ P + P (A_i − B K_j)``: ``G_ii ≤ λ P`` and
+    ``(G_ij + G_ji)/2 ≤ λ P`` (``i < j``) give ``V̇ ≤ λ V`` for every membership (up to the
+    model's neglected ``ω_fb e`` terms). Plain NumPy: no solver is needed to check a
+    certificate.
+
+    Args:
+        omega_bounds, z2_bounds: the sector bounds (:func:`premise_bounds`).
+        K: (4, 2, 3) vertex gains (``u_fb = −Σ h_i K_i e``); P: (3, 3) symmetric.
+    Returns:
+        (10,) the largest ``λ`` (1/s) of each condition (generalised eigenvalue of the pair
+        ``(G, P)``), ``(i, i)`` then ``(i < j)``; ``P > 0`` and all ``λ < 0`` make ``P`` a
+        certificate of the decay ``V̇ ≤ max(λ) V``.
+    """
+    A, B = _vertex_models(omega_bounds, z2_bounds)
+    K, P = np.asarray(K, float), np.asarray(P, float)
+    P = 0.5 * (P + P.T)
+    L = np.linalg.cholesky(P)  # fails unless P > 0
+    Linv = np.linalg.inv(L)
+
+    def G(i, j):
+        closed = A[i] - B @ K[j]
+        return closed.T @ P + P @ closed
+
+    mats = [G(i, j) if i == j else 0.5 * (G(i, j) + G(j, i)) for i, j in _pairs()]
+    return np.array([np.linalg.eigvalsh(Linv @ M @ Linv.T).max() for M in mats])
+
+
+def _cvxpy():
+    try:
+        import cvxpy
+    except ImportError as err:  # an optional extra
+        raise ImportError("the LMI design needs cvxpy: pip install 'diffwmr[lmi]'") from err
+    return cvxpy
+
+
+def _solve(cp, constraints, objective=None):
+    problem = cp.Problem(cp.Minimize(0 if objective is None else objective), constraints)
+    solver = "CLARABEL" if "CLARABEL" in cp.installed_solvers() else "SCS"
+    problem.solve(solver=solver)
+    return problem.status == "optimal"
+
+
+def _check_decay(decay_rate):
+    if not decay_rate > 0:
+        raise ValueError(f"decay_rate must be > 0 (1/s), got {decay_rate!r}")
+
+
+def common_lyapunov(omega_bounds, z2_bounds, K, decay_rate=1e-3):
+    """A common ``P ≥ I`` for given vertex gains, with ``G_ij ≤ −2α P`` (the conditions of
+    :func:`pdc_conditions` as an LMI in ``P``), or ``None`` when the SDP solver finds none.
+    Needs the optional ``cvxpy`` (``pip install 'diffwmr[lmi]'``).
+
+    Args:
+        decay_rate: ``α`` (1/s), > 0: the certified decay ``V̇ ≤ −2αV``.
+    """
+    _check_decay(decay_rate)
+    cp = _cvxpy()
+    A, B = _vertex_models(omega_bounds, z2_bounds)
+    K = np.asarray(K, float)
+    P = cp.Variable((3, 3), symmetric=True)
+
+    def G(i, j):
+        closed = A[i] - B @ K[j]
+        return closed.T @ P + P @ closed
+
+    cons = [P >> np.eye(3)]
+    cons += [
+        (G(i, j) if i == j else 0.5 * (G(i, j) + G(j, i))) << -2.0 * decay_rate * P
+        for i, j in _pairs()
+    ]
+    return np.asarray(P.value) if _solve(cp, cons) else None
+
+
+def pdc_design(omega_bounds, z2_bounds, decay_rate=0.2):
+    """Vertex gains with a common quadratic Lyapunov function (Tanaka–Wang PDC design).
+
+    With ``X = P⁻¹``, ``M_i = K_i X``: ``X ≥ I`` and ``A_i X + X A_iᵀ − B M_j − M_jᵀ Bᵀ
+    + 2αX ≤ 0`` for ``i = j``, and its mean with ``(j, i)`` for ``i < j``, while the gain
+    bound ``μ`` (``[[X, M_iᵀ], [M_i, μ I]] ≥ 0``, so ``‖K_i‖² ≤ μ``) is minimised. Needs the
+    optional ``cvxpy`` (``pip install 'diffwmr[lmi]'``).
+
+    Args:
+        omega_bounds, z2_bounds: the sector bounds (:func:`premise_bounds`).
+        decay_rate: ``α`` (1/s), > 0: the certified decay ``V̇ ≤ −2αV``.
+    Returns:
+        ``(K, P)``: (4, 2, 3) vertex gains and the (3, 3) certificate ``P = X⁻¹``.
+    Raises:
+        ValueError: no such gains for this ``decay_rate`` (e.g. with ``z_2,min = 0`` none
+            exist: at ``ω_ref = z_2 = 0`` nothing drives ``e_y``).
+    """
+    _check_decay(decay_rate)
+    cp = _cvxpy()
+    A, B = _vertex_models(omega_bounds, z2_bounds)
+    X = cp.Variable((3, 3), symmetric=True)
+    M = [cp.Variable((2, 3)) for _ in range(4)]
+    mu = cp.Variable()
+
+    def G(i, j):
+        return A[i] @ X + X @ A[i].T - B @ M[j] - M[j].T @ B.T
+
+    cons = [X >> np.eye(3)]
+    cons += [
+        (G(i, j) if i == j else 0.5 * (G(i, j) + G(j, i))) << -2.0 * decay_rate * X
+        for i, j in _pairs()
+    ]
+    cons += [cp.bmat([[X, Mi.T], [Mi, mu * np.eye(2)]]) >> 0 for Mi in M]
+    if not _solve(cp, cons, mu):
+        raise ValueError(f"no PDC gains with a common P for decay_rate = {decay_rate!r} 1/s")
+    P = np.linalg.inv(X.value)
+    return np.stack([Mi.value @ P for Mi in M]), 0.5 * (P + P.T)
 
 
 def _check_fuzzy(gains):
