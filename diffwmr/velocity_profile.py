@@ -23,10 +23,12 @@ minimum; ``t(u)`` follows.
 
 This is a planning tool, not a controller: it runs once, in float64 (a ``lax.scan`` per sweep),
 in ``u`` on ``w = u̇²`` (``dw/du = 2ü``) with the step of the book's example. Each step takes
-the constant ``ü`` the ellipse allows at both of its ends (a short fixed-point iteration for
-the far end), so the returned samples, with constant ``ü`` between them, keep the ellipse up
-to ``O(step²)`` and the speed and wheel limits exactly; the total time is first order in
-``step``, slightly above the optimum (Example 3.17: +0.03 % at 0.001). The result is a
+the largest constant ``ü`` the ellipse allows at both of its ends (the far end in closed
+form), and the two sweeps repeat under their result until nothing changes (a braking sweep
+can lower a point beside an accelerating step). So the returned samples, with constant ``ü``
+between them, keep the ellipse (to rounding) and the speed and wheel limits; the total time
+is first order in ``step``, a little above the optimum (Example 3.17: +0.26 % at 0.01,
++0.026 % at 0.001, +0.0026 % at 0.0001). The result is a
 :class:`VelocityProfile`, a time-parametrised reference (a pytree with ``sample(t)`` like
 :mod:`diffwmr.references`), so every tracking controller can follow it.
 """
@@ -144,6 +146,9 @@ def _turn_points(abs_kappa, rtol=1e-9):
     return np.flatnonzero(peak & ~inner)
 
 
+_ROUNDS = 40  # at most this many further forward–backward rounds
+
+
 @jax.jit
 def _scan_pass(w0, w_cap, s2, dot, kappa, du, a_r_max, a_t_max):
     def slope(w, s2_k, dot_k, kappa_k):  # dw/du = 2ü at the ellipse's largest a_t
@@ -156,10 +161,18 @@ def _scan_pass(w0, w_cap, s2, dot, kappa, du, a_r_max, a_t_max):
         finite = jnp.isfinite(w)
         w = jnp.where(finite, w, 0.0)
         start = slope(w, *here)
-        nxt = w + du * start
-        for _ in range(3):  # the slope allowed at both ends: a fixed point for w_{k+1}
-            nxt = w + du * jnp.minimum(start, slope(jnp.clip(nxt, 0.0, cap_next), *there))
-        nxt = jnp.minimum(jnp.where(finite, jnp.maximum(nxt, 0.0), jnp.inf), cap_next)
+        # the far end: the largest x with x ≤ w + du slope(x), i.e. αx − w ≤ β √(1 − c²x²)
+        # (α = 1 + 2 du d, d = (x'x'' + y'y'')/(x'² + y'²), β = 2 du a_t,max/√(x'² + y'²),
+        # c = (x'² + y'²) κ/a_r,max, α > 0 checked): the larger root of the squared equation
+        s2_n, dot_n, kappa_n = there
+        alpha = 1.0 + 2.0 * du * dot_n / s2_n
+        beta = 2.0 * du * a_t_max / jnp.sqrt(s2_n)
+        c = s2_n * kappa_n / a_r_max
+        quad = alpha * alpha + beta * beta * c * c
+        disc = jnp.maximum(quad - c * c * w * w, 0.0)
+        far = (alpha * w + beta * jnp.sqrt(disc)) / quad
+        nxt = jnp.clip(jnp.minimum(w + du * start, far), 0.0, cap_next)
+        nxt = jnp.where(finite, nxt, cap_next)
         return nxt, nxt
 
     points = (s2[:-1], dot[:-1], kappa[:-1], s2[1:], dot[1:], kappa[1:], w_cap[1:])
@@ -169,7 +182,7 @@ def _scan_pass(w0, w_cap, s2, dot, kappa, du, a_r_max, a_t_max):
 
 def _pass(w_first, w_cap, s2, dot, kappa, du, a_r_max, a_t_max):
     """One sweep of ``w = u̇²`` along the arrays, each step with the largest constant ``ü``
-    the ellipse leaves at both ends, clipped to ``w_cap``.
+    the ellipse leaves at both of its ends, clipped to ``w_cap``.
 
     Forward in ``u`` this is the accelerating pass; the braking pass is the same on the
     reversed arrays with ``dot`` negated (a decelerating piece seen backward in ``u``).
@@ -213,8 +226,9 @@ def optimal_velocity_profile(
         :class:`VelocityProfile`.
     Raises:
         ValueError: bad limits, a singular path, a profile unbounded somewhere (a straight
-            stretch with no speed limit to bound it), or no feasible profile (``v_start``
-            above the limit or too fast to brake in time, ``v_end`` out of reach).
+            stretch with no speed limit to bound it), no feasible profile (``v_start``
+            above the limit or too fast to brake in time, ``v_end`` out of reach), or a
+            ``step`` too coarse for the parametrisation.
     """
     for name, value in (("a_r_max", a_r_max), ("a_t_max", a_t_max), ("step", step)):
         if not value > 0:
@@ -249,6 +263,11 @@ def optimal_velocity_profile(
         v_cap = np.minimum(v_cap, wheel_speed_max / (1.0 + 0.5 * abs_k * track_width))
     w_cap = v_cap**2 / s2
     dot = dx * ddx + dy * ddy
+    if np.any(2.0 * du * np.abs(dot) / s2 >= 0.5):
+        raise ValueError(
+            f"step = {step!r} is too coarse for this parametrisation: it needs "
+            "step · |x'x'' + y'y''|/(x'² + y'²) < 1/4 everywhere"
+        )
 
     turns = _turn_points(abs_k)
     limits = (du, a_r_max, a_t_max)
@@ -267,15 +286,26 @@ def optimal_velocity_profile(
             "no feasible profile"
         )
     w = _pass(w_end, forward[::-1], s2[::-1], -dot[::-1], kappa[::-1], *limits)[::-1]
-    if v_start is not None and w[0] < w_start * (1.0 - 1e-9):
-        raise ValueError(
-            f"v_start = {v_start!r} m/s is too fast to brake in time within the limits "
-            f"(at most {np.sqrt(w[0] * s2[0]):.6g} m/s at u_start): no feasible profile"
-        )
     if not np.all(np.isfinite(w)):
         raise ValueError(
             "the speed is unbounded somewhere on the path (no curvature, no speed limit): "
             "give v_max or end speeds"
+        )
+    # where the braking sweep lowered a point next to an accelerating step (at the crossings,
+    # e.g. beside a turn point) that step may no longer be feasible: sweep again under the
+    # result until nothing changes (each sweep only lowers; it settles geometrically, within
+    # 2 … 30 rounds on the tested paths)
+    for _ in range(_ROUNDS):
+        again = _pass(w[0], w, s2, dot, kappa, *limits)
+        again = _pass(again[-1], again[::-1], s2[::-1], -dot[::-1], kappa[::-1], *limits)[::-1]
+        settled = np.max(np.abs(again - w)) <= 1e-13 * np.max(w)
+        w = again
+        if settled:
+            break
+    if v_start is not None and w[0] < w_start * (1.0 - 1e-9):
+        raise ValueError(
+            f"v_start = {v_start!r} m/s is too fast to brake in time within the limits "
+            f"(at most {np.sqrt(w[0] * s2[0]):.6g} m/s at u_start): no feasible profile"
         )
     u_dot = np.sqrt(w)
     mean = u_dot[:-1] + u_dot[1:]

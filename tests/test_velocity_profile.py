@@ -253,7 +253,7 @@ def test_profile_is_feasible_and_agrees_with_an_independent_solver(name, step, i
     path, u0, u1, options = PATHS[name]
     p = optimal_velocity_profile(path, u0, u1, a_r_max=4.0, a_t_max=2.0, step=step, **options)
     ellipse, v, k = sample_limits(p, path, 4.0, 2.0)
-    assert ellipse.max() < 1.0 + 150.0 * step**2  # second order at the sweeps' crossings
+    assert ellipse.max() < 1.0 + 1e-9  # at both ends of every interval, up to rounding
     assert np.all(v <= np.sqrt(4.0 / k) * (1 + 1e-12))
     assert np.all(v <= options.get("v_max", np.inf) * (1 + 1e-12))
     # first order, from above: 0.3 % at step 0.01, 0.03 % at 0.001
@@ -269,7 +269,7 @@ def test_small_steps_converge_on_the_book_path(independent_times):
         p = book.example("3.17").run(step=step)
         assert len(p.u) == round(TWO_PI / step) + 1
         ellipse, v, k = sample_limits(p, figure_eight, 4.0, 2.0)
-        assert ellipse.max() < 1.0 + 150.0 * step**2
+        assert ellipse.max() < 1.0 + 1e-9
         assert np.all(v <= np.sqrt(4.0 / k) * (1 + 1e-12))
         times.append(float(p.total_time))
     errors = np.array(times) / independent_times["book"] - 1.0
@@ -277,13 +277,16 @@ def test_small_steps_converge_on_the_book_path(independent_times):
     assert 7.0 < errors[0] / errors[1] < 14.0 and 7.0 < errors[1] / errors[2] < 14.0
 
 
-def test_infeasible_end_speeds_are_refused():
+def test_infeasible_end_speeds_and_too_coarse_steps_are_refused():
     line = lambda u: (u, 0.0 * u)  # noqa: E731
     with pytest.raises(ValueError, match="v_end = 3.0 m/s is out of reach"):
         # from rest over 2 m at 1 m/s²: at most 2 m/s
         optimal_velocity_profile(line, 0.0, 2.0, a_r_max=1.0, a_t_max=1.0, v_start=0.0, v_end=3.0)
     with pytest.raises(ValueError, match="too fast to brake"):
         optimal_velocity_profile(line, 0.0, 2.0, a_r_max=1.0, a_t_max=1.0, v_start=3.0, v_end=0.0)
+    with pytest.raises(ValueError, match="step = 0.1 is too coarse"):
+        fast = lambda u: (jnp.exp(5.0 * u), 0.5 * jnp.exp(5.0 * u))  # noqa: E731
+        optimal_velocity_profile(fast, 0.0, 1.0, a_r_max=1.0, a_t_max=1.0, step=0.1, v_max=1.0)
     with pytest.raises(ValueError, match="exceeds the speed limit at u_start"):
         optimal_velocity_profile(
             figure_eight, 0.0, 1.0, a_r_max=4.0, a_t_max=2.0, v_max=1.0, v_start=1.5
