@@ -18,7 +18,12 @@ parallel distributed compensation is
 By default each vertex gain is the linear tracking law (Example 3.9) designed for that vertex:
 ``−K_i e = (K_x e_x, K_y e_y + K_φ e_φ)`` with ``K_x = K_φ = 2ζ√(z_1² + g z_2²)``,
 ``K_y = g z_2``, which places the vertex model's poles at ``−2ζa``, ``−ζa ± a√(ζ² − 1)``,
-``a = √(z_1² + g z_2²)``.
+``a = √(z_1² + g z_2²)``. Stable vertex loops are no proof for the blend: the usual
+certificate is a common quadratic Lyapunov function, the LMIs of parallel distributed
+compensation (Tanaka–Wang), checked by :func:`pdc_conditions` and solved by
+:func:`common_lyapunov` (given gains) and :func:`pdc_design` (new gains; the optional
+``cvxpy``). With ``z_2`` down to 0 none exists for any gains; with ``|e_φ| ≤ π/2``
+(``premise_bounds(..., heading_error_max=π/2)``) the book's gains have one.
 """
 
 from __future__ import annotations
@@ -164,11 +169,12 @@ def premise_bounds(reference, T, samples=2001, heading_error_max=np.pi):
     return best[:2], np.array([lower, best[3]])
 
 
-def fuzzy_gains(reference=None, T=30.0, zeta=0.9, g=85.0):
+def fuzzy_gains(reference=None, T=30.0, zeta=0.9, g=85.0, heading_error_max=np.pi):
     """:class:`FuzzyGains` for a reference on ``[0, T]`` (default: the book's figure eight
-    over 30 s) with the linear-law vertex design of parameters ``zeta, g``."""
+    over 30 s) with the linear-law vertex design of parameters ``zeta, g``; the premise
+    range of ``z_2`` covers ``|e_φ| ≤ heading_error_max`` (:func:`premise_bounds`)."""
     reference = FigureEight() if reference is None else reference
-    omega_bounds, z2_bounds = premise_bounds(reference, T)
+    omega_bounds, z2_bounds = premise_bounds(reference, T, heading_error_max=heading_error_max)
     K = linear_vertex_gains(jnp.asarray(omega_bounds), jnp.asarray(z2_bounds), zeta, g)
     return FuzzyGains(omega_bounds, z2_bounds, np.asarray(K))
 
