@@ -44,6 +44,7 @@ from diffwmr.controllers.base import (
 )
 from diffwmr.controllers.tracking import gain_schedule
 from diffwmr.references import FigureEight
+from diffwmr.validation import is_concrete
 
 #: Vertex order: ``(z_1, z_2)`` = (min, min), (min, max), (max, min), (max, max).
 VERTICES = ((0, 0), (0, 1), (1, 0), (1, 1))
@@ -310,16 +311,12 @@ def pdc_design(omega_bounds, z2_bounds, decay_rate=0.2):
 
 def _check_fuzzy(gains):
     for name in ("omega_bounds", "z2_bounds"):
-        try:
-            b = np.asarray(getattr(gains, name), dtype=float)
-        except Exception:  # a tracer: checked where it is concrete
+        if not is_concrete(getattr(gains, name)):  # checked where it is concrete
             continue
+        b = np.asarray(getattr(gains, name), dtype=float)
         if b.shape[-1:] != (2,) or np.any(b[..., 1] <= b[..., 0]):
             raise ValueError(f"gain {name} must be [min, max] with min < max, got {b!r}")
-    try:
-        shape = np.shape(gains.K)
-    except Exception:
-        return
+    shape = np.shape(gains.K)
     if tuple(shape[-3:]) != (4, 2, 3):
         raise ValueError(f"gain K must have shape (4, 2, 3), got {shape}")
 

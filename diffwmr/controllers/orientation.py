@@ -13,10 +13,10 @@ from diffwmr.controllers.base import (
     check_option_choice,
     check_option_flag,
     check_option_positive,
-    check_positive,
     register,
     stateless_init,
 )
+from diffwmr.validation import gain_check
 
 DRIVES = ("diff", "ackermann")
 
@@ -77,12 +77,10 @@ def orientation(drive="diff", wrap_error=True):
     return Controller(stateless_init, step, defaults, command, check=_check_k)
 
 
-def _check_k(gains):
-    check_positive(gains, "K")
+_check_k = gain_check(positive=("K",))
 
 
-def _check_k1k2(gains):
-    check_positive(gains, "K1", "K2")
+_check_k1k2 = gain_check(positive=("K1", "K2"))
 
 
 @register("orientation_pi", tunable=("K1", "K2"))

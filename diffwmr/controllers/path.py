@@ -10,13 +10,12 @@ import jax.numpy as jnp
 from diffwmr._math import arctan, arctan2, cos, safe_atan2, safe_div, sin, switch, wrap_angle
 from diffwmr.controllers.base import (
     Controller,
-    check_nonnegative,
     check_option_flag,
     check_option_positive,
     check_option_temperature,
-    check_positive,
     register,
 )
+from diffwmr.validation import gain_check
 
 _POINT = 1e-6  # a segment shorter than this (m) is a repeated waypoint
 
@@ -77,9 +76,7 @@ def segment_errors(points, i, x, y):
     )
 
 
-def _check_gains(gains):
-    check_positive(gains, "K1", "K2", "V0")
-    check_nonnegative(gains, "Ki", "Kd")
+_check_gains = gain_check(positive=("K1", "K2", "V0"), nonnegative=("Ki", "Kd"))
 
 
 @register("line_segments", tunable=("K1", "K2"))

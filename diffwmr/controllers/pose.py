@@ -28,15 +28,14 @@ from diffwmr._math import (
 )
 from diffwmr.controllers.base import (
     Controller,
-    check_nonnegative,
     check_option_flag,
     check_option_positive,
     check_option_temperature,
-    check_positive,
     register,
     stateless_init,
 )
 from diffwmr.controllers.orientation import _check_drive, heading_error
+from diffwmr.validation import gain_check, is_concrete
 
 
 def _blend(w, on, off):
@@ -66,9 +65,7 @@ class ReferencePositionGains(NamedTuple):
     D_stop: Any = 0.0
 
 
-def _check_reference_position(gains):
-    check_positive(gains, "K1", "K2")
-    check_nonnegative(gains, "D_stop")
+_check_reference_position = gain_check(positive=("K1", "K2"), nonnegative=("D_stop",))
 
 
 @register("reference_position", tunable=("K1", "K2"))
@@ -165,8 +162,7 @@ class PhaseState(NamedTuple):
     phase: Any
 
 
-def _check_intermediate_point(gains):
-    check_positive(gains, "Kv", "Kw", "r", "d_tol")
+_check_intermediate_point = gain_check(positive=("Kv", "Kw", "r", "d_tol"))
 
 
 def intermediate_target(reference_sample, r):
@@ -228,8 +224,7 @@ class IntermediateDirectionGains(NamedTuple):
     r: Any = 0.2
 
 
-def _check_intermediate_direction(gains):
-    check_positive(gains, "Kv", "Kw", "r")
+_check_intermediate_direction = gain_check(positive=("Kv", "Kw", "r"))
 
 
 @register("intermediate_direction", tunable=("Kv", "Kw"))
@@ -359,17 +354,19 @@ def line_circle_geometry(q, goal, R):
     return LineCircleGeometry(cx, cy, side, distance, xt, yt, phi_t, phi_tang, curvature)
 
 
-def _check_line_circle(gains):
-    check_positive(gains, "K", "R", "curve_zone", "v_max", "a_max")
-    try:
-        bad = bool(jnp.any(jnp.asarray(gains.curve_zone) <= 2 * jnp.asarray(gains.R)))
-    except Exception:  # a tracer: checked where it is concrete
+def _check_curve_zone(gains):
+    if not is_concrete((gains.curve_zone, gains.R)):  # checked where it is concrete
         return
-    if bad:
+    if bool(jnp.any(jnp.asarray(gains.curve_zone) <= 2 * jnp.asarray(gains.R))):
         raise ValueError(
             f"gain curve_zone must be > 2 R (the arc lies inside the zone), got "
             f"curve_zone={gains.curve_zone!r}, R={gains.R!r}"
         )
+
+
+_check_line_circle = gain_check(
+    positive=("K", "R", "curve_zone", "v_max", "a_max"), extra=_check_curve_zone
+)
 
 
 @register("line_circle")

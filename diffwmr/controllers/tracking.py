@@ -36,12 +36,12 @@ from diffwmr.controllers.base import (
     Controller,
     check_option_choice,
     check_option_positive,
-    check_positive,
     heading_error_cos,
     register,
     robot_frame_error,
     stateless_init,
 )
+from diffwmr.validation import gain_check, is_concrete
 
 SCHEDULES = ("scheduled", "constant")
 
@@ -113,12 +113,10 @@ def _lyapunov_law(feedback, schedule, defaults, checks, constant=_constant):
     return Controller(stateless_init, step, defaults[schedule], check=checks[schedule])
 
 
-def _check_scheduled(gains):
-    check_positive(gains, "zeta", "g")
+_check_scheduled = gain_check(positive=("zeta", "g"))
 
 
-def _check_constant(gains):
-    check_positive(gains, "Kx", "Ky", "Kphi")
+_check_constant = gain_check(positive=("Kx", "Ky", "Kphi"))
 
 
 _DEFAULTS = {"scheduled": TrackingGains(), "constant": ConstantTrackingGains()}
@@ -225,28 +223,17 @@ class FourStateConstantGains(NamedTuple):
 
 def _check_a_n(gains):
     a, n = gains.a, gains.n
-    try:
-        a_bad = bool(np.any(np.asarray(a) <= 2))
-    except Exception:  # a tracer: checked where it is concrete
-        a_bad = False
-    if a_bad:
+    if is_concrete(a) and bool(np.any(np.asarray(a) <= 2)):
         raise ValueError(f"gain a must be > 2, got {a!r}")
-    try:
-        n_value = np.asarray(n, dtype=float)
-    except Exception:
+    if not is_concrete(n):  # checked where it is concrete
         return
+    n_value = np.asarray(n, dtype=float)
     if np.any(n_value < 1) or np.any(n_value != np.round(n_value)):
         raise ValueError(f"gain n must be a positive integer (1, 2, …), got {n!r}")
 
 
-def _check_four_state_scheduled(gains):
-    _check_scheduled(gains)
-    _check_a_n(gains)
-
-
-def _check_four_state_constant(gains):
-    check_positive(gains, "Kx", "Ky")
-    _check_a_n(gains)
+_check_four_state_scheduled = gain_check(positive=("zeta", "g"), extra=_check_a_n)
+_check_four_state_constant = gain_check(positive=("Kx", "Ky"), extra=_check_a_n)
 
 
 def lyapunov_four_state(gains, e):
@@ -306,8 +293,7 @@ class MovingPointGains(NamedTuple):
     K_phi: Any = 2.0
 
 
-def _check_moving_point(gains):
-    check_positive(gains, "K_v", "K_phi")
+_check_moving_point = gain_check(positive=("K_v", "K_phi"))
 
 
 @register("moving_point", tunable=("K_v", "K_phi"))
@@ -390,8 +376,7 @@ class SpeedState(NamedTuple):
     carried: Any
 
 
-def _check_feedback_linearization(gains):
-    check_positive(gains, "k1", "k2", "k3", "k4")
+_check_feedback_linearization = gain_check(positive=("k1", "k2", "k3", "k4"))
 
 
 @register("feedback_linearization", tunable=("k1", "k2", "k3", "k4"))

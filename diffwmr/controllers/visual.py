@@ -30,6 +30,7 @@ from diffwmr.controllers.base import (
     register,
     stateless_init,
 )
+from diffwmr.validation import gain_check
 
 
 def rotation_x(a):
@@ -130,9 +131,11 @@ class VisualGains(NamedTuple):
     camera: Any = Camera()
 
 
-def _check_visual(gains):
-    check_positive(gains, "k_v", "k_omega")
+def _check_camera(gains):
     check_positive(gains.camera, "alpha_f", "width", "height")
+
+
+_check_visual = gain_check(positive=("k_v", "k_omega"), extra=_check_camera)
 
 
 @register("visual_servoing")
