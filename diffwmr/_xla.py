@@ -13,6 +13,13 @@ The flag goes into ``XLA_FLAGS`` only if that does not already set
 ``xla_backend_extra_options``, and not at all with ``DIFFWMR_XLA_FLAGS=0``. It has no effect
 if JAX's backend was started before diffwmr was imported.
 
+**The layout rule** (cited wherever it shapes a carry): state carried through a batched
+``lax.scan`` is kept as separate scalars — the pose as ``(x, y, φ)``, each command channel
+apart — not as (2,) or (3,) vectors. A small vector carried by a batched loop is rebuilt by a
+concatenation every step, which XLA:CPU neither fuses nor vectorises, and the shared work
+(``sin φ``, ``cos φ``, the tracking error …) is re-evaluated once per component: measured 8x
+slower rollouts with a saturation stage, and a step no longer one multi-output loop.
+
 A loop compiled as one kernel runs on one thread. :func:`use_every_core` asks XLA:CPU for one
 device per usable core, so that scenario batches sharded over ``jax.devices()`` (tuning
 objectives, Monte Carlo studies) run on every core: ≈ 1.8× on 2 cores

@@ -58,9 +58,8 @@ class ActuatorState(NamedTuple):
     scalars, and with a delay the ``queue`` of the ``max_steps + 1`` latest commands (pairs),
     newest first.
 
-    Channels are kept as separate scalars rather than (2,) vectors: carried through a
-    batched ``lax.scan``, a (2,) vector is built by a concatenation that XLA:CPU does not
-    vectorise (measured: 8x slower rollouts with a saturation stage).
+    Channels are kept as separate scalars rather than (2,) vectors (the layout rule of
+    :mod:`diffwmr._xla`).
     """
 
     filtered: Any = None

@@ -8,11 +8,12 @@ goals, gains, saturations and flags.
 from __future__ import annotations
 
 import math
+import warnings
 from collections.abc import Callable
 
 from diffwmr.simulate import Setup
 
-__all__ = ["EXAMPLES", "Setup", "book_steps", "example"]
+__all__ = ["EXAMPLES", "PROFILE_EXAMPLES", "Setup", "book_steps", "example", "profile_example"]
 
 
 def book_steps(T, Ts):
@@ -21,40 +22,66 @@ def book_steps(T, Ts):
 
 
 EXAMPLES: dict[str, Callable[[], Setup]] = {}
+"""The closed-loop examples: number → builder of its :class:`Setup`."""
+PROFILE_EXAMPLES: dict[str, Callable] = {}
+"""The planning examples (3.17): number → builder of its
+:class:`~diffwmr.velocity_profile.ProfileProblem`."""
 
 
-def book_example(num):
-    """Register a set-up builder as the book's example ``num``."""
+def book_example(num, planning=False):
+    """Register a builder as the book's example ``num`` (``planning``: a velocity-profile
+    problem, not a closed loop)."""
 
     def wrap(builder):
-        EXAMPLES[num] = builder
+        (PROFILE_EXAMPLES if planning else EXAMPLES)[num] = builder
         return builder
 
     return wrap
 
 
-def example(num) -> Setup:
-    """The set-up of the book's example ``num`` (e.g. ``"3.9"``); ``EXAMPLES`` lists them."""
-    if isinstance(num, float) and f"{num}0" in EXAMPLES:
+def _number(num, table):
+    if isinstance(num, float) and f"{num}0" in table:
         raise TypeError(
             f"example number {num!r} is ambiguous as a float ({num} or {num}0?): pass a string"
         )
-    num = str(num)
+    return str(num)
+
+
+def example(num) -> Setup:
+    """The closed-loop set-up of the book's example ``num`` (e.g. ``"3.9"``); ``EXAMPLES``
+    lists them. The planning example 3.17 is :func:`profile_example` (``example("3.17")``
+    still returns it, deprecated, for one release)."""
+    num = _number(num, EXAMPLES)
+    if num in PROFILE_EXAMPLES:
+        warnings.warn(
+            f"book.example({num!r}) is a velocity-profile problem: use "
+            f"book.profile_example({num!r})",
+            DeprecationWarning,
+            stacklevel=2,
+        )
+        return PROFILE_EXAMPLES[num]()
     if num not in EXAMPLES:
         raise ValueError(f"example must be one of {sorted(EXAMPLES, key=_order)}, got {num!r}")
     return EXAMPLES[num]()
 
 
+def profile_example(num):
+    """The velocity-profile problem of the book's example ``num`` (``"3.17"``)."""
+    num = _number(num, PROFILE_EXAMPLES)
+    if num not in PROFILE_EXAMPLES:
+        raise ValueError(f"profile example must be one of {sorted(PROFILE_EXAMPLES)}, got {num!r}")
+    return PROFILE_EXAMPLES[num]()
+
+
 def closed_loop_example(num, where="example"):
-    """``example(num)`` when it is a closed-loop :class:`Setup` (not a planning example such
-    as 3.17); else ValueError naming the config key ``where`` and the examples allowed."""
-    setup = example(num)
-    if not isinstance(setup, Setup):
-        allowed = [k for k in sorted(EXAMPLES, key=_order) if isinstance(example(k), Setup)]
+    """``example(num)``, or ValueError naming the config key ``where`` and the examples
+    allowed when ``num`` is a planning example (3.17) or unknown."""
+    if str(num) in PROFILE_EXAMPLES:
         raise ValueError(
-            f"config key {where}: example {num} has no controller to simulate; one of {allowed}"
+            f"config key {where}: example {num} has no controller to simulate; one of "
+            f"{sorted(EXAMPLES, key=_order)}"
         )
-    return setup
+    return example(num)
 
 
 def _order(num):
@@ -381,7 +408,7 @@ def _figure_eight_path(u):
     return jnp.cos(u), jnp.sin(2.0 * u)
 
 
-@book_example("3.17")
+@book_example("3.17", planning=True)
 def _example_3_17():
     """Optimal velocity profile on ``x = cos u``, ``y = sin 2u``, ``u ∈ [0, 2π]``:
     ``a_r,max = 4``, ``a_t,max = 2``, no speed limits, step 0.001. ``run()`` returns the

@@ -36,16 +36,15 @@ def run_example(args):
 
     from diffwmr import book
     from diffwmr.plot import plot_rollout
-    from diffwmr.simulate import Rollout
 
-    setup = book.example(args.num)
     out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    rollout = setup.run()
     stem = f"example_{args.num}"
-    if not isinstance(rollout, Rollout):  # a planning example (3.17): a velocity profile
+    if args.num in book.PROFILE_EXAMPLES:  # a planning example (3.17): a velocity profile
         from diffwmr.velocity_profile import save_profile
 
+        setup = book.profile_example(args.num)
+        out.mkdir(parents=True, exist_ok=True)
+        rollout = setup.run()
         npz, png = save_profile(rollout, out, stem, title=f"Example {args.num}: {setup.title}")
         print(
             f"Example {args.num} ({setup.title}): {len(rollout.u)} points, "
@@ -53,6 +52,9 @@ def run_example(args):
         )
         print(f"wrote {npz} and {png}")
         return
+    setup = book.example(args.num)
+    out.mkdir(parents=True, exist_ok=True)
+    rollout = setup.run()
     np.savez(
         out / f"{stem}.npz",
         t=np.asarray(rollout.t),

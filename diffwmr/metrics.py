@@ -94,8 +94,8 @@ class Running(NamedTuple):
     fields: tuple | None = None
     settle_time: float | None = None
 
-    # The accumulator is a dict of scalars, each command channel apart: a (2,) vector
-    # carried through a batched loop is assembled by a concatenation that XLA:CPU scalarises.
+    # The accumulator is a dict of scalars, each command channel apart (the layout rule of
+    # diffwmr._xla).
 
     def init(self, reference, t0, q0):
         unknown = set(self.fields or ()) - set(Totals._fields)

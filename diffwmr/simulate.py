@@ -78,7 +78,7 @@ def _check_args(model, controller, gains, q0, reference, dt, steps, integrator, 
                 "the controller was built for"
             )
     if is_concrete(q0):
-        check_real_finite("q0", q0)
+        check_real_finite("q0", np.asarray(q0))
         q0_value = np.asarray(q0)
         if q0_value.ndim < 1 or q0_value.shape[-1] != 3:
             raise ValueError(f"q0 must have shape (3,) or (..., 3), got {q0_value.shape}")

@@ -302,7 +302,7 @@ def test_non_finite_reference_parameters_are_refused_not_simulated_to_nan():
 
 
 def test_complex_input_is_refused_naming_the_argument():
-    with pytest.raises(TypeError, match=r"q0\[0\] must be real"):
+    with pytest.raises(TypeError, match="q0 must be real"):
         _simulate(q0=[1.1 + 0.5j, 0.8, 0.0])
     gains = dw.controllers.make("linear_tracking").default_gains
     with pytest.raises(TypeError, match="gains.g must be real"):

@@ -116,3 +116,17 @@ def test_arctan2_is_finite_at_the_origin_and_unchanged_elsewhere():
     second = jax.vmap(jax.hessian(arctan2, argnums=(0, 1)))(yy, xx)
     second_ref = jax.vmap(jax.hessian(jnp.arctan2, argnums=(0, 1)))(yy, xx)
     assert np.allclose(np.asarray(second), np.asarray(second_ref), rtol=1e-13, atol=1e-13)
+
+
+def test_the_arctan_coefficients_are_the_fits_they_claim_to_be():
+    """The literals of diffwmr._kernels regenerated: Chebyshev fits of
+    ``(atan √z / √z − 1)/z = Σ_k (−z)^(k−1)/(2k+1)`` on ``[0, tan²(π/8)]``, degree 10 and 5,
+    the target summed from its series (no cancellation)."""
+    from diffwmr import _kernels
+
+    z = (np.sqrt(2.0) - 1.0) ** 2 * 0.5 * (1.0 - np.cos(np.linspace(0.0, np.pi, 2000)))
+    k = np.arange(1, 80)
+    g = ((-1.0) ** k / (2 * k + 1) * z[:, None] ** (k - 1)).sum(axis=1)
+    for degree, literal in ((10, _kernels._ATAN64), (5, _kernels._ATAN32)):
+        fit = np.polynomial.Chebyshev.fit(z, g, degree).convert(kind=np.polynomial.Polynomial)
+        np.testing.assert_allclose(literal, fit.coef, rtol=1e-9, atol=1e-12)

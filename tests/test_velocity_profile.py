@@ -266,7 +266,7 @@ def test_small_steps_converge_on_the_book_path(independent_times):
     converging at first order (the old piecewise construction gave 5.177 s at 1e-4)."""
     times = []
     for step in (1e-2, 1e-3, 1e-4):
-        p = book.example("3.17").run(step=step)
+        p = book.profile_example("3.17").run(step=step)
         assert len(p.u) == round(TWO_PI / step) + 1
         ellipse, v, k = sample_limits(p, figure_eight, 4.0, 2.0)
         assert ellipse.max() < 1.0 + 1e-9

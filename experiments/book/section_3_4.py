@@ -31,7 +31,7 @@ def main(argv=None):
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
 
-    problem = book.example("3.17")
+    problem = book.profile_example("3.17")
     profile = problem.run()
     plot_velocity_profile(
         profile, title=f"Example 3.17: {problem.title}", path=out / "example_3.17_profile.png"
