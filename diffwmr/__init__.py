@@ -35,13 +35,15 @@ __all__ = [
 __version__ = "0.1.0"
 
 # Every public submodule is reachable as an attribute (``diffwmr.book.example("3.9")``),
-# imported on first use: the Monte Carlo engine, plots and configs cost nothing until then.
+# imported on first use: the Monte Carlo engine, plots and configs cost nothing until then
+# (``diffwmr.simulate`` is the function; its module is ``import diffwmr.simulate``).
 SUBMODULES = (
     "actuators",
     "book",
     "config",
     "controllers",
     "files",
+    "identified",
     "integrators",
     "metrics",
     "models",
@@ -50,7 +52,6 @@ SUBMODULES = (
     "poles",
     "references",
     "scenarios",
-    "simulate",
     "validation",
     "velocity_profile",
 )

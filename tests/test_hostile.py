@@ -335,3 +335,57 @@ def test_vector_gains_of_a_result_reach_a_study_of_a_law_that_needs_the_sampling
     )
     gains = mc.load_gains(result, study)
     np.testing.assert_allclose(gains.R, [2e-3, 1e-3])
+
+
+# --- resume gaps --------------------------------------------------------------------------
+
+TINY = {
+    "scenarios": {"n_train": 2, "n_validation": 2},
+    "criteria": {"settle_time": 0.0},
+    "validation": {"n_scenarios": 0},
+    "tuner": {
+        "method": "pso",
+        "checkpoint_every": 1,
+        "pso": {"particles": 2, "generations": 3, "chunk": 1},
+    },
+}
+
+
+def test_a_checkpoint_exists_before_the_first_chunk_and_state_and_history_stay_together(
+    tmp_path, monkeypatch
+):
+    from tuning import loop, run
+
+    config = run.resolve(TINY)
+    # killed before the first chunk: the iteration-0 checkpoint is there to resume from
+    monkeypatch.setattr(loop.Phase, "launch", property(lambda self: _interrupt))
+    with pytest.raises(KeyboardInterrupt):
+        run.tune(config, tmp_path / "a", progress=False)
+    meta, _ = checkpoint.load(tmp_path / "a" / "checkpoint.npz", run.config_hash(config))
+    assert meta["phase"] == "pso" and meta["history"] == []
+    monkeypatch.undo()
+    # an interrupt after a chunk's state is computed but before its records are made saves
+    # the state of before that chunk together with its history, never a mismatched pair
+    real = loop.records
+    calls = []
+
+    def late(*args):
+        calls.append(1)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return real(*args)
+
+    monkeypatch.setattr(loop, "records", late)
+    with pytest.raises(KeyboardInterrupt):
+        run.tune(config, tmp_path / "b", progress=False)
+    meta, _ = checkpoint.load(tmp_path / "b" / "checkpoint.npz", run.config_hash(config))
+    assert len(meta["history"]) == 1  # the first chunk's record, with the first chunk's state
+    monkeypatch.undo()
+    resumed = run.tune(config, tmp_path / "b", resume=True, progress=False)
+    whole = run.tune(config, tmp_path / "c", progress=False)
+    assert files.dumps(resumed["history"]) == files.dumps(whole["history"])
+    assert resumed["gains"] == whole["gains"]
+
+
+def _interrupt(*args):
+    raise KeyboardInterrupt

@@ -61,3 +61,21 @@ def test_code_cites_no_file_outside_the_repository():
         if "DESIGN.md" in p.read_text() or "EQUATIONS.md" in p.read_text()
     ]
     assert not cited, cited
+
+
+def test_every_public_submodule_is_reachable_from_import_diffwmr():
+    import diffwmr
+
+    on_disk = {
+        p.stem
+        for p in (ROOT / "diffwmr").iterdir()
+        if not p.name.startswith("_") and (p.suffix == ".py" or (p / "__init__.py").exists())
+    }
+    # the command line is no library module; diffwmr.simulate is the function of that name
+    assert on_disk - {"cli", "simulate"} <= set(diffwmr.SUBMODULES), on_disk
+    assert callable(diffwmr.simulate)
+    for name in diffwmr.SUBMODULES:
+        assert getattr(diffwmr, name).__name__ == f"diffwmr.{name}"
+    assert diffwmr.book.example("3.9").name == "3.9"  # as the README writes it
+    with pytest.raises(AttributeError, match="no attribute 'bok'"):
+        diffwmr.bok  # noqa: B018

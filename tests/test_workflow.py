@@ -193,3 +193,9 @@ def test_montecarlo_compares_two_gain_sets_on_the_same_scenarios(tmp_path):
     # a second run into the same directory is refused unless forced
     code, _ = _run(["montecarlo", "--preset", "quick", "--n", "8", "--out", str(out)])
     assert code == 2
+
+
+def test_the_example_command_runs_the_planning_example_too(tmp_path):
+    code, printed = _run(["example", "3.17", "--out", str(tmp_path)])
+    assert code == 0 and "total time 6.92" in printed, printed
+    assert (tmp_path / "example_3.17.png").stat().st_size > 0
