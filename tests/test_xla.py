@@ -51,3 +51,26 @@ def test_every_core_is_refused_once_the_backend_runs(monkeypatch):
     monkeypatch.setattr(xla_bridge, "backends_are_initialized", lambda: True)
     with pytest.raises(RuntimeError, match="before JAX starts its backend"):
         _xla.use_every_core({}, cores=4)
+
+
+def test_the_one_private_jax_probe_works_on_the_installed_jax():
+    """backends_started() is the only reader of jax._src: on the installed jax it must see
+    this process's running backend (it would answer False, silently, if jax moved it)."""
+    import jax.numpy as jnp
+
+    jnp.zeros(1).block_until_ready()
+    assert _xla.backends_started() is True
+
+
+def test_the_compilation_cache_goes_to_the_user_cache_unless_opted_out(monkeypatch, tmp_path):
+    import jax
+
+    before = jax.config.jax_compilation_cache_dir
+    try:
+        path = _xla.use_compilation_cache({"XDG_CACHE_HOME": str(tmp_path)})
+        assert path == str(tmp_path / "diffwmr" / "jax")
+        assert jax.config.jax_compilation_cache_dir == path
+        assert _xla.use_compilation_cache({"DIFFWMR_COMPILATION_CACHE": "0"}) is None
+        assert _xla.use_compilation_cache({"JAX_COMPILATION_CACHE_DIR": "/x"}) is None
+    finally:
+        jax.config.update("jax_compilation_cache_dir", before)
