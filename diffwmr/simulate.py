@@ -11,7 +11,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from diffwmr import actuators
+from diffwmr import _adjoint, actuators
 from diffwmr._math import wrap_angle
 from diffwmr.controllers.base import Controller, check_gains_like
 from diffwmr.integrators import INTEGRATORS, get_integrator
@@ -144,6 +144,7 @@ def _components(derivative):
         "wrap_heading",
         "checkpoint_every",
         "accumulate",
+        "adjoint",
     ),
 )
 def _rollout(
@@ -165,6 +166,7 @@ def _rollout(
     wrap_heading,
     checkpoint_every,
     accumulate,
+    adjoint,
 ):
     integrate = INTEGRATORS[integrator]
     q0 = jnp.asarray(q0, dtype=jnp.result_type(float))
@@ -181,16 +183,17 @@ def _rollout(
         acc0 = accumulate.init(reference, jnp.zeros((), dtype), q0)
         carry0 += (acc0, (zeros2[0], zeros2[1]))
 
-    def accumulated(acc, k, pose, u):
+    def accumulated(acc, reference, dt, k, pose, u):
         """The accumulator after step ``k`` (``pose = q[k+1]``, ``u = u[k]`` as scalars)."""
         t_next = (k + 1).astype(dtype) * dt
         return accumulate.update(acc, reference, k, t_next, jnp.stack(pose), jnp.stack(u))
 
-    def body(carry, k):
+    def body(params, carry, k):
+        model, controller_model, gains, reference, actuator, noise, key, dt = params
         pose, ctrl_state, act_state = carry[:3]
         if accumulate is not None:
             acc, u_prev = carry[3:]
-            updated = accumulated(acc, k - 1, pose, u_prev)
+            updated = accumulated(acc, reference, dt, k - 1, pose, u_prev)
             acc = jax.tree_util.tree_map(lambda a, b: jnp.where(k > 0, a, b), updated, acc)
         q = jnp.stack(pose)
         t = k.astype(dtype) * dt
@@ -221,39 +224,17 @@ def _rollout(
             return (pose, ctrl_state, act_state), (pose, u)
         return (pose, ctrl_state, act_state, acc, (u[0], u[1])), None
 
-    carry, outputs = _scan(body, carry0, steps, checkpoint_every)
+    params = (model, controller_model, gains, reference, actuator, noise, key, dt)
+    carry, outputs = _adjoint.scan(
+        body, params, carry0, steps, adjoint=adjoint, block=checkpoint_every
+    )
     if accumulate is not None:
         pose, acc, u_last = carry[0], carry[3], carry[4]
-        acc = accumulated(acc, jnp.asarray(steps - 1), pose, u_last)
+        acc = accumulated(acc, reference, dt, jnp.asarray(steps - 1), pose, u_last)
         return Summary(jnp.stack(pose), accumulate.result(acc, dt))
     poses, us = outputs
     t = jnp.arange(steps + 1, dtype=dtype) * dt
     return Rollout(t, jnp.concatenate([q0[None], jnp.stack(poses, axis=-1)]), us)
-
-
-def _scan(body, carry, steps, block):
-    """``lax.scan`` of ``body`` over ``k = 0 … steps−1``: the final carry and the stacked
-    outputs.
-
-    With ``block`` set, the steps run as an outer scan over blocks of ``block`` steps whose
-    inner scans are rematerialised (``jax.checkpoint``): reverse-mode memory falls from
-    O(steps) step residuals to O(steps/block) carries plus O(block) residuals.
-    """
-    if block is None or block >= steps:
-        return jax.lax.scan(body, carry, jnp.arange(steps))
-    n_blocks, tail = divmod(steps, block)
-
-    @jax.checkpoint
-    def run_block(carry, ks):
-        return jax.lax.scan(body, carry, ks)
-
-    ks = jnp.arange(n_blocks * block).reshape(n_blocks, block)
-    carry, ys = jax.lax.scan(run_block, carry, ks)
-    ys = jax.tree_util.tree_map(lambda y: y.reshape(n_blocks * block, *y.shape[2:]), ys)
-    if tail:
-        carry, ys_tail = jax.lax.scan(body, carry, jnp.arange(n_blocks * block, steps))
-        ys = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b]), ys, ys_tail)
-    return carry, ys
 
 
 def simulate(
@@ -273,6 +254,7 @@ def simulate(
     wrap_heading=True,
     checkpoint_every=None,
     accumulate=None,
+    adjoint="autodiff",
 ):
     """Simulate one robot under one controller (book: Euler at ``Ts``, heading wrapped).
 
@@ -298,6 +280,12 @@ def simulate(
         wrap_heading: wrap the robot's heading to ``[-π, π)`` after every step.
         checkpoint_every: if set, rematerialise the rollout in blocks of this many steps
             for reverse-mode gradients of long horizons (memory O(steps/block + block)).
+        adjoint: how reverse mode (``jax.grad``, ``jax.vjp``) differentiates the rollout.
+            ``"autodiff"`` (default): JAX's own adjoint of the scan; forward mode
+            (``jax.jvp``, ``jacfwd``) works too. ``"recompute"``: a custom adjoint, a reverse
+            scan that recomputes each step from its stored carry and applies its vjp — the
+            same gradient, several times cheaper, memory O(steps × carry); forward mode
+            raises (it is a ``jax.custom_vjp``).
         accumulate: if set, reduce the run inside the scan instead of keeping its trajectory
             (for costs and metrics of large batches: storing ``(steps, batch)`` trajectories
             costs more than computing them). A hashable object (it is static under ``jit``)
@@ -321,6 +309,8 @@ def simulate(
         raise ValueError(
             f"checkpoint_every must be None or a positive integer, got {checkpoint_every!r}"
         )
+    if adjoint not in _adjoint.ADJOINTS:
+        raise ValueError(f"adjoint must be one of {_adjoint.ADJOINTS}, got {adjoint!r}")
     if accumulate is not None:
         if not all(callable(getattr(accumulate, m, None)) for m in ("init", "update", "result")):
             raise TypeError(
@@ -350,6 +340,7 @@ def simulate(
         wrap_heading=bool(wrap_heading),
         checkpoint_every=None if checkpoint_every is None else int(checkpoint_every),
         accumulate=accumulate,
+        adjoint=adjoint,
     )
     q0 = jnp.asarray(q0)
     batch_dims = q0.ndim - 1
