@@ -1,4 +1,6 @@
-"""Singular points stay finite in value AND gradient (issue 9), under ``jax.debug_nans``.
+"""Singular points stay finite in value AND gradient (issue 9), under ``jax.debug_nans``,
+with both reverse-mode adjoints of ``simulate`` (issue 14: the plain scan's and the
+recomputing custom one, which must agree).
 
 The robot exactly on its goal (``D = 0``), at standstill (``v = 0``: feedback linearisation,
 the Ackermann conversion), zero heading error (``sin e/e``), the error exactly abeam
@@ -21,6 +23,15 @@ from diffwmr.references import Pose, Trajectory, Waypoints
 from tests.laws import FIRST, NOT_DIFFERENTIABLE, POINTS, TS
 
 STEPS = 25
+ADJOINTS = ("autodiff", "recompute")
+
+
+def _assert_same(grads, name):
+    """The adjoints' gradients agree (to rounding)."""
+    first, *others = [jax.tree_util.tree_leaves(g) for g in grads]
+    for other in others:
+        for a, b in zip(first, other):
+            np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-9, err_msg=name)
 
 
 def _float_leaves(gains):
@@ -36,17 +47,24 @@ def assert_finite(name, model, ctrl, gains, q0, reference, steps=STEPS, grad=Tru
     q0 = jnp.asarray(q0, float)
     gains = jax.tree_util.tree_map(lambda x: jnp.asarray(x, float), gains)
 
-    def cost(gains, q0):
-        r = dw.simulate(model, ctrl, gains, q0, reference, dt=TS, steps=steps)
+    def cost(gains, q0, adjoint="autodiff"):
+        r = dw.simulate(model, ctrl, gains, q0, reference, dt=TS, steps=steps, adjoint=adjoint)
         return jnp.sum(r.q[:, :2] ** 2) + jnp.sum(jnp.cos(r.q[:, 2])) + jnp.sum(r.u**2), r
+
+    def gradients(gains, q0):
+        return [
+            jax.value_and_grad(cost, (0, 1), has_aux=True)(gains, q0, adjoint)
+            for adjoint in ADJOINTS
+        ]
 
     with jax.debug_nans(True):
         if grad and name not in NOT_DIFFERENTIABLE:
-            (_, r), (g_gains, g_q0) = jax.jit(jax.value_and_grad(cost, (0, 1), has_aux=True))(
-                gains, q0
-            )
-            assert all(np.all(np.isfinite(g)) for g in _float_leaves(g_gains)), name
-            assert np.all(np.isfinite(g_q0)), name
+            results = jax.jit(gradients)(gains, q0)
+            for _, (g_gains, g_q0) in results:
+                assert all(np.all(np.isfinite(g)) for g in _float_leaves(g_gains)), name
+                assert np.all(np.isfinite(g_q0)), name
+            _assert_same([g for _, g in results], name)
+            r = results[0][0][1]
         else:
             r = jax.jit(cost)(gains, q0)[1]
     assert np.all(np.isfinite(r.q)) and np.all(np.isfinite(r.u)), name
@@ -94,7 +112,7 @@ def test_a_repeated_waypoint_has_finite_gradients():
     points = jnp.asarray(((0.0, 0.0), (1.0, 0.0), (1.0, 0.0), (1.0, 1.0)))
     ctrl = make("line_segments")
 
-    def cost(points):
+    def cost(points, adjoint):
         r = dw.simulate(
             DiffDrive(),
             ctrl,
@@ -103,12 +121,14 @@ def test_a_repeated_waypoint_has_finite_gradients():
             Waypoints(points),
             dt=TS,
             steps=80,
+            adjoint=adjoint,
         )
         return jnp.sum(r.q[:, :2] ** 2)
 
     with jax.debug_nans(True):
-        g = jax.jit(jax.grad(cost))(points)
-    assert np.all(np.isfinite(g))
+        grads = jax.jit(lambda p: [jax.grad(cost)(p, a) for a in ADJOINTS])(points)
+    assert all(np.all(np.isfinite(g)) for g in grads)
+    _assert_same(grads, "repeated waypoint")
     # The zero-length segment is passed at once: the robot goes on up the last segment.
     r = dw.simulate(
         DiffDrive(), ctrl, ctrl.default_gains, (0.5, 0.2, 0.0), Waypoints(points), dt=TS, steps=300
@@ -182,8 +202,8 @@ def test_constant_turn_across_pi_is_continuous_and_matches_the_closed_form(fd):
     ctrl = make("constant")
     q0 = jnp.array([0.0, 0.0, math.pi - 0.2])
 
-    def run(gains):
-        return dw.simulate(DiffDrive(), ctrl, gains, q0, Pose(), dt=TS, steps=40)
+    def run(gains, adjoint="autodiff"):
+        return dw.simulate(DiffDrive(), ctrl, gains, q0, Pose(), dt=TS, steps=40, adjoint=adjoint)
 
     gains = ctrl.default_gains._replace(v=jnp.asarray(0.3), omega=jnp.asarray(0.5))
     r = run(gains)
@@ -192,14 +212,15 @@ def test_constant_turn_across_pi_is_continuous_and_matches_the_closed_form(fd):
     np.testing.assert_allclose(steps, 0.5 * TS, atol=1e-12)
     np.testing.assert_allclose(np.hypot(*np.diff(r.q[:, :2], axis=0).T), 0.3 * TS, atol=1e-12)
 
-    def cost(gains):
-        q = run(gains).q
+    def cost(gains, adjoint="autodiff"):
+        q = run(gains, adjoint).q
         return jnp.sum(q[:, 0] ** 2 + q[:, 1]) + jnp.sum(jnp.sin(q[:, 2]))
 
-    with jax.debug_nans(True):
-        g = jax.grad(cost)(gains)
     g_fd = fd(cost, gains)
-    np.testing.assert_allclose(np.array(g), np.array(g_fd), rtol=1e-6, atol=1e-8)
+    for adjoint in ADJOINTS:
+        with jax.debug_nans(True):
+            g = jax.grad(cost)(gains, adjoint)
+        np.testing.assert_allclose(np.array(g), np.array(g_fd), rtol=1e-6, atol=1e-8)
 
 
 def test_pose_law_driving_across_pi_has_gradients_equal_to_finite_differences(fd):
@@ -208,20 +229,22 @@ def test_pose_law_driving_across_pi_has_gradients_equal_to_finite_differences(fd
     goal = Pose(-2.0, -0.5, 0.0)
     q0 = jnp.array([0.0, 0.0, math.pi - 0.3])
 
-    def run(k):
+    def run(k, adjoint="autodiff"):
         gains = ctrl.default_gains._replace(K1=k[0], K2=k[1])
-        return dw.simulate(DiffDrive(), ctrl, gains, q0, goal, dt=TS, steps=60).q
+        return dw.simulate(DiffDrive(), ctrl, gains, q0, goal, dt=TS, steps=60, adjoint=adjoint).q
 
-    def cost(k):
-        q = run(k)
+    def cost(k, adjoint="autodiff"):
+        q = run(k, adjoint)
         return jnp.sum((q[:, 0] + 2.0) ** 2 + (q[:, 1] + 0.5) ** 2)
 
     k = jnp.array([2.0, 0.5])
     q = run(k)
     assert np.any(q[:, 2] < 0) and np.any(q[:, 2] > 2.5)  # it crossed ±π
-    with jax.debug_nans(True):
-        g = jax.grad(cost)(k)
-    np.testing.assert_allclose(g, fd(cost, k), rtol=1e-5)
+    g_fd = fd(cost, k)
+    for adjoint in ADJOINTS:
+        with jax.debug_nans(True):
+            g = jax.grad(cost)(k, adjoint)
+        np.testing.assert_allclose(g, g_fd, rtol=1e-5)
 
 
 # --- tracking: headings across ±π, zero error, a reference that stops or stands still ---------
@@ -275,22 +298,31 @@ def test_tracking_law_across_pi_on_the_reference_and_when_the_reference_stops(sc
         jax.tree_util.tree_map(lambda x: jnp.asarray(x, float), ctrl.default_gains),
     )
 
-    def rollouts(gains, starts):
+    def rollouts(gains, starts, adjoint):
         one = lambda p, q0: dw.simulate(
-            model, ctrl, gains, q0, Trajectory(_arc, p), dt=TS, steps=STEPS_TRACK
+            model, ctrl, gains, q0, Trajectory(_arc, p), dt=TS, steps=STEPS_TRACK, adjoint=adjoint
         )
         return jax.vmap(one)(params, starts)
 
-    def cost(gains, starts):
-        r = rollouts(gains, starts)
+    def cost(gains, starts, adjoint="autodiff"):
+        r = rollouts(gains, starts, adjoint)
         return jnp.sum(r.q[..., :2] ** 2) + jnp.sum(jnp.cos(r.q[..., 2])) + jnp.sum(r.u**2), r
+
+    def gradients(gains, starts):
+        return [
+            jax.value_and_grad(cost, (0, 1), has_aux=True)(gains, starts, adjoint)
+            for adjoint in ADJOINTS
+        ]
 
     with jax.debug_nans(True):
         if scene.name in NOT_DIFFERENTIABLE:
             r = jax.jit(cost)(gains, starts)[1]
         else:
-            (_, r), grads = jax.jit(jax.value_and_grad(cost, (0, 1), has_aux=True))(gains, starts)
+            results = jax.jit(gradients)(gains, starts)
+            grads = [g for _, g in results]
             assert all(np.all(np.isfinite(g)) for g in jax.tree_util.tree_leaves(grads))
+            _assert_same(grads, scene.label)
+            r = results[0][0][1]
     assert np.all(np.isfinite(r.q)) and np.all(np.isfinite(r.u)), scene.label
     heading = np.asarray(r.q[0, :, 2])
     assert np.any(heading < 0) and np.any(heading > 3.0)  # it crossed ±π

@@ -1,6 +1,7 @@
-"""Rollout benchmarks (issue 8): forward speed, gradient cost, long-horizon memory, compile
-time and the fraction of the machine's peak, for the book's Example 3.9 law (linear tracking
-on the figure eight), float32.
+"""Rollout benchmarks (issues 8, 14): forward speed, gradient cost (both reverse-mode
+adjoints of ``simulate``), backward-pass memory, compile time and the fraction of the
+machine's peak, for the book's Example 3.9 law (linear tracking on the figure eight),
+float32 (the adjoint table also in float64).
 
 Every speed is reported as a ratio against a baseline run in this same process: the same law
 NumPy-vectorised over the batch, and a plain-Python loop. Run:
@@ -182,13 +183,64 @@ def bench_gradient(n):
     cost = tracking_cost()
     forward = jax.jit(cost)
     reverse = jax.jit(jax.value_and_grad(cost))
+    recompute = jax.jit(jax.value_and_grad(tracking_cost(adjoint="recompute")))
     fwd_mode = jax.jit(jax.jacfwd(cost))
-    for f in (forward, reverse, fwd_mode):
-        jax.block_until_ready(f(gains, q0))
-    t_f = _best_time(lambda: forward(gains, q0))
-    t_r = _best_time(lambda: reverse(gains, q0))
-    t_fm = _best_time(lambda: fwd_mode(gains, q0))
-    return t_f, t_r, t_fm
+    fns = (forward, reverse, recompute, fwd_mode)
+    return _interleaved(fns, gains, q0)
+
+
+def _interleaved(fns, *args, rounds=5):
+    """Best time of each of ``fns(*args)`` (compiled first), run in turn ``rounds`` times so
+    that a load on the shared machine hits them alike."""
+    for f in fns:
+        jax.block_until_ready(f(*args))
+    best = [math.inf] * len(fns)
+    for _ in range(rounds):
+        for i, f in enumerate(fns):
+            start = time.perf_counter()
+            jax.block_until_ready(f(*args))
+            best[i] = min(best[i], time.perf_counter() - start)
+    return best
+
+
+def rollout_loss(steps, adjoint):
+    """A loss of the whole trajectory: mean squared position and command over the batch."""
+    ctrl, _ = law()
+
+    def loss(gains, q0):
+        r = dw.simulate(dw.DiffDrive(), ctrl, gains, q0, FigureEight(), dt=DT, steps=steps,
+                        adjoint=adjoint)  # fmt: skip
+        return jnp.mean(r.q[..., :2] ** 2) + jnp.mean(r.u**2)
+
+    return loss
+
+
+def bench_adjoint(dtype, n, steps, loss):
+    """Seconds of the forward pass and of value_and_grad (gains) with each adjoint, for the
+    loss of the whole ``Rollout`` or of the accumulated position ISE (``"totals"``)."""
+    with jax.enable_x64(dtype == "float64"):
+        _, gains = law()
+        gains = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), gains)
+        q0 = jnp.asarray(starts(n), dtype)
+        make = rollout_loss if loss == "Rollout" else (lambda s, a: tracking_cost(s, adjoint=a))
+        fns = [jax.jit(make(steps, "autodiff"))]
+        fns += [jax.jit(jax.value_and_grad(make(steps, a))) for a in ("autodiff", "recompute")]
+        return _interleaved(fns, gains, q0, rounds=2 if n * steps > 10**7 else 5)
+
+
+def backward_memory(n, steps_list):
+    """XLA's temporary + output bytes of value_and_grad of the accumulated cost, per
+    scenario-step, for each adjoint and ``checkpoint_every=100``."""
+    _, gains = law()
+    q0 = jnp.asarray(starts(n))
+    rows = []
+    for steps in steps_list:
+        row = [steps]
+        for adjoint, block in (("autodiff", None), ("recompute", None), ("recompute", 100)):
+            cost = tracking_cost(steps, adjoint=adjoint, checkpoint_every=block)
+            row.append(compiled_memory(jax.value_and_grad(cost), gains, q0))
+        rows.append(row)
+    return rows
 
 
 def compiled_memory(fn, *args):
@@ -258,6 +310,47 @@ def peak_flops():
     return cores * ghz * 1e9 * lanes * 2 * 2, cores, ghz, lanes
 
 
+def adjoint_table(quick):
+    """The issue-14 table: value_and_grad / forward for both adjoints, and the memory."""
+    batches = (1, 256) if quick else (1, 1024, 65536)
+    steps = 200 if quick else STEPS
+    big_rollout_steps = 100  # the whole trajectory of 65536 starts: 2.6 GB a 1000 steps
+    lines = [
+        f"Reverse mode (issue 14): value_and_grad with respect to the 2 gains over the forward "
+        f"pass of the same loss, {steps} steps. *Rollout*: mean squared position and command "
+        "of the whole trajectory; *totals*: mean position ISE accumulated in the scan. "
+        f"Rows of {batches[-1]} starts with the whole Rollout run {big_rollout_steps} steps "
+        "(the trajectory alone is 1.3 GB in float32 at 1000).",
+        "",
+        "| dtype | batch | loss | steps | forward (s) | autodiff × fwd | recompute × fwd |",
+        "|---|---:|---|---:|---:|---:|---:|",
+    ]
+    for dtype in ("float32", "float64"):
+        for n in batches:
+            for loss in ("Rollout", "totals"):
+                k = big_rollout_steps if loss == "Rollout" and n > 4096 else steps
+                t_f, t_a, t_r = bench_adjoint(dtype, n, k, loss)
+                lines.append(
+                    f"| {dtype} | {n} | {loss} | {k} | {t_f:.4f} | {t_a / t_f:.2f} "
+                    f"| {t_r / t_f:.2f} |"
+                )
+                print(lines[-1], flush=True)
+    n_mem = 256 if quick else 1024
+    steps_list = (500, 1000) if quick else (1000, 2000, 4000)
+    lines += [
+        "",
+        f"Backward-pass memory (XLA memory analysis: temporaries + outputs of value_and_grad "
+        f"of the accumulated cost, {n_mem} starts, float32), bytes per scenario-step:",
+        "",
+        "| steps | autodiff | recompute | recompute, checkpoint_every=100 |",
+        "|---:|---:|---:|---:|",
+    ]
+    for steps_m, *mem in backward_memory(n_mem, steps_list):
+        per = [m / (n_mem * steps_m) for m in mem]
+        lines.append(f"| {steps_m} | {per[0]:.1f} | {per[1]:.1f} | {per[2]:.2f} |")
+    return lines + [""]
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="small batches (smoke test)")
@@ -296,13 +389,15 @@ def main(argv=None):
         "",
     ]
 
-    t_f, t_r, t_fm = bench_gradient(grad_batch)
+    t_f, t_r, t_rc, t_fm = bench_gradient(grad_batch)
     lines += [
         f"Gradient ({grad_batch} scenarios × {STEPS} steps, 2 gains): forward {t_f:.3f} s, "
-        f"value_and_grad (reverse) {t_r:.3f} s = {t_r / t_f:.2f}× forward, "
+        f"value_and_grad (reverse, `adjoint='autodiff'`) {t_r:.3f} s = {t_r / t_f:.2f}× "
+        f"forward, (`adjoint='recompute'`) {t_rc:.3f} s = {t_rc / t_f:.2f}× forward, "
         f"jacfwd (forward mode) {t_fm:.3f} s = {t_fm / t_f:.2f}× forward.",
         "",
     ]
+    lines += adjoint_table(args.quick)
 
     mem_plain, mem_blocked, t_long = bench_long_horizon(long_n, long_steps, block=100)
     lines += [
