@@ -280,20 +280,15 @@ def simulate(
         wrap_heading: wrap the robot's heading to ``[-π, π)`` after every step.
         checkpoint_every: if set, rematerialise the rollout in blocks of this many steps
             for reverse-mode gradients of long horizons (memory O(steps/block + block)).
-        adjoint: how reverse mode (``jax.grad``, ``jax.vjp``) differentiates the rollout.
-            ``"autodiff"`` (default): JAX's own adjoint of the scan; forward mode
-            (``jax.jvp``, ``jacfwd``) works too. ``"recompute"``: a custom adjoint, a reverse
-            scan that recomputes each step from its stored carry and applies its vjp — the
-            same gradient, several times cheaper, memory O(steps × carry); forward mode
-            raises (it is a ``jax.custom_vjp``).
-        accumulate: if set, reduce the run inside the scan instead of keeping its trajectory
-            (for costs and metrics of large batches: storing ``(steps, batch)`` trajectories
-            costs more than computing them). A hashable object (it is static under ``jit``)
-            with ``init(reference, t0, q0) -> acc``, ``update(acc, reference, k, t, q, u) ->
-            acc`` — called after step ``k`` with ``t = t[k+1]``, ``q = q[k+1]`` (the true
-            pose) and ``u = u[k]`` — and ``result(acc, dt) -> value``. See
-            :class:`diffwmr.metrics.Running`, :class:`diffwmr.metrics.RunningMetrics` and
-            :func:`tuning.objectives.cost_accumulator`.
+        adjoint: how reverse mode (``jax.grad``, ``jax.vjp``) differentiates the rollout;
+            both give the same gradient (to rounding). ``"autodiff"`` (default): JAX's own
+            adjoint of the scan, which stores every intermediate of every step; forward mode
+            (``jax.jvp``, ``jacfwd``, the tuner's ``gradient="auto"``) works too.
+            ``"recompute"``: a custom adjoint (``jax.custom_vjp``) that stores only each
+            step's carry and runs its own reverse scan, recomputing each step and applying
+            its vjp: ≈ 6× less memory, faster on accumulated costs of large batches
+            (experiments/bench/rollout.md); forward mode through it raises a ``TypeError``.
+            With ``checkpoint_every`` it stores the carry once a block.
 
     Returns:
         :class:`Rollout` with ``t`` (steps+1,), ``q`` (steps+1, 3), ``u`` (steps, 2); batched
