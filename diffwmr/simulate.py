@@ -289,6 +289,8 @@ def simulate(
             its vjp: ≈ 6× less memory, faster on accumulated costs of large batches
             (experiments/bench/rollout.md); forward mode through it raises a ``TypeError``.
             With ``checkpoint_every`` it stores the carry once a block.
+            (``"autodiff"`` with ``checkpoint_every=1`` stores the same carries and keeps
+            forward mode.)
 
     Returns:
         :class:`Rollout` with ``t`` (steps+1,), ``q`` (steps+1, 3), ``u`` (steps, 2); batched
