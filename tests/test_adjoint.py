@@ -23,9 +23,10 @@ H = 1e-6  # central finite-difference step along a unit direction
 # derivative is exact (reverse = forward mode) but not the limit of differences.
 NOT_DIFFERENCEABLE = ("3.14", "3.15")
 # Every kind of argument in the default suite: a pose law (3.3), waypoints as the reference's
-# parameters (3.6), a car (3.7), trajectory tracking (3.9); all examples with ``-m slow``
-# (each compiles its own law: ≈ 4–30 s apiece on 2 cores).
-FAST = ("3.3", "3.6", "3.7", "3.9")
+# parameters (3.6), a car (3.7), and trajectory tracking (3.9, in the tests of totals and
+# blocks below); all examples with ``-m slow`` (each compiles its own law: ≈ 4–30 s apiece
+# on 2 cores).
+FAST = ("3.3", "3.6", "3.7")
 
 
 def setups():
@@ -200,3 +201,28 @@ def test_forward_mode_through_the_custom_adjoint_is_refused_and_bad_adjoints_too
         jax.jvp(lambda z: final_x(z, "recompute"), (0.9,), (1.0,))
     with pytest.raises(ValueError, match="adjoint must be one of"):
         final_x(0.9, "backsolve")
+
+
+def test_noise_delay_and_saturation_through_the_custom_adjoint():
+    """Integer and key leaves (a delay queue, a PRNG key) and clipped commands: the custom
+    adjoint equals the plain one."""
+    ctrl = make("linear_tracking")
+    noise = dw.Noise(
+        measurement=jnp.array([0.01, 0.01, 0.02]),
+        slip=jnp.array([0.05, 0.05]),
+        process=jnp.array([0.01, 0.01, 0.01]),
+    )
+    actuator = Actuator(delay=2, u_max=jnp.array([0.5, 2.0]))
+    q0 = jnp.array([[1.1, 0.8, 0.1], [1.0, 0.7, 0.0]])
+
+    def loss(gains, adjoint):
+        r = dw.simulate(dw.DiffDrive(), ctrl, gains, q0, FigureEight(), dt=0.033, steps=HORIZON,
+                        noise=noise, key=jax.random.key(3), actuator=actuator,
+                        adjoint=adjoint)  # fmt: skip
+        return jnp.sum(r.q**2) + jnp.sum(r.u**2)
+
+    grads = jax.jit(lambda g: [jax.grad(loss)(g, a) for a in ("recompute", "autodiff")])(
+        ctrl.default_gains
+    )
+    np.testing.assert_allclose(np.array(grads[0]), np.array(grads[1]), rtol=1e-10)
+    assert np.all(np.array(grads[0]) != 0)
