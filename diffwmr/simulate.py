@@ -162,9 +162,8 @@ def _rollout(
     q0 = jnp.asarray(q0, dtype=jnp.result_type(float))
     dtype = q0.dtype
     zeros2 = jnp.zeros(2, dtype)
-    # The pose travels through the scan and the integrator as three scalars, not a (3,)
-    # vector: XLA then fuses a step into one multi-output loop instead of a concatenation that
-    # re-evaluates the shared work (sin φ, cos φ, the tracking error …) once per component.
+    # The pose travels through the scan and the integrator as three scalars (the layout rule
+    # of diffwmr._xla): a step stays one multi-output loop.
     carry0 = (tuple(q0), init(gains, q0, reference), actuators.init(actuator, zeros2))
     if accumulate is not None:
         # The update of step k runs at the start of step k+1, on the carried q[k+1] and u[k]:
