@@ -4,15 +4,19 @@ Every file of a results directory (``result.json``, ``summary.json``, ``metrics.
 checkpoints, plots) is written by :func:`write_atomic`: a unique temporary file in the same
 directory (created exclusively, never through a link), synced, renamed over the target, and
 the directory synced — a reader, a resumed run or a power cut sees the old file or the new
-one, never a torn one, and two runs never share a temporary file.
+one, never a torn one, and two runs never share a temporary file. :func:`lock` keeps two runs
+out of one directory.
 """
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import io
 import json
 import math
 import os
+import socket
 import tempfile
 from pathlib import Path
 
@@ -115,3 +119,54 @@ def _finite_or_null(value):
 def write_json(path, value):
     """Write ``value`` as strict JSON (:func:`dumps`) to ``path`` atomically."""
     write_atomic(path, dumps(value))
+
+
+LOCK = ".lock"  # the lock file of a results directory (see :func:`lock`)
+
+
+@contextlib.contextmanager
+def lock(directory):
+    """Hold ``directory/.lock`` while a run writes into ``directory``; refuse a live one.
+
+    The lock is an exclusive ``flock`` on the file, which holds the holder's PID and host for
+    the message. The kernel drops the lock when its holder dies, however it dies (SIGKILL
+    included): a lock file left by a dead process is stale and is taken over.
+
+    Raises:
+        OSError: naming the PID and host of the run that holds the lock.
+    """
+    path = Path(directory) / LOCK
+    while True:
+        fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = _holder(fd)
+            os.close(fd)
+            raise OSError(
+                f"{directory} is in use by another run ({holder}, lock {path}); wait for it "
+                "to finish or choose another --out"
+            ) from None
+        # the holder before us may have removed the file between our open and our flock
+        try:
+            same = os.stat(path, follow_symlinks=False).st_ino == os.fstat(fd).st_ino
+        except FileNotFoundError:
+            same = False
+        if same:
+            break
+        os.close(fd)
+    try:
+        os.ftruncate(fd, 0)
+        os.write(fd, json.dumps({"pid": os.getpid(), "host": socket.gethostname()}).encode())
+        yield path
+    finally:
+        path.unlink(missing_ok=True)  # before the close: nobody locks a file being removed
+        os.close(fd)
+
+
+def _holder(fd):
+    try:
+        info = json.loads(os.pread(fd, 4096, 0).decode())
+        return f"PID {int(info['pid'])} on {str(info['host'])[:100]}"
+    except (ValueError, KeyError, TypeError, UnicodeDecodeError):
+        return "a process that has not written its PID yet"

@@ -42,6 +42,7 @@ from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from diffwmr.metrics import Criteria, RunningMetrics, ScenarioMetrics
+from diffwmr.montecarlo import resume
 from diffwmr.scenarios import ScenarioSpec, check, sample_one, scenario_sharding, simulate_scenario
 from diffwmr.validation import check_memory, check_option_int, gains_from
 
@@ -137,7 +138,7 @@ class Study:
         self.criteria = _criteria_for(criteria, spec, setup)
         self.criteria.check(setup.steps * setup.dt)
         sharding = scenario_sharding(devices)
-        n_dev = sharding.mesh.devices.size
+        n_dev = self.n_devices = sharding.mesh.devices.size
         # equal chunks (little padding in the last), each a multiple of the device count
         per_chunk = math.ceil(self.n / math.ceil(self.n / chunk_size))
         self.chunk = n_dev * math.ceil(per_chunk / n_dev)
@@ -158,16 +159,33 @@ class Study:
             gains,
         )
 
-    def __call__(self, gains=None, progress=False):
+    def __call__(self, gains=None, progress=False, checkpoint=None, identity=None):
+        """The :class:`Result` of the study with ``gains`` (default: the set-up's).
+
+        Args:
+            progress: show a tqdm bar (scenarios/s and the time left), on process 0.
+            checkpoint: a directory to save every finished chunk in and to resume from: the
+                chunks it holds are read back, the others simulated
+                (:mod:`diffwmr.montecarlo.resume`); the result is bit for bit that of an
+                uninterrupted study. A checkpoint of another study is refused (ValueError).
+            identity: JSON-able data that tells this study apart where the set-up's text
+                does not (the CLI gives the resolved config); part of the fingerprint.
+        """
         from tqdm.auto import tqdm
 
         gains = self.gains(gains)
-        out = {f: np.empty(self.n) for f in METRICS}
-        out["success"] = np.empty(self.n, bool)
-        out["diverged"] = np.empty(self.n, bool)
-        starts = range(0, self.n, self.chunk)
+        writer = None
+        if checkpoint is None:
+            done, out = resume.empty(self.n, self.chunk)
+        else:
+            digest = resume.fingerprint(self, gains, identity)
+            store = resume.Checkpoint(checkpoint, digest, self.n, self.chunk)
+            done, out = resume.load_everywhere(store)
+            writer = store if jax.process_index() == 0 else None
+        sizes = [min(self.chunk, self.n - k * self.chunk) for k in range(done.size)]
         bar = tqdm(
             total=self.n,
+            initial=sum(s for s, d in zip(sizes, done) if d),
             unit="scenario",
             unit_scale=True,
             disable=not progress or jax.process_index() != 0,
@@ -176,14 +194,16 @@ class Study:
         tic = time.perf_counter()
         seed = jnp.asarray(self.seed, jnp.uint32)
         pending = None
-        for start in [*starts, None]:
-            launched = None if start is None else (start, self.fn(gains, seed, start))
+        for index in [*np.flatnonzero(~done).tolist(), None]:
+            launched = None if index is None else (index, self.fn(gains, seed, index * self.chunk))
             if pending is not None:
-                first, metrics = pending
-                count = min(self.chunk, self.n - first)
+                k, metrics = pending
+                chunk = slice(k * self.chunk, k * self.chunk + sizes[k])
                 for f, values in zip(ScenarioMetrics._fields, jax.device_get(metrics)):
-                    out[f][first : first + count] = values[:count]
-                bar.update(count)
+                    out[f][chunk] = values[: sizes[k]]
+                if writer is not None:
+                    writer.save(k, {f: out[f][chunk] for f in ScenarioMetrics._fields})
+                bar.update(sizes[k])
             pending = launched
         bar.close()
         return Result(
@@ -196,7 +216,6 @@ class Study:
             seconds=time.perf_counter() - tic,
         )
 
-
 def run(
     setup,
     spec=None,
@@ -208,6 +227,7 @@ def run(
     chunk_size=8192,
     devices=None,
     progress=False,
+    checkpoint=None,
 ):
     """Run a Monte Carlo study of ``setup`` under the scenario distribution ``spec``.
 
@@ -226,12 +246,12 @@ def run(
             equal chunks of at most this size.
         devices: the devices to shard over (default: ``jax.devices()``, every host's).
         progress: show a tqdm progress bar.
+        checkpoint: a directory to save every chunk in and resume from (see
+            :meth:`Study.__call__`).
     Returns:
         :class:`Result`.
     """
-    return Study(setup, spec, n, seed, criteria, chunk_size, devices)(gains, progress)
-
-
+    return Study(setup, spec, n, seed, criteria, chunk_size, devices)(gains, progress, checkpoint)
 
 
 def rollouts(setup, spec, indices, gains=None, seed=0):

@@ -1,0 +1,207 @@
+"""Checkpoints of a Monte Carlo study: every finished chunk saved, a study resumed from them.
+
+A checkpoint is a directory: ``study.json`` (the format, the study's fingerprint and what it
+was computed from) and one ``chunk_NNNNNNNN.npz`` per finished chunk (its
+:class:`~diffwmr.metrics.ScenarioMetrics` arrays and a JSON ``meta`` entry naming the
+fingerprint, the chunk's index and its size), each written atomically
+(:func:`diffwmr.files.write_atomic`). A study resumed from it reads the saved chunks back as
+they were computed and simulates only the others, so it returns bit for bit the
+:class:`~diffwmr.montecarlo.Result` of an uninterrupted one.
+
+The fingerprint (:func:`fingerprint`) is a SHA-256 of everything the numbers depend on:
+diffwmr's version, the caller's ``identity`` (the CLI passes the resolved config), the set-up
+and scenario distribution as far as their text shows, ``n``, seed, chunk size, device count,
+criteria, gains and the float precision. A checkpoint of another study, of an unknown format
+or that does not read back as written is refused with a ValueError, never restarted or merged.
+
+In a run of several processes (:mod:`diffwmr.distributed`) process 0 reads and writes the
+checkpoint and broadcasts what it read; a chunk is saved after the all-gather that every
+process took part in, so a resumed run continues from the last chunk all of them completed.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import re
+import zipfile
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from diffwmr.files import dumps, plain, write_atomic
+from diffwmr.metrics import ScenarioMetrics
+
+FORMAT = 1  # the checkpoint format version
+STUDY = "study.json"
+_CHUNK = re.compile(r"chunk_([0-9]{8})\.npz")
+_ENTRIES = {"meta.npy", *(f"{f}.npy" for f in ScenarioMetrics._fields)}
+
+
+def fingerprint(study, gains, identity=None):
+    """The SHA-256 (hex) of what the results of ``study`` (a :class:`Study`) with ``gains``
+    depend on; ``identity``: JSON-able data the set-up's text does not show (a config)."""
+    from diffwmr import __version__
+
+    setup = study.setup
+    described = {
+        "format": FORMAT,
+        "diffwmr": __version__,
+        "identity": identity,
+        "setup": [setup.name, setup.controller.name, setup.steps, setup.dt, repr(setup.model),
+                  repr(setup.q0), sorted(setup.options)],
+        "spec": repr(study.spec),
+        "n": study.n,
+        "seed": study.seed,
+        "chunk": study.chunk,
+        "devices": study.n_devices,
+        "criteria": study.criteria._asdict(),
+        "gains": [[str(np.asarray(x).dtype), np.asarray(x).tolist()]
+                  for x in jax.tree_util.tree_leaves(gains)],
+        "float": str(jnp.result_type(float)),
+    }
+    text = json.dumps(plain(described), sort_keys=True, allow_nan=True)
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def empty(n, chunk):
+    """``(done, arrays)`` of a study of ``n`` scenarios in chunks of ``chunk`` before any
+    chunk: an all-False (n_chunks,) mask and ``{field: (n,) array}`` (NaN, or False)."""
+    arrays = {f: np.full(n, np.nan) for f in ScenarioMetrics._fields}
+    arrays["success"] = np.zeros(n, bool)
+    arrays["diverged"] = np.zeros(n, bool)
+    return np.zeros(-(-n // chunk), bool), arrays
+
+
+class Checkpoint:
+    """The checkpoint directory of one study and gain set (see the module docstring)."""
+
+    def __init__(self, directory, digest, n, chunk):
+        self.directory, self.digest = Path(directory), digest
+        self.n, self.chunk = n, chunk
+        self.n_chunks = -(-n // chunk)
+
+    def _refuse(self, why):
+        return ValueError(
+            f"checkpoint {self.directory} {why}; resume the same study (same config, seed, "
+            "gains, precision, devices) or use a new --out"
+        )
+
+    def _corrupt(self, path, why):
+        return ValueError(f"checkpoint {path} is corrupt ({why}); delete {self.directory} or "
+                          "run without --resume")
+
+    def load(self):
+        """``(done, arrays)``: the (n_chunks,) bool mask of the saved chunks and the
+        ``{field: (n,) array}`` they fill (NaN/False elsewhere); a new checkpoint when the
+        directory holds none. Raises ValueError for another study's or a corrupt one."""
+        done, arrays = self.empty()
+        study = self.directory / STUDY
+        if not study.exists():
+            self.directory.mkdir(parents=True, exist_ok=True)
+            self._start()
+            return done, arrays
+        try:
+            meta = json.loads(study.read_text(encoding="utf-8"))
+        except (UnicodeDecodeError, json.JSONDecodeError) as err:
+            raise self._corrupt(study, f"{type(err).__name__}: {err}") from None
+        if not isinstance(meta, dict) or meta.get("format") != FORMAT:
+            raise self._refuse(f"has format {_get(meta, 'format')!r}, this version writes {FORMAT}")
+        if meta.get("fingerprint") != self.digest:
+            raise self._refuse(
+                f"holds another study (fingerprint {str(_get(meta, 'fingerprint'))[:12]}…, "
+                f"this study {self.digest[:12]}…)"
+            )
+        for path in sorted(self.directory.iterdir()):
+            match = _CHUNK.fullmatch(path.name)
+            if path.name.startswith(".") and path.name.endswith(".tmp"):
+                path.unlink(missing_ok=True)  # a write cut short before its rename
+            elif match:
+                index = int(match.group(1))
+                if index >= self.n_chunks:
+                    raise self._corrupt(path, f"chunk {index} of a study of {self.n_chunks}")
+                start = index * self.chunk
+                count = min(self.chunk, self.n - start)
+                for f, values in self._read(path, index, count).items():
+                    arrays[f][start : start + count] = values
+                done[index] = True
+        return done, arrays
+
+    def empty(self):
+        """``(done, arrays)`` of a checkpoint with no chunk saved (see :func:`empty`)."""
+        return empty(self.n, self.chunk)
+
+    def _start(self):
+        write_atomic(self.directory / STUDY,
+                     dumps({"format": FORMAT, "fingerprint": self.digest, "n": self.n,
+                            "chunk": self.chunk}))
+
+    def _read(self, path, index, count):
+        try:
+            with zipfile.ZipFile(path) as archive:
+                names = {info.filename for info in archive.infolist()}
+                size = sum(info.file_size for info in archive.infolist())
+            if names != _ENTRIES or size > 64 * count + 2**16:
+                raise ValueError(f"unexpected entries {sorted(names)[:10]} or size {size}")
+            with np.load(path, allow_pickle=False) as data:
+                meta = json.loads(bytes(data["meta"]).decode())
+                arrays = {f: data[f] for f in ScenarioMetrics._fields}
+        except Exception as err:  # noqa: BLE001  (whatever a garbled zip, npy or JSON raises)
+            raise self._corrupt(path, f"{type(err).__name__}: {err}") from None
+        if meta != {"fingerprint": self.digest, "index": index, "count": count}:
+            raise self._corrupt(path, f"its metadata {str(meta)[:200]} is not chunk {index} of "
+                                      "this study")
+        for f, values in arrays.items():
+            kind = np.bool_ if f in ("success", "diverged") else np.float64
+            if values.shape != (count,) or values.dtype != kind:
+                raise self._corrupt(path, f"{f} has shape {values.shape} and dtype "
+                                          f"{values.dtype}, expected ({count},) {np.dtype(kind)}")
+        return arrays
+
+    def save(self, index, values):
+        """Save chunk ``index``: ``{field: (count,) array}``."""
+        count = min(self.chunk, self.n - index * self.chunk)
+        meta = json.dumps({"fingerprint": self.digest, "index": index, "count": count})
+        buffer = io.BytesIO()
+        np.savez(buffer, meta=np.frombuffer(meta.encode(), np.uint8),
+                 **{f: np.asarray(values[f]) for f in ScenarioMetrics._fields})
+        write_atomic(self.directory / f"chunk_{index:08d}.npz", buffer.getvalue())
+
+
+def _get(meta, key):
+    return meta.get(key) if isinstance(meta, dict) else None
+
+
+def load_everywhere(checkpoint):
+    """:meth:`Checkpoint.load` on process 0, its result broadcast to every process (the
+    other processes raise process 0's refusal rather than wait for it)."""
+    if jax.process_count() == 1:
+        return checkpoint.load()
+    from jax.experimental import multihost_utils
+
+    first = jax.process_index() == 0
+    loaded, error = None, ""
+    if first:
+        try:
+            loaded = checkpoint.load()
+        except ValueError as err:
+            error = str(err)
+    code = np.frombuffer(error.encode()[:4000].ljust(4000), np.uint8)
+    code = np.asarray(multihost_utils.broadcast_one_to_all(code, is_source=first))
+    message = bytes(code).decode(errors="replace").rstrip()
+    if message:
+        raise ValueError(message if first else f"process 0 refused the checkpoint: {message}")
+    if not first:
+        loaded = checkpoint.empty()
+    done, arrays = loaded
+    as_numbers = {k: v.astype(np.uint8) if v.dtype == np.bool_ else v for k, v in arrays.items()}
+    done, arrays = multihost_utils.broadcast_one_to_all(
+        (done.astype(np.uint8), as_numbers), is_source=first
+    )
+    arrays = {k: np.asarray(v).astype(bool) if k in ("success", "diverged") else np.asarray(v)
+              for k, v in arrays.items()}
+    return np.asarray(done).astype(bool), arrays
+
