@@ -6,12 +6,12 @@ stderr and exit code 2."""
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import sys
 from pathlib import Path
 
 import numpy as np
-
 
 COMMANDS = {}
 
@@ -118,10 +118,22 @@ def _montecarlo_configure(p):
     p.add_argument(
         "--force", action="store_true", help="write into an --out that holds another run's files"
     )
+    p.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue the study from --out's checkpoint (the same config, seed and gains)",
+    )
     p.add_argument("--no-plots", action="store_true", help="skip fan.png and metrics.png")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    from diffwmr import distributed
+
+    distributed.add_flags(p)
 
 
-MONTECARLO_FILES = ("summary.json", "metrics.npz", "comparison.json")
+MONTECARLO_FILES = ("summary.json", "summary_2.json", "comparison.json", "metrics.npz",
+                    "metrics_2.npz", "fan.png", "metrics.png", "checkpoint")
+"""A study's files, the summaries first: ``--force`` removes them in this order, so that a
+summary never outlives its metrics; a new study writes them in the reverse order."""
 
 
 def check_out(out, files, force, resume=False):
@@ -133,8 +145,8 @@ def check_out(out, files, force, resume=False):
     found = [f for f in files if (out / f).exists()]
     if found and not (force or resume):
         raise ValueError(
-            f"--out {out} holds another run's files ({', '.join(found)}); pass --force to "
-            "overwrite them, or choose another --out"
+            f"--out {out} holds another run's files ({', '.join(found)}); pass --resume to "
+            "continue that run, --force to overwrite them, or choose another --out"
         )
     out.mkdir(parents=True, exist_ok=True)
     if not os.access(out, os.W_OK):
@@ -143,11 +155,14 @@ def check_out(out, files, force, resume=False):
 
 @command("montecarlo", "Monte Carlo robustness study: summary.json, metrics.npz, plots")
 def run_montecarlo(args):
+    from diffwmr import distributed
+
+    distributed.initialize(args)  # before any JAX computation
     import jax
 
     from diffwmr import config as cfg
     from diffwmr import montecarlo as mc
-    from diffwmr.files import save_npz, write_json
+    from diffwmr.files import lock
 
     config = mc.load_config(args.config) if args.config else mc.PRESETS[args.preset or "default"]
     tables = cfg.scenarios_file(args.scenarios) if args.scenarios else None
@@ -165,24 +180,52 @@ def run_montecarlo(args):
         study.setup, study.spec, study.n, study.seed, study.criteria, study.chunk_size, None
     )
     gains = {label: engine.gains(g) for label, g in runs.items()}
+    identity = {"config": mc.config.resolve(config), "scenarios": tables}
     out = Path(args.out)
-    if jax.process_index() == 0:
-        check_out(out, MONTECARLO_FILES, args.force)
-    results = {label: engine(g, progress=True) for label, g in gains.items()}
-    if jax.process_index() != 0:
-        return
+    first = jax.process_index() == 0
+    if first:
+        check_out(out, MONTECARLO_FILES, args.force, args.resume)
+    with lock(out) if first else contextlib.nullcontext():
+        if first and args.force and not args.resume:
+            _remove(out, MONTECARLO_FILES)
+        results = {}
+        try:
+            for k, (label, g) in enumerate(gains.items()):
+                results[label] = engine(g, progress=not args.no_progress,
+                                        checkpoint=out / "checkpoint" / str(k + 1),
+                                        identity=identity)
+        except KeyboardInterrupt:
+            print(f"interrupted: every finished chunk is saved in {out / 'checkpoint'}; "
+                  "continue with --resume", file=sys.stderr)
+            raise SystemExit(130) from None
+        if first:
+            _write_study(args, study, engine, identity, gains, results, out)
+
+
+def _remove(out, files):
+    import shutil
+
+    for name in files:
+        path = out / name
+        if path.is_dir() and not path.is_symlink():
+            shutil.rmtree(path)
+        else:
+            path.unlink(missing_ok=True)
+
+
+def _write_study(args, study, engine, identity, gains, results, out):
+    """Write a study's files: metrics, comparison and plots first, the summaries last — a
+    summary is never next to missing or partial metrics."""
+    import jax
+
+    from diffwmr import montecarlo as mc
+    from diffwmr.files import save_npz, write_json
+    from diffwmr.montecarlo.resume import fingerprint
+
     name = f"{study.setup.name} ({study.controller_name})"
+    summaries = {}
     for k, (label, result) in enumerate(results.items()):
         suffix = "" if k == 0 else f"_{k + 1}"
-        summary = {
-            "setup": study.setup.name,
-            "controller": study.controller_name,
-            "gains_from": label,
-            "gains": gains[label]._asdict(),
-            "devices": jax.device_count(),
-            "seconds": result.seconds,
-        } | result.summary()
-        write_json(out / f"summary{suffix}.json", summary)
         save_npz(
             out / f"metrics{suffix}.npz",
             index=np.arange(result.n_scenarios),
@@ -190,6 +233,28 @@ def run_montecarlo(args):
             diverged=result.diverged,
             **result.metrics,
         )
+        summaries[out / f"summary{suffix}.json"] = {
+            "setup": study.setup.name,
+            "controller": study.controller_name,
+            "gains_from": label,
+            "gains": gains[label]._asdict(),
+            "devices": jax.device_count(),
+            "processes": jax.process_count(),
+            "fingerprint": fingerprint(engine, gains[label], identity),
+            "seconds": result.seconds,
+        } | result.summary()
+    comparison = None
+    if len(results) == 2:
+        (label_a, a), (label_b, b) = results.items()
+        comparison = mc.paired_comparison(a, b)
+        write_json(out / "comparison.json", {"a": label_a, "b": label_b} | comparison)
+    if not args.no_plots:
+        mc.plot_studies(
+            {label: (results[label], gains[label]) for label in results},
+            study.setup, study.spec, out, study=f"{study.n} scenarios of {name}",
+        )
+    for (path, summary), (label, result) in zip(summaries.items(), results.items()):
+        write_json(path, summary)
         lo, hi = summary["success_ci"]
         print(
             f"{label}: {result.n_scenarios} scenarios of {name} in {result.seconds:.1f} s on "
@@ -197,16 +262,8 @@ def run_montecarlo(args):
             f"[{lo:.2%}, {hi:.2%}], {summary['n_failures']} failures "
             f"({summary['n_diverged']} diverged)"
         )
-    if len(results) == 2:
-        (label_a, a), (label_b, b) = results.items()
-        comparison = mc.paired_comparison(a, b)
-        write_json(out / "comparison.json", {"a": label_a, "b": label_b} | comparison)
+    if comparison is not None:
         print(describe_comparison(comparison, label_a, label_b))
-    if not args.no_plots:
-        mc.plot_studies(
-            {label: (results[label], gains[label]) for label in results},
-            study.setup, study.spec, out, study=f"{study.n} scenarios of {name}",
-        )
     print(f"wrote {out}")
 
 

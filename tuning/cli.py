@@ -4,12 +4,16 @@ never imports the tuning package."""
 
 from __future__ import annotations
 
+import contextlib
 import json
+import shutil
 import sys
+import tempfile
 from pathlib import Path
 
-from diffwmr import _xla
+from diffwmr import _xla, distributed
 from diffwmr.cli import check_out, command, describe_comparison, main
+from diffwmr.files import lock
 
 TUNE_FILES = ("result.json", "checkpoint.npz", "config.json")
 
@@ -38,10 +42,12 @@ def _tune_configure(p):
         "--force", action="store_true", help="write into an --out that holds another run's files"
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    distributed.add_flags(p)
 
 
 @command("tune", "tune a controller's gains over many scenarios: swarm and/or gradient")
 def run_tune(args):
+    distributed.initialize(args)  # before any JAX computation
     from diffwmr import config as cfg
 
     from . import config as tuning_config
@@ -65,7 +71,8 @@ def run_tune(args):
     check_out(args.out, TUNE_FILES, args.force, args.resume)
     ckpt = Path(args.out) / "checkpoint.npz"
     try:
-        result = tune(config, args.out, resume=args.resume, progress=not args.no_progress)
+        with _results_dir(args) as out:
+            result = tune(config, out, resume=args.resume, progress=not args.no_progress)
     except KeyboardInterrupt:
         if ckpt.exists():
             message = f"interrupted: checkpoint saved in {ckpt}; continue with --resume"
@@ -85,6 +92,23 @@ def run_tune(args):
 
 
 run_tune.configure = _tune_configure
+
+
+@contextlib.contextmanager
+def _results_dir(args):
+    """``--out``, locked, on process 0; on the others (several processes) a scratch copy of
+    its checkpoint, whose files are thrown away: only process 0 writes results."""
+    import jax
+
+    if jax.process_index() == 0:
+        with lock(args.out):
+            yield args.out
+        return
+    with tempfile.TemporaryDirectory(prefix="diffwmr-tune-") as scratch:
+        for name in ("checkpoint.npz", "config.json"):
+            if args.resume and (Path(args.out) / name).exists():
+                shutil.copy(Path(args.out) / name, scratch)
+        yield scratch
 
 
 def entry():
