@@ -1,0 +1,152 @@
+"""Several processes, one study, on JAX's multi-controller runtime (gloo collectives on CPU):
+2 processes × 1 device give the numbers of 1 process × 2 devices, a process that dies makes
+the others fail instead of hang, and the flags and environment are checked."""
+
+import argparse
+import os
+import socket
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from diffwmr import distributed
+
+ROOT = Path(__file__).resolve().parents[1]
+TIMEOUT = 240  # s: the bound on every process
+
+WORKER = textwrap.dedent(
+    """
+    import argparse, os, sys
+    rank, nproc, port, out, mode = sys.argv[1:]
+    rank, nproc = int(rank), int(nproc)
+    import jax
+    jax.config.update("jax_enable_x64", True)
+    import numpy as np
+    from diffwmr import distributed
+    distributed.initialize(argparse.Namespace(
+        coordinator=f"127.0.0.1:{port}", num_processes=nproc, process_id=rank,
+        distributed_timeout=5))
+    if mode == "die" and rank == 1:
+        os._exit(3)  # dies after joining, before the study
+    from diffwmr import montecarlo as mc, scenarios
+    from tests.test_montecarlo import SETUP, SPEC, CRIT
+    from tests.test_tuning import short_setup
+    from tuning import objectives
+    r = mc.run(SETUP, SPEC, n=37, seed=5, criteria=CRIT, chunk_size=8)
+    setup = short_setup()
+    batch = scenarios.sample(scenarios.ScenarioSpec(q0_box=(0.2, 0.2, 0.3)), setup, 3, 7)
+    objective = objectives.Objective(ise_heading=0.1, aggregate="cvar", alpha=0.6)
+    J = objectives.objective_fn(setup, objective, batch)
+    factors = jax.numpy.array([1.0, 0.8, 1.3, 0.6])  # a swarm of four gain sets
+    swarm = jax.tree_util.tree_map(lambda g: g * factors, setup.gains)
+    values = jax.jit(jax.vmap(J))(swarm)
+    np.savez(f"{out}_{rank}.npz", success=r.success, diverged=r.diverged,
+             swarm=np.asarray(values), devices=jax.device_count(), **r.metrics)
+    """
+)
+
+
+def _port():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _start(script, rank, nproc, port, out, mode, devices):
+    env = dict(os.environ, PYTHONPATH=str(ROOT), DIFFWMR_XLA_FLAGS="0",
+               XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}")
+    return subprocess.Popen(
+        [sys.executable, str(script), str(rank), str(nproc), str(port), str(out), mode],
+        cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+    )
+
+
+def _finish(process):
+    try:
+        output, _ = process.communicate(timeout=TIMEOUT)
+    except subprocess.TimeoutExpired:
+        process.kill()
+        output, _ = process.communicate()
+        pytest.fail(f"a process ran past {TIMEOUT} s:\n{output[-3000:]}")
+    return process.returncode, output
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    """Start, all at once: 1 process × 2 devices, 2 processes × 1 device, and 2 processes
+    of which process 1 dies after joining; the exit codes and outputs of each."""
+    tmp = tmp_path_factory.mktemp("distributed")
+    script = tmp / "worker.py"
+    script.write_text(WORKER)
+    ok_port, die_port = _port(), _port()
+    started = {
+        "one": [_start(script, 0, 1, _port(), tmp / "one", "ok", 2)],
+        "two": [_start(script, r, 2, ok_port, tmp / "two", "ok", 1) for r in range(2)],
+        "die": [_start(script, r, 2, die_port, tmp / "die", "die", 1) for r in range(2)],
+    }
+    return tmp, {k: [_finish(p) for p in ps] for k, ps in started.items()}
+
+
+@pytest.mark.slow  # three processes, about 100 s on two shared cores; one process: test_montecarlo
+def test_two_processes_give_the_numbers_of_two_devices_in_one(runs):
+    tmp, done = runs
+    for rc, output in done["one"] + done["two"]:
+        assert rc == 0, output[-3000:]
+    one = np.load(tmp / "one_0.npz")
+    assert int(one["devices"]) == 2
+    for rank in range(2):  # every process gets the whole result
+        two = np.load(tmp / f"two_{rank}.npz")
+        assert int(two["devices"]) == 2
+        np.testing.assert_array_equal(two["success"], one["success"])
+        np.testing.assert_array_equal(two["diverged"], one["diverged"])
+        assert 0 < one["success"].sum() < one["success"].size  # the study discriminates
+        for name in ("rms_error", "max_error", "final_position_error", "settling_time"):
+            np.testing.assert_allclose(two[name], one[name], rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(two["swarm"], one["swarm"], rtol=1e-12)
+        assert np.unique(one["swarm"]).size == 4  # four different objective values
+
+
+@pytest.mark.slow
+def test_a_process_that_dies_makes_the_others_fail_not_hang(runs):
+    _, done = runs
+    (rc0, output0), (rc1, _) = done["die"]
+    assert rc1 == 3
+    assert rc0 != 0  # process 0 stopped, within TIMEOUT (else _finish failed the test)
+    assert "another task died" in output0 or "unhealthy" in output0, output0[-3000:]
+
+
+def _args(**kw):
+    return argparse.Namespace(**{"coordinator": None, "num_processes": None,
+                                 "process_id": None, **kw})
+
+
+def test_settings_from_flags_or_environment_and_their_errors():
+    assert distributed.settings(_args(), {}) is None
+    given = _args(coordinator="h:1234", num_processes=4, process_id=3)
+    assert distributed.settings(given, {}) == ("h:1234", 4, 3)
+    env = {"DIFFWMR_COORDINATOR": "node0:99", "DIFFWMR_NUM_PROCESSES": "8",
+           "DIFFWMR_PROCESS_ID": "5"}
+    assert distributed.settings(_args(), env) == ("node0:99", 8, 5)
+    assert distributed.settings(_args(process_id=1), env) == ("node0:99", 8, 1)  # flag first
+    with pytest.raises(ValueError, match="--num-processes, --process-id"):
+        distributed.settings(_args(coordinator="h:1"), {})
+    with pytest.raises(ValueError, match="DIFFWMR_PROCESS_ID must be an integer"):
+        distributed.settings(_args(), env | {"DIFFWMR_PROCESS_ID": "x"})
+    for bad, match in (
+        (dict(coordinator="nohost", num_processes=2, process_id=0), "HOST:PORT"),
+        (dict(coordinator="h:0", num_processes=2, process_id=0), "HOST:PORT"),
+        (dict(coordinator="h:1", num_processes=0, process_id=0), "num-processes"),
+        (dict(coordinator="h:1", num_processes=2, process_id=2), r"process-id must be in \[0, 1\]"),
+    ):
+        with pytest.raises(ValueError, match=match):
+            distributed.settings(_args(**bad), {})
+    # one process, or no cluster to detect: nothing is started
+    assert distributed.initialize(_args(coordinator="h:1", num_processes=1, process_id=0), {}) == 1
+    assert distributed.initialize(_args(), {"SLURM_STEP_NUM_TASKS": "1"}) == 1
+    assert distributed._in_cluster({"SLURM_STEP_NUM_TASKS": "4"})
+    with pytest.raises(ValueError, match="distributed-timeout"):
+        distributed.initialize(_args(distributed_timeout=0), {})
