@@ -1,0 +1,330 @@
+"""Resumable Monte Carlo studies: a study stopped at any moment and resumed ends bit for bit
+as an uninterrupted one; checkpoints of other studies and corrupt ones are refused; the CLI's
+--resume, Ctrl-C, --force, file order and the results directory's lock."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from diffwmr import files
+from diffwmr import montecarlo as mc
+from diffwmr.cli import main
+from diffwmr.montecarlo import resume
+from tests.test_montecarlo import CRIT, SETUP, SPEC, _same
+
+N, SEED, CHUNK = 37, 5, 8  # five chunks: 8, 8, 8, 8, 5
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def study():
+    return mc.Study(SETUP, SPEC, N, SEED, CRIT, CHUNK, None)
+
+
+@pytest.fixture(scope="module")
+def whole(study):
+    return study()
+
+
+class Stop(Exception):
+    pass
+
+
+def _count_calls(monkeypatch, study, fail_at=None):
+    """Count the chunks ``study`` simulates; raise Stop at call ``fail_at`` (1-based)."""
+    calls = []
+    fn = study.fn
+
+    def counted(*args):
+        calls.append(args[2])
+        if len(calls) == fail_at:
+            raise Stop
+        return fn(*args)
+
+    monkeypatch.setattr(study, "fn", counted)
+    return calls
+
+
+def _fail_on_save(monkeypatch, index, after=False, error=Stop):
+    save = resume.Checkpoint.save
+
+    def failing(self, k, values):
+        if k == index and not after:
+            raise error
+        save(self, k, values)
+        if k == index:
+            raise error
+
+    monkeypatch.setattr(resume.Checkpoint, "save", failing)
+
+
+def _fail_on_rename(monkeypatch, name):
+    replace = os.replace
+
+    def failing(src, dst):
+        if Path(dst).name == name:
+            raise Stop  # as a kill: the written temporary file is never renamed
+        replace(src, dst)
+
+    monkeypatch.setattr(files.os, "replace", failing)
+
+
+@pytest.mark.parametrize(
+    "moment, saved",
+    [("during chunk 2", [0]), ("between write and rename of chunk 2", [0, 1]),
+     ("after the last chunk", [0, 1, 2, 3, 4])],
+)
+def test_a_study_stopped_at_any_moment_resumes_bit_for_bit(
+    study, whole, tmp_path, monkeypatch, moment, saved
+):
+    ckpt = tmp_path / "checkpoint"
+    with monkeypatch.context() as m:
+        if moment.startswith("during"):
+            _count_calls(m, study, fail_at=3)
+        elif moment.startswith("between"):
+            _fail_on_rename(m, "chunk_00000002.npz")
+        else:
+            _fail_on_save(m, 4, after=True)
+        with pytest.raises(Stop):
+            study(checkpoint=ckpt)
+    assert sorted(p.name for p in ckpt.glob("chunk_*")) == [f"chunk_{k:08d}.npz" for k in saved]
+    # what a SIGKILL between the write and the rename leaves: a full temporary file
+    stale = ckpt / ".chunk_00000002.npz.x1y2.tmp"
+    stale.write_bytes((ckpt / "chunk_00000000.npz").read_bytes())
+    calls = _count_calls(monkeypatch, study)
+    resumed = study(checkpoint=ckpt)
+    assert calls == [k * CHUNK for k in range(5) if k not in saved]  # only the missing chunks
+    _same(resumed, whole)
+    assert resumed.summary() == whole.summary()
+    assert not stale.exists()
+
+
+def test_checkpoints_of_other_studies_or_corrupt_ones_are_refused_untouched(study, tmp_path):
+    ckpt = tmp_path / "checkpoint"
+    study(checkpoint=ckpt)
+
+    def refused(match, other=study, gains=None):
+        before = {p.name: p.read_bytes() for p in ckpt.iterdir()}
+        with pytest.raises(ValueError, match=match):
+            other(gains, checkpoint=ckpt)
+        assert {p.name: p.read_bytes() for p in ckpt.iterdir()} == before  # never restarted
+
+    refused("holds another study", mc.Study(SETUP, SPEC, N, SEED + 1, CRIT, CHUNK, None))
+    refused("holds another study", mc.Study(SETUP, SPEC, N, SEED, CRIT, CHUNK + 2, None))
+    refused("holds another study", gains=SETUP.gains._replace(g=SETUP.gains.g * 2))
+    chunk1, chunk3 = ckpt / "chunk_00000001.npz", ckpt / "chunk_00000003.npz"
+    good1 = chunk1.read_bytes()
+    chunk1.write_bytes(good1[: len(good1) // 2])  # truncated
+    refused(r"chunk_00000001.npz is corrupt")
+    chunk1.write_bytes(b"garbage")
+    refused(r"chunk_00000001.npz is corrupt \(BadZipFile")
+    chunk1.write_bytes(chunk3.read_bytes())  # another chunk's file under this name
+    refused(r"is not chunk 1 of this study")
+    chunk1.write_bytes(good1)
+    (ckpt / "chunk_00000009.npz").write_bytes(good1)
+    refused("chunk 9 of a study of 5")
+    (ckpt / "chunk_00000009.npz").unlink()
+    study_json = ckpt / "study.json"
+    meta = json.loads(study_json.read_text())
+    study_json.write_text(json.dumps(meta | {"format": 99}))
+    refused("has format 99")
+    study_json.write_text("{")
+    refused("study.json is corrupt")
+
+
+def test_in_one_process_the_broadcast_is_the_load(study, tmp_path):
+    digest = resume.fingerprint(study, study.gains(), None)
+    assert digest != resume.fingerprint(study, study.gains(), {"config": 1})
+    store = resume.Checkpoint(tmp_path, digest, N, study.chunk)
+    done, arrays = resume.load_everywhere(store)
+    assert done.shape == (5,) and not done.any() and np.isnan(arrays["rms_error"]).all()
+
+
+# ---- the results directory's lock
+
+
+def test_a_live_lock_is_refused_and_a_stale_one_taken_over(tmp_path):
+    with files.lock(tmp_path) as path:
+        assert json.loads(path.read_text()) == {"pid": os.getpid(), "host": os.uname().nodename}
+        with pytest.raises(OSError, match=rf"in use by another run \(PID {os.getpid()} on"):
+            with files.lock(tmp_path):
+                pass
+    assert not path.exists()
+    # a holder killed by SIGKILL leaves its file: the kernel has dropped its flock
+    holder = subprocess.Popen(
+        [sys.executable, "-c", "import sys, time; from diffwmr.files import lock\n"
+         f"with lock({str(tmp_path)!r}): print('held', flush=True); time.sleep(60)"],
+        cwd=ROOT, stdout=subprocess.PIPE, text=True,
+    )
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        with pytest.raises(OSError, match=rf"PID {holder.pid} on"):
+            with files.lock(tmp_path):
+                pass
+    finally:
+        holder.kill()
+        holder.wait(timeout=30)
+    assert json.loads(path.read_text())["pid"] == holder.pid  # stale
+    with files.lock(tmp_path):
+        assert json.loads(path.read_text())["pid"] == os.getpid()
+
+
+# ---- the command line
+
+
+@pytest.fixture
+def cli_study(tmp_path, monkeypatch):
+    """A TOML config of the short study (five chunks) for ``diffwmr montecarlo``."""
+    config = tmp_path / "study.toml"
+    config.write_text(textwrap.dedent(f"""
+        [study]
+        n_scenarios = {N}
+        seed = {SEED}
+        chunk_size = {CHUNK}
+    """))
+    make = mc.study_from_config
+    monkeypatch.setattr(
+        mc, "study_from_config",
+        lambda *a: make(*a)._replace(setup=SETUP, spec=SPEC, criteria=CRIT),
+    )
+    return lambda out, *flags: main(["montecarlo", "--config", str(config), "--out", str(out),
+                                     "--no-plots", "--no-progress", *flags])
+
+
+def _outputs(out):
+    summary = json.loads((out / "summary.json").read_text())
+    del summary["seconds"]
+    with np.load(out / "metrics.npz") as data:
+        return summary, {k: data[k] for k in data.files}
+
+
+def _assert_same_outputs(a, b):
+    (summary_a, metrics_a), (summary_b, metrics_b) = _outputs(a), _outputs(b)
+    assert summary_a == summary_b
+    assert metrics_a.keys() == metrics_b.keys()
+    for k in metrics_a:
+        np.testing.assert_array_equal(metrics_a[k], metrics_b[k])
+
+
+def test_cli_ctrl_c_saves_exits_130_and_resume_ends_as_an_uninterrupted_run(
+    cli_study, tmp_path, monkeypatch, capsys
+):
+    assert cli_study(tmp_path / "whole") == 0
+    out = tmp_path / "resumed"
+    with monkeypatch.context() as m:
+        _fail_on_save(m, 2, after=True, error=KeyboardInterrupt)
+        with pytest.raises(SystemExit) as stop:
+            cli_study(out)
+    assert stop.value.code == 130
+    assert "interrupted: every finished chunk is saved" in capsys.readouterr().err
+    assert sorted(p.name for p in out.iterdir()) == ["checkpoint"]  # no summary, no metrics
+    assert cli_study(out) == 2
+    assert "pass --resume to continue that run" in capsys.readouterr().err
+    with files.lock(out):
+        assert cli_study(out, "--resume") == 2
+    assert f"in use by another run (PID {os.getpid()}" in capsys.readouterr().err
+    (out / files.LOCK).write_text('{"pid": 999999999, "host": "gone"}')  # a dead run's
+    assert cli_study(out, "--resume") == 0
+    _assert_same_outputs(out, tmp_path / "whole")
+    assert not (out / files.LOCK).exists()
+    assert cli_study(out, "--resume") == 0  # a finished study resumed: the same files
+    _assert_same_outputs(out, tmp_path / "whole")
+
+
+def test_cli_writes_the_summary_last_and_force_removes_it_first(
+    cli_study, tmp_path, monkeypatch, capsys
+):
+    out = tmp_path / "out"
+    assert cli_study(out) == 0
+    with monkeypatch.context() as m:  # --force over a finished run, stopped in a chunk
+        m.setattr(mc.Study, "__call__", lambda *a, **k: (_ for _ in ()).throw(OSError("disk")))
+        assert cli_study(out, "--force") == 2
+    assert sorted(p.name for p in out.iterdir()) == []  # the old summary did not stay
+    with monkeypatch.context() as m:  # the plots fail after the metrics: no summary
+        m.setattr(mc, "plot_studies", lambda *a, **k: (_ for _ in ()).throw(OSError("full")))
+        code = main(["montecarlo", *_config_flags(out), "--out", str(out), "--no-progress"])
+        assert code == 2
+    assert sorted(p.name for p in out.iterdir()) == ["checkpoint", "metrics.npz"]
+    capsys.readouterr()
+
+
+def _config_flags(out):
+    return ["--config", str(out.parent / "study.toml")]
+
+
+# ---- real signals (fresh processes; the in-process tests above cover the same paths)
+
+DRIVER = textwrap.dedent(
+    """
+    import os, signal, sys
+    from pathlib import Path
+    moment, out, config = sys.argv[1:]
+    from diffwmr import files, montecarlo as mc
+    from diffwmr.montecarlo import resume
+    from tests.test_montecarlo import CRIT, SETUP, SPEC
+    make = mc.study_from_config
+    mc.study_from_config = lambda *a: make(*a)._replace(setup=SETUP, spec=SPEC, criteria=CRIT)
+    kill = lambda: os.kill(os.getpid(), signal.SIGKILL)
+    save, replace = resume.Checkpoint.save, os.replace
+    def saving(self, k, values):
+        if moment == "slow":
+            import time; time.sleep(0.5)
+        save(self, k, values)
+        if moment == "chunk" and k == 1 or moment == "last" and k == 4:
+            kill()
+    def replacing(src, dst):
+        if moment == "rename" and Path(dst).name == "chunk_00000002.npz":
+            kill()
+        replace(src, dst)
+    resume.Checkpoint.save, files.os.replace = saving, replacing
+    from diffwmr.cli import main
+    sys.exit(main(["montecarlo", "--config", config, "--out", out, "--no-plots",
+                   "--no-progress", *(["--resume"] if moment == "resume" else [])]))
+    """
+)
+
+
+@pytest.fixture
+def driver(tmp_path):
+    script, config = tmp_path / "driver.py", tmp_path / "study.toml"
+    script.write_text(DRIVER)
+    config.write_text(f"[study]\nn_scenarios = {N}\nseed = {SEED}\nchunk_size = {CHUNK}\n")
+    env = dict(os.environ, PYTHONPATH=str(ROOT), DIFFWMR_XLA_FLAGS="0")
+
+    def start(moment, out):
+        return subprocess.Popen([sys.executable, str(script), moment, str(out), str(config)],
+                                cwd=ROOT, env=env, stderr=subprocess.PIPE, text=True)
+
+    return start
+
+
+@pytest.mark.slow
+def test_sigkill_at_every_moment_and_sigint_then_resume_bit_for_bit(driver, tmp_path):
+    whole = tmp_path / "whole"
+    assert driver("fresh", whole).wait(timeout=300) == 0
+    for moment, left in (("chunk", 2), ("rename", 2), ("last", 5)):
+        out = tmp_path / moment
+        process = driver(moment, out)
+        assert process.wait(timeout=300) == -signal.SIGKILL
+        assert len(list((out / "checkpoint" / "1").glob("chunk_*.npz"))) == left
+        assert not (out / "summary.json").exists() and not (out / "metrics.npz").exists()
+        assert driver("resume", out).wait(timeout=300) == 0
+        _assert_same_outputs(out, whole)
+    out = tmp_path / "sigint"
+    process = driver("slow", out)
+    while len(list((out / "checkpoint" / "1").glob("chunk_*.npz"))) < 2:
+        assert process.poll() is None, process.stderr.read()
+        time.sleep(0.05)
+    process.send_signal(signal.SIGINT)
+    assert process.wait(timeout=300) == 130
+    assert "continue with --resume" in process.stderr.read()
+    assert driver("resume", out).wait(timeout=300) == 0
+    _assert_same_outputs(out, whole)
