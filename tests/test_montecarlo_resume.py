@@ -4,6 +4,7 @@ as an uninterrupted one; checkpoints of other studies and corrupt ones are refus
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -180,23 +181,24 @@ def test_a_live_lock_is_refused_and_a_stale_one_taken_over(tmp_path):
 # ---- the command line
 
 
-@pytest.fixture
-def cli_study(tmp_path, monkeypatch):
-    """A TOML config of the short study (five chunks) for ``diffwmr montecarlo``."""
-    config = tmp_path / "study.toml"
-    config.write_text(textwrap.dedent(f"""
-        [study]
-        n_scenarios = {N}
-        seed = {SEED}
-        chunk_size = {CHUNK}
-    """))
+@pytest.fixture(scope="module")
+def cli_study(tmp_path_factory):
+    """``run(out, *flags)``: ``diffwmr montecarlo`` of the short study (five chunks), and
+    the directory of its uninterrupted run."""
+    tmp = tmp_path_factory.mktemp("cli")
+    config = tmp / "study.toml"
+    config.write_text(f"[study]\nn_scenarios = {N}\nseed = {SEED}\nchunk_size = {CHUNK}\n")
     make = mc.study_from_config
-    monkeypatch.setattr(
-        mc, "study_from_config",
-        lambda *a: make(*a)._replace(setup=SETUP, spec=SPEC, criteria=CRIT),
-    )
-    return lambda out, *flags: main(["montecarlo", "--config", str(config), "--out", str(out),
-                                     "--no-plots", "--no-progress", *flags])
+
+    def run(out, *flags, plots=False):
+        return main(["montecarlo", "--config", str(config), "--out", str(out), "--no-progress",
+                     *([] if plots else ["--no-plots"]), *flags])
+
+    with pytest.MonkeyPatch.context() as m:
+        m.setattr(mc, "study_from_config",
+                  lambda *a: make(*a)._replace(setup=SETUP, spec=SPEC, criteria=CRIT))
+        assert run(tmp / "whole") == 0
+        yield run, tmp / "whole"
 
 
 def _outputs(out):
@@ -217,47 +219,44 @@ def _assert_same_outputs(a, b):
 def test_cli_ctrl_c_saves_exits_130_and_resume_ends_as_an_uninterrupted_run(
     cli_study, tmp_path, monkeypatch, capsys
 ):
-    assert cli_study(tmp_path / "whole") == 0
+    run, whole = cli_study
     out = tmp_path / "resumed"
     with monkeypatch.context() as m:
         _fail_on_save(m, 2, after=True, error=KeyboardInterrupt)
         with pytest.raises(SystemExit) as stop:
-            cli_study(out)
+            run(out)
     assert stop.value.code == 130
     assert "interrupted: every finished chunk is saved" in capsys.readouterr().err
     assert sorted(p.name for p in out.iterdir()) == ["checkpoint"]  # no summary, no metrics
-    assert cli_study(out) == 2
+    assert run(out) == 2
     assert "pass --resume to continue that run" in capsys.readouterr().err
     with files.lock(out):
-        assert cli_study(out, "--resume") == 2
+        assert run(out, "--resume") == 2
     assert f"in use by another run (PID {os.getpid()}" in capsys.readouterr().err
     (out / files.LOCK).write_text('{"pid": 999999999, "host": "gone"}')  # a dead run's
-    assert cli_study(out, "--resume") == 0
-    _assert_same_outputs(out, tmp_path / "whole")
+    assert run(out, "--resume") == 0
+    _assert_same_outputs(out, whole)
     assert not (out / files.LOCK).exists()
-    assert cli_study(out, "--resume") == 0  # a finished study resumed: the same files
-    _assert_same_outputs(out, tmp_path / "whole")
+    assert run(out, "--resume") == 0  # a finished study resumed: the same files
+    _assert_same_outputs(out, whole)
 
 
 def test_cli_writes_the_summary_last_and_force_removes_it_first(
     cli_study, tmp_path, monkeypatch, capsys
 ):
+    run, whole = cli_study
     out = tmp_path / "out"
-    assert cli_study(out) == 0
+    shutil.copytree(whole, out)
     with monkeypatch.context() as m:  # --force over a finished run, stopped in a chunk
         m.setattr(mc.Study, "__call__", lambda *a, **k: (_ for _ in ()).throw(OSError("disk")))
-        assert cli_study(out, "--force") == 2
+        assert run(out, "--force") == 2
     assert sorted(p.name for p in out.iterdir()) == []  # the old summary did not stay
+    shutil.copytree(whole / "checkpoint", out / "checkpoint")
     with monkeypatch.context() as m:  # the plots fail after the metrics: no summary
         m.setattr(mc, "plot_studies", lambda *a, **k: (_ for _ in ()).throw(OSError("full")))
-        code = main(["montecarlo", *_config_flags(out), "--out", str(out), "--no-progress"])
-        assert code == 2
+        assert run(out, "--resume", plots=True) == 2
+    assert "full" in capsys.readouterr().err
     assert sorted(p.name for p in out.iterdir()) == ["checkpoint", "metrics.npz"]
-    capsys.readouterr()
-
-
-def _config_flags(out):
-    return ["--config", str(out.parent / "study.toml")]
 
 
 # ---- real signals (fresh processes; the in-process tests above cover the same paths)
