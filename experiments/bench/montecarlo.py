@@ -7,7 +7,10 @@
    vectorised over scenarios with a Python loop over time. Both run in this process on the
    same CPU; the NumPy metrics are checked against diffwmr's.
 2. Memory: peak resident memory of a fresh process running a study of n scenarios, chunked
-   (``chunk_size=8192``) and in one chunk, as n grows.
+   (``chunk_size=8192``) and in one chunk, as n grows, against the host's share: the
+   study's result, 8 numbers of 8 bytes per scenario.
+3. Several processes: the same study in 1 process with 2 CPU devices and in 2 processes
+   with 1 device each, joined by ``jax.distributed`` (gloo collectives over localhost).
 
 Writes the markdown tables to experiments/bench/montecarlo.md.
 """
@@ -150,6 +153,52 @@ def memory_child(n, chunk_size):
     print(json.dumps(dict(n=n, chunk=chunk_size, peak_mib=peak_kib / 1024, s=result.seconds)))
 
 
+def distributed_child(rank, n_processes, port, n, repeats):
+    """One process of the several-process throughput run: print the best study time."""
+    import argparse as ap
+
+    from diffwmr import distributed
+
+    distributed.initialize(ap.Namespace(coordinator=f"127.0.0.1:{port}",
+                                        num_processes=n_processes, process_id=rank))
+    import jax
+
+    from diffwmr import montecarlo as mc
+
+    setup, spec, crit = _study(n, 8192)
+    study = mc.Study(setup, spec, n, 0, crit, 8192, None)
+    first = study().seconds  # compiles
+    best = min(study().seconds for _ in range(repeats))
+    print(json.dumps(dict(rank=rank, devices=jax.device_count(), s=best, first_s=first,
+                          steps=setup.steps)))
+
+
+def distributed_runs(n, repeats):
+    """``{(processes, devices each): child result}`` for 1 × 2 and 2 × 1."""
+    import socket
+
+    root = Path(__file__).resolve().parents[2]
+    out = {}
+    for n_processes, devices in ((1, 2), (2, 1)):
+        with socket.socket() as sock:
+            sock.bind(("127.0.0.1", 0))
+            port = sock.getsockname()[1]
+        env = dict(os.environ, PYTHONPATH=str(root), DIFFWMR_XLA_FLAGS="0",
+                   XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}")
+        children = [
+            subprocess.Popen(
+                [sys.executable, "-m", "experiments.bench.montecarlo", "--child-distributed",
+                 str(rank), str(n_processes), str(port), str(n), str(repeats)],
+                stdout=subprocess.PIPE, text=True, cwd=root, env=env,
+            )
+            for rank in range(n_processes)
+        ]
+        results = [json.loads(c.communicate(timeout=1800)[0].strip().splitlines()[-1])
+                   for c in children]
+        out[n_processes, devices] = max(results, key=lambda r: r["s"])
+    return out
+
+
 def memory(n, chunk_size):
     out = subprocess.run(
         [sys.executable, "-m", "experiments.bench.montecarlo", "--child", str(n), str(chunk_size)],
@@ -166,18 +215,26 @@ def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--n", type=int, default=20_000, help="scenarios of the throughput study")
     p.add_argument("--repeats", type=int, default=2)
-    p.add_argument("--memory-n", type=int, nargs="*", default=[8_192, 32_768, 98_304])
+    p.add_argument("--memory-n", type=int, nargs="*", default=[100_000, 1_000_000])
+    p.add_argument("--distributed-n", type=int, default=20_000,
+                   help="scenarios of the several-process run")
     p.add_argument("--child", type=int, nargs=2, help=argparse.SUPPRESS)
+    p.add_argument("--child-distributed", type=int, nargs=5, help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args.child:
         return memory_child(*args.child)
+    if args.child_distributed:
+        return distributed_child(*args.child_distributed)
     import diffwmr
 
     diffwmr.use_every_core()  # as the diffwmr command does (before JAX starts)
     import jax
 
     tp = throughput(args.n, args.repeats)
-    mem = [(memory(n, 8192), memory(n, n)) for n in args.memory_n]
+    mem = [(memory(n, 8192), memory(n, n) if n <= 100_000 else None) for n in args.memory_n]
+    runs = distributed_runs(args.distributed_n, args.repeats)
+    one, two = runs[1, 2], runs[2, 1]
+    rate = lambda r: args.distributed_n * r["steps"] / r["s"]
     host = f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPU cores"
     lines = [
         "# Monte Carlo benchmark (`python -m experiments.bench.montecarlo`)",
@@ -203,12 +260,23 @@ def main(argv=None):
         "",
         "Peak resident memory of a fresh process (MiB):",
         "",
-        "| scenarios | chunked (8192) | one chunk | chunked time (s) |",
-        "|---:|---:|---:|---:|",
+        "| scenarios | chunked (8192) | one chunk | result arrays (8 × 8 B each) | chunked "
+        "time (s) |",
+        "|---:|---:|---:|---:|---:|",
         *(
-            f"| {c['n']} | {c['peak_mib']:.0f} | {u['peak_mib']:.0f} | {c['s']:.1f} |"
+            f"| {c['n']} | {c['peak_mib']:.0f} | "
+            f"{'–' if u is None else format(u['peak_mib'], '.0f')} | "
+            f"{c['n'] * 64 / 2**20:.0f} | {c['s']:.1f} |"
             for c, u in mem
         ),
+        "",
+        f"Several processes ({args.distributed_n} scenarios, chunks of 8192, float32, best of "
+        f"{args.repeats} after the compiling call; jax.distributed with gloo over localhost):",
+        "",
+        "| processes × devices | time (s) | scenario-steps/s | overhead |",
+        "|---|---:|---:|---:|",
+        f"| 1 × 2 | {one['s']:.2f} | {rate(one):.3g} | – |",
+        f"| 2 × 1 | {two['s']:.2f} | {rate(two):.3g} | {two['s'] / one['s'] - 1:+.0%} |",
     ]
     text = "\n".join(lines) + "\n"
     print(text)
