@@ -1,8 +1,10 @@
 """Several processes, one study, on JAX's multi-controller runtime (gloo collectives on CPU):
 2 processes × 1 device give the numbers of 1 process × 2 devices, a process that dies makes
-the others fail instead of hang, and the flags and environment are checked."""
+the others fail instead of hang, a CLI study killed on every process resumes, and the flags
+and environment are checked."""
 
 import argparse
+import json
 import os
 import socket
 import subprocess
@@ -150,3 +152,67 @@ def test_settings_from_flags_or_environment_and_their_errors():
     assert distributed._in_cluster({"SLURM_STEP_NUM_TASKS": "4"})
     with pytest.raises(ValueError, match="distributed-timeout"):
         distributed.initialize(_args(distributed_timeout=0), {})
+
+
+CLI_WORKER = textwrap.dedent(
+    """
+    import os, signal, sys
+    rank, nproc, port, out, config, mode = sys.argv[1:]
+    import jax
+    jax.config.update("jax_enable_x64", True)
+    from diffwmr import montecarlo as mc
+    from diffwmr.montecarlo import resume
+    from tests.test_montecarlo import CRIT, SETUP, SPEC
+    make = mc.study_from_config
+    mc.study_from_config = lambda *a: make(*a)._replace(setup=SETUP, spec=SPEC, criteria=CRIT)
+    save = resume.Checkpoint.save
+    def saving(self, k, values):  # process 0 writes the checkpoint
+        save(self, k, values)
+        if mode == "kill" and k == 1:
+            os.kill(os.getpid(), signal.SIGKILL)
+    resume.Checkpoint.save = saving
+    from diffwmr.cli import main
+    flags = [] if nproc == "1" else [
+        "--coordinator", f"127.0.0.1:{port}", "--num-processes", nproc, "--process-id", rank,
+        "--distributed-timeout", "5"]
+    sys.exit(main(["montecarlo", "--config", config, "--out", out, "--no-plots",
+                   "--no-progress", *flags, *(["--resume"] if mode == "resume" else [])]))
+    """
+)
+
+
+@pytest.mark.slow
+def test_cli_on_two_processes_killed_then_resumed_gives_the_one_process_study(tmp_path):
+    script, config = tmp_path / "cli_worker.py", tmp_path / "study.toml"
+    script.write_text(CLI_WORKER)
+    config.write_text("[study]\nn_scenarios = 37\nseed = 5\nchunk_size = 8\n")
+
+    def launch(nproc, out, mode):
+        port = _port()
+        env = dict(os.environ, PYTHONPATH=str(ROOT), DIFFWMR_XLA_FLAGS="0",
+                   XLA_FLAGS="--xla_force_host_platform_device_count=1")
+        return [subprocess.Popen(
+            [sys.executable, str(script), str(r), str(nproc), str(port), str(out), str(config),
+             mode], cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+            text=True) for r in range(nproc)]
+
+    one, two = tmp_path / "one", tmp_path / "two"
+    runs = launch(1, one, "ok") + launch(2, two, "kill")
+    (rc_one, output), (rc0, _), (rc1, output1) = [_finish(p) for p in runs]
+    assert rc_one == 0, output[-3000:]
+    assert rc0 == -9 and rc1 != 0, output1[-3000:]  # process 1 did not wait forever
+    saved = sorted(p.name for p in (two / "checkpoint" / "1").glob("chunk_*"))
+    assert saved == ["chunk_00000000.npz", "chunk_00000001.npz"]
+    assert not (two / "summary.json").exists()
+    for rc, output in [_finish(p) for p in launch(2, two, "resume")]:
+        assert rc == 0, output[-3000:]
+    summary = json.loads((two / "summary.json").read_text())
+    expected = json.loads((one / "summary.json").read_text())
+    assert (summary["processes"], summary["devices"]) == (2, 2)
+    assert summary["failure_indices"] == expected["failure_indices"]
+    assert summary["n_diverged"] == expected["n_diverged"]
+    with np.load(two / "metrics.npz") as a, np.load(one / "metrics.npz") as b:
+        for name in ("success", "diverged"):
+            np.testing.assert_array_equal(a[name], b[name])
+        for name in ("rms_error", "max_error", "final_position_error", "settling_time"):
+            np.testing.assert_allclose(a[name], b[name], rtol=1e-12, atol=1e-12)

@@ -197,11 +197,13 @@ def load_everywhere(checkpoint):
     if not first:
         loaded = checkpoint.empty()
     done, arrays = loaded
+    # (in float32 mode the float64 arrays pass as float32: they hold float32 values, exactly)
     as_numbers = {k: v.astype(np.uint8) if v.dtype == np.bool_ else v for k, v in arrays.items()}
     done, arrays = multihost_utils.broadcast_one_to_all(
         (done.astype(np.uint8), as_numbers), is_source=first
     )
-    arrays = {k: np.asarray(v).astype(bool) if k in ("success", "diverged") else np.asarray(v)
+    # copies: the study fills in the chunks not saved yet
+    arrays = {k: np.array(v, bool if k in ("success", "diverged") else np.float64)
               for k, v in arrays.items()}
-    return np.asarray(done).astype(bool), arrays
+    return np.array(done, bool), arrays
 
