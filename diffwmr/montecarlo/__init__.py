@@ -2,7 +2,8 @@
 to per-scenario metrics and their statistics — on one device, or sharded across many.
 
 Modules: :mod:`~diffwmr.montecarlo.study` (the engine: :func:`run`, :func:`compare`,
-:class:`Study`), :mod:`~diffwmr.montecarlo.stats` (Wilson and quantile intervals, summaries,
+:class:`Study`), :mod:`~diffwmr.montecarlo.resume` (per-chunk checkpoints, resume),
+:mod:`~diffwmr.montecarlo.stats` (Wilson and quantile intervals, summaries,
 the paired comparison), :mod:`~diffwmr.montecarlo.plots` (``fan.png``, ``metrics.png``) and
 :mod:`~diffwmr.montecarlo.config` (TOML study configs and presets).
 

@@ -16,17 +16,16 @@ Example:
     >>> result = montecarlo.run(book.example("3.9"), spec, n=10_000, seed=0)
     >>> result.summary()["success_rate"], result.failures[:5]
 
-Several hosts (one process per host, each seeing its local accelerators): start every
-process with the same script and arguments, and before anything else call::
+Several processes (one per host, each seeing its local devices): start every process with
+the same arguments and join them first — ``diffwmr montecarlo --coordinator HOST:PORT
+--num-processes N --process-id I`` or :func:`diffwmr.distributed.initialize` (which wraps
+``jax.distributed.initialize``, gloo collectives on CPU). Then ``jax.devices()`` lists the
+devices of every process, :func:`run` builds its mesh over all of them, each process
+computes its shard of every chunk, and the metrics are all-gathered, so every process returns
+the same :class:`Result`; process 0 writes the files (the CLI does).
 
-    jax.distributed.initialize(coordinator_address="host0:1234",
-                               num_processes=N, process_id=RANK)
-
-(on SLURM or Cloud TPU ``jax.distributed.initialize()`` finds these by itself). Then
-``jax.devices()`` lists the devices of every host, :func:`run` builds its mesh over all of
-them, each host computes its shard of every chunk, and the metrics are all-gathered, so every
-process returns the same :class:`Result`; write files from ``jax.process_index() == 0`` only
-(the CLI does).
+A study given a ``checkpoint`` directory saves every finished chunk there and, called again,
+simulates only the chunks missing (:mod:`diffwmr.montecarlo.resume`).
 """
 
 from __future__ import annotations

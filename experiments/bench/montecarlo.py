@@ -8,7 +8,7 @@
    same CPU; the NumPy metrics are checked against diffwmr's.
 2. Memory: peak resident memory of a fresh process running a study of n scenarios, chunked
    (``chunk_size=8192``) and in one chunk, as n grows, against the host's share: the
-   study's result, 8 numbers of 8 bytes per scenario.
+   study's result, 50 bytes per scenario (six float64 metrics and two bool flags).
 3. Several processes: the same study in 1 process with 2 CPU devices and in 2 processes
    with 1 device each, joined by ``jax.distributed`` (gloo collectives over localhost).
 
@@ -260,13 +260,13 @@ def main(argv=None):
         "",
         "Peak resident memory of a fresh process (MiB):",
         "",
-        "| scenarios | chunked (8192) | one chunk | result arrays (8 × 8 B each) | chunked "
+        "| scenarios | chunked (8192) | one chunk | result arrays (50 B each) | chunked "
         "time (s) |",
         "|---:|---:|---:|---:|---:|",
         *(
             f"| {c['n']} | {c['peak_mib']:.0f} | "
             f"{'–' if u is None else format(u['peak_mib'], '.0f')} | "
-            f"{c['n'] * 64 / 2**20:.0f} | {c['s']:.1f} |"
+            f"{c['n'] * 50 / 2**20:.0f} | {c['s']:.1f} |"
             for c, u in mem
         ),
         "",
