@@ -327,3 +327,13 @@ def test_sigkill_at_every_moment_and_sigint_then_resume_bit_for_bit(driver, tmp_
     assert "continue with --resume" in process.stderr.read()
     assert driver("resume", out).wait(timeout=300) == 0
     _assert_same_outputs(out, whole)
+
+
+def test_tune_refuses_a_directory_in_use(tmp_path, capsys):
+    from tuning.cli import main as tune_main
+
+    with files.lock(tmp_path):
+        assert tune_main(["tune", "--preset", "quick", "--out", str(tmp_path),
+                          "--no-progress"]) == 2
+    assert f"in use by another run (PID {os.getpid()}" in capsys.readouterr().err
+    assert sorted(p.name for p in tmp_path.iterdir()) == []  # nothing written
