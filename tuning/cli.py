@@ -68,7 +68,10 @@ def run_tune(args):
     from .problem import prepare
 
     prepare(config)  # every check before anything is written
-    check_out(args.out, TUNE_FILES, args.force, args.resume)
+    import jax
+
+    if jax.process_index() == 0:  # the others write nothing into --out
+        check_out(args.out, TUNE_FILES, args.force, args.resume)
     ckpt = Path(args.out) / "checkpoint.npz"
     try:
         with _results_dir(args) as out:
