@@ -118,25 +118,24 @@ def tune(config, out, resume=False, progress=True, callback=None):
 
         return save
 
+    def run_from(phase, label, state):
+        """Run ``phase`` from the checkpoint's ``label`` state, or from ``state`` saved first
+        as iteration 0 (a run killed before its first chunk can resume)."""
+        if any(k.startswith(f"{label}/") for k in arrays):
+            state = checkpoint.restore(ckpt, arrays, label, state)
+        else:
+            checkpoint.save(ckpt, {**meta, "phase": label}, phase.trees(state))
+        progress_ = loop.Progress(state, meta["history"])
+        save = saver({"phase": label}, phase.trees)
+        return loop.run_phase(phase, progress_, save, tuner["checkpoint_every"], bar, callback)
+
     try:
         best = None
         if meta["phase"] == "pso":
             phase, init = cached(
                 digest, "pso", lambda: loop.swarm_phase(problem, tuner["pso"], key)
             )
-            state = init()
-            if arrays:
-                state = checkpoint.restore(ckpt, arrays, "pso", state)
-            else:
-                checkpoint.save(ckpt, meta, phase.trees(state))  # iteration 0
-            done = loop.run_phase(
-                phase,
-                loop.Progress(state, meta["history"]),
-                saver({"phase": "pso"}, phase.trees),
-                tuner["checkpoint_every"],
-                bar,
-                callback,
-            )
+            done = run_from(phase, "pso", init())
             best = done.state.global_position
             meta.update(
                 result="box",
@@ -159,19 +158,7 @@ def tune(config, out, resume=False, progress=True, callback=None):
                 digest, "gradient", lambda: loop.gradient_phase(problem, tuner["gradient"])
             )
             phase = phase._replace(trees=lambda s: {"result": best, "gradient": s})
-            state = grad_tuner.init(theta0)
-            if any(k.startswith("gradient/") for k in arrays):
-                state = checkpoint.restore(ckpt, arrays, "gradient", state)
-            else:
-                checkpoint.save(ckpt, {**meta, "phase": "gradient"}, phase.trees(state))
-            done = loop.run_phase(
-                phase,
-                loop.Progress(state, meta["history"]),
-                saver({"phase": "gradient"}, phase.trees),
-                tuner["checkpoint_every"],
-                bar,
-                callback,
-            )
+            done = run_from(phase, "gradient", grad_tuner.init(theta0))
             best = grad_tuner.result(done.state)[0]
             meta.update(result="theta", phase="done", history=done.history)
             checkpoint.save(ckpt, meta, {"result": best})

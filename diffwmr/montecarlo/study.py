@@ -9,12 +9,7 @@ Every chunk is sharded along the scenario axis over a 1-D :class:`jax.sharding.M
 devices (``NamedSharding(mesh, P("scenarios"))``), so the same call uses one CPU, eight GPUs,
 or several hosts. Results do not depend on the chunk size or on the number of devices.
 
-Example:
-    >>> from diffwmr import book, montecarlo
-    >>> from diffwmr.scenarios import ScenarioSpec
-    >>> spec = ScenarioSpec(q0_box=(0.1, 0.1, 0.3), measurement_std=(0.005, 0.005, 0.01))
-    >>> result = montecarlo.run(book.example("3.9"), spec, n=10_000, seed=0)
-    >>> result.summary()["success_rate"], result.failures[:5]
+(An example of use is in :mod:`diffwmr.montecarlo`.)
 
 Several processes (one per host, each seeing its local devices): start every process with
 the same arguments and join them first — ``diffwmr montecarlo --coordinator HOST:PORT
