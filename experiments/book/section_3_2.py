@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import textwrap
 from pathlib import Path
 
 import jax
@@ -123,27 +124,35 @@ def many_starts_figure(num, path, n=8, radius=2.5):
     r = setup.run(q0=q0)
     q_end = np.asarray(r.q[:, -1])
     missed = np.hypot(q_end[:, 0] - goal.x, q_end[:, 1] - goal.y) > GOAL_REACHED
-    fig, ax = plt.subplots(figsize=(6.5, 6.5))
-    for k in range(n):
-        q = np.asarray(r.q[k])
-        style = ":" if missed[k] else "-"
-        label = f"start {k}" + (" — misses the goal" if missed[k] else "")
-        ax.plot(q[:, 0], q[:, 1], style, lw=1.1, color=f"C{k % 10}", label=label)
-        _pose_arrow(ax, q0[k], f"C{k % 10}", scale=0.3)
-    ax.plot(goal.x, goal.y, "kx", ms=10, mew=2, label="goal")
-    _pose_arrow(ax, (goal.x, goal.y, goal.phi), "k", scale=0.4)
-    xy = np.asarray(r.q[..., :2]).reshape(-1, 2)  # every path in frame, with a margin
+    panels = 2 if missed.any() else 1
+    fig, axes = plt.subplots(1, panels, figsize=(6.2 * panels + 1.6, 6.4), squeeze=False)
+    xy = np.asarray(r.q[..., :2]).reshape(-1, 2)
     lo, hi = xy.min(0), xy.max(0)
-    margin = 0.08 * float(np.max(hi - lo)) + 0.3
+    margin = 0.05 * float(np.max(hi - lo)) + 0.3
+    near = radius + 1.0
+    frames = [((goal.x - near, goal.x + near), (goal.y - near, goal.y + near), "near the goal")]
+    if missed.any():  # every path whole, however far the lost starts run
+        frames.append(((lo[0] - margin, hi[0] + margin), (lo[1] - margin, hi[1] + margin),
+                       "whole paths"))
+    for ax, (xlim, ylim, what) in zip(axes[0], frames):
+        for k in range(n):
+            q = np.asarray(r.q[k])
+            style = ":" if missed[k] else "-"
+            label = f"start {k}" + (" — misses the goal" if missed[k] else "")
+            ax.plot(q[:, 0], q[:, 1], style, lw=1.1, color=f"C{k % 10}", label=label)
+            _pose_arrow(ax, q0[k], f"C{k % 10}", scale=0.3)
+        ax.plot(goal.x, goal.y, "kx", ms=10, mew=2, label="goal")
+        _pose_arrow(ax, (goal.x, goal.y, goal.phi), "k", scale=0.4)
+        ax.set(xlabel="x [m]", ylabel="y [m]", xlim=xlim, ylim=ylim, title=what)
+        ax.set_aspect("equal", adjustable="datalim" if what == "whole paths" else "box")
+        ax.grid(alpha=0.3)
+    axes[0, -1].legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     title = f"Example {num}'s law from {n} starts"
     if missed.any():
-        title += f"\n{missed.sum()} miss the goal (dotted): {MISSED_WHY.get(num, 'see the text')}"
-    ax.set(xlabel="x [m]", ylabel="y [m]", aspect="equal",
-           xlim=(lo[0] - margin, hi[0] + margin), ylim=(lo[1] - margin, hi[1] + margin))
-    ax.set_title(title, fontsize=9)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
-    fig.tight_layout()
+        title += f": {missed.sum()} miss the goal (dotted)"
+        fig.text(0.5, 0.01, textwrap.fill(MISSED_WHY.get(num, ""), 110), ha="center", fontsize=8)
+    fig.suptitle(title)
+    fig.tight_layout(rect=(0, 0.11 if missed.any() else 0, 1, 1))
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return r
@@ -151,8 +160,11 @@ def many_starts_figure(num, path, n=8, radius=2.5):
 
 GOAL_REACHED = 0.05  # m: a start whose final distance to the goal is larger misses it
 MISSED_WHY = {
-    "3.3": "the law switches to the goal heading once the intermediate point is passed, "
-    "and from these starts it is passed far from the goal",
+    "3.3": "Why: phase 1 steers to the goal's heading, not to the goal, with v = Kv D, and "
+    "the robot stops only within d_tol of the goal. From these starts it leaves the "
+    "intermediate point slightly off the goal's line, passes the goal more than d_tol to the "
+    "side, and then D grows again: it drives on along the goal's heading, faster and faster. "
+    "The book's own code does the same (tests/test_pose.py follows it step by step).",
 }
 
 
