@@ -42,6 +42,7 @@ SUBMODULES = (
     "book",
     "config",
     "controllers",
+    "distributed",
     "files",
     "identified",
     "integrators",

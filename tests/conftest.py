@@ -61,3 +61,12 @@ def on_cpu_devices():
         subprocess.run([sys.executable, "-c", script], env=env, cwd=root, check=True, timeout=300)
 
     return run
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _release_compiled_programs():
+    """Each test file's compiled programs are dropped from memory when it ends (the next file
+    finds them, if it needs them, in the persistent cache): a worker's memory stays that of
+    one file, not of every file it ran."""
+    yield
+    jax.clear_caches()

@@ -14,6 +14,7 @@ import math
 from typing import Any, NamedTuple
 
 import jax.numpy as jnp
+import numpy as np
 
 from diffwmr._math import (
     arctan2,
@@ -357,7 +358,8 @@ def line_circle_geometry(q, goal, R):
 def _check_curve_zone(gains):
     if not is_concrete((gains.curve_zone, gains.R)):  # checked where it is concrete
         return
-    if bool(jnp.any(jnp.asarray(gains.curve_zone) <= 2 * jnp.asarray(gains.R))):
+    # NumPy, not jnp: inside a trace even operations on constants are staged
+    if bool(np.any(np.asarray(gains.curve_zone) <= 2 * np.asarray(gains.R))):
         raise ValueError(
             f"gain curve_zone must be > 2 R (the arc lies inside the zone), got "
             f"curve_zone={gains.curve_zone!r}, R={gains.R!r}"
