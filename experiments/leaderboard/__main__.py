@@ -24,6 +24,8 @@ def main(argv=None):
                         help="the same two for the slow laws (MPC); 0 sweep: none")
     parser.add_argument("--laws", help="run only these law indices (e.g. 0,2,5); rows of a "
                         "directory add up, the leaderboard is written when all are done")
+    parser.add_argument("--partial", action="store_true",
+                        help="write the leaderboard of the laws done so far (none is run)")
     args = parser.parse_args(argv)
     exp = copy.deepcopy(config.QUICK if args.quick else config.FULL)
     if args.stress_scenarios is not None:
@@ -35,7 +37,7 @@ def main(argv=None):
     only = None if args.laws is None else {int(i) for i in args.laws.split(",")}
     tic = time.perf_counter()
     log = lambda text: print(f"[{time.perf_counter() - tic:7.1f} s] {text}", flush=True)
-    board = experiment(exp, args.out, log, only)
+    board = experiment(exp, args.out, log, set() if args.partial else only, args.partial)
     if board is not None:
         log(f"done: {args.out}/leaderboard.md")
 

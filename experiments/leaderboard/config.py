@@ -17,7 +17,7 @@ LAWS = [
     {"example": "3.10"},  # nonlinear: ζ, g
     {"example": "3.11"},  # periodic: ζ, g
     {"example": "3.12"},  # four-state: ζ, g
-    # MPC: the weights Q, R; the book's horizon and limits (the factory's defaults differ)
+    # MPC: the weights Q, R; the book's horizon and limits, stated
     {
         "example": "3.13",
         "controller_options": {"horizon": 4, "v_max": 1.0, "omega_max": 15.0},

@@ -87,6 +87,9 @@ def table(board):
             f"| {_num(d['p95_max_error_ratio'])} | {_num(r['mean'])} [{_num(r['ci'][0])}, "
             f"{_num(r['ci'][1])}] | {'; '.join(d['regressions']) or 'none'} |"
         )
+    if board.get("missing"):
+        names = ", ".join(law.get("controller", law["example"]) for law in board["missing"])
+        lines += ["", f"Not run in this directory (rows missing): {names}."]
     return "\n".join(lines) + "\n"
 
 

@@ -170,14 +170,15 @@ def law_row(exp, law, out, log):
     }
 
 
-def experiment(exp, out, log=print, only=None):
+def experiment(exp, out, log=print, only=None, partial=False):
     """Run the experiment ``exp`` (a :mod:`~experiments.leaderboard.config` dict) into ``out``:
     ``config.json``, one ``rows/<i>.json`` per law (kept: a law already done is not run
     again, so that runs over parts of ``laws`` — ``only``, a set of indices — add up), then,
     once every law has its row, ``leaderboard.json`` (one row per law: ``{law, free, book:
     {gains, metrics…}, tuned: {gains, metrics…}, improvement, …}``), the table and figures
-    (:mod:`~experiments.leaderboard.figures`). Returns the leaderboard dict, or ``None``
-    while rows are missing."""
+    (:mod:`~experiments.leaderboard.figures`); ``partial``: of the laws done so far, the others
+    listed under ``missing``. Returns the leaderboard dict, or ``None`` while rows are
+    missing."""
     from . import figures
 
     out = Path(out)
@@ -195,18 +196,22 @@ def experiment(exp, out, log=print, only=None):
             row["wall_time_s"] = time.perf_counter() - start
             write_json(path, row)
         rows.append(json.loads(path.read_text()) if path.exists() else None)
-    if any(row is None for row in rows):
+    missing = [law for law, row in zip(exp["laws"], rows) if row is None]
+    if missing and not partial:
         log(f"rows missing: {[i for i, r in enumerate(rows) if r is None]}")
         return None
+    laws = [law for law, row in zip(exp["laws"], rows) if row is not None]
+    rows = [row for row in rows if row is not None]
     tic = time.perf_counter()
     board = {
         "rows": rows,
+        "missing": missing,
         "config": exp,
         "criteria": cfg.criteria(cfg.resolve({}, cfg.CRITERIA))._asdict(),
         "axes": lb_config.AXES,
     }
     replays = [(*replay_inputs(exp, law, row), row["worst_scenarios"])
-               for law, row in zip(exp["laws"], rows)]
+               for law, row in zip(laws, rows)]
     figures.paths(out / "paths.png", rows, replays, exp["stress"]["seed"])
     figures.robustness(out / "robustness.png", rows)
     board["assembly_wall_time_s"] = time.perf_counter() - tic
