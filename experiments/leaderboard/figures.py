@@ -119,7 +119,7 @@ def robustness(path, rows):
                 bottom.plot(s["values"], np.where(np.isfinite(p95), p95, np.nan), style,
                             marker="o", ms=3, color=f"C{i}")
         top.set(ylabel="success rate", ylim=(-0.03, 1.03), title=AXES[axis])
-        bottom.set(xlabel=AXES[axis], ylabel="p95 largest position error [m]", yscale="log")
+        bottom.set(xlabel=AXES[axis], ylabel="p95 largest position error [m]")
         for ax in (top, bottom):
             ax.grid(alpha=0.3, which="both")
     handles, labels = grid[0, 0].get_legend_handles_labels()
@@ -154,9 +154,9 @@ def paths(path, rows, replays, seed):
         ax.set(xlabel="x [m]", ylabel="y [m]", aspect="equal", title=row["law"])
         pad = 0.6
         ax.set_xlim(ref[:, 0].min() - pad, ref[:, 0].max() + pad)
-        ax.set_ylim(ref[:, 1].min() - pad, ref[:, 1].max() + pad)
+        ax.set_ylim(ref[:, 1].min() - 2 * pad, ref[:, 1].max() + pad)  # room for the legend
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.14))
+        ax.legend(fontsize=7, loc="lower center", framealpha=0.9)
     for ax in list(grid.flat)[n:]:
         ax.axis("off")
     fig.suptitle("Worst stress scenario of each gain set (largest position error; dots: starts)",
