@@ -32,8 +32,11 @@ def _gains(gains):
     parts = []
     for k, v in gains.items():
         v = np.asarray(v, float)
-        text = _num(float(v)) if v.ndim == 0 else ("[" + ", ".join(_num(x) for x in v) + "]")
-        parts.append(f"{k} = {text}" if v.size <= 4 else f"{k}: {v.size} entries")
+        if v.size > 4:
+            parts.append(f"{k}: {v.size} entries")
+            continue
+        text = _num(float(v)) if v.ndim == 0 else "[" + ", ".join(_num(float(x)) for x in v) + "]"
+        parts.append(f"{k} = {text}")
     return "; ".join(parts)
 
 
@@ -75,15 +78,17 @@ def table(board):
         f"diverged: ever {c['bound']} m off. Intervals: 95 % (Wilson for rates, order "
         "statistics for the p95, normal for means: ± half-width).",
         "",
-        "| law | Δ success (tuned − book) [CI] | p95 error ratio tuned/book "
-        "| Δ RMS error [m] [CI] | regressions |",
-        "|---|---|---|---|---|",
+        "| law | objective on validation, CVaR₀.₉: book → tuned | Δ success (tuned − book) [CI] "
+        "| p95 error ratio tuned/book | Δ RMS error [m] [CI] | regressions |",
+        "|---|---|---|---|---|---|",
     ]
     for row in board["rows"]:
         d = row["improvement"]
         s, r = d["success_rate"], d["rms_error_m"]
+        v = row["validation"]
         lines.append(
-            f"| {row['law']} | {_pct(s['mean'])} [{_pct(s['ci'][0])}, {_pct(s['ci'][1])}] "
+            f"| {row['law']} | {_num(v['book']['cvar'])} → {_num(v['tuned']['cvar'])} "
+            f"| {_pct(s['mean'])} [{_pct(s['ci'][0])}, {_pct(s['ci'][1])}] "
             f"| {_num(d['p95_max_error_ratio'])} | {_num(r['mean'])} [{_num(r['ci'][0])}, "
             f"{_num(r['ci'][1])}] | {'; '.join(d['regressions']) or 'none'} |"
         )
