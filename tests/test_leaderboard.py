@@ -20,6 +20,7 @@ def quick(tmp_path_factory):
     return out, board
 
 
+@pytest.mark.slow  # the quick run took 13.6 min on 2 loaded cores, mostly compiles
 def test_writes_every_output_and_records_its_config(quick):
     out, board = quick
     for name in OUTPUTS:
@@ -33,6 +34,7 @@ def test_writes_every_output_and_records_its_config(quick):
     assert all(row["law"] in md for row in board["rows"])
 
 
+@pytest.mark.slow  # the quick run took 13.6 min on 2 loaded cores, mostly compiles
 def test_one_row_per_law_with_book_and_tuned(quick):
     _, board = quick
     assert [r["example"] for r in board["rows"]] == [law["example"] for law in config.QUICK["laws"]]
@@ -58,6 +60,7 @@ def test_one_row_per_law_with_book_and_tuned(quick):
                 assert np.all((0 <= rates) & (rates <= 1))
 
 
+@pytest.mark.slow  # the quick run took 13.6 min on 2 loaded cores, mostly compiles
 def test_tuned_no_worse_than_book_on_validation(quick):
     _, board = quick
     for row in board["rows"]:
