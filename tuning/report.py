@@ -113,7 +113,10 @@ def format_table(result):
     if study is not None:
         n = study["n_scenarios"]
         rows.append(
-            (f"study success ({n} scenarios)", *(_rate(study[w]) for w in ("book", "tuned")))
+            (
+                f"study success ({n} scenarios)",
+                *(montecarlo.format_success(study[w]) for w in ("book", "tuned")),
+            )
         )
         rows.append(("study p95 largest error [m]", *(_p95(study[w]) for w in ("book", "tuned"))))
         rows.append(("study diverged", *(str(study[w]["n_diverged"]) for w in ("book", "tuned"))))
@@ -124,11 +127,6 @@ def format_table(result):
     ]
     lines.insert(1, "  ".join("-" * w for w in widths))
     return "\n".join(lines)
-
-
-def _rate(h):
-    lo, hi = h["success_ci"]
-    return f"{h['success_rate']:.1%} [{lo:.1%}, {hi:.1%}]"
 
 
 def _p95(h):
@@ -221,8 +219,13 @@ def plots(out, problem, tuned, result):
     criteria = problem.settings.criteria
     ax_err.axhline(criteria.tolerance, color="k", ls=":", lw=1)
     ax_err.axvline(criteria.settle_time, color="k", ls="-.", lw=1)
-    ax_err.text(criteria.settle_time, criteria.tolerance, " success: below the dotted line "
-                "after the dash-dotted one", fontsize=7, va="bottom")
+    ax_err.text(
+        criteria.settle_time,
+        criteria.tolerance,
+        " success: below the dotted line after the dash-dotted one",
+        fontsize=7,
+        va="bottom",
+    )
     ax_err.set(
         xlabel="t [s]",
         ylabel="position error [m]",

@@ -30,6 +30,7 @@ from diffwmr.montecarlo.config import (
 from diffwmr.montecarlo.plots import plot_studies, plot_study
 from diffwmr.montecarlo.stats import (
     describe,
+    format_success,
     headline,
     paired_comparison,
     quantile_ci,
@@ -62,6 +63,7 @@ __all__ = [
     "controller_name",
     "cvar",
     "describe",
+    "format_success",
     "headline",
     "load_config",
     "load_gains",

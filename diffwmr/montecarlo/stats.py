@@ -85,6 +85,12 @@ def headline(result, confidence=0.95):
     }
 
 
+def format_success(h):
+    """A :func:`headline`'s success rate with its interval, ``"95.4% [93.2%, 96.9%]"``."""
+    lo, hi = h["success_ci"]
+    return f"{h['success_rate']:.1%} [{lo:.1%}, {hi:.1%}]"
+
+
 def summarize(result, confidence=0.95, alpha=0.95, max_indices=1000):
     """A study's summary (JSON-ready): counts, success rate with its Wilson interval, the
     first ``max_indices`` failure indices, and :func:`describe` of every metric."""

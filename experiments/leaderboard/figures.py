@@ -40,11 +40,6 @@ def _gains(gains):
     return "; ".join(parts)
 
 
-def _rate(m):
-    lo, hi = m["success_ci"]
-    return f"{m['success_rate']:.1%} [{lo:.1%}, {hi:.1%}]"
-
-
 def _p95(m):
     lo, hi = m["p95_max_error_ci"]
     return f"{_num(m['p95_max_error_m'])} [{_num(lo)}, {_num(hi)}]"
@@ -68,7 +63,7 @@ def table(board):
             m = row[who]
             lines.append(
                 f"| {row['law'] if who == 'book' else ''} | {who} | {_gains(m['gains'])} "
-                f"| {_rate(m)} | {_p95(m)} | {_mean(m['rms_error_m'])} "
+                f"| {montecarlo.format_success(m)} | {_p95(m)} | {_mean(m['rms_error_m'])} "
                 f"| {_mean(m['saturation_time_s'])} | {m['n_diverged']} of {m['n_scenarios']} "
                 f"| {row['selected'] if who == 'tuned' else ''} |"
             )
