@@ -33,7 +33,7 @@ class Leaf(NamedTuple):
     """One config value: its ``kind``, ``default`` (``None``: absent), and what it allows.
 
     Attributes:
-        kind: ``"int"``, ``"float"``, ``"str"``, ``"bool"``, ``"vector"`` (a list of
+        kind: ``"int"``, ``"float"``, ``"str"``, ``"vector"`` (a list of
             numbers), ``"table"`` (checked downstream), ``"number_or_table"``.
         default: the value when the key is absent (``None``: absent).
         allowed: the error text of what it allows, e.g. ``"an integer in [1, 10000000]"``.
@@ -191,9 +191,6 @@ def check_leaf(name, spec, value):
             wrong = "a string"
         elif spec.choices and value not in spec.choices:
             wrong = f"one of {list(spec.choices)}"
-    elif kind == "bool":
-        if not isinstance(value, bool):
-            wrong = "true or false"
     elif kind == "vector":
         finite = (lambda v: not math.isnan(v)) if spec.choices == ("inf",) else math.isfinite
         ok = isinstance(value, list) and all(is_number(v) and finite(v) for v in value)

@@ -78,18 +78,17 @@ FULL = {
 
 QUICK = copy.deepcopy(FULL) | {
     "laws": [LAWS[2]],
-    "tuning": {
-        "n_train": 8,
-        "n_validation": 8,
-        "validation_study": 16,
-        "tuner": {
-            "method": "hybrid",
-            "checkpoint_every": 0,
+    # the full budget's method and schedule, smaller
+    "tuning": FULL["tuning"]
+    | {"n_train": 8, "n_validation": 8, "validation_study": 16}
+    | {
+        "tuner": FULL["tuning"]["tuner"]
+        | {
             "pso": {"particles": 4, "generations": 2, "chunk": 2},
             "gradient": {"steps": 2, "chunk": 2, "learning_rate": 0.1},
-        },
+        }
     },
-    "stress": {"n_scenarios": 256, "n_scenarios_slow": 32, "seed": 1, "chunk_size": 256},
+    "stress": FULL["stress"] | {"n_scenarios": 256, "n_scenarios_slow": 32, "chunk_size": 256},
     "sweeps": {
         "n_scenarios": 32,
         "n_scenarios_slow": 8,
