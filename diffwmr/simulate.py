@@ -123,6 +123,44 @@ def _components(derivative):
     return f
 
 
+@jax.custom_jvp
+def _tied(x, anchor):
+    return jnp.where(anchor == anchor, x, x)  # x, batched wherever anchor is
+
+
+@_tied.defjvp
+def _tied_jvp(primals, tangents):
+    x, anchor = primals
+    dx, d_anchor = tangents
+    # x's tangent, batched wherever the anchor or its tangent is (forward mode vmaps the
+    # tangents); selects, not 0 · d_anchor, so that reverse mode sends the anchor an exact
+    # zero, never a NaN
+    return _tied(x, anchor), _tied(dx + jnp.where(True, jnp.zeros_like(dx), d_anchor), anchor)
+
+
+def _tie_to_inputs(carry, inputs):
+    """``carry`` unchanged in value, but batched (under ``vmap``) and with a tangent (under
+    ``jvp``/``grad``) wherever any inexact leaf of ``inputs`` has one.
+
+    Tracing cost, not run time: the rules of ``vmap`` and ``jvp`` for ``lax.scan`` trace the
+    whole step again for every carry that starts unbatched (or with a zero tangent) and
+    becomes batched (or gets a tangent) inside the loop — once per link of a chain such as
+    the actuator's delay queue, one slot per step of delay. A carry that starts batched and
+    differentiated makes both fixed points converge at once: a vmapped tuning cost with a
+    6-step delay traced in ≈ 1 s instead of 2 s (see :func:`_rollout`). XLA removes the
+    select; the anchor's own tangent is dropped, so no cotangent flows through it.
+    """
+    leaves = jax.tree_util.tree_leaves(inputs)
+    anchor = sum(jnp.sum(x) for x in leaves if jnp.issubdtype(jnp.result_type(x), jnp.inexact))
+
+    def tie(x):
+        if not jnp.issubdtype(jnp.result_type(x), jnp.inexact):
+            return jnp.where(anchor == anchor, x, x)
+        return _tied(x, anchor)
+
+    return jax.tree_util.tree_map(tie, carry)
+
+
 @partial(
     jax.jit,
     static_argnames=(
@@ -171,6 +209,8 @@ def _rollout(
         # the whole control law inside every accumulated quantity.
         acc0 = accumulate.init(reference, jnp.zeros((), dtype), q0)
         carry0 += (acc0, (zeros2[0], zeros2[1]))
+    params = (model, controller_model, gains, reference, actuator, noise, key, dt)
+    carry0 = _tie_to_inputs(carry0, (q0, params))
 
     def accumulated(acc, reference, dt, k, pose, u):
         """The accumulator after step ``k`` (``pose = q[k+1]``, ``u = u[k]`` as scalars)."""
@@ -213,7 +253,6 @@ def _rollout(
             return (pose, ctrl_state, act_state), (pose, u)
         return (pose, ctrl_state, act_state, acc, (u[0], u[1])), None
 
-    params = (model, controller_model, gains, reference, actuator, noise, key, dt)
     carry, outputs = _adjoint.scan(
         body, params, carry0, steps, adjoint=adjoint, block=checkpoint_every
     )
