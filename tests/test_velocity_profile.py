@@ -261,6 +261,39 @@ def test_profile_is_feasible_and_agrees_with_an_independent_solver(name, step, i
     assert -1e-5 < excess < 0.5 * step
 
 
+@pytest.mark.parametrize("name", list(PATHS))
+def test_no_samples_on_the_grid_are_faster(name, independent_times):
+    """The sweeps' time at step 1e-2 is the least the grid allows: the minimum over all samples
+    on it with constant ``ü`` between them, the ellipse at both ends of every interval (as
+    ``sample_limits`` checks) and the same speed limits, a convex program, is within 1e-4 of
+    it (the solver's tolerance; 5e-6 with tighter ones). So the 0–0.3 % above the optimum is
+    the grid's own, and on the book's path no feasible profile on that grid comes within
+    0.1 % (it is 0.26 % above)."""
+    cp = pytest.importorskip("cvxpy")
+    pytest.importorskip("clarabel")  # the interior-point solver of diffwmr[lmi]
+    path, u0, u1, options = PATHS[name]
+    p = optimal_velocity_profile(path, u0, u1, a_r_max=4.0, a_t_max=2.0, step=1e-2, **options)
+    u = np.asarray(p.u)
+    d1, d2, speed, k = _geometry(path, u)
+    w, z = cp.Variable(len(u), nonneg=True), cp.Variable(len(u))
+    limits = [z <= cp.sqrt(w)]  # the radial limit is the ellipse's at the samples
+    if "v_max" in options:
+        limits.append(cp.multiply(speed**2, w) <= options["v_max"] ** 2)
+    for end, i in (("v_start", 0), ("v_end", -1)):
+        if end in options:
+            limits.append(w[i] == (options[end] / speed[i]) ** 2)
+    u_ddot = cp.diff(w) / (2.0 * np.diff(u))
+    for sl in (slice(None, -1), slice(1, None)):
+        a_t = cp.multiply((d1 * d2).sum(1)[sl] / speed[sl], w[sl]) + cp.multiply(speed[sl], u_ddot)
+        a_r = cp.multiply(speed[sl] ** 2 * k[sl], w[sl])
+        limits.append(cp.norm(cp.vstack([a_t / 2.0, a_r / 4.0]), 2, axis=0) <= 1.0)
+    time = cp.sum(cp.multiply(2.0 * np.diff(u), cp.inv_pos(z[:-1] + z[1:])))
+    least = cp.Problem(cp.Minimize(time), limits).solve(solver="CLARABEL")
+    assert -1e-6 < float(p.total_time) / least - 1.0 < 1e-4
+    if name == "book":
+        assert least / independent_times[name] - 1.0 > 2.5e-3
+
+
 def test_small_steps_converge_on_the_book_path(independent_times):
     """Steps 1e-2 … 1e-4: feasible, within 0.5 % / 0.1 % / 0.01 % of the independent time,
     converging at first order (the old piecewise construction gave 5.177 s at 1e-4)."""
