@@ -28,9 +28,12 @@ form), and the two sweeps repeat under their result until nothing changes (a bra
 can lower a point beside an accelerating step). So the returned samples, with constant ``ü``
 between them, keep the ellipse (to rounding) and the speed and wheel limits; the total time
 is first order in ``step``, a little above the optimum (Example 3.17: +0.26 % at 0.01,
-+0.026 % at 0.001, +0.0026 % at 0.0001). The result is a
-:class:`VelocityProfile`, a time-parametrised reference (a pytree with ``sample(t)`` like
-:mod:`diffwmr.references`), so every tracking controller can follow it.
++0.027 % at 0.001, +0.003 % at 0.0001). The excess is the grid's, not the sweeps': no
+samples on the same grid that keep these limits with constant ``ü`` between them are faster
+by more than 1e-4 (a convex program, solved in the tests), so no feasible profile at step
+0.01 comes within 0.1 % of the optimum on this path. The result is a :class:`VelocityProfile`,
+a time-parametrised reference (a pytree with ``sample(t)`` like :mod:`diffwmr.references`),
+so every tracking controller can follow it.
 """
 
 from __future__ import annotations
