@@ -1,7 +1,18 @@
+import os
 from pathlib import Path
 
-import jax
-import pytest
+# The suite checks what programs compute, not how fast they run: LLVM at -O0 compiles the
+# rollouts ≈ 3× faster (a cold `tune --preset quick`: 55 s of compiles → 17 s), and the
+# book examples' trajectories come out bit for bit the same. DIFFWMR_TEST_OPTIMIZE=1 keeps
+# XLA's default; the benchmarks (experiments/bench) always use the default. Set before JAX
+# starts its backend; tests that start processes pass their own XLA_FLAGS.
+if os.environ.get("DIFFWMR_TEST_OPTIMIZE", "0") != "1":
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_backend_optimization_level" not in flags:
+        os.environ["XLA_FLAGS"] = f"{flags} --xla_backend_optimization_level=0".strip()
+
+import jax  # noqa: E402
+import pytest  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 # Compiled programs are shared across tests (and runs) through JAX's persistent cache: many
