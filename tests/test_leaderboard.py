@@ -20,7 +20,6 @@ def quick(tmp_path_factory):
     return out, board
 
 
-@pytest.mark.slow  # the quick run took 13.6 min on 2 loaded cores, mostly compiles
 def test_writes_every_output_and_records_its_config(quick):
     out, board = quick
     for name in OUTPUTS:
@@ -32,9 +31,10 @@ def test_writes_every_output_and_records_its_config(quick):
     assert [r["law"] for r in saved["rows"]] == [r["law"] for r in board["rows"]]
     md = (out / "leaderboard.md").read_text()
     assert all(row["law"] in md for row in board["rows"])
+    # batch tuning runs skip tune()'s own figures (tune(..., figures=False))
+    assert (out / "tuning").is_dir() and not list((out / "tuning").rglob("*.png"))
 
 
-@pytest.mark.slow  # the quick run took 13.6 min on 2 loaded cores, mostly compiles
 def test_one_row_per_law_with_book_and_tuned(quick):
     _, board = quick
     assert [r["example"] for r in board["rows"]] == [law["example"] for law in config.QUICK["laws"]]
@@ -60,7 +60,6 @@ def test_one_row_per_law_with_book_and_tuned(quick):
                 assert np.all((0 <= rates) & (rates <= 1))
 
 
-@pytest.mark.slow  # the quick run took 13.6 min on 2 loaded cores, mostly compiles
 def test_tuned_no_worse_than_book_on_validation(quick):
     _, board = quick
     for row in board["rows"]:

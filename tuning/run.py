@@ -64,7 +64,7 @@ class _Bar:
             self.bar.close()
 
 
-def tune(config, out, resume=False, progress=True, callback=None):
+def tune(config, out, resume=False, progress=True, callback=None, figures=True):
     """Run the tuning described by a resolved ``config`` and write the results to ``out``.
 
     Args:
@@ -73,6 +73,7 @@ def tune(config, out, resume=False, progress=True, callback=None):
         resume: continue from ``out/checkpoint.npz``; refuses a corrupt or foreign checkpoint.
         progress: show progress bars (tuning, then the validation study).
         callback: ``callback(phase, iteration)`` after every chunk (e.g. to stop a run).
+        figures: write ``convergence.png`` and ``trajectories.png`` (batch runs may skip them).
 
     Returns:
         The result dict that is written to ``out/result.json``.
@@ -179,5 +180,6 @@ def tune(config, out, resume=False, progress=True, callback=None):
     )
     result["selected"] = selected
     write_json(out / "result.json", result)
-    plots(out, problem, tuned, result)
+    if figures:
+        plots(out, problem, tuned, result)
     return result

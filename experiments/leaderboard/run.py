@@ -127,7 +127,9 @@ def law_row(exp, law, out, log):
     setup, spec = settings.setup, settings.spec
     name = law_name(law, setup)
     tic = time.perf_counter()
-    result = tuning_run.tune(config, out / "tuning" / name.split()[0], progress=False)
+    result = tuning_run.tune(
+        config, out / "tuning" / name.split()[0], progress=False, figures=False
+    )
     log(f"{name}: tuned in {time.perf_counter() - tic:.0f} s, selected {result['selected']}")
     gains = {"book": setup.gains, "tuned": type(setup.gains)(**result["all_gains"])}
     slow = law.get("slow", False)
