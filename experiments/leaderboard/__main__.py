@@ -6,6 +6,8 @@ import argparse
 import copy
 import time
 
+from diffwmr import use_every_core
+
 from . import config
 from .run import experiment
 
@@ -27,6 +29,7 @@ def main(argv=None):
     parser.add_argument("--partial", action="store_true",
                         help="write the leaderboard of the laws done so far (none is run)")
     args = parser.parse_args(argv)
+    use_every_core()  # one XLA:CPU device per core: the studies shard over all of them
     exp = copy.deepcopy(config.QUICK if args.quick else config.FULL)
     if args.stress_scenarios is not None:
         exp["stress"]["n_scenarios"] = args.stress_scenarios

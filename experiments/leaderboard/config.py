@@ -63,11 +63,12 @@ FULL = {
         },
     },
     # the paired study book vs tuned: the training distribution, other seeds (held out)
-    "stress": {"n_scenarios": 100_000, "n_scenarios_slow": 1000, "seed": 1, "chunk_size": 8192},
+    # (MPC, the slow law, at the same sizes: ≈ 300 scenarios/s on 2 cores, 11 min for both sets)
+    "stress": {"n_scenarios": 100_000, "n_scenarios_slow": 100_000, "seed": 1, "chunk_size": 8192},
     # one axis at a time, the others at their training level
     "sweeps": {
         "n_scenarios": 1000,
-        "n_scenarios_slow": 100,
+        "n_scenarios_slow": 1000,
         "delay": [0, 3, 6],  # steps (fixed)
         "measurement_scale": [0.0, 2.0, 4.0],  # × the training σ
         "mismatch": [0.0, 0.15, 0.3],  # relative half-width
