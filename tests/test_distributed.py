@@ -67,13 +67,13 @@ def _start(script, rank, nproc, port, out, mode, devices):
     )
 
 
-def _finish(process):
+def _finish(process, timeout=TIMEOUT):
     try:
-        output, _ = process.communicate(timeout=TIMEOUT)
+        output, _ = process.communicate(timeout=timeout)
     except subprocess.TimeoutExpired:
         process.kill()
         output, _ = process.communicate()
-        pytest.fail(f"a process ran past {TIMEOUT} s:\n{output[-3000:]}")
+        pytest.fail(f"a process ran past {timeout} s:\n{output[-3000:]}")
     return process.returncode, output
 
 
@@ -216,3 +216,59 @@ def test_cli_on_two_processes_killed_then_resumed_gives_the_one_process_study(tm
             np.testing.assert_array_equal(a[name], b[name])
         for name in ("rms_error", "max_error", "final_position_error", "settling_time"):
             np.testing.assert_allclose(a[name], b[name], rtol=1e-12, atol=1e-12)
+
+
+TUNE_CONFIG = """
+seed = 3
+[scenarios]
+n_train = 6
+n_validation = 4
+q0_box = [0.2, 0.2, 0.3]
+[validation]
+n_scenarios = 8
+[tuner]
+method = "hybrid"
+checkpoint_every = 0
+[tuner.pso]
+particles = 4
+generations = 2
+chunk = 1
+[tuner.gradient]
+steps = 2
+chunk = 1
+"""
+
+
+@pytest.mark.slow  # three processes each tuning; one process on two devices: test_tuning
+def test_tune_on_two_processes_gives_the_tune_of_two_devices_in_one(tmp_path):
+    config = tmp_path / "tune.toml"
+    config.write_text(TUNE_CONFIG)
+
+    def launch(nproc, devices, out):
+        port = _port()
+        env = dict(os.environ, PYTHONPATH=str(ROOT), DIFFWMR_XLA_FLAGS="0", JAX_ENABLE_X64="1",
+                   DIFFWMR_COMPILATION_CACHE="0",
+                   XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}")
+        flags = [] if nproc == 1 else ["--coordinator", f"127.0.0.1:{port}", "--num-processes",
+                                       str(nproc), "--distributed-timeout", "30"]
+        return [subprocess.Popen(
+            [sys.executable, "-m", "tuning.cli", "tune", "--config", str(config), "--out",
+             str(out), "--no-progress", *flags, *(["--process-id", str(r)] if flags else [])],
+            cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+            for r in range(nproc)]
+
+    one, two = tmp_path / "one", tmp_path / "two"
+    outputs = []
+    # three processes each compiling a whole tune: 2–4 min on two shared cores
+    for rc, output in [_finish(p, 3 * TIMEOUT) for p in launch(1, 2, one) + launch(2, 1, two)]:
+        assert rc == 0, output[-3000:]
+        outputs.append(output)
+    outputs = outputs[1:]  # the two processes' outputs
+    a, b = (json.loads((d / "result.json").read_text()) for d in (two, one))
+    assert a["gains"] == pytest.approx(b["gains"], rel=1e-12, abs=1e-12)
+    costs = [[r["cost"] for r in x["history"]] for x in (a, b)]
+    assert len(costs[0]) == 4 and np.allclose(costs[0], costs[1], rtol=1e-12, atol=0)
+    assert a["study"]["tuned"] == b["study"]["tuned"] and a["selected"] == b["selected"]
+    assert sorted(p.name for p in two.iterdir() if p.suffix == ".json") == [
+        "config.json", "result.json"]  # process 0 wrote the results, process 1 nothing here
+    assert "wrote" in outputs[0] and "wrote" not in outputs[1]  # process 0 reports

@@ -92,6 +92,8 @@ def run_tune(args):
             message = "interrupted before the first checkpoint; nothing to resume"
         print(message, file=sys.stderr)
         raise SystemExit(130) from None
+    if jax.process_index() != 0:  # every process has the result; process 0 reports it
+        return
     print(f"{result['controller']} on example {result['example']} ({result['method']}):")
     print(format_table(result))
     study = result["study"]
