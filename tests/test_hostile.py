@@ -389,3 +389,14 @@ def test_a_checkpoint_exists_before_the_first_chunk_and_state_and_history_stay_t
 
 def _interrupt(*args):
     raise KeyboardInterrupt
+
+
+@pytest.mark.parametrize(("n_infinite", "q"), [(10, 0.95), (6, 0.95), (90, 0.95), (5, 0.955)])
+def test_a_quantile_among_infinite_errors_is_infinite_never_nan(n_infinite, q):
+    # diverged scenarios have an infinite largest error; numpy's linear interpolation between
+    # two order statistics computes inf − inf (NaN) there, which a study reported as "null"
+    values = np.r_[np.linspace(0.1, 0.2, 100 - n_infinite), np.full(n_infinite, np.inf)]
+    estimate, lo, hi = mc.quantile_ci(np.random.default_rng(0).permutation(values), q)
+    assert estimate == np.inf and hi == np.inf
+    finite = np.linspace(0.1, 0.2, 100)  # no infinite value: numpy's estimate, unchanged
+    assert mc.quantile_ci(finite, 0.95)[0] == float(np.quantile(finite, 0.95))

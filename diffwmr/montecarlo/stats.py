@@ -45,7 +45,22 @@ def quantile_ci(values, q, confidence=0.95):
     half = z * math.sqrt(n * q * (1 - q))
     lo = int(min(max(math.floor(n * q - half), 0), n - 1))
     hi = int(min(max(math.ceil(n * q + half), 0), n - 1))
-    return float(np.quantile(values, q)), float(values[lo]), float(values[hi])
+    return _interpolate(values, q), float(values[lo]), float(values[hi])
+
+
+def _interpolate(ordered, q):
+    """numpy's linear-interpolation quantile of the sorted ``ordered`` values, except that
+    between two order statistics of which one is infinite it is that infinity (numpy's
+    formula computes inf − inf = NaN there: diverged scenarios have an infinite error)."""
+    position = q * (ordered.size - 1)
+    below, above = float(ordered[math.floor(position)]), float(ordered[math.ceil(position)])
+    if not (math.isinf(below) or math.isinf(above)):
+        return float(np.quantile(ordered, q))
+    if below == above or position == math.floor(position):
+        return below
+    if below == -math.inf:
+        return math.nan if above == math.inf else below
+    return above  # +inf
 
 
 def describe(values, alpha=0.95):
