@@ -5,11 +5,13 @@ from pathlib import Path
 # rollouts ≈ 3× faster (a cold `tune --preset quick`: 55 s of compiles → 17 s), and the
 # book examples' trajectories come out bit for bit the same. DIFFWMR_TEST_OPTIMIZE=1 keeps
 # XLA's default; the benchmarks (experiments/bench) always use the default. Set before JAX
-# starts its backend; tests that start processes pass their own XLA_FLAGS.
-if os.environ.get("DIFFWMR_TEST_OPTIMIZE", "0") != "1":
-    flags = os.environ.get("XLA_FLAGS", "")
-    if "xla_backend_optimization_level" not in flags:
-        os.environ["XLA_FLAGS"] = f"{flags} --xla_backend_optimization_level=0".strip()
+# starts its backend; tests that start processes with their own XLA_FLAGS add
+# $DIFFWMR_TEST_XLA_FLAGS.
+OPTIMIZE = os.environ.get("DIFFWMR_TEST_OPTIMIZE") == "1"
+COMPILE_FLAGS = "" if OPTIMIZE else "--xla_backend_optimization_level=0"
+os.environ["DIFFWMR_TEST_XLA_FLAGS"] = COMPILE_FLAGS  # for the processes that tests start
+if COMPILE_FLAGS and "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {COMPILE_FLAGS}".strip()
 
 import jax  # noqa: E402
 import pytest  # noqa: E402
@@ -65,7 +67,7 @@ def on_cpu_devices():
     def run(script, n):
         env = dict(
             os.environ,
-            XLA_FLAGS=f"--xla_force_host_platform_device_count={n}",
+            XLA_FLAGS=f"{COMPILE_FLAGS} --xla_force_host_platform_device_count={n}",
             JAX_PLATFORMS="cpu",
             PYTHONPATH=str(root),
         )

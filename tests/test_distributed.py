@@ -52,6 +52,11 @@ WORKER = textwrap.dedent(
 )
 
 
+def _xla_flags(devices):
+    """XLA_FLAGS for a process with ``devices`` CPU devices (and the suite's compile flags)."""
+    return f"{os.environ['DIFFWMR_TEST_XLA_FLAGS']} --xla_force_host_platform_device_count={devices}"
+
+
 def _port():
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -60,7 +65,7 @@ def _port():
 
 def _start(script, rank, nproc, port, out, mode, devices):
     env = dict(os.environ, PYTHONPATH=str(ROOT), DIFFWMR_XLA_FLAGS="0",
-               XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}")
+               XLA_FLAGS=_xla_flags(devices))
     return subprocess.Popen(
         [sys.executable, str(script), str(rank), str(nproc), str(port), str(out), mode],
         cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
@@ -190,7 +195,7 @@ def test_cli_on_two_processes_killed_then_resumed_gives_the_one_process_study(tm
     def launch(nproc, out, mode):
         port = _port()
         env = dict(os.environ, PYTHONPATH=str(ROOT), DIFFWMR_XLA_FLAGS="0",
-                   XLA_FLAGS="--xla_force_host_platform_device_count=1")
+                   XLA_FLAGS=_xla_flags(1))
         return [subprocess.Popen(
             [sys.executable, str(script), str(r), str(nproc), str(port), str(out), str(config),
              mode], cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
@@ -248,7 +253,7 @@ def test_tune_on_two_processes_gives_the_tune_of_two_devices_in_one(tmp_path):
         port = _port()
         env = dict(os.environ, PYTHONPATH=str(ROOT), DIFFWMR_XLA_FLAGS="0", JAX_ENABLE_X64="1",
                    DIFFWMR_COMPILATION_CACHE="0",
-                   XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}")
+                   XLA_FLAGS=_xla_flags(devices))
         flags = [] if nproc == 1 else ["--coordinator", f"127.0.0.1:{port}", "--num-processes",
                                        str(nproc), "--distributed-timeout", "30"]
         return [subprocess.Popen(
