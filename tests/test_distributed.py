@@ -54,7 +54,8 @@ WORKER = textwrap.dedent(
 
 def _xla_flags(devices):
     """XLA_FLAGS for a process with ``devices`` CPU devices (and the suite's compile flags)."""
-    return f"{os.environ['DIFFWMR_TEST_XLA_FLAGS']} --xla_force_host_platform_device_count={devices}"
+    compile_flags = os.environ["DIFFWMR_TEST_XLA_FLAGS"]
+    return f"{compile_flags} --xla_force_host_platform_device_count={devices}"
 
 
 def _port():

@@ -77,7 +77,8 @@ def killed_and_whole(tmp_path_factory):
         JAX_ENABLE_X64="1",
         JAX_PLATFORMS="cpu",
         PYTHONPATH=str(ROOT),
-        XLA_FLAGS=os.environ["DIFFWMR_TEST_XLA_FLAGS"] + " --xla_force_host_platform_device_count=1",
+        XLA_FLAGS=os.environ["DIFFWMR_TEST_XLA_FLAGS"]
+        + " --xla_force_host_platform_device_count=1",
     )
     argv = [sys.executable, "-m", "tuning.cli", "tune", "--config", str(config)]
     proc = subprocess.Popen(
