@@ -145,7 +145,8 @@ def test_in_one_process_the_broadcast_is_the_load(study, tmp_path):
     digest = resume.fingerprint(study, study.gains(), None)
     assert digest != resume.fingerprint(study, study.gains(), {"config": 1})
     store = resume.Checkpoint(tmp_path, digest, N, study.chunk)
-    done, arrays = resume.load_everywhere(store)
+    arrays = study._columns()
+    done = resume.load_everywhere(store, arrays)
     assert done.shape == (5,) and not done.any() and np.isnan(arrays["rms_error"]).all()
 
 
