@@ -46,6 +46,7 @@ SUBMODULES = (
     "files",
     "identified",
     "integrators",
+    "mapped",
     "metrics",
     "models",
     "montecarlo",

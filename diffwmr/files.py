@@ -1,7 +1,7 @@
 """Files a run writes: atomic, strict JSON, float digits of their precision.
 
 Every file of a results directory (``result.json``, ``summary.json``, ``metrics.npz``,
-checkpoints, plots) is written by :func:`write_atomic`: a unique temporary file in the same
+checkpoints, plots) is written by :func:`atomic`: a unique temporary file in the same
 directory (created exclusively, never through a link), synced, renamed over the target, and
 the directory synced — a reader, a resumed run or a power cut sees the old file or the new
 one, never a torn one, and two runs never share a temporary file. :func:`lock` keeps two runs
@@ -18,26 +18,28 @@ import math
 import os
 import socket
 import tempfile
+import zipfile
 from pathlib import Path
 
 import numpy as np
 
 
-def write_atomic(path, data):
-    """Write ``data`` (bytes or str) to ``path`` atomically (see the module docstring).
+@contextlib.contextmanager
+def atomic(path):
+    """A binary file to write the new content of ``path`` into; when the ``with`` block
+    ends it replaces ``path`` atomically (see the module docstring).
 
     Raises:
         OSError: naming ``path`` (no space left, a read-only directory …); the temporary
             file is removed and ``path`` is left as it was.
     """
     path = Path(path)
-    data = data.encode() if isinstance(data, str) else data
     # mkstemp opens with O_CREAT | O_EXCL (and O_NOFOLLOW where the OS has it): a name
     # planted in advance, or a symbolic link, is never written through
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
         with os.fdopen(fd, "wb") as f:
-            f.write(data)
+            yield f
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
@@ -54,6 +56,12 @@ def write_atomic(path, data):
         os.close(directory)
 
 
+def write_atomic(path, data):
+    """Write ``data`` (bytes or str) to ``path`` atomically (:func:`atomic`)."""
+    with atomic(path) as f:
+        f.write(data.encode() if isinstance(data, str) else data)
+
+
 def save_figure(fig, path, dpi=110):
     """Save a matplotlib figure to ``path`` atomically (PNG) and close it."""
     import matplotlib.pyplot as plt
@@ -67,10 +75,29 @@ def save_figure(fig, path, dpi=110):
 
 
 def save_npz(path, **arrays):
-    """Write NumPy ``arrays`` to ``path`` (``.npz``) atomically."""
-    buffer = io.BytesIO()
-    np.savez(buffer, **arrays)
-    write_atomic(path, buffer.getvalue())
+    """Write 1-D NumPy arrays to ``path`` atomically as the ``.npz`` that ``np.savez`` writes
+    (one uncompressed ``NAME.npy`` entry each), block by block: memory does not grow with
+    their length, and file-mapped arrays are read without becoming resident
+    (:func:`diffwmr.mapped.blocks`). A ``range`` is written as int64 without being built."""
+    from diffwmr.mapped import BLOCK, blocks
+
+    with atomic(path) as f, zipfile.ZipFile(f, "w", zipfile.ZIP_STORED) as archive:
+        for name, values in arrays.items():
+            dtype = np.dtype(np.int64) if isinstance(values, range) else values.dtype
+            header = {
+                "descr": np.lib.format.dtype_to_descr(dtype),
+                "fortran_order": False,
+                "shape": (len(values),),
+            }
+            with archive.open(f"{name}.npy", "w", force_zip64=True) as entry:
+                np.lib.format.write_array_header_1_0(entry, header)
+                if isinstance(values, range):
+                    for start in range(0, len(values), BLOCK):
+                        part = values[start : start + BLOCK]
+                        entry.write(np.arange(part.start, part.stop, part.step, dtype).tobytes())
+                else:
+                    for _, block in blocks(values):
+                        entry.write(block.tobytes())
 
 
 def plain(value):
