@@ -9,6 +9,7 @@ import jax
 import numpy as np
 
 from diffwmr.files import save_figure
+from diffwmr.montecarlo.stats import failure_indices, histogram
 from diffwmr.montecarlo.study import METRICS, rollouts
 
 LABELS = {
@@ -32,6 +33,9 @@ def plot_studies(runs, setup, spec, out_dir, study="study", n_paths=200, n_envel
 
     The fan shows each gain set's paths (failures in red, at most 30) and the percentile
     envelopes of its position error over the first ``n_envelope`` scenarios, re-simulated.
+    The histograms and CDFs of every metric are counted in blocks
+    (:func:`~diffwmr.montecarlo.stats.histogram`; the CDF in 1000 bins), in memory that does
+    not grow with the number of scenarios.
     """
     from diffwmr.plot import _pyplot, reference_path
 
@@ -43,7 +47,7 @@ def plot_studies(runs, setup, spec, out_dir, study="study", n_paths=200, n_envel
     for row, (label, (result, gains)) in enumerate(runs.items()):
         ax_xy, ax_e = axes[row]
         n_env = min(n_envelope, result.n_scenarios)
-        failed = result.failures[:30]
+        failed, n_fail = failure_indices(result.success, 30)
         indices = np.concatenate([np.arange(n_env), failed])
         rollout, err = jax.device_get(rollouts(setup, spec, indices, gains, result.seed))
         t = np.asarray(rollout.t)[0]
@@ -57,9 +61,8 @@ def plot_studies(runs, setup, spec, out_dir, study="study", n_paths=200, n_envel
         ref_xy = reference_path(setup.reference, t)
         ax_xy.plot(ref_xy[:, 0], ref_xy[:, 1], "k--", lw=1.2, label="nominal reference")
         ax_xy.plot([], [], color="C0", label="successful runs")
-        n_fail = result.failures.size
         ax_xy.plot([], [], color="C3", label=f"failed runs ({failed.size} of {n_fail} shown)")
-        rate = result.success.mean()
+        rate = 1 - n_fail / result.n_scenarios
         ax_xy.set(xlabel="x [m]", ylabel="y [m]", aspect="equal")
         ax_xy.set_title(f"{label}: paths ({rate:.1%} of {result.n_scenarios} succeed)")
         ax_xy.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8)
@@ -88,12 +91,14 @@ def plot_studies(runs, setup, spec, out_dir, study="study", n_paths=200, n_envel
     fig, axes = plt.subplots(2, len(METRICS), figsize=(3.3 * len(METRICS), 6.4))
     for j, name in enumerate(METRICS):
         for k, (label, (result, _)) in enumerate(runs.items()):
-            values = result.metrics[name]
-            values = np.sort(values[np.isfinite(values)])
+            counted = histogram(result.metrics[name], 50)
+            if counted is None:  # no finite value
+                continue
             color = f"C{k}"
-            axes[0, j].hist(values, bins=50, color=color, alpha=0.6, label=label)
-            cdf = np.arange(1, values.size + 1) / max(values.size, 1)
-            axes[1, j].plot(values, cdf, color=color, label=label)
+            axes[0, j].stairs(*counted, fill=True, color=color, alpha=0.6, label=label)
+            counts, edges = histogram(result.metrics[name], 1000)
+            cdf = np.concatenate([[0.0], np.cumsum(counts) / counts.sum()])
+            axes[1, j].plot(edges, cdf, color=color, label=label)
         axes[0, j].set_title(LABELS.get(name, name), fontsize=9)
         axes[1, j].set(xlabel=LABELS.get(name, name), ylim=(0, 1))
         axes[1, j].xaxis.label.set_size(8)

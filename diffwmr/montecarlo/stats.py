@@ -1,5 +1,15 @@
 """Statistics of Monte Carlo results: Wilson intervals, quantile intervals, summaries and the
-paired comparison of two gain sets on the same scenarios."""
+paired comparison of two gain sets on the same scenarios.
+
+Every statistic is computed from blocks of the per-scenario arrays
+(:func:`diffwmr.mapped.blocks`), in memory bounded by a block whatever the number of
+scenarios, so that arrays kept on disk are never read whole: counts and sums stream (the
+blocks' sums added exactly, ``math.fsum``; a standard deviation takes a second pass over the
+deviations from the mean), and order statistics come from a radix selection on the values'
+bit patterns (:func:`order_statistics`). The same code serves results in memory and on disk,
+and the blocks do not depend on the study's chunks, so a summary is the same, bit for bit,
+however its study ran: in memory or on disk, in one go or resumed, in chunks of any size.
+"""
 
 from __future__ import annotations
 
@@ -8,8 +18,14 @@ import statistics
 
 import numpy as np
 
-from diffwmr.metrics import cvar
+from diffwmr.mapped import blocks
+from diffwmr.metrics import tail_count
 from diffwmr.montecarlo.study import METRICS
+
+DIGIT = 16  # bits of the values' keys that one pass of the selection resolves
+COLLECT = 1 << 16  # a bucket of at most this many values is read whole and sorted
+_SIGN = np.uint64(1 << 63)
+_NAN_KEY = np.uint64(2**64 - 1)
 
 
 def _z(confidence):
@@ -33,55 +49,220 @@ def wilson(successes, n, confidence=0.95):
     return lo, 1.0 if successes == n else min(1.0, centre + half)
 
 
+# ---- streaming building blocks: a "source" is a function returning an iterator of float64
+# blocks, called once per pass
+
+
+def _values(values):
+    """The source of the (n,) array ``values``, as float64."""
+    return lambda: (np.asarray(block, float) for _, block in blocks(values))
+
+
+def _finite(values):
+    """The source of the finite ``values``."""
+    return lambda: (block[np.isfinite(block)] for block in _values(values)())
+
+
+def _count(flags):
+    """How many of the (n,) bool ``flags`` are True."""
+    return sum(int(np.count_nonzero(block)) for _, block in blocks(flags))
+
+
+def _sums(source):
+    """``(count, mean, min, max)`` of the values of ``source`` in one pass (``None`` for the
+    last three when there is none); the blocks' sums are added exactly."""
+    count, sums, lo, hi = 0, [], math.inf, -math.inf
+    for block in source():
+        if block.size:
+            count += block.size
+            sums.append(float(np.sum(block)))
+            lo, hi = min(lo, float(block.min())), max(hi, float(block.max()))
+    if count == 0:
+        return 0, None, None, None
+    return count, math.fsum(sums) / count, lo, hi
+
+
+def _std(source, count, mean):
+    """The sample standard deviation (``ddof=1``; 0.0 for one value) of the ``count`` values
+    of ``source`` whose mean is ``mean``: a pass over the squared deviations."""
+    if count < 2:
+        return 0.0
+    return math.sqrt(math.fsum(float(np.sum((b - mean) ** 2)) for b in source()) / (count - 1))
+
+
+def _keys(values):
+    """uint64 keys of float64 ``values`` that sort as ``np.sort`` sorts them: ``-0.0`` as
+    ``0.0``, every NaN last."""
+    bits = (values + 0.0).view(np.uint64)
+    keys = np.where(bits >= _SIGN, ~bits, bits | _SIGN)
+    keys[np.isnan(values)] = _NAN_KEY
+    return keys
+
+
+def _value(key):
+    """The float64 of a :func:`_keys` key."""
+    bits = np.uint64(key) ^ _SIGN if key >= 1 << 63 else ~np.uint64(key)
+    return float(np.asarray(bits).view(np.float64))
+
+
+def order_statistics(source, count, ranks):
+    """``{rank: value}``: the values at the 0-based ``ranks`` of the ``count`` values of
+    ``source`` in ascending order (NaN last), exactly, in bounded memory.
+
+    A radix selection on the values' bit patterns (:func:`_keys`): each pass counts, among the
+    values sharing a rank's known leading bits (its bucket), the next :data:`DIGIT` bits
+    (``np.bincount``), which narrows the bucket, until it holds at most :data:`COLLECT` values;
+    those are read and sorted. Ranks that share a bucket share its work; at most five passes.
+    """
+    # each rank's bucket (its known leading bits, how many, its size) and rank inside it
+    pending = {r: (0, 0, count, r) for r in set(ranks)}
+    found = {}
+    while pending:
+        buckets = {(prefix, known): size for prefix, known, size, _ in pending.values()}
+        seen = {
+            b: [] if size <= COLLECT else np.zeros(1 << DIGIT, np.int64)
+            for b, size in buckets.items()
+        }
+        for block in source():
+            keys = _keys(block)
+            for (prefix, known), size in buckets.items():
+                inside = keys[keys >> np.uint64(64 - known) == prefix] if known else keys
+                if size <= COLLECT:
+                    seen[prefix, known].append(inside)
+                else:
+                    digits = (inside >> np.uint64(64 - known - DIGIT)) & np.uint64(2**DIGIT - 1)
+                    seen[prefix, known] += np.bincount(digits.astype(np.intp), minlength=1 << DIGIT)
+        for r, (prefix, known, size, rank) in list(pending.items()):
+            counts = seen[prefix, known]
+            del pending[r]
+            if size <= COLLECT:
+                found[r] = _value(np.sort(np.concatenate(counts))[rank])
+                continue
+            below = np.cumsum(counts)
+            digit = int(np.searchsorted(below, rank, side="right"))
+            rank -= int(below[digit - 1]) if digit else 0
+            prefix, known = (prefix << DIGIT) | digit, known + DIGIT
+            if known == 64:  # every value in the bucket has this key
+                found[r] = _value(prefix)
+            else:
+                pending[r] = (prefix, known, int(counts[digit]), rank)
+    return found
+
+
+def _linear(count, q):
+    """Ranks ``(j, k)`` and weight ``γ`` of NumPy's default (linear) ``q`` quantile of
+    ``count`` sorted values: virtual index ``h = (count − 1) q``, ``j = ⌊h⌋``, ``k = j + 1``,
+    ``γ = h − j`` — the last value twice (and ``γ = h + 1``, as NumPy has it) when ``h``
+    reaches the last index."""
+    h = (count - 1) * q
+    if h >= count - 1:
+        return count - 1, count - 1, h + 1
+    j = math.floor(h)
+    return j, j + 1, h - j
+
+
+def _lerp(a, b, t):
+    """NumPy's linear interpolation between the order statistics ``a`` and ``b``."""
+    diff = b - a
+    return b - diff * (1 - t) if t >= 0.5 else a + diff * t
+
+
+def _quantile_ci(source, count, q, confidence):
+    """:func:`quantile_ci` of the ``count`` values of ``source``."""
+    if count == 0:
+        return math.nan, math.nan, math.nan
+    z = _z(confidence)
+    half = z * math.sqrt(count * q * (1 - q))
+    lo = int(min(max(math.floor(count * q - half), 0), count - 1))
+    hi = int(min(max(math.ceil(count * q + half), 0), count - 1))
+    j, k, g = _linear(count, q)
+    order = order_statistics(source, count, [j, k, lo, hi, count - 1])
+    # as np.quantile: NaN when any value is NaN (they sort last)
+    estimate = math.nan if math.isnan(order[count - 1]) else _lerp(order[j], order[k], g)
+    return estimate, order[lo], order[hi]
+
+
 def quantile_ci(values, q, confidence=0.95):
     """The ``q`` quantile of ``values`` and its distribution-free confidence interval
     ``(estimate, lo, hi)``: order statistics at ranks ``n q ∓ z √(n q (1 − q))`` (the normal
-    approximation of the binomial count of values below the quantile). NaN when empty."""
-    values = np.sort(np.asarray(values, float))
-    n = values.size
-    if n == 0:
-        return math.nan, math.nan, math.nan
-    z = _z(confidence)
-    half = z * math.sqrt(n * q * (1 - q))
-    lo = int(min(max(math.floor(n * q - half), 0), n - 1))
-    hi = int(min(max(math.ceil(n * q + half), 0), n - 1))
-    return float(np.quantile(values, q)), float(values[lo]), float(values[hi])
+    approximation of the binomial count of values below the quantile). The estimate is
+    ``np.quantile``'s (linear interpolation; NaN when a value is NaN); NaN when empty."""
+    return _quantile_ci(_values(values), len(values), q, confidence)
 
 
 def describe(values, alpha=0.95):
-    """mean, std, p50/p95/p99, CVaR_α, min, max of the finite ``values``; non-finite ones
-    (diverged runs, never-settled settling times) are counted in ``n_nonfinite``."""
-    values = np.asarray(values, float)
-    finite = values[np.isfinite(values)]
-    stats = {"n_nonfinite": int(values.size - finite.size)}
-    if finite.size == 0:
+    """mean, std, p50/p95/p99 (as ``np.percentile``), CVaR_α (the mean of the largest
+    :func:`~diffwmr.metrics.tail_count` values), min, max of the finite ``values``;
+    non-finite ones (diverged runs, never-settled settling times) are counted in
+    ``n_nonfinite``."""
+    finite = _finite(values)
+    count, mean, lo, hi = _sums(finite)
+    stats = {"n_nonfinite": len(values) - count}
+    if count == 0:
         return {k: None for k in ("mean", "std", "p50", "p95", "p99", "cvar", "min", "max")} | stats
-    p50, p95, p99 = np.percentile(finite, [50, 95, 99])
+    interpolations = [_linear(count, q) for q in (0.5, 0.95, 0.99)]
+    k = min(tail_count(count, alpha), count)
+    ranks = [r for j, j1, _ in interpolations for r in (j, j1)]
+    order = order_statistics(finite, count, [*ranks, count - k])
+    p50, p95, p99 = (_lerp(order[j], order[j1], g) for j, j1, g in interpolations)
+    # the tail: the values above the (count − k)-th, and as many copies of it as complete k
+    threshold = order[count - k]
+    above = [
+        (float(np.sum(b[b > threshold])), int(np.count_nonzero(b > threshold))) for b in finite()
+    ]
+    tail = math.fsum([s for s, _ in above] + [(k - sum(c for _, c in above)) * threshold])
     return {
-        "mean": float(finite.mean()),
-        "std": float(finite.std(ddof=1)) if finite.size > 1 else 0.0,
-        "p50": float(p50),
-        "p95": float(p95),
-        "p99": float(p99),
-        "cvar": cvar(finite, alpha),
-        "min": float(finite.min()),
-        "max": float(finite.max()),
+        "mean": mean,
+        "std": _std(finite, count, mean),
+        "p50": p50,
+        "p95": p95,
+        "p99": p99,
+        "cvar": tail / k,
+        "min": lo,
+        "max": hi,
     } | stats
+
+
+def failure_indices(success, limit=None):
+    """``(indices, count)``: the first ``limit`` (all when None) indices where the (n,) bool
+    ``success`` is False, ascending, and how many there are."""
+    found, count = [], 0
+    for start, block in blocks(success):
+        failed = np.flatnonzero(~block)
+        if limit is None or count < limit:
+            found.append(start + failed)
+        count += failed.size
+    indices = np.concatenate(found) if found else np.zeros(0, np.int64)
+    return indices[:limit], count
+
+
+def histogram(values, bins):
+    """``(counts, edges)`` of the finite ``values`` in ``bins`` equal bins from their min to
+    their max (as ``np.histogram``), counted block by block; ``None`` when none is finite."""
+    finite = _finite(values)
+    count, _, lo, hi = _sums(finite)
+    if count == 0:
+        return None
+    counts = sum(np.histogram(b, bins, (lo, hi))[0] for b in finite())
+    return counts, np.histogram_bin_edges(np.zeros(0), bins, (lo, hi))
 
 
 def headline(result, confidence=0.95):
     """The numbers a study is judged by: success rate with its Wilson interval, the 95th
     percentile of the largest position error with its interval (diverged runs count as
     infinitely far), and the diverged count."""
-    n_success = int(result.success.sum())
-    worst = np.where(result.diverged, np.inf, result.metrics["max_error"])
-    p95, lo, hi = quantile_ci(worst, 0.95, confidence)
+    n_success = _count(result.success)
+    worst = lambda: (
+        np.where(d, np.inf, np.asarray(m, float))
+        for _, d, m in blocks(result.diverged, result.metrics["max_error"])
+    )
+    p95, lo, hi = _quantile_ci(worst, result.n_scenarios, 0.95, confidence)
     return {
         "success_rate": n_success / result.n_scenarios,
         "success_ci": list(wilson(n_success, result.n_scenarios, confidence)),
         "p95_max_error": p95,
         "p95_max_error_ci": [lo, hi],
-        "n_diverged": int(result.diverged.sum()),
+        "n_diverged": _count(result.diverged),
     }
 
 
@@ -94,8 +275,8 @@ def format_success(h):
 def summarize(result, confidence=0.95, alpha=0.95, max_indices=1000):
     """A study's summary (JSON-ready): counts, success rate with its Wilson interval, the
     first ``max_indices`` failure indices, and :func:`describe` of every metric."""
-    n_success = int(result.success.sum())
-    failures = result.failures
+    n_success = _count(result.success)
+    failures, n_failures = failure_indices(result.success, max_indices)
     return {
         "n_scenarios": result.n_scenarios,
         "seed": result.seed,
@@ -103,23 +284,23 @@ def summarize(result, confidence=0.95, alpha=0.95, max_indices=1000):
         "success_ci": list(wilson(n_success, result.n_scenarios, confidence)),
         "confidence": confidence,
         "cvar_alpha": alpha,
-        "n_failures": int(failures.size),
-        "n_diverged": int(result.diverged.sum()),
-        "failure_indices": failures[:max_indices].tolist(),
-        "failure_indices_truncated": bool(failures.size > max_indices),
+        "n_failures": n_failures,
+        "n_diverged": _count(result.diverged),
+        "failure_indices": failures.tolist(),
+        "failure_indices_truncated": n_failures > max_indices,
         "criteria": result.criteria._asdict(),
         "metrics": {f: describe(result.metrics[f], alpha) for f in METRICS},
     }
 
 
-def _paired(diff, z):
-    diff = np.asarray(diff, float)
-    diff = diff[np.isfinite(diff)]
-    if diff.size == 0:
+def _paired(diffs, z):
+    """Mean of the finite differences of the source ``diffs`` and its normal interval."""
+    finite = lambda: (d[np.isfinite(d)] for d in diffs())
+    count, mean, _, _ = _sums(finite)
+    if count == 0:
         return {"mean": None, "ci": [None, None], "n_pairs": 0}
-    mean = float(diff.mean())
-    half = z * float(diff.std(ddof=1)) / math.sqrt(diff.size) if diff.size > 1 else math.inf
-    return {"mean": mean, "ci": [mean - half, mean + half], "n_pairs": int(diff.size)}
+    half = z * _std(finite, count, mean) / math.sqrt(count) if count > 1 else math.inf
+    return {"mean": mean, "ci": [mean - half, mean + half], "n_pairs": count}
 
 
 def paired_comparison(a, b, confidence=0.95):
@@ -134,20 +315,27 @@ def paired_comparison(a, b, confidence=0.95):
     if (a.n_scenarios, a.seed) != (b.n_scenarios, b.seed):
         raise ValueError("a paired comparison needs results of the same scenarios (n, seed)")
     z = _z(confidence)
-    sa, sb = a.success.astype(float), b.success.astype(float)
-    success = _paired(sb - sa, z) | {
-        "rate_a": float(sa.mean()),
-        "rate_b": float(sb.mean()),
-        "only_a": int(np.sum(a.success & ~b.success)),
-        "only_b": int(np.sum(b.success & ~a.success)),
+    flags = lambda: blocks(a.success, b.success)
+    success = _paired(lambda: (y.astype(float) - x.astype(float) for _, x, y in flags()), z)
+    success |= {
+        "rate_a": _count(a.success) / a.n_scenarios,
+        "rate_b": _count(b.success) / b.n_scenarios,
+        "only_a": sum(int(np.count_nonzero(x & ~y)) for _, x, y in flags()),
+        "only_b": sum(int(np.count_nonzero(y & ~x)) for _, x, y in flags()),
     }
     metrics = {}
     for f in METRICS:
-        both = np.isfinite(a.metrics[f]) & np.isfinite(b.metrics[f])
+
+        def both(f=f):
+            for _, x, y in blocks(a.metrics[f], b.metrics[f]):
+                x, y = np.asarray(x, float), np.asarray(y, float)
+                kept = np.isfinite(x) & np.isfinite(y)
+                yield x[kept], y[kept]
+
         metrics[f] = {
-            "mean_a": float(a.metrics[f][both].mean()) if both.any() else None,
-            "mean_b": float(b.metrics[f][both].mean()) if both.any() else None,
-        } | _paired(b.metrics[f][both] - a.metrics[f][both], z)
+            "mean_a": _sums(lambda: (x for x, _ in both()))[1],
+            "mean_b": _sums(lambda: (y for _, y in both()))[1],
+        } | _paired(lambda: (y - x for x, y in both()), z)
     return {
         "confidence": confidence,
         "a": headline(a, confidence),
