@@ -9,9 +9,8 @@ import argparse
 import contextlib
 import os
 import sys
+import tempfile
 from pathlib import Path
-
-import numpy as np
 
 COMMANDS = {}
 
@@ -192,13 +191,14 @@ def run_montecarlo(args):
     runs = {Path(g).parent.name or g: mc.load_gains(g, study) for g in given}
     if args.compare or not runs:
         runs = {"book gains": study.setup.gains, **runs}
-    engine = mc.Study(
-        study.setup, study.spec, study.n, study.seed, study.criteria, study.chunk_size, None
-    )
-    gains = {label: engine.gains(g) for label, g in runs.items()}
-    identity = {"config": mc.config.resolve(config), "scenarios": tables}
     out = Path(args.out)
     first = jax.process_index() == 0
+    # the per-scenario results stay on disk (process 0: in --out; the others: their temp
+    # directory), so that host memory does not grow with --n
+    engine = mc.Study(study.setup, study.spec, study.n, study.seed, study.criteria,
+                      study.chunk_size, None, store=out if first else tempfile.gettempdir())
+    gains = {label: engine.gains(g) for label, g in runs.items()}
+    identity = {"config": mc.config.resolve(config), "scenarios": tables}
     if first:
         check_out(out, MONTECARLO_FILES, args.force, args.resume)
     with lock(out) if first else contextlib.nullcontext():
@@ -244,7 +244,7 @@ def _write_study(args, study, engine, identity, gains, results, out):
         suffix = "" if k == 0 else f"_{k + 1}"
         save_npz(
             out / f"metrics{suffix}.npz",
-            index=np.arange(result.n_scenarios),
+            index=range(result.n_scenarios),
             success=result.success,
             diverged=result.diverged,
             **result.metrics,

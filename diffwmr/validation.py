@@ -12,6 +12,7 @@ from __future__ import annotations
 import math
 import numbers
 import os
+import shutil
 from collections.abc import Mapping
 
 import jax
@@ -272,4 +273,15 @@ def check_memory(what, needed):
         raise ValueError(
             f"{what} needs about {needed / 2**30:.3g} GiB of memory; this machine has "
             f"{available / 2**30:.3g} GiB available"
+        )
+
+
+def check_disk(what, needed, directory):
+    """Raise ValueError when ``what`` needs more than the free space of ``directory``
+    (bytes), saying both — before anything is written."""
+    free = shutil.disk_usage(directory).free
+    if needed > free:
+        raise ValueError(
+            f"{what} needs about {needed / 2**30:.3g} GiB of disk in {directory}; it has "
+            f"{free / 2**30:.3g} GiB free"
         )

@@ -14,8 +14,9 @@ and scenario distribution as far as their text shows, ``n``, seed, chunk size, d
 criteria, gains and the float precision. A checkpoint of another study, of an unknown format
 or that does not read back as written is refused with a ValueError, never restarted or merged.
 
+A resumed study reads the saved chunks into its per-scenario arrays, in memory or on disk.
 In a run of several processes (:mod:`diffwmr.distributed`) process 0 reads and writes the
-checkpoint and broadcasts what it read; a chunk is saved after the all-gather that every
+checkpoint and broadcasts what it read, chunk by chunk; a chunk is saved after the all-gather that every
 process took part in, so a resumed run continues from the last chunk all of them completed.
 """
 
@@ -33,6 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from diffwmr.files import dumps, plain, write_atomic
+from diffwmr.mapped import put, read
 from diffwmr.metrics import ScenarioMetrics
 
 FORMAT = 1  # the checkpoint format version
@@ -67,15 +69,6 @@ def fingerprint(study, gains, identity=None):
     return hashlib.sha256(text.encode()).hexdigest()
 
 
-def empty(n, chunk):
-    """``(done, arrays)`` of a study of ``n`` scenarios in chunks of ``chunk`` before any
-    chunk: an all-False (n_chunks,) mask and ``{field: (n,) array}`` (NaN, or False)."""
-    arrays = {f: np.full(n, np.nan) for f in ScenarioMetrics._fields}
-    arrays["success"] = np.zeros(n, bool)
-    arrays["diverged"] = np.zeros(n, bool)
-    return np.zeros(-(-n // chunk), bool), arrays
-
-
 class Checkpoint:
     """The checkpoint directory of one study and gain set (see the module docstring)."""
 
@@ -94,16 +87,17 @@ class Checkpoint:
         return ValueError(f"checkpoint {path} is corrupt ({why}); delete {self.directory} or "
                           "run without --resume")
 
-    def load(self):
-        """``(done, arrays)``: the (n_chunks,) bool mask of the saved chunks and the
-        ``{field: (n,) array}`` they fill (NaN/False elsewhere); a new checkpoint when the
-        directory holds none. Raises ValueError for another study's or a corrupt one."""
-        done, arrays = self.empty()
+    def load(self, columns):
+        """Write the saved chunks into ``columns`` (``{field: (n,) array}``, in memory or
+        file-mapped) and return the (n_chunks,) bool mask of those chunks; a new checkpoint
+        when the directory holds none. Raises ValueError for another study's or a corrupt
+        one."""
+        done = np.zeros(self.n_chunks, bool)
         study = self.directory / STUDY
         if not study.exists():
             self.directory.mkdir(parents=True, exist_ok=True)
             self._start()
-            return done, arrays
+            return done
         try:
             meta = json.loads(study.read_text(encoding="utf-8"))
         except (UnicodeDecodeError, json.JSONDecodeError) as err:
@@ -126,13 +120,9 @@ class Checkpoint:
                 start = index * self.chunk
                 count = min(self.chunk, self.n - start)
                 for f, values in self._read(path, index, count).items():
-                    arrays[f][start : start + count] = values
+                    put(columns[f], start, values)
                 done[index] = True
-        return done, arrays
-
-    def empty(self):
-        """``(done, arrays)`` of a checkpoint with no chunk saved (see :func:`empty`)."""
-        return empty(self.n, self.chunk)
+        return done
 
     def _start(self):
         write_atomic(self.directory / STUDY,
@@ -175,18 +165,18 @@ def _get(meta, key):
     return meta.get(key) if isinstance(meta, dict) else None
 
 
-def load_everywhere(checkpoint):
-    """:meth:`Checkpoint.load` on process 0, its result broadcast to every process (the
-    other processes raise process 0's refusal rather than wait for it)."""
+def load_everywhere(checkpoint, columns):
+    """:meth:`Checkpoint.load` on process 0, what it read broadcast to every process (the
+    other processes raise process 0's refusal rather than wait for it), one chunk at a time."""
     if jax.process_count() == 1:
-        return checkpoint.load()
+        return checkpoint.load(columns)
     from jax.experimental import multihost_utils
 
     first = jax.process_index() == 0
-    loaded, error = None, ""
+    done, error = np.zeros(checkpoint.n_chunks, bool), ""
     if first:
         try:
-            loaded = checkpoint.load()
+            done = checkpoint.load(columns)
         except ValueError as err:
             error = str(err)
     code = np.frombuffer(error.encode()[:4000].ljust(4000), np.uint8)
@@ -194,16 +184,17 @@ def load_everywhere(checkpoint):
     message = bytes(code).decode(errors="replace").rstrip()
     if message:
         raise ValueError(message if first else f"process 0 refused the checkpoint: {message}")
-    if not first:
-        loaded = checkpoint.empty()
-    done, arrays = loaded
-    # (in float32 mode the float64 arrays pass as float32: they hold float32 values, exactly)
-    as_numbers = {k: v.astype(np.uint8) if v.dtype == np.bool_ else v for k, v in arrays.items()}
-    done, arrays = multihost_utils.broadcast_one_to_all(
-        (done.astype(np.uint8), as_numbers), is_source=first
-    )
-    # copies: the study fills in the chunks not saved yet
-    arrays = {k: np.array(v, bool if k in ("success", "diverged") else np.float64)
-              for k, v in arrays.items()}
-    return np.array(done, bool), arrays
-
+    done = np.asarray(multihost_utils.broadcast_one_to_all(done.astype(np.uint8),
+                                                           is_source=first), bool)
+    for index in np.flatnonzero(done).tolist():
+        start = index * checkpoint.chunk
+        count = min(checkpoint.chunk, checkpoint.n - start)
+        # (in float32 mode the float64 values pass as float32: they hold float32 values,
+        # exactly; the flags pass as uint8)
+        values = {f: np.asarray(read(columns[f], start, start + count), np.float64)
+                  for f in ScenarioMetrics._fields}
+        values = multihost_utils.broadcast_one_to_all(values, is_source=first)
+        if not first:
+            for f, v in values.items():
+                put(columns[f], start, np.asarray(v, columns[f].dtype))
+    return done

@@ -3,8 +3,10 @@ one device or sharded across many.
 
 Scenario ``i`` is drawn from ``fold_in(key(seed), i)`` (:mod:`diffwmr.scenarios`), simulated
 and reduced to :class:`~diffwmr.metrics.ScenarioMetrics` on the device; only those scalars
-come back. Studies run in chunks of ``chunk_size`` scenarios (constant device memory; the
-host keeps 8 numbers per scenario), the next chunk dispatched while the last is copied back.
+come back. Studies run in chunks of ``chunk_size`` scenarios (constant device memory), the
+next chunk dispatched while the last is copied back. The host keeps 8 numbers per scenario:
+in memory, or — a study given a ``store`` directory — in anonymous files there, written and
+read in blocks (:mod:`diffwmr.mapped`), so that its memory does not grow with ``n``.
 Every chunk is sharded along the scenario axis over a 1-D :class:`jax.sharding.Mesh` of all
 devices (``NamedSharding(mesh, P("scenarios"))``), so the same call uses one CPU, eight GPUs,
 or several hosts. Results do not depend on the chunk size or on the number of devices.
@@ -27,6 +29,7 @@ from __future__ import annotations
 
 import math
 import time
+from pathlib import Path
 from typing import NamedTuple
 
 import jax
@@ -35,10 +38,11 @@ import numpy as np
 from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 
+from diffwmr import mapped
 from diffwmr.metrics import Criteria, RunningMetrics, ScenarioMetrics
 from diffwmr.montecarlo import resume
 from diffwmr.scenarios import ScenarioSpec, check, sample_one, scenario_sharding, simulate_scenario
-from diffwmr.validation import check_memory, check_option_int, gains_from
+from diffwmr.validation import check_disk, check_memory, check_option_int, gains_from
 
 METRICS = tuple(f for f in ScenarioMetrics._fields if f not in ("success", "diverged"))
 """The continuous per-scenario metrics that summaries describe."""
@@ -46,6 +50,11 @@ METRICS = tuple(f for f in ScenarioMetrics._fields if f not in ("success", "dive
 
 class Result(NamedTuple):
     """Per-scenario outcomes of a study, as NumPy arrays indexed by scenario.
+
+    A study given a ``store`` returns read-only arrays mapped from anonymous files in that
+    directory: they read as any array (indexing one pulls its pages into memory; the
+    statistics of :mod:`diffwmr.montecarlo.stats` read them in blocks), and their disk space
+    is freed when the last of them is dropped.
 
     Attributes:
         n_scenarios: number of scenarios ``n``.
@@ -68,7 +77,9 @@ class Result(NamedTuple):
     @property
     def failures(self):
         """Indices of every failed scenario (diverged ones included), ascending."""
-        return np.flatnonzero(~self.success)
+        from diffwmr.montecarlo.stats import failure_indices
+
+        return failure_indices(self.success)[0]
 
     def summary(self, confidence=0.95, alpha=0.95):
         """Statistics of the study as a JSON-ready dict (see
@@ -118,17 +129,22 @@ def _check_run_args(n, chunk_size, seed):
     check_option_int("seed", seed, 0, 2**32 - 1)
 
 
-class Study:
-    """A study compiled once: ``Study(setup, spec, n, seed, criteria, chunk_size, devices)``,
-    then ``study(gains, progress=False)`` → :class:`Result`, for as many gain sets as wanted
-    without recompiling (arguments as in :func:`run`)."""
+BYTES_PER_SCENARIO = 8 * len(METRICS) + 2  # six float64 metrics and two bool flags
 
-    def __init__(self, setup, spec, n, seed, criteria, chunk_size, devices):
+
+class Study:
+    """A study compiled once: ``Study(setup, spec, n, seed, criteria, chunk_size, devices,
+    store=None)``, then ``study(gains, progress=False)`` → :class:`Result`, for as many gain
+    sets as wanted without recompiling (arguments as in :func:`run`)."""
+
+    def __init__(self, setup, spec, n, seed, criteria, chunk_size, devices, store=None):
         spec = ScenarioSpec() if spec is None else spec
         _check_run_args(n, chunk_size, seed)
-        check_memory(f"a study of {n} scenarios", int(n) * 8 * (len(METRICS) + 1))
+        if store is None:  # (a store's free space is checked by each call)
+            check_memory(f"a study of {n} scenarios", int(n) * BYTES_PER_SCENARIO)
         check(spec, setup)
         self.setup, self.spec, self.n, self.seed = setup, spec, int(n), int(seed)
+        self.store = store
         self.criteria = _criteria_for(criteria, spec, setup)
         self.criteria.check(setup.steps * setup.dt)
         sharding = scenario_sharding(devices)
@@ -168,14 +184,15 @@ class Study:
         from tqdm.auto import tqdm
 
         gains = self.gains(gains)
+        out = self._columns()
         writer = None
         if checkpoint is None:
-            done, out = resume.empty(self.n, self.chunk)
+            done = np.zeros(-(-self.n // self.chunk), bool)
         else:
             digest = resume.fingerprint(self, gains, identity)
-            store = resume.Checkpoint(checkpoint, digest, self.n, self.chunk)
-            done, out = resume.load_everywhere(store)
-            writer = store if jax.process_index() == 0 else None
+            saved = resume.Checkpoint(checkpoint, digest, self.n, self.chunk)
+            done = resume.load_everywhere(saved, out)
+            writer = saved if jax.process_index() == 0 else None
         sizes = [min(self.chunk, self.n - k * self.chunk) for k in range(done.size)]
         bar = tqdm(
             total=self.n,
@@ -192,14 +209,17 @@ class Study:
             launched = None if index is None else (index, self.fn(gains, seed, index * self.chunk))
             if pending is not None:
                 k, metrics = pending
-                chunk = slice(k * self.chunk, k * self.chunk + sizes[k])
-                for f, values in zip(ScenarioMetrics._fields, jax.device_get(metrics)):
-                    out[f][chunk] = values[: sizes[k]]
+                values = {f: np.asarray(v[: sizes[k]], out[f].dtype)
+                          for f, v in zip(ScenarioMetrics._fields, jax.device_get(metrics))}
+                for f, v in values.items():
+                    mapped.put(out[f], k * self.chunk, v)
                 if writer is not None:
-                    writer.save(k, {f: out[f][chunk] for f in ScenarioMetrics._fields})
+                    writer.save(k, values)
                 bar.update(sizes[k])
             pending = launched
         bar.close()
+        if self.store is not None:
+            out = {f: mapped.read_only(v) for f, v in out.items()}
         return Result(
             n_scenarios=self.n,
             seed=self.seed,
@@ -209,6 +229,19 @@ class Study:
             criteria=self.criteria,
             seconds=time.perf_counter() - tic,
         )
+
+    def _columns(self):
+        """``{field: (n,) array}`` to fill: in memory (NaN, or False), or anonymous files in
+        the store (created if missing; refused when its disk is too full)."""
+        dtypes = {f: bool if f in ("success", "diverged") else np.float64
+                  for f in ScenarioMetrics._fields}
+        if self.store is not None:
+            Path(self.store).mkdir(parents=True, exist_ok=True)
+            check_disk(f"a study of {self.n} scenarios", self.n * BYTES_PER_SCENARIO, self.store)
+            return {f: mapped.scratch(self.n, dtype, self.store) for f, dtype in dtypes.items()}
+        return {f: np.full(self.n, np.nan if dtype is np.float64 else False, dtype)
+                for f, dtype in dtypes.items()}
+
 
 def run(
     setup,
@@ -222,6 +255,7 @@ def run(
     devices=None,
     progress=False,
     checkpoint=None,
+    store=None,
 ):
     """Run a Monte Carlo study of ``setup`` under the scenario distribution ``spec``.
 
@@ -242,10 +276,13 @@ def run(
         progress: show a tqdm progress bar.
         checkpoint: a directory to save every chunk in and resume from (see
             :meth:`Study.__call__`).
+        store: a directory to keep the per-scenario results in, on disk, instead of memory
+            (see :class:`Result`); a study of more than they fit needs it. Default: memory.
     Returns:
         :class:`Result`.
     """
-    return Study(setup, spec, n, seed, criteria, chunk_size, devices)(gains, progress, checkpoint)
+    study = Study(setup, spec, n, seed, criteria, chunk_size, devices, store)
+    return study(gains, progress, checkpoint)
 
 
 def rollouts(setup, spec, indices, gains=None, seed=0):
@@ -271,15 +308,16 @@ def compare(
     devices=None,
     progress=False,
     confidence=0.95,
+    store=None,
 ):
     """Run both gain sets on the same ``n`` scenarios (e.g. book vs tuned) and compare them
-    (gains as in :func:`run`).
+    (arguments as in :func:`run`).
 
     Returns:
         ``(result_a, result_b, paired_comparison(result_a, result_b))``.
     """
     from diffwmr.montecarlo.stats import paired_comparison
 
-    study = Study(setup, spec, n, seed, criteria, chunk_size, devices)
+    study = Study(setup, spec, n, seed, criteria, chunk_size, devices, store)
     a, b = study(gains_a, progress), study(gains_b, progress)
     return a, b, paired_comparison(a, b, confidence)
