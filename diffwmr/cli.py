@@ -86,9 +86,7 @@ def _montecarlo_configure(p):
     from diffwmr.montecarlo import PRESETS
 
     source = p.add_mutually_exclusive_group()
-    source.add_argument(
-        "--config", help="TOML study config (tables study, scenarios, criteria)"
-    )
+    source.add_argument("--config", help="TOML study config (tables study, scenarios, criteria)")
     source.add_argument(
         "--preset",
         choices=sorted(PRESETS),
@@ -142,8 +140,16 @@ def _montecarlo_configure(p):
     distributed.add_flags(p)
 
 
-MONTECARLO_FILES = ("summary.json", "summary_2.json", "comparison.json", "metrics.npz",
-                    "metrics_2.npz", "fan.png", "metrics.png", "checkpoint")
+MONTECARLO_FILES = (
+    "summary.json",
+    "summary_2.json",
+    "comparison.json",
+    "metrics.npz",
+    "metrics_2.npz",
+    "fan.png",
+    "metrics.png",
+    "checkpoint",
+)
 """A study's files, the summaries first: ``--force`` removes them in this order, so that a
 summary never outlives its metrics; a new study writes them in the reverse order."""
 
@@ -195,8 +201,16 @@ def run_montecarlo(args):
     first = jax.process_index() == 0
     # the per-scenario results stay on disk (process 0: in --out; the others: their temp
     # directory), so that host memory does not grow with --n
-    engine = mc.Study(study.setup, study.spec, study.n, study.seed, study.criteria,
-                      study.chunk_size, None, store=out if first else tempfile.gettempdir())
+    engine = mc.Study(
+        study.setup,
+        study.spec,
+        study.n,
+        study.seed,
+        study.criteria,
+        study.chunk_size,
+        None,
+        store=out if first else tempfile.gettempdir(),
+    )
     gains = {label: engine.gains(g) for label, g in runs.items()}
     identity = {"config": mc.config.resolve(config), "scenarios": tables}
     if first:
@@ -207,12 +221,18 @@ def run_montecarlo(args):
         results = {}
         try:
             for k, (label, g) in enumerate(gains.items()):
-                results[label] = engine(g, progress=not args.no_progress,
-                                        checkpoint=out / "checkpoint" / str(k + 1),
-                                        identity=identity)
+                results[label] = engine(
+                    g,
+                    progress=not args.no_progress,
+                    checkpoint=out / "checkpoint" / str(k + 1),
+                    identity=identity,
+                )
         except KeyboardInterrupt:
-            print(f"interrupted: every finished chunk is saved in {out / 'checkpoint'}; "
-                  "continue with --resume", file=sys.stderr)
+            print(
+                f"interrupted: every finished chunk is saved in {out / 'checkpoint'}; "
+                "continue with --resume",
+                file=sys.stderr,
+            )
             raise SystemExit(130) from None
         if first:
             _write_study(args, study, engine, identity, gains, results, out)
@@ -267,7 +287,10 @@ def _write_study(args, study, engine, identity, gains, results, out):
     if not args.no_plots:
         mc.plot_studies(
             {label: (results[label], gains[label]) for label in results},
-            study.setup, study.spec, out, study=f"{study.n} scenarios of {name}",
+            study.setup,
+            study.spec,
+            out,
+            study=f"{study.n} scenarios of {name}",
         )
     for (path, summary), (label, result) in zip(summaries.items(), results.items()):
         write_json(path, summary)

@@ -80,8 +80,11 @@ def _fail_on_rename(monkeypatch, name):
 
 @pytest.mark.parametrize(
     "moment, saved",
-    [("during chunk 2", [0]), ("between write and rename of chunk 2", [0, 1]),
-     ("after the last chunk", [0, 1, 2, 3, 4])],
+    [
+        ("during chunk 2", [0]),
+        ("between write and rename of chunk 2", [0, 1]),
+        ("after the last chunk", [0, 1, 2, 3, 4]),
+    ],
 )
 def test_a_study_stopped_at_any_moment_resumes_bit_for_bit(
     study, whole, tmp_path, monkeypatch, moment, saved
@@ -162,9 +165,15 @@ def test_a_live_lock_is_refused_and_a_stale_one_taken_over(tmp_path):
     assert not path.exists()
     # a holder killed by SIGKILL leaves its file: the kernel has dropped its flock
     holder = subprocess.Popen(
-        [sys.executable, "-c", "import sys, time; from diffwmr.files import lock\n"
-         f"with lock({str(tmp_path)!r}): print('held', flush=True); time.sleep(60)"],
-        cwd=ROOT, stdout=subprocess.PIPE, text=True,
+        [
+            sys.executable,
+            "-c",
+            "import sys, time; from diffwmr.files import lock\n"
+            f"with lock({str(tmp_path)!r}): print('held', flush=True); time.sleep(60)",
+        ],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        text=True,
     )
     try:
         assert holder.stdout.readline().strip() == "held"
@@ -192,12 +201,25 @@ def cli_study(tmp_path_factory):
     make = mc.study_from_config
 
     def run(out, *flags, plots=False):
-        return main(["montecarlo", "--config", str(config), "--out", str(out), "--no-progress",
-                     *([] if plots else ["--no-plots"]), *flags])
+        return main(
+            [
+                "montecarlo",
+                "--config",
+                str(config),
+                "--out",
+                str(out),
+                "--no-progress",
+                *([] if plots else ["--no-plots"]),
+                *flags,
+            ]
+        )
 
     with pytest.MonkeyPatch.context() as m:
-        m.setattr(mc, "study_from_config",
-                  lambda *a: make(*a)._replace(setup=SETUP, spec=SPEC, criteria=CRIT))
+        m.setattr(
+            mc,
+            "study_from_config",
+            lambda *a: make(*a)._replace(setup=SETUP, spec=SPEC, criteria=CRIT),
+        )
         assert run(tmp / "whole") == 0
         yield run, tmp / "whole"
 
@@ -300,8 +322,13 @@ def driver(tmp_path):
     env = dict(os.environ, PYTHONPATH=str(ROOT), DIFFWMR_XLA_FLAGS="0")
 
     def start(moment, out):
-        return subprocess.Popen([sys.executable, str(script), moment, str(out), str(config)],
-                                cwd=ROOT, env=env, stderr=subprocess.PIPE, text=True)
+        return subprocess.Popen(
+            [sys.executable, str(script), moment, str(out), str(config)],
+            cwd=ROOT,
+            env=env,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
 
     return start
 
@@ -334,7 +361,8 @@ def test_tune_refuses_a_directory_in_use(tmp_path, capsys):
     from tuning.cli import main as tune_main
 
     with files.lock(tmp_path):
-        assert tune_main(["tune", "--preset", "quick", "--out", str(tmp_path),
-                          "--no-progress"]) == 2
+        assert (
+            tune_main(["tune", "--preset", "quick", "--out", str(tmp_path), "--no-progress"]) == 2
+        )
     assert f"in use by another run (PID {os.getpid()}" in capsys.readouterr().err
     assert sorted(p.name for p in tmp_path.iterdir()) == []  # nothing written

@@ -16,8 +16,9 @@ or that does not read back as written is refused with a ValueError, never restar
 
 A resumed study reads the saved chunks into its per-scenario arrays, in memory or on disk.
 In a run of several processes (:mod:`diffwmr.distributed`) process 0 reads and writes the
-checkpoint and broadcasts what it read, chunk by chunk; a chunk is saved after the all-gather that every
-process took part in, so a resumed run continues from the last chunk all of them completed.
+checkpoint and broadcasts what it read, chunk by chunk; a chunk is saved after the all-gather
+that every process took part in, so a resumed run continues from the last chunk all of them
+completed.
 """
 
 from __future__ import annotations
@@ -53,16 +54,25 @@ def fingerprint(study, gains, identity=None):
         "format": FORMAT,
         "diffwmr": __version__,
         "identity": identity,
-        "setup": [setup.name, setup.controller.name, setup.steps, setup.dt, repr(setup.model),
-                  repr(setup.q0), sorted(setup.options)],
+        "setup": [
+            setup.name,
+            setup.controller.name,
+            setup.steps,
+            setup.dt,
+            repr(setup.model),
+            repr(setup.q0),
+            sorted(setup.options),
+        ],
         "spec": repr(study.spec),
         "n": study.n,
         "seed": study.seed,
         "chunk": study.chunk,
         "devices": study.n_devices,
         "criteria": study.criteria._asdict(),
-        "gains": [[str(np.asarray(x).dtype), np.asarray(x).tolist()]
-                  for x in jax.tree_util.tree_leaves(gains)],
+        "gains": [
+            [str(np.asarray(x).dtype), np.asarray(x).tolist()]
+            for x in jax.tree_util.tree_leaves(gains)
+        ],
         "float": str(jnp.result_type(float)),
     }
     text = json.dumps(plain(described), sort_keys=True, allow_nan=True)
@@ -84,8 +94,9 @@ class Checkpoint:
         )
 
     def _corrupt(self, path, why):
-        return ValueError(f"checkpoint {path} is corrupt ({why}); delete {self.directory} or "
-                          "run without --resume")
+        return ValueError(
+            f"checkpoint {path} is corrupt ({why}); delete {self.directory} or run without --resume"
+        )
 
     def load(self, columns):
         """Write the saved chunks into ``columns`` (``{field: (n,) array}``, in memory or
@@ -125,9 +136,10 @@ class Checkpoint:
         return done
 
     def _start(self):
-        write_atomic(self.directory / STUDY,
-                     dumps({"format": FORMAT, "fingerprint": self.digest, "n": self.n,
-                            "chunk": self.chunk}))
+        write_atomic(
+            self.directory / STUDY,
+            dumps({"format": FORMAT, "fingerprint": self.digest, "n": self.n, "chunk": self.chunk}),
+        )
 
     def _read(self, path, index, count):
         try:
@@ -142,13 +154,17 @@ class Checkpoint:
         except Exception as err:  # noqa: BLE001  (whatever a garbled zip, npy or JSON raises)
             raise self._corrupt(path, f"{type(err).__name__}: {err}") from None
         if meta != {"fingerprint": self.digest, "index": index, "count": count}:
-            raise self._corrupt(path, f"its metadata {str(meta)[:200]} is not chunk {index} of "
-                                      "this study")
+            raise self._corrupt(
+                path, f"its metadata {str(meta)[:200]} is not chunk {index} of this study"
+            )
         for f, values in arrays.items():
             kind = np.bool_ if f in ("success", "diverged") else np.float64
             if values.shape != (count,) or values.dtype != kind:
-                raise self._corrupt(path, f"{f} has shape {values.shape} and dtype "
-                                          f"{values.dtype}, expected ({count},) {np.dtype(kind)}")
+                raise self._corrupt(
+                    path,
+                    f"{f} has shape {values.shape} and dtype "
+                    f"{values.dtype}, expected ({count},) {np.dtype(kind)}",
+                )
         return arrays
 
     def save(self, index, values):
@@ -156,8 +172,11 @@ class Checkpoint:
         count = min(self.chunk, self.n - index * self.chunk)
         meta = json.dumps({"fingerprint": self.digest, "index": index, "count": count})
         buffer = io.BytesIO()
-        np.savez(buffer, meta=np.frombuffer(meta.encode(), np.uint8),
-                 **{f: np.asarray(values[f]) for f in ScenarioMetrics._fields})
+        np.savez(
+            buffer,
+            meta=np.frombuffer(meta.encode(), np.uint8),
+            **{f: np.asarray(values[f]) for f in ScenarioMetrics._fields},
+        )
         write_atomic(self.directory / f"chunk_{index:08d}.npz", buffer.getvalue())
 
 
@@ -184,15 +203,18 @@ def load_everywhere(checkpoint, columns):
     message = bytes(code).decode(errors="replace").rstrip()
     if message:
         raise ValueError(message if first else f"process 0 refused the checkpoint: {message}")
-    done = np.asarray(multihost_utils.broadcast_one_to_all(done.astype(np.uint8),
-                                                           is_source=first), bool)
+    done = np.asarray(
+        multihost_utils.broadcast_one_to_all(done.astype(np.uint8), is_source=first), bool
+    )
     for index in np.flatnonzero(done).tolist():
         start = index * checkpoint.chunk
         count = min(checkpoint.chunk, checkpoint.n - start)
         # (in float32 mode the float64 values pass as float32: they hold float32 values,
         # exactly; the flags pass as uint8)
-        values = {f: np.asarray(read(columns[f], start, start + count), np.float64)
-                  for f in ScenarioMetrics._fields}
+        values = {
+            f: np.asarray(read(columns[f], start, start + count), np.float64)
+            for f in ScenarioMetrics._fields
+        }
         values = multihost_utils.broadcast_one_to_all(values, is_source=first)
         if not first:
             for f, v in values.items():

@@ -164,8 +164,9 @@ class Study:
         # one dtype for every gain set, so that they all share the compiled study
         dtype = jnp.result_type(float)
         return jax.tree_util.tree_map(
-            lambda x: jnp.asarray(x, dtype) if jnp.issubdtype(jnp.result_type(x), jnp.inexact)
-            else x,
+            lambda x: (
+                jnp.asarray(x, dtype) if jnp.issubdtype(jnp.result_type(x), jnp.inexact) else x
+            ),
             gains,
         )
 
@@ -209,8 +210,10 @@ class Study:
             launched = None if index is None else (index, self.fn(gains, seed, index * self.chunk))
             if pending is not None:
                 k, metrics = pending
-                values = {f: np.asarray(v[: sizes[k]], out[f].dtype)
-                          for f, v in zip(ScenarioMetrics._fields, jax.device_get(metrics))}
+                values = {
+                    f: np.asarray(v[: sizes[k]], out[f].dtype)
+                    for f, v in zip(ScenarioMetrics._fields, jax.device_get(metrics))
+                }
                 for f, v in values.items():
                     mapped.put(out[f], k * self.chunk, v)
                 if writer is not None:
@@ -233,14 +236,17 @@ class Study:
     def _columns(self):
         """``{field: (n,) array}`` to fill: in memory (NaN, or False), or anonymous files in
         the store (created if missing; refused when its disk is too full)."""
-        dtypes = {f: bool if f in ("success", "diverged") else np.float64
-                  for f in ScenarioMetrics._fields}
+        dtypes = {
+            f: bool if f in ("success", "diverged") else np.float64 for f in ScenarioMetrics._fields
+        }
         if self.store is not None:
             Path(self.store).mkdir(parents=True, exist_ok=True)
             check_disk(f"a study of {self.n} scenarios", self.n * BYTES_PER_SCENARIO, self.store)
             return {f: mapped.scratch(self.n, dtype, self.store) for f, dtype in dtypes.items()}
-        return {f: np.full(self.n, np.nan if dtype is np.float64 else False, dtype)
-                for f, dtype in dtypes.items()}
+        return {
+            f: np.full(self.n, np.nan if dtype is np.float64 else False, dtype)
+            for f, dtype in dtypes.items()
+        }
 
 
 def run(
