@@ -6,9 +6,11 @@
    the wheels, actuator delay, saturation; drawn once by :func:`diffwmr.scenarios.sample`),
    vectorised over scenarios with a Python loop over time. Both run in this process on the
    same CPU; the NumPy metrics are checked against diffwmr's.
-2. Memory: peak resident memory of a fresh process running a study of n scenarios, chunked
-   (``chunk_size=8192``) and in one chunk, as n grows, against the host's share: the
-   study's result, 50 bytes per scenario (six float64 metrics and two bool flags).
+2. Memory: peak resident memory of a fresh process as n grows, for what ``diffwmr
+   montecarlo`` does — the study with its results on disk (``store``) and its checkpoint,
+   the summary, ``metrics.npz`` and the plots — and for a study in memory (``run`` and its
+   summary; 50 bytes per scenario: six float64 metrics and two bool flags), chunked
+   (``chunk_size=8192``) and, up to 10⁵, in one chunk.
 3. Several processes: the same study in 1 process with 2 CPU devices and in 2 processes
    with 1 device each, joined by ``jax.distributed`` (gloo collectives over localhost).
 
@@ -143,14 +145,29 @@ def throughput(n, repeats):
     )
 
 
-def memory_child(n, chunk_size):
-    """Run one study in this (fresh) process and print its peak RSS."""
+def memory_child(n, chunk_size, where):
+    """Run in this (fresh) process the steps of ``diffwmr montecarlo`` on the benchmark's
+    study — the study with its checkpoint, the summary, ``metrics.npz``, the plots — with the
+    per-scenario results on disk (``where="disk"``: in anonymous files, as the command keeps
+    them) or in memory (``"memory"``), and print its peak RSS."""
+    import tempfile
+
     from diffwmr import montecarlo as mc
+    from diffwmr.files import save_npz, write_json
 
     setup, spec, crit = _study(n, chunk_size)
-    result = mc.run(setup, spec, n=n, criteria=crit, chunk_size=chunk_size)
-    peak_kib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    print(json.dumps(dict(n=n, chunk=chunk_size, peak_mib=peak_kib / 1024, s=result.seconds)))
+    tic = time.perf_counter()
+    with tempfile.TemporaryDirectory() as out:
+        out = Path(out)
+        store = out if where == "disk" else None
+        study = mc.Study(setup, spec, n, 0, crit, chunk_size, None, store=store)
+        result = study(checkpoint=out / "checkpoint")
+        arrays = dict(success=result.success, diverged=result.diverged, **result.metrics)
+        save_npz(out / "metrics.npz", index=range(n), **arrays)
+        write_json(out / "summary.json", result.summary())
+        mc.plot_study(result, setup, spec, out)
+    peak_mib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    print(json.dumps(dict(n=n, where=where, peak_mib=peak_mib, s=time.perf_counter() - tic)))
 
 
 def distributed_child(rank, n_processes, port, n, repeats):
@@ -159,8 +176,9 @@ def distributed_child(rank, n_processes, port, n, repeats):
 
     from diffwmr import distributed
 
-    distributed.initialize(ap.Namespace(coordinator=f"127.0.0.1:{port}",
-                                        num_processes=n_processes, process_id=rank))
+    distributed.initialize(
+        ap.Namespace(coordinator=f"127.0.0.1:{port}", num_processes=n_processes, process_id=rank)
+    )
     import jax
 
     from diffwmr import montecarlo as mc
@@ -169,8 +187,11 @@ def distributed_child(rank, n_processes, port, n, repeats):
     study = mc.Study(setup, spec, n, 0, crit, 8192, None)
     first = study().seconds  # compiles
     best = min(study().seconds for _ in range(repeats))
-    print(json.dumps(dict(rank=rank, devices=jax.device_count(), s=best, first_s=first,
-                          steps=setup.steps)))
+    print(
+        json.dumps(
+            dict(rank=rank, devices=jax.device_count(), s=best, first_s=first, steps=setup.steps)
+        )
+    )
 
 
 def distributed_runs(n, repeats):
@@ -183,32 +204,73 @@ def distributed_runs(n, repeats):
         with socket.socket() as sock:
             sock.bind(("127.0.0.1", 0))
             port = sock.getsockname()[1]
-        env = dict(os.environ, PYTHONPATH=str(root), DIFFWMR_XLA_FLAGS="0",
-                   XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}")
+        env = dict(
+            os.environ,
+            PYTHONPATH=str(root),
+            DIFFWMR_XLA_FLAGS="0",
+            XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}",
+        )
         children = [
             subprocess.Popen(
-                [sys.executable, "-m", "experiments.bench.montecarlo", "--child-distributed",
-                 str(rank), str(n_processes), str(port), str(n), str(repeats)],
-                stdout=subprocess.PIPE, text=True, cwd=root, env=env,
+                [
+                    sys.executable,
+                    "-m",
+                    "experiments.bench.montecarlo",
+                    "--child-distributed",
+                    str(rank),
+                    str(n_processes),
+                    str(port),
+                    str(n),
+                    str(repeats),
+                ],
+                stdout=subprocess.PIPE,
+                text=True,
+                cwd=root,
+                env=env,
             )
             for rank in range(n_processes)
         ]
-        results = [json.loads(c.communicate(timeout=1800)[0].strip().splitlines()[-1])
-                   for c in children]
+        results = [
+            json.loads(c.communicate(timeout=1800)[0].strip().splitlines()[-1]) for c in children
+        ]
         out[n_processes, devices] = max(results, key=lambda r: r["s"])
     return out
 
 
-def memory(n, chunk_size):
-    out = subprocess.run(
-        [sys.executable, "-m", "experiments.bench.montecarlo", "--child", str(n), str(chunk_size)],
-        capture_output=True,
-        text=True,
-        check=True,
-        cwd=Path(__file__).resolve().parents[2],
-        env=dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[2])),
+def memory(n, chunk_size, where, repeats):
+    """The median peak RSS (MiB) of ``repeats`` fresh processes running :func:`memory_child`
+    (a process's peak varies by tens of MiB with how its compiles overlap), and the range."""
+    runs = []
+    for _ in range(repeats):
+        out = subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "experiments.bench.montecarlo",
+                "--child",
+                str(n),
+                str(chunk_size),
+                where,
+            ],
+            capture_output=True,
+            text=True,
+            check=True,
+            cwd=Path(__file__).resolve().parents[2],
+            env=dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[2])),
+        )
+        runs.append(json.loads(out.stdout.strip().splitlines()[-1]))
+    peaks = sorted(r["peak_mib"] for r in runs)
+    return dict(
+        n=n,
+        peak_mib=float(np.median(peaks)),
+        low=peaks[0],
+        high=peaks[-1],
+        s=float(np.median([r["s"] for r in runs])),
     )
-    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def _mib(figure):
+    return f"{figure['peak_mib']:.0f} [{figure['low']:.0f}–{figure['high']:.0f}]"
 
 
 def main(argv=None):
@@ -216,13 +278,21 @@ def main(argv=None):
     p.add_argument("--n", type=int, default=20_000, help="scenarios of the throughput study")
     p.add_argument("--repeats", type=int, default=2)
     p.add_argument("--memory-n", type=int, nargs="*", default=[100_000, 1_000_000])
-    p.add_argument("--distributed-n", type=int, default=20_000,
-                   help="scenarios of the several-process run")
-    p.add_argument("--child", type=int, nargs=2, help=argparse.SUPPRESS)
+    p.add_argument(
+        "--memory-repeats",
+        type=int,
+        default=3,
+        help="fresh processes per memory figure (the median is reported)",
+    )
+    p.add_argument(
+        "--distributed-n", type=int, default=20_000, help="scenarios of the several-process run"
+    )
+    p.add_argument("--child", nargs=3, help=argparse.SUPPRESS)
     p.add_argument("--child-distributed", type=int, nargs=5, help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args.child:
-        return memory_child(*args.child)
+        n, chunk, where = args.child
+        return memory_child(int(n), int(chunk), where)
     if args.child_distributed:
         return distributed_child(*args.child_distributed)
     import diffwmr
@@ -231,7 +301,15 @@ def main(argv=None):
     import jax
 
     tp = throughput(args.n, args.repeats)
-    mem = [(memory(n, 8192), memory(n, n) if n <= 100_000 else None) for n in args.memory_n]
+    repeats = args.memory_repeats
+    mem = [
+        (
+            memory(n, 8192, "disk", repeats),
+            memory(n, 8192, "memory", repeats),
+            memory(n, n, "memory", repeats) if n <= 100_000 else None,
+        )
+        for n in args.memory_n
+    ]
     runs = distributed_runs(args.distributed_n, args.repeats)
     one, two = runs[1, 2], runs[2, 1]
     rate = lambda r: args.distributed_n * r["steps"] / r["s"]
@@ -258,16 +336,18 @@ def main(argv=None):
         f"the per-scenario rms/max errors between the two: {tp['max_abs_metric_diff']:.2e} m "
         "(float32 against float64).",
         "",
-        "Peak resident memory of a fresh process (MiB):",
+        f"Peak resident memory of a fresh process (MiB, the median of {repeats} processes, their "
+        "range in brackets) running what `diffwmr montecarlo` does — the study with its "
+        "checkpoint, the summary, `metrics.npz` and the plots — with the per-scenario results "
+        "on disk (anonymous files, as the command keeps them) or in memory (50 B a scenario):",
         "",
-        "| scenarios | chunked (8192) | one chunk | result arrays (50 B each) | chunked "
-        "time (s) |",
-        "|---:|---:|---:|---:|---:|",
+        "| scenarios | on disk (chunks of 8192) | in memory (chunks of 8192) | in memory, one "
+        "chunk | result arrays | time on disk, all steps (s) |",
+        "|---:|---:|---:|---:|---:|---:|",
         *(
-            f"| {c['n']} | {c['peak_mib']:.0f} | "
-            f"{'–' if u is None else format(u['peak_mib'], '.0f')} | "
-            f"{c['n'] * 50 / 2**20:.0f} | {c['s']:.1f} |"
-            for c, u in mem
+            f"| {d['n']} | {_mib(d)} | {_mib(c)} | {'–' if u is None else _mib(u)} | "
+            f"{d['n'] * 50 / 2**20:.0f} | {d['s']:.1f} |"
+            for d, c, u in mem
         ),
         "",
         f"Several processes ({args.distributed_n} scenarios, chunks of 8192, float32, best of "
