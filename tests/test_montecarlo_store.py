@@ -185,5 +185,5 @@ def test_host_memory_does_not_grow_with_the_number_of_scenarios(tmp_path):
 
 @pytest.mark.slow
 def test_host_memory_stays_flat_up_to_twenty_million_scenarios(tmp_path):
-    small, large = _peaks(tmp_path, 50_000, 2_000_000, 20_000_000)
+    small, large = _peaks(tmp_path, 10_000, 2_000_000, 20_000_000)
     assert large - small < 8, (small, large)  # in memory: 858 MiB more
