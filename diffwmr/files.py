@@ -81,6 +81,9 @@ def save_npz(path, **arrays):
     (:func:`diffwmr.mapped.blocks`). A ``range`` is written as int64 without being built."""
     from diffwmr.mapped import BLOCK, blocks
 
+    for name, values in arrays.items():
+        if not isinstance(values, range) and np.ndim(values) != 1:
+            raise ValueError(f"save_npz writes 1-D arrays; {name} has shape {np.shape(values)}")
     with atomic(path) as f, zipfile.ZipFile(f, "w", zipfile.ZIP_STORED) as archive:
         for name, values in arrays.items():
             dtype = np.dtype(np.int64) if isinstance(values, range) else values.dtype

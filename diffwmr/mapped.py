@@ -21,7 +21,7 @@ BLOCK = 1 << 16
 computed from blocks does not depend on how an array was filled (in chunks of any size)."""
 
 
-FOLIO = 2 << 20  # bytes: the largest page-cache folio (a huge page) on x86-64 and arm64
+FOLIO = 2 << 20  # bytes: the largest page-cache folio on x86-64 (a 2 MiB huge page)
 
 
 def scratch(n, dtype, directory):

@@ -88,7 +88,9 @@ def test_statistics_in_blocks_are_numpys(small_blocks):
             np.testing.assert_array_equal(mc.quantile_ci(values, q)[0], expected)
 
 
-def test_metrics_npz_is_written_in_blocks_and_loads_as_np_savez(tmp_path, small_blocks):
+def test_metrics_npz_is_written_in_blocks_and_loads_as_np_savez(
+    tmp_path, monkeypatch, small_blocks
+):
     n = 23
     column = mapped.scratch(n, np.float64, tmp_path)
     for start in range(0, n, 4):
@@ -103,17 +105,21 @@ def test_metrics_npz_is_written_in_blocks_and_loads_as_np_savez(tmp_path, small_
             assert new[k].dtype == old[k].dtype
             np.testing.assert_array_equal(new[k], old[k])
     before = (tmp_path / "metrics.npz").read_bytes()
+    read, calls = mapped.read, []
 
-    class Unreadable:  # fails half-way through the file: the old one stays, whole
-        dtype, shape = np.dtype(float), (n,)
-
-        def __len__(self):
+    def failing(*args):  # the disk goes away half-way through the last entry
+        calls.append(args)
+        if len(calls) == 8:
             raise OSError("disk gone")
+        return read(*args)
 
+    monkeypatch.setattr(mapped, "read", failing)
     with pytest.raises(OSError, match="could not write .*metrics.npz: disk gone"):
-        files.save_npz(tmp_path / "metrics.npz", index=range(n), bad=Unreadable())
-    assert (tmp_path / "metrics.npz").read_bytes() == before
+        files.save_npz(tmp_path / "metrics.npz", index=range(n), **arrays)
+    assert len(calls) == 8 and (tmp_path / "metrics.npz").read_bytes() == before
     assert sorted(p.name for p in tmp_path.iterdir()) == ["metrics.npz", "reference.npz"]
+    with pytest.raises(ValueError, match="writes 1-D arrays; q has shape"):
+        files.save_npz(tmp_path / "metrics.npz", q=np.zeros((n, 3)))
 
 
 def test_a_store_without_the_space_is_refused_before_the_study_runs(tmp_path, monkeypatch):
