@@ -112,7 +112,7 @@ def order_statistics(source, count, ranks):
     A radix selection on the values' bit patterns (:func:`_keys`): each pass counts, among the
     values sharing a rank's known leading bits (its bucket), the next :data:`DIGIT` bits
     (``np.bincount``), which narrows the bucket, until it holds at most :data:`COLLECT` values;
-    those are read and sorted. Ranks that share a bucket share its work; at most five passes.
+    those are read and sorted. Ranks that share a bucket share its work; at most four passes.
     """
     # each rank's bucket (its known leading bits, how many, its size) and rank inside it
     pending = {r: (0, 0, count, r) for r in set(ranks)}
@@ -133,19 +133,19 @@ def order_statistics(source, count, ranks):
                     digits = (inside >> np.uint64(64 - known - DIGIT)) & np.uint64(2**DIGIT - 1)
                     seen[prefix, known] += np.bincount(digits.astype(np.intp), minlength=1 << DIGIT)
         for r, (prefix, known, size, rank) in list(pending.items()):
-            counts = seen[prefix, known]
+            held = seen[prefix, known]  # the bucket's keys, or the counts of its next digits
             del pending[r]
             if size <= COLLECT:
-                found[r] = _value(np.sort(np.concatenate(counts))[rank])
+                found[r] = _value(np.sort(np.concatenate(held))[rank])
                 continue
-            below = np.cumsum(counts)
+            below = np.cumsum(held)
             digit = int(np.searchsorted(below, rank, side="right"))
             rank -= int(below[digit - 1]) if digit else 0
             prefix, known = (prefix << DIGIT) | digit, known + DIGIT
             if known == 64:  # every value in the bucket has this key
                 found[r] = _value(prefix)
             else:
-                pending[r] = (prefix, known, int(counts[digit]), rank)
+                pending[r] = (prefix, known, int(held[digit]), rank)
     return found
 
 
@@ -187,7 +187,8 @@ def quantile_ci(values, q, confidence=0.95):
     ``(estimate, lo, hi)``: order statistics at ranks ``n q ∓ z √(n q (1 − q))`` (the normal
     approximation of the binomial count of values below the quantile). The estimate is
     ``np.quantile``'s (linear interpolation; NaN when a value is NaN); NaN when empty."""
-    return _quantile_ci(_values(values), len(values), q, confidence)
+    values = np.asarray(values)
+    return _quantile_ci(_values(values), values.size, q, confidence)
 
 
 def describe(values, alpha=0.95):
@@ -195,9 +196,10 @@ def describe(values, alpha=0.95):
     :func:`~diffwmr.metrics.tail_count` values), min, max of the finite ``values``;
     non-finite ones (diverged runs, never-settled settling times) are counted in
     ``n_nonfinite``."""
+    values = np.asarray(values)
     finite = _finite(values)
     count, mean, lo, hi = _sums(finite)
-    stats = {"n_nonfinite": len(values) - count}
+    stats = {"n_nonfinite": values.size - count}
     if count == 0:
         return {k: None for k in ("mean", "std", "p50", "p95", "p99", "cvar", "min", "max")} | stats
     interpolations = [_linear(count, q) for q in (0.5, 0.95, 0.99)]
