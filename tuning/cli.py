@@ -23,8 +23,8 @@ def _tune_configure(p):
     source.add_argument("--config", help="TOML tuning config (see the README)")
     source.add_argument(
         "--preset",
-        help="built-in config: 'default' (1000 scenarios of the standard conditions, a few "
-        "minutes on two cores) or 'quick' (a smoke run, about a minute cold)",
+        help="built-in config: 'default' (1000 scenarios of the standard conditions, about a "
+        "minute cold on two cores, 35 s warm) or 'quick' (a smoke run, 35 s cold, 12 s warm)",
     )
     p.add_argument(
         "--scenarios",
