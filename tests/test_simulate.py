@@ -235,3 +235,52 @@ def test_accumulate_refuses_what_is_not_a_hashable_accumulator():
         setup.run(accumulate=object())
     with pytest.raises(TypeError, match="hashable"):
         setup.run(accumulate=metrics.Running(fields=["ise_position"]))
+
+
+def test_a_delay_queue_costs_vmap_and_jvp_one_trace_of_the_step():
+    # vmap's and jvp's rules for lax.scan trace the step again for every carry that starts
+    # unbatched (or without a tangent) and becomes so inside the loop: a 6-slot delay queue
+    # cost 8 traces per rollout. The initial carry is tied to the inputs, so it costs one.
+    from jax.custom_batching import custom_vmap
+
+    from diffwmr.actuators import Actuator, Delay
+
+    counts = {"jvp": 0, "vmap": 0}
+
+    @jax.custom_jvp
+    def seen_by_jvp(u):
+        return u
+
+    @seen_by_jvp.defjvp
+    def _(primals, tangents):
+        counts["jvp"] += 1
+        return primals[0], tangents[0]
+
+    @custom_vmap
+    def seen_by_vmap(u):
+        return u
+
+    @seen_by_vmap.def_vmap
+    def _(axis_size, in_batched, u):
+        counts["vmap"] += 1
+        return u, in_batched[0]
+
+    setup = dw.book.example("3.9")
+    law = setup.controller
+
+    def step(gains, state, q, reference, t):
+        u, state = law.step(gains, state, q, reference, t)
+        return seen_by_vmap(seen_by_jvp(jnp.asarray(u))), state
+
+    counting = law._replace(step=step)
+    actuator = Actuator(delay=Delay(jnp.asarray(6), 6))
+
+    def final_x(zeta, q0):
+        gains = setup.gains._replace(zeta=zeta)
+        r = dw.simulate(setup.model, counting, gains, q0, setup.reference, dt=setup.dt,
+                        steps=50, actuator=actuator)
+        return r.q[-1, 0]
+
+    starts = jnp.asarray(setup.q0) + jnp.linspace(0, 0.1, 3)[:, None]
+    jax.make_jaxpr(jax.vmap(jax.jacfwd(final_x), in_axes=(None, 0)))(0.9, starts)
+    assert counts == {"jvp": 1, "vmap": 1}
