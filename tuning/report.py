@@ -180,10 +180,12 @@ def plots(out, problem, tuned, result):
         lw=1,
         label="book gains (train)",
     )
+    shown = [r["cost"] for r in history] + [result["train"]["book"][aggregate]]
+    positive = all(c is not None and c > 0 for c in shown)  # a log axis needs every cost > 0
     ax.set(
         xlabel="iteration (generation, then gradient step)",
         ylabel=f"cost ({aggregate})",
-        yscale="log",
+        yscale="log" if positive else "linear",
     )
     ax.set_title(f"Tuning {result['controller']} (example {result['example']})")
     ax.grid(alpha=0.3, which="both")
