@@ -147,8 +147,9 @@ def _tie_to_inputs(carry, inputs):
     becomes batched (or gets a tangent) inside the loop — once per link of a chain such as
     the actuator's delay queue, one slot per step of delay. A carry that starts batched and
     differentiated makes both fixed points converge at once: a vmapped tuning cost with a
-    6-step delay traced in ≈ 1 s instead of 2 s (see :func:`_rollout`). XLA removes the
-    select; the anchor's own tangent is dropped, so no cotangent flows through it.
+    6-step delay traced in 0.4 s instead of 2.0 s, its forward-mode gradient in 1.0 s
+    instead of 3.7 s. XLA removes the selects; the anchor's own tangent is dropped, so no
+    cotangent flows through it (an exact zero, never a NaN).
     """
     leaves = jax.tree_util.tree_leaves(inputs)
     anchor = sum(jnp.sum(x) for x in leaves if jnp.issubdtype(jnp.result_type(x), jnp.inexact))
