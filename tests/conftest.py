@@ -1,20 +1,8 @@
 import os
 from pathlib import Path
 
-# The suite checks what programs compute, not how fast they run: LLVM at -O0 compiles the
-# rollouts ≈ 3× faster (a cold `tune --preset quick`: 55 s of compiles → 17 s), and the
-# book examples' trajectories come out bit for bit the same. DIFFWMR_TEST_OPTIMIZE=1 keeps
-# XLA's default; the benchmarks (experiments/bench) always use the default. Set before JAX
-# starts its backend; tests that start processes with their own XLA_FLAGS add
-# $DIFFWMR_TEST_XLA_FLAGS.
-OPTIMIZE = os.environ.get("DIFFWMR_TEST_OPTIMIZE") == "1"
-COMPILE_FLAGS = "" if OPTIMIZE else "--xla_backend_optimization_level=0"
-os.environ["DIFFWMR_TEST_XLA_FLAGS"] = COMPILE_FLAGS  # for the processes that tests start
-if COMPILE_FLAGS and "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {COMPILE_FLAGS}".strip()
-
-import jax  # noqa: E402
-import pytest  # noqa: E402
+import jax
+import pytest
 
 jax.config.update("jax_enable_x64", True)
 # Compiled programs are shared across tests (and runs) through JAX's persistent cache: many
@@ -23,6 +11,23 @@ jax.config.update(
     "jax_compilation_cache_dir", str(Path(__file__).resolve().parents[1] / ".pytest_cache" / "jax")
 )
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.1)
+
+
+def pytest_configure(config):
+    """The default suite checks what programs compute, not how fast they run: LLVM at -O0
+    compiles the rollouts ≈ 3× faster (a cold `tune --preset quick`: 55 s of compiles →
+    17 s), and the book examples' trajectories come out bit for bit the same. A run that
+    selects the slow tests (``-m slow``: long computations, where -O0 code costs more than it
+    saves) and ``DIFFWMR_TEST_OPTIMIZE=1`` keep XLA's default; the benchmarks
+    (experiments/bench) always do. Set before JAX starts its backend; tests that start
+    processes with their own XLA_FLAGS add ``$DIFFWMR_TEST_XLA_FLAGS``."""
+    marks = config.getoption("markexpr", "") or ""
+    slow = "slow" in marks and "not slow" not in marks
+    optimize = slow or os.environ.get("DIFFWMR_TEST_OPTIMIZE") == "1"
+    flags = "" if optimize else "--xla_backend_optimization_level=0"
+    os.environ["DIFFWMR_TEST_XLA_FLAGS"] = flags  # for the processes that tests start
+    if flags and "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
+        os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {flags}".strip()
 
 
 @pytest.fixture
@@ -67,7 +72,8 @@ def on_cpu_devices():
     def run(script, n):
         env = dict(
             os.environ,
-            XLA_FLAGS=f"{COMPILE_FLAGS} --xla_force_host_platform_device_count={n}",
+            XLA_FLAGS=os.environ["DIFFWMR_TEST_XLA_FLAGS"]
+            + f" --xla_force_host_platform_device_count={n}",
             JAX_PLATFORMS="cpu",
             PYTHONPATH=str(root),
         )
