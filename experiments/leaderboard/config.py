@@ -63,7 +63,7 @@ FULL = {
         },
     },
     # the paired study book vs tuned: the training distribution, other seeds (held out)
-    # (MPC, the slow law, at the same sizes: ≈ 300 scenarios/s on 2 cores, 11 min for both sets)
+    # (MPC, the slow law, at the same sizes: its 100 000 took 498 s for both gain sets on 2 cores)
     "stress": {"n_scenarios": 100_000, "n_scenarios_slow": 100_000, "seed": 1, "chunk_size": 8192},
     # one axis at a time, the others at their training level
     "sweeps": {
