@@ -15,6 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from diffwmr._math import safe_sqrt, wrap_angle
+from diffwmr.validation import check_option_nonnegative, check_option_positive
 
 
 class Errors(NamedTuple):
@@ -72,6 +73,7 @@ _POSE_TERMS = {
     "final_heading": ("last", lambda t, d2, h: jnp.abs(h)),
     "max_error": ("max", lambda t, d2, h: d2),
 }
+_FOLDS = {"sum": jnp.add, "last": lambda old, value: value, "max": jnp.maximum}
 _PER_DT = ("smoothness",)  # Σ Δu² / dt; the other sums are rectangle rules (× dt)
 _AS_IS = ("final_position", "final_heading", "max_error", "late_error", "finite")
 
@@ -79,9 +81,8 @@ _AS_IS = ("final_position", "final_heading", "max_error", "late_error", "finite"
 class Running(NamedTuple):
     """The accumulator of :class:`Totals` for ``simulate(..., accumulate=Running())``.
 
-    Reduces a run inside the scan: the cost of a batch no longer grows with a stored
-    ``(steps, batch)`` trajectory and the reductions over it. Each total costs a pass over
-    the batch every step, so ask only for those you need.
+    Reduces a run inside the scan, with no stored ``(steps, batch)`` trajectory. Each total
+    costs a pass over the batch every step: ask only for those you need.
 
     Attributes:
         u_max: ``None`` or (2,) command magnitudes for ``violation`` (a hashable tuple).
@@ -94,8 +95,7 @@ class Running(NamedTuple):
     fields: tuple | None = None
     settle_time: float | None = None
 
-    # The accumulator is a dict of scalars, each command channel apart (the layout rule of
-    # diffwmr._xla).
+    # The accumulator: a dict of scalars, each command channel apart (diffwmr._xla's rule).
 
     def init(self, reference, t0, q0):
         unknown = set(self.fields or ()) - set(Totals._fields)
@@ -130,13 +130,8 @@ class Running(NamedTuple):
         u = (u[0], u[1])
         new = {}
         for name, (fold, f) in _POSE_TERMS.items():
-            if name in self:
-                value = f(t, d2, heading)
-                old = acc[name]
-                # max is NaN-propagating, like jnp.max over a stored trajectory
-                new[name] = {"sum": old + value, "last": value, "max": jnp.maximum(old, value)}[
-                    fold
-                ]
+            if name in self:  # max is NaN-propagating, like jnp.max over a stored trajectory
+                new[name] = _FOLDS[fold](acc[name], f(t, d2, heading))
         if "effort" in self:
             new["effort"] = tuple(e + a * a for e, a in zip(acc["effort"], u))
         if "smoothness" in self:
@@ -275,23 +270,18 @@ class Criteria(NamedTuple):
     u_max: tuple | None = None
 
     def check(self, duration):
-        """Raise ValueError unless the criteria can be judged within a run of ``duration``
-        seconds: finite positive tolerances and bound, and a settle time within the run."""
-        for name in ("tolerance", "bound") + (
-            ("heading_tolerance",) if self.heading_tolerance is not None else ()
-        ):
-            value = getattr(self, name)
-            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
-                raise ValueError(f"criteria.{name} must be a finite number > 0, got {value!r}")
-        settle = self.settle_time
-        if not (isinstance(settle, (int, float)) and math.isfinite(settle) and settle >= 0):
-            raise ValueError(
-                f"criteria.settle_time must be a finite number >= 0 (s), got {settle!r}"
-            )
-        if settle > duration + 1e-9:
+        """Raise ValueError (TypeError for a non-number) unless the criteria can be judged
+        within a run of ``duration`` seconds: finite positive tolerances and bound, and a
+        settle time within the run."""
+        check_option_positive("criteria.tolerance", self.tolerance, "m")
+        check_option_positive("criteria.bound", self.bound, "m")
+        if self.heading_tolerance is not None:
+            check_option_positive("criteria.heading_tolerance", self.heading_tolerance, "rad")
+        check_option_nonnegative("criteria.settle_time", self.settle_time, "s")
+        if self.settle_time > duration + 1e-9:
             raise ValueError(
                 f"criteria.settle_time must be at most the run's duration {duration:.6g} s (a "
-                f"run cannot be judged after it ends), got {settle!r}"
+                f"run cannot be judged after it ends), got {self.settle_time!r}"
             )
 
 
@@ -388,6 +378,9 @@ def scenario_metrics(rollout, reference, criteria=None):
     )
 
 
+_TOTALS = Running(fields=("ise_position", "final_position", "final_heading", "max_error", "finite"))
+
+
 class RunningMetrics(NamedTuple):
     """The accumulator of :class:`ScenarioMetrics` for ``simulate(..., accumulate=...)``:
     the same metrics as :func:`scenario_metrics` of the stored run, reduced inside the scan.
@@ -399,11 +392,6 @@ class RunningMetrics(NamedTuple):
     """
 
     criteria: Criteria = Criteria()
-
-    @property
-    def _totals(self):
-        fields = ("ise_position", "final_position", "final_heading", "max_error", "finite")
-        return Running(fields=fields)
 
     def _ok(self, t, q, reference, late):
         """Inside the tolerance, or before the settle time (the success condition)."""
@@ -418,7 +406,7 @@ class RunningMetrics(NamedTuple):
         c = self.criteria
         position, ok = self._ok(t0, q0, reference, t0 >= c.settle_time)
         return {
-            "totals": self._totals.init(reference, t0, q0),
+            "totals": _TOTALS.init(reference, t0, q0),
             "count": jnp.ones((), position.dtype),  # samples so far (the same for a batch)
             # samples 0 … settled−1 may lie outside the tolerance, none after
             "settled": jnp.where(position <= c.tolerance, 0, 1),
@@ -437,7 +425,7 @@ class RunningMetrics(NamedTuple):
             )
             saturated = saturated + hit
         return {
-            "totals": self._totals.update(acc["totals"], reference, k, t, q, u),
+            "totals": _TOTALS.update(acc["totals"], reference, k, t, q, u),
             "count": acc["count"] + 1.0,
             "settled": jnp.where(position <= c.tolerance, acc["settled"], k + 2),
             "saturated": saturated,
@@ -445,7 +433,7 @@ class RunningMetrics(NamedTuple):
         }
 
     def result(self, acc, dt):
-        totals = self._totals.result(acc["totals"], dt)
+        totals = _TOTALS.result(acc["totals"], dt)
         gone = divergence(totals.max_error, totals.finite, self.criteria.bound)
         outside_at_end = ~(totals.final_position <= self.criteria.tolerance)
         return ScenarioMetrics(

@@ -46,7 +46,7 @@ def check_option_positive(name, value, unit="", infinite_ok=False):
 
     Returns it as a float; raises TypeError (not a number) or ValueError naming ``name``.
     """
-    allowed = "a number > 0" + (" (inf: no limit)" if infinite_ok else ", finite")
+    allowed = "a number > 0 (inf: no limit)" if infinite_ok else "a finite number > 0"
     allowed += f" ({unit})" if unit else ""
     real = _is_real(value)
     if not real or not value > 0 or (math.isinf(value) and not infinite_ok):
@@ -54,12 +54,13 @@ def check_option_positive(name, value, unit="", infinite_ok=False):
     return float(value)
 
 
-def check_option_nonnegative(name, value):
+def check_option_nonnegative(name, value, unit=""):
     """A static configuration number: real, finite and ≥ 0; returned as a float."""
     real = _is_real(value)
     if not real or not (math.isfinite(value) and value >= 0):
+        unit = f" ({unit})" if unit else ""
         raise (ValueError if real else TypeError)(
-            f"{name} must be a finite number >= 0, got {echo(value)}"
+            f"{name} must be a finite number >= 0{unit}, got {echo(value)}"
         )
     return float(value)
 
