@@ -360,7 +360,7 @@ def test_a_checkpoint_exists_before_the_first_chunk_and_state_and_history_stay_t
     # killed before the first chunk: the iteration-0 checkpoint is there to resume from
     monkeypatch.setattr(loop.Phase, "launch", property(lambda self: _interrupt))
     with pytest.raises(KeyboardInterrupt):
-        run.tune(config, tmp_path / "a", progress=False)
+        run.tune(config, tmp_path / "a", progress=False, figures=False)
     meta, _ = checkpoint.load(tmp_path / "a" / "checkpoint.npz", run.config_hash(config))
     assert meta["phase"] == "pso" and meta["history"] == []
     monkeypatch.undo()
@@ -377,12 +377,12 @@ def test_a_checkpoint_exists_before_the_first_chunk_and_state_and_history_stay_t
 
     monkeypatch.setattr(loop, "records", late)
     with pytest.raises(KeyboardInterrupt):
-        run.tune(config, tmp_path / "b", progress=False)
+        run.tune(config, tmp_path / "b", progress=False, figures=False)
     meta, _ = checkpoint.load(tmp_path / "b" / "checkpoint.npz", run.config_hash(config))
     assert len(meta["history"]) == 1  # the first chunk's record, with the first chunk's state
     monkeypatch.undo()
-    resumed = run.tune(config, tmp_path / "b", resume=True, progress=False)
-    whole = run.tune(config, tmp_path / "c", progress=False)
+    resumed = run.tune(config, tmp_path / "b", resume=True, progress=False, figures=False)
+    whole = run.tune(config, tmp_path / "c", progress=False, figures=False)
     assert files.dumps(resumed["history"]) == files.dumps(whole["history"])
     assert resumed["gains"] == whole["gains"]
 

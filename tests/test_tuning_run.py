@@ -7,25 +7,49 @@ import numpy as np
 import pytest
 
 from diffwmr import scenarios
+from tests import tiny_tuning
 from tuning import checkpoint, cli, objectives, run
 
 
-@pytest.fixture(scope="module")
-def quick(tmp_path_factory):
-    """``diffwmr tune --preset quick``: the CLI's printed table and results directory."""
-    out = tmp_path_factory.mktemp("quick")
+def _tune_cli(argv):
+    """``diffwmr tune ARGV``: (exit code, what it printed)."""
     import contextlib
     import io
 
     buffer = io.StringIO()
     with contextlib.redirect_stdout(buffer):
-        rc = cli.main(["tune", "--preset", "quick", "--out", str(out), "--no-progress"])
+        rc = cli.main(["tune", *argv, "--no-progress"])
+    return rc, buffer.getvalue()
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    """``diffwmr tune --config tiny.toml`` (:mod:`tests.tiny_tuning`): the config, the CLI's
+    printed table and the results directory."""
+    base = tmp_path_factory.mktemp("tiny")
+    (base / "tiny.toml").write_text(tiny_tuning.TOML)
+    out = base / "out"
+    rc, printed = _tune_cli(["--config", str(base / "tiny.toml"), "--out", str(out)])
     assert rc == 0
-    return out, buffer.getvalue(), json.loads((out / "result.json").read_text())
+    config = run.load_config(base / "tiny.toml")
+    return config, out, printed, json.loads((out / "result.json").read_text())
 
 
-def test_quick_preset_prints_the_table_and_writes_the_results(quick):
-    out, printed, result = quick
+def test_a_run_prints_the_table_and_writes_the_results(tiny):
+    _assert_prints_the_table_and_writes_the_results(*tiny)
+
+
+@pytest.mark.slow
+def test_quick_preset_prints_the_table_and_writes_the_results(tmp_path):
+    rc, printed = _tune_cli(["--preset", "quick", "--out", str(tmp_path)])
+    assert rc == 0
+    result = json.loads((tmp_path / "result.json").read_text())
+    config = run.load_config(preset="quick")
+    _assert_prints_the_table_and_writes_the_results(config, tmp_path, printed, result)
+    _assert_no_worse_on_fresh_scenarios(result, config)
+
+
+def _assert_prints_the_table_and_writes_the_results(config, out, printed, result):
     for name in ("result.json", "convergence.png", "trajectories.png", "checkpoint.npz"):
         assert (out / name).stat().st_size > 0
     assert "zeta" in printed and "validation cost" in printed and "book" in printed
@@ -33,7 +57,6 @@ def test_quick_preset_prints_the_table_and_writes_the_results(quick):
     assert result["controller"] == "linear_tracking" and result["free"] == ["zeta", "g"]
     assert set(result["gains"]) == {"zeta", "g"}
     assert result["book_gains"] == {"zeta": 0.9, "g": 85.0}  # float32 digits as written
-    config = run.load_config(preset="quick")
     n_iter = config["tuner"]["pso"]["generations"] + config["tuner"]["gradient"]["steps"]
     assert 0 < len(result["history"]) <= n_iter
     assert [r["iteration"] for r in result["history"]] == list(range(1, len(result["history"]) + 1))
@@ -48,9 +71,9 @@ def test_quick_preset_prints_the_table_and_writes_the_results(quick):
         assert lo <= study[who]["success_rate"] <= hi
 
 
-def test_tuned_gains_are_no_worse_than_the_book_on_fresh_scenarios(quick):
-    _, _, result = quick
-    _assert_no_worse_on_fresh_scenarios(result, run.load_config(preset="quick"))
+def test_tuned_gains_are_no_worse_than_the_book_on_fresh_scenarios(tiny):
+    config, _, _, result = tiny
+    _assert_no_worse_on_fresh_scenarios(result, config)
 
 
 def _assert_no_worse_on_fresh_scenarios(result, config):
@@ -83,19 +106,28 @@ def _interrupt_at(phase, iteration):
     return callback
 
 
-def test_resume_after_interrupts_equals_the_uninterrupted_run(quick, tmp_path):
-    _, _, whole = quick
-    config = run.load_config(preset="quick")
+def test_resume_after_interrupts_equals_the_uninterrupted_run(tiny, tmp_path):
+    config, _, _, whole = tiny
+    swarm, steps = config["tuner"]["pso"]["chunk"], 2 * config["tuner"]["gradient"]["chunk"]
     # Ctrl-C inside the swarm phase, then inside the gradient phase; resume each time
     with pytest.raises(KeyboardInterrupt):
-        run.tune(config, tmp_path, progress=False, callback=_interrupt_at("pso", 3))
+        run.tune(
+            config, tmp_path, progress=False, callback=_interrupt_at("pso", swarm), figures=False
+        )
     meta, _ = checkpoint.load(tmp_path / "checkpoint.npz", run.config_hash(config))
-    assert meta["phase"] == "pso" and len(meta["history"]) == 3
+    assert meta["phase"] == "pso" and len(meta["history"]) == swarm
     with pytest.raises(KeyboardInterrupt):
         run.tune(
-            config, tmp_path, resume=True, progress=False, callback=_interrupt_at("gradient", 10)
+            config,
+            tmp_path,
+            resume=True,
+            progress=False,
+            callback=_interrupt_at("gradient", steps),
+            figures=False,
         )
-    resumed = run.tune(config, tmp_path, resume=True, progress=False)
+    meta, _ = checkpoint.load(tmp_path / "checkpoint.npz", run.config_hash(config))
+    assert meta["phase"] == "gradient"
+    resumed = run.tune(config, tmp_path, resume=True, progress=False, figures=False)
     for key in ("gains", "all_gains", "train", "validation", "study", "history", "selected"):
         assert _json(resumed[key]) == _json(whole[key]), key
 
@@ -106,15 +138,14 @@ def _json(value):
     return dumps(value)
 
 
-def test_resume_of_a_finished_run_reproduces_it(quick):
-    out, _, whole = quick
-    again = run.tune(run.load_config(preset="quick"), out, resume=True, progress=False)
+def test_resume_of_a_finished_run_reproduces_it(tiny):
+    config, out, _, whole = tiny
+    again = run.tune(config, out, resume=True, progress=False, figures=False)
     assert again["gains"] == whole["gains"] and _json(again["history"]) == _json(whole["history"])
 
 
-def test_corrupt_foreign_or_missing_checkpoints_are_refused(quick, tmp_path):
-    out, _, _ = quick
-    config = run.load_config(preset="quick")
+def test_corrupt_foreign_or_missing_checkpoints_are_refused(tiny, tmp_path):
+    config, out, _, _ = tiny
     with pytest.raises(FileNotFoundError, match="no checkpoint"):
         run.tune(config, tmp_path, resume=True, progress=False)
     (tmp_path / "checkpoint.npz").write_bytes(b"not a checkpoint")
@@ -125,10 +156,9 @@ def test_corrupt_foreign_or_missing_checkpoints_are_refused(quick, tmp_path):
         run.tune(other, out, resume=True, progress=False)
 
 
-def test_cli_resume_uses_the_saved_config(quick, capsys):
-    out, printed, _ = quick
-    assert cli.main(["tune", "--out", str(out), "--resume", "--no-progress"]) == 0
-    assert capsys.readouterr().out == printed
+def test_cli_resume_uses_the_saved_config(tiny):
+    _, out, printed, _ = tiny
+    assert _tune_cli(["--out", str(out), "--resume"]) == (0, printed)
 
 
 def test_checkpoints_are_written_atomically(tmp_path):
