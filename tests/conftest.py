@@ -7,10 +7,16 @@ import pytest
 jax.config.update("jax_enable_x64", True)
 # Compiled programs are shared across tests (and runs) through JAX's persistent cache: many
 # tests build the same rollouts as fresh closures, which the in-memory cache cannot match.
-jax.config.update(
-    "jax_compilation_cache_dir", str(Path(__file__).resolve().parents[1] / ".pytest_cache" / "jax")
-)
-jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.1)
+# Every program is kept, the small ones too: the suite's ~5000 eager operations (e.g. a
+# `multiply` of one shape) took 136 s of compiles, recompiled in every file and worker.
+# The commands that tests run, in this process or in others, keep to it too: they would
+# otherwise turn to the user's cache (diffwmr._xla.use_compilation_cache), whose state would
+# then decide how long the suite takes.
+CACHE = str(Path(__file__).resolve().parents[1] / ".pytest_cache" / "jax")
+os.environ["JAX_COMPILATION_CACHE_DIR"] = CACHE
+os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"
+jax.config.update("jax_compilation_cache_dir", CACHE)
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
 
 
 def pytest_configure(config):
@@ -28,6 +34,35 @@ def pytest_configure(config):
     os.environ["DIFFWMR_TEST_XLA_FLAGS"] = flags  # for the processes that tests start
     if flags and "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
         os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {flags}".strip()
+
+
+# The test files that take longest (measured), longest first. pytest-xdist gives each file
+# whole to one worker (--dist loadfile), in collection order (--no-loadscope-reorder): the
+# longest first, the two workers end within a short file of each other.
+LONGEST_FIRST = (
+    "test_tracking.py",
+    "test_singular.py",
+    "test_tuning.py",
+    "test_tuning_run.py",
+    "test_book_examples.py",
+    "test_runs_reliability.py",
+    "test_leaderboard.py",
+    "test_velocity_profile.py",
+    "test_identify.py",
+    "test_adjoint.py",
+    "test_metrics.py",
+    "test_pose.py",
+    "test_montecarlo.py",
+    "test_hostile.py",
+    "test_montecarlo_store.py",
+    "test_simulate.py",
+    "test_readme.py",
+)
+
+
+def pytest_collection_modifyitems(items):
+    rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable within a file
 
 
 @pytest.fixture
@@ -82,10 +117,24 @@ def on_cpu_devices():
     return run
 
 
+RELEASE_ABOVE = 512 << 20  # bytes resident
+
+
+def _resident():
+    """This process's resident memory (bytes), from /proc; 0 where there is none."""
+    try:
+        with open("/proc/self/statm") as f:
+            return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+    except OSError:
+        return 0
+
+
 @pytest.fixture(autouse=True, scope="module")
 def _release_compiled_programs():
-    """Each test file's compiled programs are dropped from memory when it ends (the next file
-    finds them, if it needs them, in the persistent cache): a worker's memory stays that of
-    one file, not of every file it ran."""
+    """A test file's compiled programs are dropped from memory when it ends, if the worker
+    holds more than :data:`RELEASE_ABOVE` (the next file finds them, if it needs them, in
+    the persistent cache): a worker's memory stays about that of one file, not of every file
+    it ran, and below that the next files keep the small programs they share."""
     yield
-    jax.clear_caches()
+    if _resident() > RELEASE_ABOVE:
+        jax.clear_caches()

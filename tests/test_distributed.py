@@ -255,6 +255,7 @@ def test_tune_on_two_processes_gives_the_tune_of_two_devices_in_one(tmp_path):
         env = dict(os.environ, PYTHONPATH=str(ROOT), DIFFWMR_XLA_FLAGS="0", JAX_ENABLE_X64="1",
                    DIFFWMR_COMPILATION_CACHE="0",
                    XLA_FLAGS=_xla_flags(devices))
+        env.pop("JAX_COMPILATION_CACHE_DIR")  # each process compiles its own programs
         flags = [] if nproc == 1 else ["--coordinator", f"127.0.0.1:{port}", "--num-processes",
                                        str(nproc), "--distributed-timeout", "30"]
         return [subprocess.Popen(
