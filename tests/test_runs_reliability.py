@@ -62,6 +62,22 @@ def _comparable(result):
 
 
 @pytest.fixture(scope="module")
+def whole(tmp_path_factory):
+    """The small run at 4 generations and 4 steps, through the command (in this process): its
+    directory, with a finished run's checkpoint."""
+    base = tmp_path_factory.mktemp("whole")
+    short = SMALL.replace("generations = 40", "generations = 4").replace("steps = 20", "steps = 4")
+    assert short.count(" = 4\n") == 2
+    (base / "small.toml").write_text(short)
+    out = base / "out"
+    code, _ = _quiet(
+        ["tune", "--config", str(base / "small.toml"), "--out", str(out), "--no-progress"]
+    )
+    assert code == 0
+    return out
+
+
+@pytest.fixture(scope="module")
 def killed_and_whole(tmp_path_factory):
     """A ``python -m tuning.cli tune`` subprocess SIGKILLed at a random delay after its first
     checkpoint, while this process runs the same config uninterrupted."""
@@ -117,6 +133,10 @@ def killed_and_whole(tmp_path_factory):
     return killed, whole, printed, what
 
 
+# A fresh process compiling the run (≈ 30 s of the suite's time); the fast twins are
+# test_tuning_run's resume after interrupts, test_hostile's interrupt inside a chunk and the
+# crash inside a save below.
+@pytest.mark.slow
 def test_a_run_killed_at_a_random_moment_resumes_to_the_uninterrupted_result(killed_and_whole):
     killed, whole, printed, what = killed_and_whole
     meta, _ = checkpoint.load(killed / "checkpoint.npz", _small_hash(whole))
@@ -134,8 +154,8 @@ def _small_hash(out):
     return run.config_hash(run.resolve(json.loads((out / "config.json").read_text())))
 
 
-def _checkpoint(killed_and_whole):
-    return (killed_and_whole[1] / "checkpoint.npz").read_bytes()
+def _checkpoint(whole):
+    return (whole / "checkpoint.npz").read_bytes()
 
 
 def _garbled(data):
@@ -158,10 +178,9 @@ def _garbled(data):
     return cases
 
 
-def test_corrupt_checkpoints_are_refused_and_left_alone(killed_and_whole, tmp_path):
-    _, whole, _, _ = killed_and_whole
+def test_corrupt_checkpoints_are_refused_and_left_alone(whole, tmp_path):
     config = run.resolve(json.loads((whole / "config.json").read_text()))
-    for label, data in _garbled(_checkpoint(killed_and_whole)).items():
+    for label, data in _garbled(_checkpoint(whole)).items():
         out = tmp_path / label.replace(" ", "_")
         out.mkdir()
         (out / "config.json").write_text((whole / "config.json").read_text())
@@ -183,9 +202,8 @@ def _cli_err(argv):
     return code, err.getvalue()
 
 
-def test_a_checkpoint_of_another_config_is_refused(killed_and_whole, tmp_path):
-    _, whole, _, _ = killed_and_whole
-    (tmp_path / "checkpoint.npz").write_bytes(_checkpoint(killed_and_whole))
+def test_a_checkpoint_of_another_config_is_refused(whole, tmp_path):
+    (tmp_path / "checkpoint.npz").write_bytes(_checkpoint(whole))
     code, err = _cli_err(
         ["tune", "--preset", "quick", "--out", str(tmp_path), "--resume", "--no-progress"]
     )

@@ -81,7 +81,7 @@ QUICK = copy.deepcopy(FULL) | {
     "laws": [LAWS[2]],
     # the full budget's method and schedule, smaller
     "tuning": FULL["tuning"]
-    | {"n_train": 8, "n_validation": 8, "validation_study": 16}
+    | {"n_train": 8, "n_validation": 8, "validation_study": 32}
     | {
         "tuner": FULL["tuning"]["tuner"]
         | {
@@ -89,7 +89,8 @@ QUICK = copy.deepcopy(FULL) | {
             "gradient": {"steps": 2, "chunk": 2, "learning_rate": 0.1},
         }
     },
-    "stress": FULL["stress"] | {"n_scenarios": 256, "n_scenarios_slow": 32, "chunk_size": 256},
+    # the validation and stress studies of one size compile once
+    "stress": FULL["stress"] | {"n_scenarios": 32, "n_scenarios_slow": 32, "chunk_size": 256},
     "sweeps": {
         "n_scenarios": 32,
         "n_scenarios_slow": 8,
