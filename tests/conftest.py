@@ -121,12 +121,13 @@ RELEASE_ABOVE = 512 << 20  # bytes resident
 
 
 def _resident():
-    """This process's resident memory (bytes), from /proc; 0 where there is none."""
+    """This process's resident memory (bytes), from /proc; where there is none, more than
+    :data:`RELEASE_ABOVE` (every file's programs are then dropped)."""
     try:
         with open("/proc/self/statm") as f:
             return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
     except OSError:
-        return 0
+        return RELEASE_ABOVE + 1
 
 
 @pytest.fixture(autouse=True, scope="module")

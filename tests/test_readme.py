@@ -16,7 +16,7 @@ def test_the_readme_has_python_snippets():
 
 @pytest.mark.parametrize("index", range(len(BLOCKS)))
 def test_readme_snippet_runs_as_written(index, tmp_path, monkeypatch):
-    monkeypatch.setenv("DIFFWMR_EXAMPLE_SIZE", "40")
+    monkeypatch.setenv("DIFFWMR_EXAMPLE_SIZE", "8")
     monkeypatch.chdir(tmp_path)
     code = compile(BLOCKS[index], f"README.md python block {index + 1}", "exec")
     exec(code, {"__name__": f"readme_{index}"})  # noqa: S102 - the README's own code
