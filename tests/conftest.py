@@ -19,44 +19,96 @@ jax.config.update("jax_compilation_cache_dir", CACHE)
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
 
 
+# How the default suite compiles (it checks what programs compute, not how fast they run):
+# LLVM at -O0, XLA:CPU's classic loop emitters instead of its MLIR fusion emitters, and its
+# fast-compile preset. Measured (2 cores, cold cache): the default suite 356 s at -O0 alone,
+# 288 s with all three; the gradient and vmapped rollouts of four book examples compiled in
+# 4.1 s at -O0, 2.0 s with all three. The book examples' trajectories are those of -O0 to
+# ≤ 2e-14 and of XLA's default to ≤ 1e-13 (rounding), except example 3.14's, whose PSO
+# search each step picks another particle after a rounding difference (2 cm apart).
+FAST_COMPILE = (
+    "--xla_backend_optimization_level=0",
+    "--xla_cpu_use_fusion_emitters=false",
+    "--xla_cpu_opt_preset=CPU_OPT_PRESET_FAST_COMPILE",
+)
+
+
+def _known_flags(flags):
+    """Those of ``flags`` that the installed jaxlib knows: XLA aborts the process on an
+    unknown flag, so each is tried once in a child process (≈ 2 s, side by side) and the
+    answer kept in the pytest cache for this jaxlib."""
+    import json
+    import subprocess
+    import sys
+
+    import jaxlib
+
+    store = Path(CACHE).parent / "diffwmr-xla-flags.json"
+    try:
+        known = json.loads(store.read_text())
+    except (OSError, ValueError):
+        known = {}
+    key = f"{jaxlib.__version__} {' '.join(flags)}"
+    if key not in known:
+        probes = [
+            subprocess.Popen(
+                [sys.executable, "-c", "import jax; jax.devices()"],
+                env={**os.environ, "XLA_FLAGS": flag, "JAX_PLATFORMS": "cpu"},
+                stdout=subprocess.DEVNULL,
+                stderr=subprocess.DEVNULL,
+            )
+            for flag in flags
+        ]
+        known[key] = [flag for flag, probe in zip(flags, probes) if probe.wait() == 0]
+        store.parent.mkdir(parents=True, exist_ok=True)
+        store.write_text(json.dumps(known))
+    return known[key]
+
+
 def pytest_configure(config):
-    """The default suite checks what programs compute, not how fast they run: LLVM at -O0
-    compiles the rollouts ≈ 3× faster (a cold `tune --preset quick`: 55 s of compiles →
-    17 s), and the book examples' trajectories come out bit for bit the same. A run that
+    """Compile with :data:`FAST_COMPILE` (those the installed jaxlib knows). A run that
     selects the slow tests (``-m slow``: long computations, where -O0 code costs more than it
     saves) and ``DIFFWMR_TEST_OPTIMIZE=1`` keep XLA's default; the benchmarks
-    (experiments/bench) always do. Set before JAX starts its backend; tests that start
-    processes with their own XLA_FLAGS add ``$DIFFWMR_TEST_XLA_FLAGS``."""
+    (experiments/bench) always do. Set before JAX starts its backend (pytest-xdist's workers
+    inherit it); tests that start processes with their own XLA_FLAGS add
+    ``$DIFFWMR_TEST_XLA_FLAGS``."""
     marks = config.getoption("markexpr", "") or ""
     slow = "slow" in marks and "not slow" not in marks
     optimize = slow or os.environ.get("DIFFWMR_TEST_OPTIMIZE") == "1"
-    flags = "" if optimize else "--xla_backend_optimization_level=0"
-    os.environ["DIFFWMR_TEST_XLA_FLAGS"] = flags  # for the processes that tests start
-    if flags and "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
-        os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {flags}".strip()
+    if "DIFFWMR_TEST_XLA_FLAGS" not in os.environ:  # (a worker has its controller's)
+        flags = "" if optimize else " ".join(_known_flags(FAST_COMPILE))
+        os.environ["DIFFWMR_TEST_XLA_FLAGS"] = flags  # for the processes that tests start
+        if flags and "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
+            os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {flags}".strip()
 
 
 # The test files that take longest (measured), longest first. pytest-xdist gives each file
 # whole to one worker (--dist loadfile), in collection order (--no-loadscope-reorder): the
 # longest first, the two workers end within a short file of each other.
 LONGEST_FIRST = (
-    "test_tracking.py",
     "test_singular.py",
+    "test_tracking.py",
     "test_tuning.py",
-    "test_tuning_run.py",
     "test_book_examples.py",
+    "test_tuning_run.py",
+    "test_montecarlo.py",
     "test_runs_reliability.py",
-    "test_leaderboard.py",
-    "test_velocity_profile.py",
     "test_identify.py",
-    "test_adjoint.py",
     "test_metrics.py",
     "test_pose.py",
-    "test_montecarlo.py",
-    "test_hostile.py",
+    "test_velocity_profile.py",
+    "test_adjoint.py",
+    "test_leaderboard.py",
     "test_montecarlo_store.py",
     "test_simulate.py",
+    "test_hostile.py",
+    "test_fuzzy.py",
+    "test_path.py",
+    "test_workflow.py",
+    "test_mpc.py",
+    "test_math.py",
     "test_readme.py",
+    "test_scenarios.py",
 )
 
 

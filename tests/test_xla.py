@@ -74,3 +74,13 @@ def test_the_compilation_cache_goes_to_the_user_cache_unless_opted_out(monkeypat
         assert _xla.use_compilation_cache({"JAX_COMPILATION_CACHE_DIR": "/x"}) is None
     finally:
         jax.config.update("jax_compilation_cache_dir", before)
+
+
+def test_the_suite_keeps_only_the_compile_flags_the_installed_jaxlib_knows():
+    """(tests/conftest.py) An unknown flag would abort every worker: it is left out."""
+    from tests.conftest import FAST_COMPILE, _known_flags
+
+    unknown = "--xla_cpu_no_such_flag_in_any_jaxlib=true"
+    assert _known_flags((FAST_COMPILE[0], unknown)) == [FAST_COMPILE[0]]
+    in_use = os.environ["DIFFWMR_TEST_XLA_FLAGS"].split()
+    assert set(in_use) <= set(FAST_COMPILE)
