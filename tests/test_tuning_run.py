@@ -1,6 +1,8 @@
 """Tuning runs: configs, results directory, checkpoints, bit-exact resume, the CLI."""
 
+import contextlib
 import json
+import logging
 
 import jax
 import numpy as np
@@ -13,7 +15,6 @@ from tuning import checkpoint, cli, objectives, run
 
 def _tune_cli(argv):
     """``diffwmr tune ARGV``: (exit code, what it printed)."""
-    import contextlib
     import io
 
     buffer = io.StringIO()
@@ -24,19 +25,50 @@ def _tune_cli(argv):
 
 @pytest.fixture(scope="module")
 def tiny(tmp_path_factory):
-    """``diffwmr tune --config tiny.toml`` (:mod:`tests.tiny_tuning`): the config, the CLI's
-    printed table and the results directory."""
+    """``diffwmr tune --config tiny.toml`` (:mod:`tests.tiny_tuning`): the config, the results
+    directory, the CLI's printed table, the result and the functions traced for jit."""
     base = tmp_path_factory.mktemp("tiny")
     (base / "tiny.toml").write_text(tiny_tuning.TOML)
     out = base / "out"
-    rc, printed = _tune_cli(["--config", str(base / "tiny.toml"), "--out", str(out)])
+    with _traces() as traced:
+        rc, printed = _tune_cli(["--config", str(base / "tiny.toml"), "--out", str(out)])
     assert rc == 0
     config = run.load_config(base / "tiny.toml")
-    return config, out, printed, json.loads((out / "result.json").read_text())
+    result = json.loads((out / "result.json").read_text())
+    return config, out, printed, result, traced
+
+
+@contextlib.contextmanager
+def _traces():
+    """The names of the functions JAX traces for jit inside the block, in order."""
+    names = []
+
+    class Traced(logging.Handler):
+        def emit(self, record):
+            words = record.getMessage().split()
+            if words[:2] == ["Finished", "tracing"]:
+                names.append(words[2])
+
+    handler = Traced()
+    logger = logging.getLogger("jax")
+    logger.addHandler(handler)
+    try:
+        with jax.log_compiles(True):
+            yield names
+    finally:
+        logger.removeHandler(handler)
 
 
 def test_a_run_prints_the_table_and_writes_the_results(tiny):
-    _assert_prints_the_table_and_writes_the_results(*tiny)
+    _assert_prints_the_table_and_writes_the_results(*tiny[:4])
+
+
+def test_book_and_tuned_gains_share_every_compiled_program(tiny):
+    """The tuned gains leave the tuner on its device mesh; the validation score, the report's
+    costs and the validation study each run the book's and the tuned gains by one program."""
+    traced = tiny[4]
+    for name in ("J", "cost", "chunk_fn"):
+        assert traced.count(name) == 1, (name, traced)
 
 
 @pytest.mark.slow
@@ -72,7 +104,7 @@ def _assert_prints_the_table_and_writes_the_results(config, out, printed, result
 
 
 def test_tuned_gains_are_no_worse_than_the_book_on_fresh_scenarios(tiny):
-    config, _, _, result = tiny
+    config, _, _, result, _ = tiny
     _assert_no_worse_on_fresh_scenarios(result, config)
 
 
@@ -107,7 +139,7 @@ def _interrupt_at(phase, iteration):
 
 
 def test_resume_after_interrupts_equals_the_uninterrupted_run(tiny, tmp_path):
-    config, _, _, whole = tiny
+    config, _, _, whole, _ = tiny
     swarm, steps = config["tuner"]["pso"]["chunk"], 2 * config["tuner"]["gradient"]["chunk"]
     # Ctrl-C inside the swarm phase, then inside the gradient phase; resume each time
     with pytest.raises(KeyboardInterrupt):
@@ -139,13 +171,13 @@ def _json(value):
 
 
 def test_resume_of_a_finished_run_reproduces_it(tiny):
-    config, out, _, whole = tiny
+    config, out, _, whole, _ = tiny
     again = run.tune(config, out, resume=True, progress=False, figures=False)
     assert again["gains"] == whole["gains"] and _json(again["history"]) == _json(whole["history"])
 
 
 def test_corrupt_foreign_or_missing_checkpoints_are_refused(tiny, tmp_path):
-    config, out, _, _ = tiny
+    config, out, _, _, _ = tiny
     with pytest.raises(FileNotFoundError, match="no checkpoint"):
         run.tune(config, tmp_path, resume=True, progress=False)
     (tmp_path / "checkpoint.npz").write_bytes(b"not a checkpoint")
@@ -157,7 +189,7 @@ def test_corrupt_foreign_or_missing_checkpoints_are_refused(tiny, tmp_path):
 
 
 def test_cli_resume_uses_the_saved_config(tiny):
-    _, out, printed, _ = tiny
+    _, out, printed, _, _ = tiny
     assert _tune_cli(["--out", str(out), "--resume"]) == (0, printed)
 
 

@@ -168,6 +168,9 @@ def tune(config, out, resume=False, progress=True, callback=None, figures=True):
     param = problem.param
     to_design = param.design_from_box if meta["result"] == "box" else param.design
     design = cached(digest, "design_" + meta["result"], lambda: jax.jit(to_design))(best)
+    # on the host, as the book's gains are: the tuners leave it committed to their device
+    # mesh, and every program below would compile again for the committed gains
+    design = jax.device_get(design)
     # never worse than the book's gains on the held-out validation scenarios
     score = cached(digest, "validation_score", lambda: jax.jit(problem.validation))
     selected = "tuned"

@@ -41,7 +41,7 @@ from jax.sharding import PartitionSpec as P
 from diffwmr import mapped
 from diffwmr.metrics import Criteria, RunningMetrics, ScenarioMetrics
 from diffwmr.montecarlo import resume
-from diffwmr.scenarios import ScenarioSpec, check, sample_one, scenario_sharding, simulate_scenario
+from diffwmr.scenarios import ScenarioSpec, draw, scenario_sharding, simulate_scenario, spreads
 from diffwmr.validation import check_disk, check_memory, check_option_int, gains_from
 
 METRICS = tuple(f for f in ScenarioMetrics._fields if f not in ("success", "diverged"))
@@ -89,16 +89,18 @@ class Result(NamedTuple):
         return summarize(self, confidence, alpha)
 
 
-def _study_fn(setup, spec, criteria, chunk, scenarios):
-    """A jitted ``(gains, seed, start) -> ScenarioMetrics`` of scenarios ``start … +chunk``,
-    sharded as ``scenarios``."""
+def _study_fn(setup, rebuild, criteria, chunk, scenarios):
+    """A jitted ``(gains, spreads, seed, start) -> ScenarioMetrics`` of scenarios ``start …
+    +chunk``, sharded as ``scenarios``; ``rebuild(spreads)`` is the resolved scenario spec
+    (:func:`diffwmr.scenarios.spreads`)."""
     # The metrics are reduced inside the rollout's scan: storing (steps, chunk) trajectories
     # and reducing them afterwards cost more than simulating them.
     accumulate = RunningMetrics(criteria)
 
-    def chunk_fn(gains, seed, start):
+    def chunk_fn(gains, spreads, seed, start):
         indices = jax.lax.with_sharding_constraint(start + jnp.arange(chunk), scenarios)
-        batch = jax.vmap(lambda i: sample_one(spec, setup, seed, i))(indices)
+        spec = rebuild(spreads)
+        batch = jax.vmap(lambda i: draw(spec, setup, seed, i))(indices)
         # a scenario may follow a perturbed reference: simulate_scenario measures against it
         run = lambda s: simulate_scenario(setup, gains, s, accumulate=accumulate).value
         return jax.vmap(run)(batch)
@@ -142,7 +144,7 @@ class Study:
         _check_run_args(n, chunk_size, seed)
         if store is None:  # (a store's free space is checked by each call)
             check_memory(f"a study of {n} scenarios", int(n) * BYTES_PER_SCENARIO)
-        check(spec, setup)
+        self.spreads, rebuild = spreads(spec, setup)  # (checks the spec)
         self.setup, self.spec, self.n, self.seed = setup, spec, int(n), int(seed)
         self.store = store
         self.criteria = _criteria_for(criteria, spec, setup)
@@ -152,7 +154,7 @@ class Study:
         # equal chunks (little padding in the last), each a multiple of the device count
         per_chunk = math.ceil(self.n / math.ceil(self.n / chunk_size))
         self.chunk = n_dev * math.ceil(per_chunk / n_dev)
-        self.fn = _study_fn(setup, spec, self.criteria, self.chunk, sharding)
+        self.fn = _study_fn(setup, rebuild, self.criteria, self.chunk, sharding)
 
     def gains(self, gains=None):
         """The law's gains from ``gains`` (its NamedTuple, a mapping of its fields as in
@@ -161,13 +163,15 @@ class Study:
         gains = default if gains is None else gains_from(gains, default)
         if self.setup.controller.check is not None:
             self.setup.controller.check(gains)
-        # one dtype for every gain set, so that they all share the compiled study
+        # one dtype and one placement for every gain set, so that they all share the
+        # compiled study: gains a tuner returns are committed to its mesh, and a committed
+        # argument compiles a program of its own
         dtype = jnp.result_type(float)
         return jax.tree_util.tree_map(
             lambda x: (
                 jnp.asarray(x, dtype) if jnp.issubdtype(jnp.result_type(x), jnp.inexact) else x
             ),
-            gains,
+            jax.device_get(gains),
         )
 
     def __call__(self, gains=None, progress=False, checkpoint=None, identity=None):
@@ -207,7 +211,11 @@ class Study:
         seed = jnp.asarray(self.seed, jnp.uint32)
         pending = None
         for index in [*np.flatnonzero(~done).tolist(), None]:
-            launched = None if index is None else (index, self.fn(gains, seed, index * self.chunk))
+            launched = (
+                None
+                if index is None
+                else (index, self.fn(gains, self.spreads, seed, index * self.chunk))
+            )
             if pending is not None:
                 k, metrics = pending
                 values = {
