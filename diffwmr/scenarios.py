@@ -156,6 +156,43 @@ def check(spec, setup):
         raise ValueError(f"actuator must be a diffwmr.Actuator, got {spec.actuator!r}")
 
 
+def resolve(spec, setup):
+    """``spec`` checked against ``setup`` (:func:`check`), in the form :func:`draw` takes:
+    every spread a float array, ``mismatch`` and ``reference`` as ``{field: h}`` of the
+    fields they perturb. Its float arrays may be traced: compiled studies take them as
+    inputs (:func:`spreads`), so that studies that differ only in their spreads share one
+    program."""
+    check(spec, setup)
+    floats = lambda x: None if x is None else np.asarray(x, float)
+    actuator = spec.actuator
+    if actuator is not None:  # its delay (an int or a Delay) shapes the program: kept as is
+        actuator = Actuator(*(floats(x) for x in actuator[:3]), actuator.delay)
+    return spec._replace(
+        q0_box=floats(spec.q0_box),
+        q0_std=floats(spec.q0_std),
+        measurement_std=floats(spec.measurement_std),
+        slip_std=floats(spec.slip_std),
+        process_std=floats(spec.process_std),
+        mismatch={f: floats(h) for f, h in _mismatch(spec, setup.model).items()},
+        reference={f: floats(h) for f, h in _reference_offsets(spec, setup.reference).items()},
+        actuator=actuator,
+    )
+
+
+def spreads(spec, setup):
+    """``(numbers, rebuild)``: the float arrays of :func:`resolve`'s spec, and the function
+    that puts (possibly traced) ``numbers`` back into it; everything else (which spreads
+    are set, the delays) stays as it is and shapes the program."""
+    leaves, treedef = jax.tree_util.tree_flatten(resolve(spec, setup))
+    traced = [isinstance(x, np.ndarray) and x.dtype.kind == "f" for x in leaves]
+
+    def rebuild(numbers):
+        given = iter(numbers)
+        return treedef.unflatten([next(given) if t else x for x, t in zip(leaves, traced)])
+
+    return [x for x, t in zip(leaves, traced) if t], rebuild
+
+
 def sample_one(spec, setup, seed, index):
     """Scenario number ``index`` of the study ``(spec, setup, seed)``.
 
@@ -165,6 +202,14 @@ def sample_one(spec, setup, seed, index):
         seed: integer seed of the study.
         index: scenario index (an integer, may be traced).
     """
+    return draw(resolve(spec, setup), setup, seed, index)
+
+
+def draw(spec, setup, seed, index):
+    """:func:`sample_one` of a spec already :func:`resolve`-d (whose spreads may be traced).
+
+    A spec's ``actuator`` replaces the set-up's, its delay included; a spec's ``delay``
+    range replaces that delay."""
     key = jax.random.fold_in(jax.random.key(seed), index)
     k_box, k_gauss, k_model, k_noise, k_delay, k_ref = jax.random.split(key, 6)
     dtype = jnp.result_type(float)
@@ -173,7 +218,7 @@ def sample_one(spec, setup, seed, index):
     q0 = q0 + jnp.asarray(spec.q0_std, dtype) * jax.random.normal(k_gauss, (3,), dtype)
 
     nominal = setup.model
-    spreads = _mismatch(spec, nominal)
+    spreads = spec.mismatch
     model = nominal
     if spreads:
         identified = isinstance(nominal, WheelMismatch)
@@ -192,7 +237,7 @@ def sample_one(spec, setup, seed, index):
             model = WheelMismatch(nominal, model)
 
     reference = None
-    offsets = _reference_offsets(spec, setup.reference)
+    offsets = spec.reference
     if offsets:
         fields = setup.reference._fields
         draws = jax.random.uniform(k_ref, (len(fields),), dtype, -1.0, 1.0)
@@ -205,7 +250,9 @@ def sample_one(spec, setup, seed, index):
 
     actuator = spec.actuator
     if actuator is not None:
-        actuator = Actuator(*(None if x is None else jnp.asarray(x, dtype) for x in actuator[:3]))
+        actuator = Actuator(
+            *(None if x is None else jnp.asarray(x, dtype) for x in actuator[:3]), actuator.delay
+        )
     delays = _delay_range(spec)
     if delays is not None:
         base = actuator or setup.options.get("actuator") or Actuator()
@@ -223,16 +270,14 @@ def sample_one(spec, setup, seed, index):
 
 def sample(spec, setup, seed, n, start=0):
     """Scenarios ``start … start+n−1`` as one batched :class:`Scenario` (leading axis n)."""
-    check(spec, setup)
-    indices = jnp.arange(start, start + n)
-    return jax.jit(jax.vmap(lambda i: sample_one(spec, setup, seed, i)))(indices)
+    return sample_at(spec, setup, seed, jnp.arange(start, start + n))
 
 
 def sample_at(spec, setup, seed, indices):
     """The scenarios ``indices`` (k,) of the study ``(spec, setup, seed)``, batched."""
-    check(spec, setup)
-    indices = jnp.asarray(indices)
-    return jax.jit(jax.vmap(lambda i: sample_one(spec, setup, seed, i)))(indices)
+    numbers, rebuild = spreads(spec, setup)
+    batch = jax.vmap(lambda numbers, i: draw(rebuild(numbers), setup, seed, i), (None, 0))
+    return jax.jit(batch)(numbers, jnp.asarray(indices))
 
 
 def replay(setup, gains, batch):

@@ -15,7 +15,7 @@ from diffwmr import book, cli
 from diffwmr import montecarlo as mc
 from diffwmr.controllers.base import Controller
 from diffwmr.metrics import Criteria
-from diffwmr.scenarios import ScenarioSpec, sample
+from diffwmr.scenarios import ScenarioSpec, sample, scenario_sharding
 
 SETUP = book.example("3.9")._replace(steps=40)
 SPEC = ScenarioSpec(
@@ -127,6 +127,36 @@ def test_paired_comparison_of_two_gain_sets_on_the_same_scenarios():
     assert m["ci"][0] > 0
     self_cmp = mc.paired_comparison(a, a)
     assert self_cmp["metrics"]["max_error"]["ci"] == [0.0, 0.0]
+
+
+@pytest.fixture(scope="module")
+def study():
+    return mc.Study(SETUP, SPEC, 8, 3, CRIT, 64, None)
+
+
+def test_gains_wherever_they_live_share_the_compiled_study(study):
+    """Book gains (host numbers) and tuned ones (device arrays committed to the tuner's
+    scenario mesh, as `diffwmr tune` hands them to its validation study) run one program."""
+    mesh = scenario_sharding().mesh
+    replicated = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
+    committed = jax.device_put(SETUP.gains._replace(g=60.0), replicated)
+    host = SETUP.gains._replace(zeta=np.float64(0.7))
+    results = [study(g) for g in (None, committed, host)]
+    assert study.fn._cache_size() == 1
+    assert not np.array_equal(results[0].metrics["rms_error"], results[1].metrics["rms_error"])
+
+
+def test_studies_that_differ_only_in_their_spreads_compile_one_program(study):
+    """The spreads are inputs of the compiled study, not constants in it: a sweep over noise
+    levels or mismatch compiles once (the persistent cache finds the program again)."""
+    program = lambda s: s.fn.lower(s.gains(), s.spreads, jnp.uint32(0), 0).as_text()
+    wider = SPEC._replace(
+        q0_box=(0.3, 0.2, 1.0), measurement_std=(0.03, 0.03, 0.05), mismatch={"L": 0.3, "r": 0.1}
+    )
+    other_delays = SPEC._replace(delay=(0, 4))  # the command buffer is sized by the delay
+    b, c = (mc.Study(SETUP, spec, 8, 3, CRIT, 64, None) for spec in (wider, other_delays))
+    assert program(study) == program(b) != program(c)
+    assert not np.array_equal(study().metrics["rms_error"], b().metrics["rms_error"])
 
 
 SHARD_SCRIPT = textwrap.dedent(

@@ -45,7 +45,7 @@ def _count_calls(monkeypatch, study, fail_at=None):
     fn = study.fn
 
     def counted(*args):
-        calls.append(args[2])
+        calls.append(args[-1])  # (gains, spreads, seed, start)
         if len(calls) == fail_at:
             raise Stop
         return fn(*args)

@@ -109,6 +109,19 @@ def test_delay_shifts_the_commands_and_vmaps_like_a_loop():
         run(dw.Actuator(delay=Delay(3, 2)))
 
 
+def test_the_spec_actuators_own_delay_acts_unless_the_spec_draws_one():
+    """A spec's ``actuator`` replaces the set-up's whole, its delay included; ``delay=(lo,
+    hi)`` replaces that delay."""
+    limits = dict(u_max=(1.0, 15.0))
+    delayed = sample_one(ScenarioSpec(actuator=dw.Actuator(**limits, delay=3)), SETUP, 0, 0)
+    drawn = sample_one(ScenarioSpec(actuator=dw.Actuator(**limits), delay=(3, 3)), SETUP, 0, 0)
+    run = lambda scenario: simulate_scenario(SETUP, SETUP.gains, scenario).u
+    np.testing.assert_array_equal(run(delayed), run(drawn))
+    assert not np.array_equal(run(delayed), run(sample_one(ScenarioSpec(), SETUP, 0, 0)))
+    spec = ScenarioSpec(actuator=dw.Actuator(**limits, delay=5), delay=(3, 3))
+    np.testing.assert_array_equal(run(sample_one(spec, SETUP, 0, 0)), run(drawn))
+
+
 def test_process_noise_spreads_like_brownian_motion():
     ctrl = make("constant")
     noise = dw.Noise(process=jnp.array([0.2, 0.1, 0.0]))
