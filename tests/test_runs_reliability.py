@@ -23,6 +23,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from tests import tiny_tuning
 from tuning import checkpoint, cli, gradient, pso, run
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -63,15 +64,14 @@ def _comparable(result):
 
 @pytest.fixture(scope="module")
 def whole(tmp_path_factory):
-    """The small run at 4 generations and 4 steps, through the command (in this process): its
-    directory, with a finished run's checkpoint."""
+    """A finished run's directory, checkpoint included: the toy run of
+    :mod:`tests.tiny_tuning` through the command (in this process), whose compiled programs
+    test_tuning_run shares (the persistent cache)."""
     base = tmp_path_factory.mktemp("whole")
-    short = SMALL.replace("generations = 40", "generations = 4").replace("steps = 20", "steps = 4")
-    assert short.count(" = 4\n") == 2
-    (base / "small.toml").write_text(short)
+    (base / "tiny.toml").write_text(tiny_tuning.TOML)
     out = base / "out"
     code, _ = _quiet(
-        ["tune", "--config", str(base / "small.toml"), "--out", str(out), "--no-progress"]
+        ["tune", "--config", str(base / "tiny.toml"), "--out", str(out), "--no-progress"]
     )
     assert code == 0
     return out
