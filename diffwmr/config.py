@@ -348,7 +348,8 @@ CRITERIA = {
 def scenario_spec(table_, setup):
     """The :class:`~diffwmr.scenarios.ScenarioSpec` of a resolved ``[scenarios]`` table for
     ``setup`` (its model's :data:`STANDARD_MISMATCH` when the table gives none; the
-    actuator fields the table does not give are the set-up's, its delay aside)."""
+    actuator fields the table does not give are the set-up's, its delay too, which a
+    ``delay`` range replaces)."""
     from diffwmr.actuators import Actuator
     from diffwmr.scenarios import ScenarioSpec
 

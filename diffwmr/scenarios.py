@@ -48,8 +48,9 @@ class ScenarioSpec(NamedTuple):
             :class:`~diffwmr.Noise` ``process``), or ``None``.
         delay: ``(lo, hi)`` actuator delay in control steps, uniform over the integers
             ``lo … hi``, or ``None``.
-        actuator: an :class:`~diffwmr.Actuator` (saturation, rate limit, command filter) for
-            every scenario, replacing the set-up's; ``None`` keeps the set-up's.
+        actuator: an :class:`~diffwmr.Actuator` (saturation, rate limit, command filter,
+            delay) for every scenario, replacing the set-up's (a ``delay`` range replaces its
+            delay); ``None`` keeps the set-up's.
         reference: ``{field: h}`` uniform absolute offsets ``± h`` of the reference's fields,
             e.g. ``{"x0": 0.05, "ax": 0.1}`` for a :class:`~diffwmr.references.FigureEight`.
     """
