@@ -96,6 +96,19 @@ def test_circle_has_constant_speed_and_the_exact_time():
     assert np.isclose(p.total_time, 2 * np.pi * R / np.sqrt(a_r * R), rtol=1e-12)
 
 
+def test_a_path_is_differentiated_by_one_compiled_program_reused_across_profiles():
+    from diffwmr import velocity_profile
+
+    def path(u):
+        return u, 0.5 * jnp.sin(u)
+
+    compiled = velocity_profile._geometry._cache_size()
+    plan = lambda: optimal_velocity_profile(path, 0.0, 3.0, a_r_max=4.0, a_t_max=2.0, step=1e-2)
+    first, again = plan(), plan()
+    assert velocity_profile._geometry._cache_size() == compiled + 1
+    np.testing.assert_array_equal(first.u_dot, again.u_dot)
+
+
 def test_straight_line_is_the_trapezoid():
     line = lambda u: (u, 0.5 * u)  # noqa: E731
     length = np.hypot(2.0, 1.0)
