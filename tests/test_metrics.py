@@ -32,6 +32,18 @@ def test_errors_rms_max_final_closed_form():
     np.testing.assert_allclose([pos, head], [1.0, 0.25])
 
 
+def test_errors_of_stored_rollouts_run_one_compiled_program_per_shape():
+    """Called outside jit, the errors are one program (compiled once for a rollout's shape and
+    its reference's type), not one per primitive."""
+    first = metrics.errors(_rollout([3.0, -4.0, 0.0, 1.0]), GOAL)
+    compiled = metrics.errors._cache_size()
+    again = metrics.errors(_rollout([1.0, 2.0, 0.5, 0.0]), Pose(1.0, 0.0, 0.3))
+    assert metrics.errors._cache_size() == compiled  # new values and goal: nothing compiled
+    np.testing.assert_allclose(first.position, [3.0, 4.0, 0.0, 1.0])
+    np.testing.assert_allclose(again.position, [0.0, 1.0, 0.5, 1.0])
+    np.testing.assert_allclose(again.heading, 0.3)
+
+
 @pytest.mark.parametrize(
     "x, expected",
     [
