@@ -35,8 +35,8 @@ FAST_COMPILE = (
 
 def _known_flags(flags):
     """Those of ``flags`` that the installed jaxlib knows: XLA aborts the process on an
-    unknown flag, so each is tried once in a child process (≈ 2 s, side by side) and the
-    answer kept in the pytest cache for this jaxlib."""
+    unknown flag, so they are tried once in a child process (≈ 2 s; one at a time, side by
+    side, if not all are known) and the answer kept in the pytest cache for this jaxlib."""
     import json
     import subprocess
     import sys
@@ -50,16 +50,20 @@ def _known_flags(flags):
         known = {}
     key = f"{jaxlib.__version__} {' '.join(flags)}"
     if key not in known:
-        probes = [
-            subprocess.Popen(
+
+        def probe(tried):
+            return subprocess.Popen(
                 [sys.executable, "-c", "import jax; jax.devices()"],
-                env={**os.environ, "XLA_FLAGS": flag, "JAX_PLATFORMS": "cpu"},
+                env={**os.environ, "XLA_FLAGS": " ".join(tried), "JAX_PLATFORMS": "cpu"},
                 stdout=subprocess.DEVNULL,
                 stderr=subprocess.DEVNULL,
             )
-            for flag in flags
-        ]
-        known[key] = [flag for flag, probe in zip(flags, probes) if probe.wait() == 0]
+
+        if probe(flags).wait() == 0:
+            known[key] = list(flags)
+        else:
+            probes = [probe([flag]) for flag in flags]
+            known[key] = [flag for flag, child in zip(flags, probes) if child.wait() == 0]
         store.parent.mkdir(parents=True, exist_ok=True)
         store.write_text(json.dumps(known))
     return known[key]

@@ -297,11 +297,11 @@ DRIVER = textwrap.dedent(
     kill = lambda: os.kill(os.getpid(), signal.SIGKILL)
     save, replace = resume.Checkpoint.save, os.replace
     def saving(self, k, values):
-        if moment == "slow":
-            import time; time.sleep(0.5)
         save(self, k, values)
         if moment == "chunk" and k == 1 or moment == "last" and k == 4:
             kill()
+        if moment == "interrupt" and k == 1:  # the test's SIGINT ends this wait
+            import time; time.sleep(300)
     def replacing(src, dst):
         if moment == "rename" and Path(dst).name == "chunk_00000002.npz":
             kill()
@@ -346,7 +346,7 @@ def test_sigkill_at_every_moment_and_sigint_then_resume_bit_for_bit(driver, tmp_
         assert driver("resume", out).wait(timeout=300) == 0
         _assert_same_outputs(out, whole)
     out = tmp_path / "sigint"
-    process = driver("slow", out)
+    process = driver("interrupt", out)
     while len(list((out / "checkpoint" / "1").glob("chunk_*.npz"))) < 2:
         assert process.poll() is None, process.stderr.read()
         time.sleep(0.05)
