@@ -289,6 +289,9 @@ DRIVER = textwrap.dedent(
     import os, signal, sys
     from pathlib import Path
     moment, out, config = sys.argv[1:]
+    # Ctrl-C as a terminal gives it: under a pytest started with SIGINT ignored (a background
+    # job of a non-interactive shell, as a CI script may be) this process would ignore it too
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     from diffwmr import files, montecarlo as mc
     from diffwmr.montecarlo import resume
     from tests.test_montecarlo import CRIT, SETUP, SPEC
