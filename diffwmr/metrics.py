@@ -25,7 +25,7 @@ class Errors(NamedTuple):
     heading: jax.Array
 
 
-@jax.jit  # one program, not op by op, where it is called outside jit (a stored rollout)
+@jax.jit  # one program, not op by op, for a stored rollout (``reference``: a pytree)
 def errors(rollout, reference):
     """Position distance and wrapped heading error to ``reference.sample(t)`` at every sample."""
     return Errors(*jax.vmap(lambda t, q: _sample_errors(reference, t, q))(rollout.t, rollout.q))
