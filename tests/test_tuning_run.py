@@ -10,7 +10,7 @@ import pytest
 
 from diffwmr import scenarios
 from tests import tiny_tuning
-from tuning import checkpoint, cli, objectives, run
+from tuning import checkpoint, cli, objectives, problem, run
 
 
 def _tune_cli(argv):
@@ -30,6 +30,7 @@ def tiny(tmp_path_factory):
     base = tmp_path_factory.mktemp("tiny")
     (base / "tiny.toml").write_text(tiny_tuning.TOML)
     out = base / "out"
+    problem._CACHE.clear()  # a fresh run, whatever this process tuned before: traces counted
     with _traces() as traced:
         rc, printed = _tune_cli(["--config", str(base / "tiny.toml"), "--out", str(out)])
     assert rc == 0
