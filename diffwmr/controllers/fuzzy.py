@@ -98,6 +98,7 @@ def memberships(omega_bounds, z2_bounds, omega_ref, z2):
     return h / jnp.sum(h)
 
 
+@jax.jit
 def linear_vertex_gains(omega_bounds, z2_bounds, zeta=0.9, g=85.0):
     """Vertex gains of the linear law (Example 3.9) designed at each vertex: (4, 2, 3).
 
@@ -126,13 +127,22 @@ def _newton_extrema(reference, t0, lo, hi, field):
 
     def refine(t, a, b, i):
         slope = lambda s: jax.jvp(lambda r: value(r, i), (s,), (jnp.ones_like(s),))[1]  # noqa: E731
-        for _ in range(6):
+
+        def newton(_, t):
             d1, d2 = jax.jvp(slope, (t,), (jnp.ones_like(t),))
             step = jnp.where(d2 != 0, d1 / jnp.where(d2 != 0, d2, 1.0), 0.0)
-            t = jnp.clip(t - step, a, b)
-        return value(t, i)
+            return jnp.clip(t - step, a, b)
+
+        # a loop, not six unrolled steps: traced once (make("fuzzy_tracking") 3.8 → s)
+        return value(jax.lax.fori_loop(0, 6, newton, t), i)
 
     return jax.vmap(refine)(t0, lo, hi, field)
+
+
+@jax.jit
+def _sampled(reference, ts):
+    """``reference`` sampled at every time of ``ts`` (one program per reference type)."""
+    return jax.vmap(reference.sample)(ts)
 
 
 def premise_bounds(reference, T, samples=2001, heading_error_max=np.pi):
@@ -155,7 +165,7 @@ def premise_bounds(reference, T, samples=2001, heading_error_max=np.pi):
     if not 0 < heading_error_max <= np.pi:
         raise ValueError(f"heading_error_max must be in (0, π] rad, got {heading_error_max!r}")
     ts = np.linspace(0.0, T, samples)
-    ref = jax.jit(jax.vmap(reference.sample))(jnp.asarray(ts))
+    ref = _sampled(reference, jnp.asarray(ts))
     series = np.stack([np.asarray(ref.omega), np.asarray(ref.v)])
     field, sign = np.array([0, 0, 1, 1]), np.array([-1.0, 1.0, -1.0, 1.0])
     k = np.argmax(sign[:, None] * series[field], axis=1)
