@@ -160,13 +160,13 @@ def _example_3_8():
     from diffwmr.poles import conjugate_pair
     from diffwmr.references import FigureEight
 
-    ref0 = FigureEight().sample(0.0)
+    x0, y0 = FigureEight().position(0.0)  # (the position alone: no eager derivatives)
     return _tracking_setup(
         "3.8",
         "feedback linearisation (poles −2 ± i)",
         make("feedback_linearization", dt=0.033),
         feedback_linearization_gains(conjugate_pair(-2.0, 1.0)),
-        (float(ref0.x) + 0.05, float(ref0.y) - 0.1, 0.0),
+        (float(x0) + 0.05, float(y0) - 0.1, 0.0),
     )
 
 
