@@ -31,11 +31,7 @@ FAST = ("3.3", "3.6", "3.7")
 
 def setups():
     nums = sorted(book.EXAMPLES, key=lambda n: tuple(map(int, n.split("."))))
-    return [
-        n if n in FAST else pytest.param(n, marks=pytest.mark.slow)
-        for n in nums
-        if isinstance(book.example(n), book.Setup)
-    ]
+    return [n if n in FAST else pytest.param(n, marks=pytest.mark.slow) for n in nums]
 
 
 def arguments(setup):

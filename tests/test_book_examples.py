@@ -16,11 +16,7 @@ STOCHASTIC, STOCHASTIC_TOL = ("3.14", "3.15"), 2e-3
 
 
 def rollout_examples():
-    nums = []
-    for num in sorted(book.EXAMPLES, key=lambda n: tuple(map(int, n.split(".")))):
-        if isinstance(book.example(num), book.Setup):
-            nums.append(num)
-    return nums
+    return sorted(book.EXAMPLES, key=lambda n: tuple(map(int, n.split("."))))
 
 
 def rotate(theta, xy):

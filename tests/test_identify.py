@@ -2,6 +2,7 @@
 
 import argparse
 import contextlib
+import functools
 import io
 import json
 
@@ -39,7 +40,11 @@ def _truth_log(name, n, seed, truth=TRUTH, model="diff_drive", nominal=NOMINAL, 
     return identify.Log(name, t, np.asarray(q), u)
 
 
-LOGS = [_truth_log("a", 70, 0), _truth_log("b", 55, 1)]
+@functools.cache
+def logs():
+    """The two noiseless logs (simulated once, by the first test that reads them, not at
+    collection: every pytest-xdist worker collects every file)."""
+    return [_truth_log("a", 70, 0), _truth_log("b", 55, 1)]
 
 
 def _noisy(logs, seed):
@@ -54,7 +59,7 @@ def _noisy(logs, seed):
 
 @pytest.fixture(scope="module")
 def noiseless_fit():
-    return identify.fit(LOGS, free=FREE, max_delay=3)
+    return identify.fit(logs(), free=FREE, max_delay=3)
 
 
 def test_noiseless_logs_give_the_parameters_to_1e_6(noiseless_fit):
@@ -77,7 +82,7 @@ def test_the_delay_is_recovered(noiseless_fit):
 
 
 def _noise_study(seeds):
-    fits = [identify.fit(_noisy(LOGS, s), free=FREE, max_delay=3) for s in seeds]
+    fits = [identify.fit(_noisy(logs(), s), free=FREE, max_delay=3) for s in seeds]
     names = ("r_right", "r_left", "L", "tau")
     est = np.array([[f.params[n] for n in names] for f in fits])
     std = np.array([[f.std[n] for n in names] for f in fits])
@@ -93,7 +98,7 @@ def test_noisy_logs_within_3_sigma_and_sigma_matches_the_error():
     ratio = np.sqrt(np.mean(((est - truth) / std) ** 2))
     assert 0.5 < ratio < 2.0, ratio
     # σ scales with the noise: the noise σ estimates recover the injected ones
-    fit = identify.fit(_noisy(LOGS, 7), free=FREE, max_delay=3)
+    fit = identify.fit(_noisy(logs(), 7), free=FREE, max_delay=3)
     np.testing.assert_allclose(fit.sigma, NOISE[1:], rtol=0.15)
 
 
@@ -122,7 +127,7 @@ def _columns(log):
 
 
 def test_csv_and_npz_read_the_same_run(tmp_path):
-    log = LOGS[0]
+    log = logs()[0]
     _write_csv(tmp_path / "run.csv", _columns(log))
     w_right, w_left = NOMINAL.wheel_rates(log.u[:, 0], log.u[:, 1])
     cols = {k: v for k, v in _columns(log).items() if k not in ("v", "omega")}
@@ -146,7 +151,7 @@ def test_csv_and_npz_read_the_same_run(tmp_path):
     ],
 )
 def test_bad_logs_are_refused_naming_the_file(tmp_path, change, message):
-    cols = {k: np.array(v) for k, v in _columns(LOGS[0]).items()}
+    cols = {k: np.array(v) for k, v in _columns(logs()[0]).items()}
     change(cols)
     _write_csv(tmp_path / "bad.csv", cols)
     with pytest.raises(ValueError, match=message) as err:
@@ -161,13 +166,13 @@ def test_unreadable_and_unknown_inputs_are_refused(tmp_path):
     with pytest.raises(ValueError, match="cannot read"):
         identify.read_log(tmp_path / "absent.csv")
     with pytest.raises(ValueError, match="free must name"):
-        identify.fit(LOGS, free=("r_right", "wheelbase"))
+        identify.fit(logs(), free=("r_right", "wheelbase"))
     with pytest.raises(ValueError, match="model must be one of"):
         identify.read_log(tmp_path / "text.csv", model="tank")
 
 
 def test_model_json_round_trips_into_a_setup_that_simulates(noiseless_fit, tmp_path):
-    identify_cli.write(noiseless_fit, LOGS, tmp_path)
+    identify_cli.write(noiseless_fit, logs(), tmp_path)
     assert (tmp_path / "fit.png").stat().st_size > 10_000
     data = json.loads((tmp_path / "model.json").read_text())
     assert set(data) >= {"model", "params", "std", "nominal", "rms_position", "rms_heading", "logs"}
@@ -222,7 +227,7 @@ def test_model_json_round_trips_into_a_setup_that_simulates(noiseless_fit, tmp_p
 
 
 def test_load_model_refuses_bad_files(tmp_path, noiseless_fit):
-    identify_cli.write(noiseless_fit, LOGS, tmp_path)
+    identify_cli.write(noiseless_fit, logs(), tmp_path)
     good = json.loads((tmp_path / "model.json").read_text())
     for change, message in [
         (lambda d: d.update(model="tank"), "model must be one of"),
@@ -334,7 +339,7 @@ def test_model_json_reaches_tune_and_montecarlo_through_the_command(noiseless_fi
     from tuning import config as tuning_config
     from tuning import problem as tuning_problem
 
-    identify_cli.write(noiseless_fit, LOGS, tmp_path)
+    identify_cli.write(noiseless_fit, logs(), tmp_path)
     path = tmp_path / "model.json"
     plant = identified.load_model(path)
     # tune: the model's contents become part of the config (a resume needs no file)
