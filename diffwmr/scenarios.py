@@ -24,6 +24,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
+from diffwmr._memo import memoised, value_key
 from diffwmr.actuators import Actuator, Delay
 from diffwmr.models import DiffDrive, WheelMismatch
 from diffwmr.simulate import Noise
@@ -181,9 +182,10 @@ def resolve(spec, setup):
 
 
 def spreads(spec, setup):
-    """``(numbers, rebuild)``: the float arrays of :func:`resolve`'s spec, and the function
-    that puts (possibly traced) ``numbers`` back into it; everything else (which spreads
-    are set, the delays) stays as it is and shapes the program."""
+    """``(numbers, rebuild, structure)``: the float arrays of :func:`resolve`'s spec, the
+    function that puts (possibly traced) ``numbers`` back into it, and a
+    :func:`~diffwmr._memo.value_key` of everything else (which spreads are set, their
+    shapes, the delays): what shapes the program, so equal structures share one."""
     leaves, treedef = jax.tree_util.tree_flatten(resolve(spec, setup))
     traced = [isinstance(x, np.ndarray) and x.dtype.kind == "f" for x in leaves]
 
@@ -191,7 +193,15 @@ def spreads(spec, setup):
         given = iter(numbers)
         return treedef.unflatten([next(given) if t else x for x, t in zip(leaves, traced)])
 
-    return [x for x, t in zip(leaves, traced) if t], rebuild
+    shapes = [("spread", x.shape, x.dtype.str) if t else x for x, t in zip(leaves, traced)]
+    structure = value_key((treedef, shapes))
+    return [x for x, t in zip(leaves, traced) if t], rebuild, structure
+
+
+def setup_key(setup):
+    """The :func:`~diffwmr._memo.value_key` of a set-up without its gains (which the
+    compiled studies, draws and replays take as arguments)."""
+    return value_key(setup._replace(gains=None))
 
 
 def sample_one(spec, setup, seed, index):
@@ -276,9 +286,14 @@ def sample(spec, setup, seed, n, start=0):
 
 def sample_at(spec, setup, seed, indices):
     """The scenarios ``indices`` (k,) of the study ``(spec, setup, seed)``, batched."""
-    numbers, rebuild = spreads(spec, setup)
-    batch = jax.vmap(lambda numbers, i: draw(rebuild(numbers), setup, seed, i), (None, 0))
-    return jax.jit(batch)(numbers, jnp.asarray(indices))
+    numbers, rebuild, structure = spreads(spec, setup)
+    batch = memoised(
+        ("sample_at", setup_key(setup), structure, value_key(seed)),
+        lambda: jax.jit(
+            jax.vmap(lambda numbers, i: draw(rebuild(numbers), setup, seed, i), (None, 0))
+        ),
+    )
+    return batch(numbers, jnp.asarray(indices))
 
 
 def replay(setup, gains, batch):
@@ -292,7 +307,8 @@ def replay(setup, gains, batch):
         reference = setup.reference if scenario.reference is None else scenario.reference
         return rollout, errors(rollout, reference).position
 
-    return jax.jit(jax.vmap(one, in_axes=(None, 0)))(gains, batch)
+    run = memoised(("replay", setup_key(setup)), lambda: jax.jit(jax.vmap(one, in_axes=(None, 0))))
+    return run(gains, batch)
 
 
 def scenario_sharding(devices=None):

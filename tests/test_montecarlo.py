@@ -146,17 +146,25 @@ def test_gains_wherever_they_live_share_the_compiled_study(study):
     assert not np.array_equal(results[0].metrics["rms_error"], results[1].metrics["rms_error"])
 
 
-def test_studies_that_differ_only_in_their_spreads_compile_one_program(study):
-    """The spreads are inputs of the compiled study, not constants in it: a sweep over noise
-    levels or mismatch compiles once (the persistent cache finds the program again)."""
+def test_equal_set_ups_and_spreads_of_one_structure_share_the_compiled_study(study):
+    """The spreads are inputs of the compiled study, not constants in it, and the study's
+    function is kept by the values its set-up holds (diffwmr._memo): a sweep over noise
+    levels or mismatch, or the same example built again, traces and compiles once."""
     program = lambda s: s.fn.lower(s.gains(), s.spreads, jnp.uint32(0), 0).as_text()
     wider = SPEC._replace(
         q0_box=(0.3, 0.2, 1.0), measurement_std=(0.03, 0.03, 0.05), mismatch={"L": 0.3, "r": 0.1}
     )
     other_delays = SPEC._replace(delay=(0, 4))  # the command buffer is sized by the delay
-    b, c = (mc.Study(SETUP, spec, 8, 3, CRIT, 64, None) for spec in (wider, other_delays))
+    again = book.example("3.9")._replace(steps=40)  # equal values, other objects
+    moved = SETUP._replace(reference=SETUP.reference._replace(x0=1.2))
+    b, c, d = (
+        mc.Study(setup, spec, 8, 3, CRIT, 64, None)
+        for setup, spec in ((again, wider), (SETUP, other_delays), (moved, SPEC))
+    )
+    assert b.fn is study.fn and c.fn is not study.fn and d.fn is not study.fn
     assert program(study) == program(b) != program(c)
-    assert not np.array_equal(study().metrics["rms_error"], b().metrics["rms_error"])
+    rms = [s().metrics["rms_error"] for s in (study, b, d)]
+    assert not np.array_equal(rms[0], rms[1]) and not np.array_equal(rms[0], rms[2])
 
 
 SHARD_SCRIPT = textwrap.dedent(

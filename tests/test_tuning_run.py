@@ -8,7 +8,7 @@ import jax
 import numpy as np
 import pytest
 
-from diffwmr import scenarios
+from diffwmr import _memo, scenarios
 from tests import tiny_tuning
 from tuning import checkpoint, cli, objectives, problem, run
 
@@ -30,7 +30,9 @@ def tiny(tmp_path_factory):
     base = tmp_path_factory.mktemp("tiny")
     (base / "tiny.toml").write_text(tiny_tuning.TOML)
     out = base / "out"
-    problem._CACHE.clear()  # a fresh run, whatever this process tuned before: traces counted
+    # a fresh run, whatever this process tuned or studied before: traces counted
+    problem._CACHE.clear()
+    _memo._FUNCTIONS.clear()
     with _traces() as traced:
         rc, printed = _tune_cli(["--config", str(base / "tiny.toml"), "--out", str(out)])
     assert rc == 0

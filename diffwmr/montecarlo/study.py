@@ -39,9 +39,17 @@ from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from diffwmr import mapped
+from diffwmr._memo import memoised
 from diffwmr.metrics import Criteria, RunningMetrics, ScenarioMetrics
 from diffwmr.montecarlo import resume
-from diffwmr.scenarios import ScenarioSpec, draw, scenario_sharding, simulate_scenario, spreads
+from diffwmr.scenarios import (
+    ScenarioSpec,
+    draw,
+    scenario_sharding,
+    setup_key,
+    simulate_scenario,
+    spreads,
+)
 from diffwmr.validation import check_disk, check_memory, check_option_int, gains_from
 
 METRICS = tuple(f for f in ScenarioMetrics._fields if f not in ("success", "diverged"))
@@ -144,7 +152,7 @@ class Study:
         _check_run_args(n, chunk_size, seed)
         if store is None:  # (a store's free space is checked by each call)
             check_memory(f"a study of {n} scenarios", int(n) * BYTES_PER_SCENARIO)
-        self.spreads, rebuild = spreads(spec, setup)  # (checks the spec)
+        self.spreads, rebuild, structure = spreads(spec, setup)  # (checks the spec)
         self.setup, self.spec, self.n, self.seed = setup, spec, int(n), int(seed)
         self.store = store
         self.criteria = _criteria_for(criteria, spec, setup)
@@ -154,7 +162,12 @@ class Study:
         # equal chunks (little padding in the last), each a multiple of the device count
         per_chunk = math.ceil(self.n / math.ceil(self.n / chunk_size))
         self.chunk = n_dev * math.ceil(per_chunk / n_dev)
-        self.fn = _study_fn(setup, rebuild, self.criteria, self.chunk, sharding)
+        # one program for equal set-ups and spec structures (diffwmr._memo): a sweep over
+        # spreads, or a study of a set-up prepared again, traces and compiles nothing new
+        self.fn = memoised(
+            ("study", setup_key(setup), structure, self.criteria, self.chunk, sharding),
+            lambda: _study_fn(setup, rebuild, self.criteria, self.chunk, sharding),
+        )
 
     def gains(self, gains=None):
         """The law's gains from ``gains`` (its NamedTuple, a mapping of its fields as in
