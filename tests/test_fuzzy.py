@@ -144,6 +144,18 @@ def test_premise_bounds_are_the_exact_extrema_of_the_figure_eight():
         premise_bounds(FigureEight(), 30.0, heading_error_max=4.0)
 
 
+def test_premise_bounds_of_another_figure_eight_compile_nothing():
+    """The samples and the Newton refinement are one program per reference type (their
+    numbers are arguments), so another figure eight or period reuses them."""
+    from diffwmr.controllers.fuzzy import _newton_extrema, _sampled
+
+    first = premise_bounds(FigureEight(), 30.0)
+    sizes = (_sampled._cache_size(), _newton_extrema._cache_size())
+    other = premise_bounds(FigureEight(ax=0.5, period=20.0), 20.0)
+    assert (_sampled._cache_size(), _newton_extrema._cache_size()) == sizes
+    assert not np.allclose(other[0], first[0])  # its own numbers
+
+
 def test_pdc_conditions_match_generalised_eigenvalues_and_certify_a_lyapunov_solution():
     from scipy.linalg import eigh, solve_continuous_lyapunov
 
