@@ -31,31 +31,15 @@ def add_flags(parser):
     """Add ``--coordinator``, ``--num-processes``, ``--process-id`` and
     ``--distributed-timeout`` to an argparse ``parser``."""
     group = parser.add_argument_group("several processes (jax.distributed)")
-    group.add_argument(
-        "--coordinator",
-        metavar="HOST:PORT",
-        help="address of process 0's coordinator (env DIFFWMR_COORDINATOR)",
-    )
-    group.add_argument(
-        "--num-processes",
-        type=int,
-        metavar="N",
-        help="number of processes (env DIFFWMR_NUM_PROCESSES)",
-    )
-    group.add_argument(
-        "--process-id",
-        type=int,
-        metavar="I",
-        help="this process's rank, 0 … N−1 (env DIFFWMR_PROCESS_ID)",
-    )
-    group.add_argument(
-        "--distributed-timeout",
-        type=int,
-        default=TIMEOUT,
-        metavar="S",
-        help="seconds to wait for the other processes to join, and after "
-        f"which a silent one counts as dead (default {TIMEOUT})",
-    )
+    group.add_argument("--coordinator", metavar="HOST:PORT",
+                       help="address of process 0's coordinator (env DIFFWMR_COORDINATOR)")
+    group.add_argument("--num-processes", type=int, metavar="N",
+                       help="number of processes (env DIFFWMR_NUM_PROCESSES)")
+    group.add_argument("--process-id", type=int, metavar="I",
+                       help="this process's rank, 0 … N−1 (env DIFFWMR_PROCESS_ID)")
+    group.add_argument("--distributed-timeout", type=int, default=TIMEOUT, metavar="S",
+                       help="seconds to wait for the other processes to join, and after "
+                       f"which a silent one counts as dead (default {TIMEOUT})")
 
 
 def settings(args, environ=None):
@@ -77,10 +61,8 @@ def settings(args, environ=None):
         return None
     missing = [f"--{k.replace('_', '-')}" for k, v in found.items() if v is None]
     if missing:
-        raise ValueError(
-            f"several processes need {', '.join(missing)} too (or "
-            f"{', '.join(ENVIRONMENT[k] for k, v in found.items() if v is None)})"
-        )
+        raise ValueError(f"several processes need {', '.join(missing)} too (or "
+                         f"{', '.join(ENVIRONMENT[k] for k, v in found.items() if v is None)})")
     host, _, port = str(found["coordinator"]).rpartition(":")
     if not host or not port.isdigit() or not 0 < int(port) < 65536:
         raise ValueError(f"--coordinator must be HOST:PORT, got {found['coordinator']!r}")
@@ -109,9 +91,8 @@ def initialize(args, environ=None):
     found = settings(args, environ)
     timeout = getattr(args, "distributed_timeout", TIMEOUT)
     if not isinstance(timeout, int) or timeout < 1:
-        raise ValueError(
-            f"--distributed-timeout must be a whole number of seconds ≥ 1, got {timeout!r}"
-        )
+        raise ValueError(f"--distributed-timeout must be a whole number of seconds ≥ 1, got "
+                         f"{timeout!r}")
     if found is None and not _in_cluster(environ):
         return 1
     if found is not None and found[1] == 1:
@@ -119,9 +100,7 @@ def initialize(args, environ=None):
     jax.config.update("jax_cpu_collectives_implementation", "gloo")
     coordinator, n, rank = found if found is not None else (None, None, None)
     jax.distributed.initialize(
-        coordinator,
-        n,
-        rank,
+        coordinator, n, rank,
         initialization_timeout=timeout,
         heartbeat_timeout_seconds=timeout,
         shutdown_timeout_seconds=timeout,

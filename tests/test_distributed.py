@@ -65,16 +65,11 @@ def _port():
 
 
 def _start(script, rank, nproc, port, out, mode, devices):
-    env = dict(
-        os.environ, PYTHONPATH=str(ROOT), DIFFWMR_XLA_FLAGS="0", XLA_FLAGS=_xla_flags(devices)
-    )
+    env = dict(os.environ, PYTHONPATH=str(ROOT), DIFFWMR_XLA_FLAGS="0",
+               XLA_FLAGS=_xla_flags(devices))
     return subprocess.Popen(
         [sys.executable, str(script), str(rank), str(nproc), str(port), str(out), mode],
-        cwd=ROOT,
-        env=env,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
+        cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
     )
 
 
@@ -133,20 +128,16 @@ def test_a_process_that_dies_makes_the_others_fail_not_hang(runs):
 
 
 def _args(**kw):
-    return argparse.Namespace(
-        **{"coordinator": None, "num_processes": None, "process_id": None, **kw}
-    )
+    return argparse.Namespace(**{"coordinator": None, "num_processes": None,
+                                 "process_id": None, **kw})
 
 
 def test_settings_from_flags_or_environment_and_their_errors():
     assert distributed.settings(_args(), {}) is None
     given = _args(coordinator="h:1234", num_processes=4, process_id=3)
     assert distributed.settings(given, {}) == ("h:1234", 4, 3)
-    env = {
-        "DIFFWMR_COORDINATOR": "node0:99",
-        "DIFFWMR_NUM_PROCESSES": "8",
-        "DIFFWMR_PROCESS_ID": "5",
-    }
+    env = {"DIFFWMR_COORDINATOR": "node0:99", "DIFFWMR_NUM_PROCESSES": "8",
+           "DIFFWMR_PROCESS_ID": "5"}
     assert distributed.settings(_args(), env) == ("node0:99", 8, 5)
     assert distributed.settings(_args(process_id=1), env) == ("node0:99", 8, 1)  # flag first
     with pytest.raises(ValueError, match="--num-processes, --process-id"):
@@ -204,27 +195,12 @@ def test_cli_on_two_processes_killed_then_resumed_gives_the_one_process_study(tm
 
     def launch(nproc, out, mode):
         port = _port()
-        env = dict(os.environ, PYTHONPATH=str(ROOT), DIFFWMR_XLA_FLAGS="0", XLA_FLAGS=_xla_flags(1))
-        return [
-            subprocess.Popen(
-                [
-                    sys.executable,
-                    str(script),
-                    str(r),
-                    str(nproc),
-                    str(port),
-                    str(out),
-                    str(config),
-                    mode,
-                ],
-                cwd=ROOT,
-                env=env,
-                stdout=subprocess.PIPE,
-                stderr=subprocess.STDOUT,
-                text=True,
-            )
-            for r in range(nproc)
-        ]
+        env = dict(os.environ, PYTHONPATH=str(ROOT), DIFFWMR_XLA_FLAGS="0",
+                   XLA_FLAGS=_xla_flags(1))
+        return [subprocess.Popen(
+            [sys.executable, str(script), str(r), str(nproc), str(port), str(out), str(config),
+             mode], cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+            text=True) for r in range(nproc)]
 
     one, two = tmp_path / "one", tmp_path / "two"
     runs = launch(1, one, "ok") + launch(2, two, "kill")
@@ -276,50 +252,17 @@ def test_tune_on_two_processes_gives_the_tune_of_two_devices_in_one(tmp_path):
 
     def launch(nproc, devices, out):
         port = _port()
-        env = dict(
-            os.environ,
-            PYTHONPATH=str(ROOT),
-            DIFFWMR_XLA_FLAGS="0",
-            JAX_ENABLE_X64="1",
-            DIFFWMR_COMPILATION_CACHE="0",
-            XLA_FLAGS=_xla_flags(devices),
-        )
+        env = dict(os.environ, PYTHONPATH=str(ROOT), DIFFWMR_XLA_FLAGS="0", JAX_ENABLE_X64="1",
+                   DIFFWMR_COMPILATION_CACHE="0",
+                   XLA_FLAGS=_xla_flags(devices))
         env.pop("JAX_COMPILATION_CACHE_DIR")  # each process compiles its own programs
-        flags = (
-            []
-            if nproc == 1
-            else [
-                "--coordinator",
-                f"127.0.0.1:{port}",
-                "--num-processes",
-                str(nproc),
-                "--distributed-timeout",
-                "30",
-            ]
-        )
-        return [
-            subprocess.Popen(
-                [
-                    sys.executable,
-                    "-m",
-                    "tuning.cli",
-                    "tune",
-                    "--config",
-                    str(config),
-                    "--out",
-                    str(out),
-                    "--no-progress",
-                    *flags,
-                    *(["--process-id", str(r)] if flags else []),
-                ],
-                cwd=ROOT,
-                env=env,
-                stdout=subprocess.PIPE,
-                stderr=subprocess.STDOUT,
-                text=True,
-            )
-            for r in range(nproc)
-        ]
+        flags = [] if nproc == 1 else ["--coordinator", f"127.0.0.1:{port}", "--num-processes",
+                                       str(nproc), "--distributed-timeout", "30"]
+        return [subprocess.Popen(
+            [sys.executable, "-m", "tuning.cli", "tune", "--config", str(config), "--out",
+             str(out), "--no-progress", *flags, *(["--process-id", str(r)] if flags else [])],
+            cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+            for r in range(nproc)]
 
     one, two = tmp_path / "one", tmp_path / "two"
     outputs = []
@@ -334,7 +277,5 @@ def test_tune_on_two_processes_gives_the_tune_of_two_devices_in_one(tmp_path):
     assert len(costs[0]) == 4 and np.allclose(costs[0], costs[1], rtol=1e-12, atol=0)
     assert a["study"]["tuned"] == b["study"]["tuned"] and a["selected"] == b["selected"]
     assert sorted(p.name for p in two.iterdir() if p.suffix == ".json") == [
-        "config.json",
-        "result.json",
-    ]  # process 0 wrote the results, process 1 nothing here
+        "config.json", "result.json"]  # process 0 wrote the results, process 1 nothing here
     assert "wrote" in outputs[0] and "wrote" not in outputs[1]  # process 0 reports

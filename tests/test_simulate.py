@@ -277,16 +277,8 @@ def test_a_delay_queue_costs_vmap_and_jvp_one_trace_of_the_step():
 
     def final_x(zeta, q0):
         gains = setup.gains._replace(zeta=zeta)
-        r = dw.simulate(
-            setup.model,
-            counting,
-            gains,
-            q0,
-            setup.reference,
-            dt=setup.dt,
-            steps=50,
-            actuator=actuator,
-        )
+        r = dw.simulate(setup.model, counting, gains, q0, setup.reference, dt=setup.dt,
+                        steps=50, actuator=actuator)
         return r.q[-1, 0]
 
     starts = jnp.asarray(setup.q0) + jnp.linspace(0, 0.1, 3)[:, None]

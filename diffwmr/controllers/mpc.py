@@ -158,7 +158,9 @@ def box_qp(P, c, lo, hi, x0, iterations):
     return jax.lax.fori_loop(0, iterations, body, jnp.clip(x0, lo, hi))
 
 
-@register("mpc_tracking", tunable=("Q", "R"), bounds={"Q": (1e-2, 1e3), "R": (1e-5, 1e-1)})
+@register(
+    "mpc_tracking", tunable=("Q", "R"), bounds={"Q": (1e-2, 1e3), "R": (1e-5, 1e-1)}
+)
 def mpc_tracking(dt, horizon=4, v_max=1.0, omega_max=15.0, constrained=False, iterations=100):
     """Predictive trajectory tracking (book Example 3.13), see the module docstring.
 
