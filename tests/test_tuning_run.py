@@ -10,7 +10,7 @@ import pytest
 
 from diffwmr import _memo, scenarios
 from tests import tiny_tuning
-from tuning import checkpoint, cli, objectives, problem, run
+from tuning import checkpoint, cli, objectives, run
 
 
 def _tune_cli(argv):
@@ -30,9 +30,7 @@ def tiny(tmp_path_factory):
     base = tmp_path_factory.mktemp("tiny")
     (base / "tiny.toml").write_text(tiny_tuning.TOML)
     out = base / "out"
-    # a fresh run, whatever this process tuned or studied before: traces counted
-    problem._CACHE.clear()
-    _memo._FUNCTIONS.clear()
+    _memo._FUNCTIONS.clear()  # a fresh run, whatever this process tuned or studied before
     with _traces() as traced:
         rc, printed = _tune_cli(["--config", str(base / "tiny.toml"), "--out", str(out)])
     assert rc == 0

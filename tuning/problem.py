@@ -4,7 +4,6 @@ built with its compiled pieces (:func:`build`, memoised by :func:`cached_problem
 
 from __future__ import annotations
 
-import collections
 from typing import Any, NamedTuple
 
 import jax
@@ -13,6 +12,7 @@ import numpy as np
 
 from diffwmr import book, identified, scenarios
 from diffwmr import config as cfg
+from diffwmr._memo import memoised
 from diffwmr.validation import check_memory
 
 from . import objectives, parametrize
@@ -147,18 +147,8 @@ def _check_gain_tables(free):
                 raise ValueError(f"config key gains.{cfg.show_key(key)}.{field} must be a number")
 
 
-# Compiled pieces of recent configs, so that running (or resuming) the same config again in
-# one process reuses them instead of recompiling.
-_CACHE: collections.OrderedDict = collections.OrderedDict()
-_CACHE_SIZE = 4
-
-
 def cached(digest, name, make):
-    """``make()`` memoised under ``(digest, name)`` for the most recent configs."""
-    store = _CACHE.setdefault(digest, {})
-    _CACHE.move_to_end(digest)
-    while len(_CACHE) > _CACHE_SIZE:
-        _CACHE.popitem(last=False)
-    if name not in store:
-        store[name] = make()
-    return store[name]
+    """``make()`` memoised under ``(digest, name)``: the compiled pieces of recent configs,
+    so that running (or resuming) the same config again in one process reuses them instead
+    of recompiling (kept with the library's other memoised functions, diffwmr._memo)."""
+    return memoised(("tuning", digest, name), make)
