@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import functools
-
 import numpy as np
 
 
@@ -16,17 +14,12 @@ def _pyplot():
     return plt
 
 
-@functools.cache
-def _sample_path():
-    import jax
-
-    return jax.jit(lambda reference, t: jax.vmap(reference.sample)(t))
-
-
 def reference_path(reference, t):
     """(n, 2) reference positions at the times ``t`` (n,), as NumPy (one compiled program:
     sampling op by op took seconds)."""
-    ref = _sample_path()(reference, np.asarray(t))
+    from diffwmr.references import sampled
+
+    ref = sampled(reference, np.asarray(t))
     return np.stack([np.asarray(ref.x), np.asarray(ref.y)], axis=-1)
 
 

@@ -172,4 +172,12 @@ class Waypoints(NamedTuple):
         return Pose(p[-1, 0], p[-1, 1], arctan2(last[1], last[0])).sample(t)
 
 
+@jax.jit
+def sampled(reference, t):
+    """``reference.sample`` at every time of ``t`` (n,) (s): a :class:`RefSample` of (n,)
+    fields. One compiled program per reference type and shape of ``t`` (its numbers are
+    arguments); outside jit, a vmap of ``sample`` would run op by op (seconds)."""
+    return jax.vmap(reference.sample)(jnp.asarray(t))
+
+
 REFERENCES = {"figure_eight": FigureEight, "circle": Circle, "pose": Pose, "waypoints": Waypoints}

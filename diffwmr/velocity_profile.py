@@ -46,7 +46,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from diffwmr.references import flat_sample
+from diffwmr.references import flat_sample, sampled
 
 
 @jax.tree_util.register_pytree_node_class
@@ -396,7 +396,7 @@ def plot_velocity_profile(profile, title=None, path=None):
     ax.set_ylim(0, 1.5 * np.max(p.u_dot))
     ax.legend(fontsize=8)
     ts = np.linspace(0.0, float(p.total_time), 2001)
-    ref = jax.vmap(p.sample)(jnp.asarray(ts))
+    ref = sampled(p, ts)
     axes[1, 0].plot(ts, np.asarray(ref.v))
     axes[1, 0].set(xlabel="t [s]", ylabel="v [m/s]")
     axes[1, 1].plot(ts, np.asarray(ref.omega))

@@ -147,12 +147,13 @@ def test_premise_bounds_are_the_exact_extrema_of_the_figure_eight():
 def test_premise_bounds_of_another_figure_eight_compile_nothing():
     """The samples and the Newton refinement are one program per reference type (their
     numbers are arguments), so another figure eight or period reuses them."""
-    from diffwmr.controllers.fuzzy import _newton_extrema, _sampled
+    from diffwmr.controllers.fuzzy import _newton_extrema
+    from diffwmr.references import sampled
 
     first = premise_bounds(FigureEight(), 30.0)
-    sizes = (_sampled._cache_size(), _newton_extrema._cache_size())
+    sizes = (sampled._cache_size(), _newton_extrema._cache_size())
     other = premise_bounds(FigureEight(ax=0.5, period=20.0), 20.0)
-    assert (_sampled._cache_size(), _newton_extrema._cache_size()) == sizes
+    assert (sampled._cache_size(), _newton_extrema._cache_size()) == sizes
     assert not np.allclose(other[0], first[0])  # its own numbers
 
 

@@ -74,3 +74,19 @@ def test_waypoints_with_a_repeated_last_point_are_finite_in_value_and_gradient()
     grad = jax.grad(lambda p: Waypoints(p).sample(0.0).phi)(fine)
     np.testing.assert_allclose(grad[2], [-1 / 5, 2 / 5], rtol=1e-14)
     np.testing.assert_allclose(grad[1], [1 / 5, -2 / 5], rtol=1e-14)
+
+
+def test_sampled_equals_sampling_each_time_and_compiles_once_per_reference_type():
+    from diffwmr.references import sampled
+
+    t = np.linspace(0.0, 30.0, 7)
+    batch = sampled(FigureEight(), t)
+    for k, tk in enumerate(t):
+        one = FigureEight().sample(tk)
+        np.testing.assert_allclose([f[k] for f in batch], list(one), rtol=1e-13, atol=1e-15)
+    compiled = sampled._cache_size()
+    other = sampled(FigureEight(ax=0.5, reverse=True), t)  # other numbers: no new program
+    assert sampled._cache_size() == compiled
+    omega = figure_eight_closed_form(t)[2]
+    assert not np.allclose(other.v, batch.v) and np.all(np.asarray(other.v) < 0)
+    np.testing.assert_allclose(batch.omega, omega, atol=1e-12)

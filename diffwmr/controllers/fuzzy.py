@@ -43,7 +43,7 @@ from diffwmr.controllers.base import (
     stateless_init,
 )
 from diffwmr.controllers.tracking import gain_schedule
-from diffwmr.references import FigureEight
+from diffwmr.references import FigureEight, sampled
 from diffwmr.validation import is_concrete
 
 #: Vertex order: ``(z_1, z_2)`` = (min, min), (min, max), (max, min), (max, max).
@@ -133,17 +133,11 @@ def _newton_extrema(reference, t0, lo, hi, field):
             step = jnp.where(d2 != 0, d1 / jnp.where(d2 != 0, d2, 1.0), 0.0)
             return jnp.clip(t - step, a, b)
 
-        # a loop, not six unrolled steps: traced once (with _sampled and the jitted vertex
+        # a loop, not six unrolled steps: traced once (with references.sampled and the jitted vertex
         # gains, make("fuzzy_tracking") went from 3.8 to 1.5 s on a cold cache)
         return value(jax.lax.fori_loop(0, 6, newton, t), i)
 
     return jax.vmap(refine)(t0, lo, hi, field)
-
-
-@jax.jit
-def _sampled(reference, ts):
-    """``reference`` sampled at every time of ``ts`` (one program per reference type)."""
-    return jax.vmap(reference.sample)(ts)
 
 
 def premise_bounds(reference, T, samples=2001, heading_error_max=np.pi):
@@ -166,7 +160,7 @@ def premise_bounds(reference, T, samples=2001, heading_error_max=np.pi):
     if not 0 < heading_error_max <= np.pi:
         raise ValueError(f"heading_error_max must be in (0, π] rad, got {heading_error_max!r}")
     ts = np.linspace(0.0, T, samples)
-    ref = _sampled(reference, jnp.asarray(ts))
+    ref = sampled(reference, ts)
     series = np.stack([np.asarray(ref.omega), np.asarray(ref.v)])
     field, sign = np.array([0, 0, 1, 1]), np.array([-1.0, 1.0, -1.0, 1.0])
     k = np.argmax(sign[:, None] * series[field], axis=1)
