@@ -38,8 +38,8 @@ class Leaf(NamedTuple):
         default: the value when the key is absent (``None``: absent).
         allowed: the error text of what it allows, e.g. ``"an integer in [1, 10000000]"``.
         test: a predicate on a value of the right kind (``None``: any).
-        choices: for a ``"str"``: the values allowed; for a ``"vector"``: ``("inf",)`` when
-            infinite entries are allowed.
+        choices: for a ``"str"``: the values allowed; for a ``"vector"`` or a ``"float"``:
+            ``("inf",)`` when infinite entries are allowed.
         length: for a ``"vector"``: the number of entries.
     """
 
@@ -62,21 +62,24 @@ def integer(default=None, low=0, high=None):
     return Leaf("int", default, allowed, lambda v: v >= low and (high is None or v <= high))
 
 
-def number(default=None, low=None, high=None, strict=False, unit=""):
-    """A finite number ``> low`` (``strict``) or ``>= low``, and ``<= high``."""
+def number(default=None, low=None, high=None, strict=False, unit="", infinite_ok=False):
+    """A finite number (or ``inf`` if ``infinite_ok``) ``> low`` (``strict``) or ``>= low``,
+    and ``<= high``."""
     parts = []
     if low is not None:
         parts.append(f"{'>' if strict else '>='} {low}")
     if high is not None:
         parts.append(f"<= {high}")
-    allowed = "a finite number" + (" " + " and ".join(parts) if parts else "")
+    allowed = ("a number" if infinite_ok else "a finite number") + (
+        " " + " and ".join(parts) if parts else ""
+    )
     allowed += f" ({unit})" if unit else ""
 
     def test(v):
         above = low is None or (v > low if strict else v >= low)
         return above and (high is None or v <= high)
 
-    return Leaf("float", default, allowed, test)
+    return Leaf("float", default, allowed, test, choices=("inf",) if infinite_ok else ())
 
 
 def text(default=None, choices=()):
@@ -182,7 +185,8 @@ def check_leaf(name, spec, value):
         if isinstance(value, bool) or not isinstance(value, int):
             wrong = "an integer"
     elif kind == "float":
-        if not is_number(value) or not math.isfinite(value):
+        infinite_ok = spec.choices == ("inf",) and value == math.inf
+        if not is_number(value) or not (math.isfinite(value) or infinite_ok):
             wrong = "a number (finite)"
         else:
             value = float(value)
@@ -303,8 +307,9 @@ STANDARD_MISMATCH = {
 ±10 % track width and ±5 % wheel radius (each wheel's, for an identified plant), or ±10 %
 wheelbase (``mismatch = 0``: none)."""
 
-STANDARD_CRITERIA = {"tolerance": 0.02, "settle_time": 5.0, "bound": 2.0}
-"""Success: within 2 cm of the reference from 5 s on; diverged: ever 2 m off (or non-finite)."""
+STANDARD_CRITERIA = {"tolerance": 0.02, "settle_time": 5.0, "heading_tolerance": 0.5, "bound": 2.0}
+"""Success: within 2 cm and 0.5 rad of the reference from 5 s on (so tracking the path in
+reverse fails); diverged: ever 2 m off (or non-finite)."""
 
 ACTUATOR = {
     "u_max": vector(
@@ -340,7 +345,13 @@ SCENARIOS = {
 CRITERIA = {
     "tolerance": number(STANDARD_CRITERIA["tolerance"], 0, strict=True, unit="m"),
     "settle_time": number(STANDARD_CRITERIA["settle_time"], 0, unit="s"),
-    "heading_tolerance": number(None, 0, strict=True, unit="rad"),
+    "heading_tolerance": number(
+        STANDARD_CRITERIA["heading_tolerance"],
+        0,
+        strict=True,
+        unit="rad; inf: the heading is not judged",
+        infinite_ok=True,
+    ),
     "bound": number(STANDARD_CRITERIA["bound"], 0, strict=True, unit="m"),
 }
 

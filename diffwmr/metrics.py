@@ -1,6 +1,7 @@
-"""Costs on one :class:`~diffwmr.Rollout` against its reference (vmap for batches), and the
-same quantities reduced inside the rollout's scan (:class:`Running`, :class:`RunningMetrics`
-for ``simulate(..., accumulate=...)``), which large batches should prefer.
+"""Costs on one :class:`~diffwmr.Rollout` against its reference (vmap for batches), how a
+run is judged (:class:`Criteria`, :class:`ScenarioMetrics`), and the same quantities reduced
+inside the rollout's scan (:class:`~diffwmr.running.Running`, :class:`RunningMetrics` for
+``simulate(..., accumulate=...)``), which large batches should prefer.
 
 Integrals are rectangle sums over the samples ``k = 0 … steps`` times ``dt``.
 """
@@ -14,7 +15,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from diffwmr._math import safe_sqrt, wrap_angle
+from diffwmr.running import Running, Totals, is_late  # noqa: F401 (metrics.Running as before)
+from diffwmr.running import sample_errors as _sample_errors
 from diffwmr.validation import check_option_nonnegative, check_option_positive
 
 
@@ -29,154 +31,6 @@ class Errors(NamedTuple):
 def errors(rollout, reference):
     """Position distance and wrapped heading error to ``reference.sample(t)`` at every sample."""
     return Errors(*jax.vmap(lambda t, q: _sample_errors(reference, t, q))(rollout.t, rollout.q))
-
-
-class Totals(NamedTuple):
-    """Running totals of one run, accumulated inside the scan by :class:`Running`.
-
-    The same rectangle sums as the functions below on a stored :class:`~diffwmr.Rollout`.
-
-    Attributes:
-        ise_position: ``∫ e_pos² dt`` (m²·s); ise_heading: ``∫ e_φ² dt`` (rad²·s).
-        itae_position: ``∫ t e_pos dt`` (m·s²); itae_heading: ``∫ t |e_φ| dt`` (rad·s²).
-        final_position: ``e_pos(T)`` (m); final_heading: ``|e_φ(T)|`` (rad).
-        max_error: largest ``e_pos`` (m); NaN if a pose was NaN.
-        late_error: largest ``e_pos`` from the accumulator's ``settle_time`` on (m), the
-            error a success criterion judges (:class:`Criteria`).
-        effort: (2,) ``∫ u_i² dt``; smoothness: (2,) ``Σ Δu_i² / dt``.
-        violation: ``∫ Σ max(|u_i| − u_max_i, 0)² dt`` (0 without ``u_max``).
-        finite: every pose and command was finite.
-    """
-
-    ise_position: jax.Array
-    ise_heading: jax.Array
-    itae_position: jax.Array
-    itae_heading: jax.Array
-    final_position: jax.Array
-    final_heading: jax.Array
-    max_error: jax.Array
-    late_error: jax.Array
-    effort: jax.Array
-    smoothness: jax.Array
-    violation: jax.Array
-    finite: jax.Array
-
-
-# How each total folds one sample in: the pose terms at every sample k = 0 … steps, from
-# the squared position error d2 = e_pos² and the heading error h. The square root is taken
-# only by the terms that need it (the largest error: once, at the end).
-_POSE_TERMS = {
-    "ise_position": ("sum", lambda t, d2, h: d2),
-    "ise_heading": ("sum", lambda t, d2, h: h * h),
-    "itae_position": ("sum", lambda t, d2, h: t * safe_sqrt(d2)),
-    "itae_heading": ("sum", lambda t, d2, h: t * jnp.abs(h)),
-    "final_position": ("last", lambda t, d2, h: safe_sqrt(d2)),
-    "final_heading": ("last", lambda t, d2, h: jnp.abs(h)),
-    "max_error": ("max", lambda t, d2, h: d2),
-}
-_FOLDS = {"sum": jnp.add, "last": lambda old, value: value, "max": jnp.maximum}
-_PER_DT = ("smoothness",)  # Σ Δu² / dt; the other sums are rectangle rules (× dt)
-_AS_IS = ("final_position", "final_heading", "max_error", "late_error", "finite")
-
-
-class Running(NamedTuple):
-    """The accumulator of :class:`Totals` for ``simulate(..., accumulate=Running())``.
-
-    Reduces a run inside the scan, with no stored ``(steps, batch)`` trajectory. Each total
-    costs a pass over the batch every step: ask only for those you need.
-
-    Attributes:
-        u_max: ``None`` or (2,) command magnitudes for ``violation`` (a hashable tuple).
-        fields: the :class:`Totals` to accumulate (default: all, ``violation`` only with
-            ``u_max``, ``late_error`` only with ``settle_time``); the others are ``None``.
-        settle_time: the time (s) from which ``late_error`` counts.
-    """
-
-    u_max: tuple | None = None
-    fields: tuple | None = None
-    settle_time: float | None = None
-
-    # The accumulator: a dict of scalars, each command channel apart (diffwmr._xla's rule).
-
-    def init(self, reference, t0, q0):
-        unknown = set(self.fields or ()) - set(Totals._fields)
-        if unknown:
-            raise ValueError(f"fields must be among {Totals._fields}, got {sorted(unknown)}")
-        if "violation" in self and self.u_max is None:
-            raise ValueError("the violation total needs u_max (2,), the allowed command magnitudes")
-        if "late_error" in self and self.settle_time is None:
-            raise ValueError("the late_error total needs settle_time (s)")
-        d2, heading = _sample_squared_errors(reference, t0, q0)
-        zero = jnp.zeros_like(d2)
-        acc = {n: f(t0, d2, heading) for n, (_, f) in _POSE_TERMS.items() if n in self}
-        acc.update({n: (zero, zero) for n in ("effort", "smoothness") if n in self})
-        if "violation" in self:
-            acc["violation"] = zero
-        if "finite" in self:
-            acc["finite"] = jnp.all(jnp.isfinite(q0))
-        if "smoothness" in self:
-            acc["u_prev"] = (zero, zero)
-        if "late_error" in self:
-            acc["late_error"] = jnp.where(t0 >= self.settle_time, d2, zero)
-        return acc
-
-    def __contains__(self, name):
-        if self.fields is None:
-            needs = {"violation": self.u_max, "late_error": self.settle_time}
-            return name not in needs or needs[name] is not None
-        return name in self.fields
-
-    def update(self, acc, reference, k, t, q, u):
-        d2, heading = _sample_squared_errors(reference, t, q)
-        u = (u[0], u[1])
-        new = {}
-        for name, (fold, f) in _POSE_TERMS.items():
-            if name in self:  # max is NaN-propagating, like jnp.max over a stored trajectory
-                new[name] = _FOLDS[fold](acc[name], f(t, d2, heading))
-        if "effort" in self:
-            new["effort"] = tuple(e + a * a for e, a in zip(acc["effort"], u))
-        if "smoothness" in self:
-            du = [jnp.where(k > 0, a - b, 0.0) for a, b in zip(u, acc["u_prev"])]
-            new["smoothness"] = tuple(r + d * d for r, d in zip(acc["smoothness"], du))
-            new["u_prev"] = u
-        if "violation" in self:
-            excess = [jnp.maximum(jnp.abs(a) - m, 0.0) for a, m in zip(u, self.u_max)]
-            new["violation"] = acc["violation"] + excess[0] ** 2 + excess[1] ** 2
-        if "finite" in self:
-            finite = jnp.all(jnp.isfinite(q)) & jnp.isfinite(u[0]) & jnp.isfinite(u[1])
-            new["finite"] = acc["finite"] & finite
-        if "late_error" in self:
-            # t counts within rounding of the settle time as late (as Criteria judges it)
-            late = t >= self.settle_time - 1e-9 * t / (k + 1).astype(t.dtype)
-            new["late_error"] = jnp.maximum(acc["late_error"], jnp.where(late, d2, 0.0))
-        return new
-
-    def result(self, acc, dt):
-        def total(name):
-            if name not in self:
-                return None
-            value = acc[name]
-            if name in ("effort", "smoothness"):
-                value = jnp.stack(value)
-            if name in ("max_error", "late_error"):  # the largest squared error (NaN-propagating)
-                value = safe_sqrt(value)
-            if name in _AS_IS:
-                return value
-            return value / dt if name in _PER_DT else value * dt
-
-        return Totals(*(total(name) for name in Totals._fields))
-
-
-def _sample_squared_errors(reference, t, q):
-    """``(e_pos², e_φ)`` of pose ``q`` against the reference at time ``t``."""
-    ref = reference.sample(t)
-    dx, dy = ref.x - q[0], ref.y - q[1]
-    return dx * dx + dy * dy, wrap_angle(ref.phi - q[2])
-
-
-def _sample_errors(reference, t, q):
-    d2, heading = _sample_squared_errors(reference, t, q)
-    return safe_sqrt(d2), heading
 
 
 def _dt(rollout):
@@ -252,13 +106,16 @@ def saturation_time(rollout, u_max, rtol=1e-9):
 class Criteria(NamedTuple):
     """When a scenario succeeds, and when it diverges (plain numbers, not traced).
 
-    The defaults mean "the robot converged and stayed there": within 2 cm of the reference
-    from 5 s on, and never 2 m off.
+    The defaults mean "the robot converged and stayed there, facing the way the reference
+    goes": within 2 cm and 0.5 rad of the reference from 5 s on, and never 2 m off. The
+    heading test tells a run that tracks the path *in reverse* (``|e_φ| ≈ π``, e.g. feedback
+    linearisation's other equilibrium) from one that tracks it.
 
     Attributes:
         tolerance: success needs the position error ``≤ tolerance`` (m) …
         settle_time: … at every sample from ``settle_time`` (s) to the end.
-        heading_tolerance: if set, also ``|e_φ| ≤ heading_tolerance`` (rad) from then on.
+        heading_tolerance: … and ``|e_φ| ≤ heading_tolerance`` (rad) from then on;
+            ``inf`` or ``None``: the heading is not judged.
         bound: a run whose position error ever exceeds ``bound`` (m), or whose poses or
             commands are ever non-finite, has diverged; a diverged run is a failure.
         u_max: (2,) saturation levels for :func:`saturation_time`, or ``None`` (not counted).
@@ -266,18 +123,25 @@ class Criteria(NamedTuple):
 
     tolerance: float = 0.02
     settle_time: float = 5.0
-    heading_tolerance: float | None = None
+    heading_tolerance: float | None = 0.5
     bound: float = 2.0
     u_max: tuple | None = None
 
+    @property
+    def judges_heading(self):
+        """Whether success also needs the heading within :attr:`heading_tolerance`."""
+        return self.heading_tolerance is not None and not math.isinf(self.heading_tolerance)
+
     def check(self, duration):
         """Raise ValueError (TypeError for a non-number) unless the criteria can be judged
-        within a run of ``duration`` seconds: finite positive tolerances and bound, and a
-        settle time within the run."""
+        within a run of ``duration`` seconds: finite positive tolerances and bound (the
+        heading tolerance may be ``inf``), and a settle time within the run."""
         check_option_positive("criteria.tolerance", self.tolerance, "m")
         check_option_positive("criteria.bound", self.bound, "m")
         if self.heading_tolerance is not None:
-            check_option_positive("criteria.heading_tolerance", self.heading_tolerance, "rad")
+            check_option_positive(
+                "criteria.heading_tolerance", self.heading_tolerance, "rad", infinite_ok=True
+            )
         check_option_nonnegative("criteria.settle_time", self.settle_time, "s")
         if self.settle_time > duration + 1e-9:
             raise ValueError(
@@ -286,17 +150,40 @@ class Criteria(NamedTuple):
             )
 
 
+REVERSED_HEADING = math.pi / 2
+"""A run whose final heading error exceeds this (rad) ends tracking in reverse."""
+
+
 class ScenarioMetrics(NamedTuple):
-    """The metrics of one run (all scalars; vmap for a batch); see :func:`scenario_metrics`."""
+    """The metrics of one run (all scalars; vmap for a batch); see :func:`scenario_metrics`.
+
+    ``late_max_error`` and ``late_rms_error`` are the largest and the root-mean-square
+    position error from the criteria's settle time on (m): what success judges, and the
+    headline error of a study (the whole-run ``max_error`` mostly measures the start
+    offset)."""
 
     rms_error: jax.Array
     max_error: jax.Array
+    late_max_error: jax.Array
+    late_rms_error: jax.Array
     final_position_error: jax.Array
     final_heading_error: jax.Array
     settling_time: jax.Array
     saturation_time: jax.Array
     success: jax.Array
     diverged: jax.Array
+
+
+FLAGS = ("success", "diverged")
+"""The boolean fields of :class:`ScenarioMetrics`; the others are float64 columns."""
+
+METRICS = tuple(f for f in ScenarioMetrics._fields if f not in FLAGS)
+"""The float metrics of a run, in :class:`ScenarioMetrics` order (a study's columns)."""
+
+
+def column_dtype(field):
+    """The dtype a study stores the :class:`ScenarioMetrics` ``field`` in."""
+    return np.bool_ if field in FLAGS else np.float64
 
 
 def divergence(max_error, finite, bound):
@@ -358,18 +245,21 @@ def scenario_metrics(rollout, reference, criteria=None):
     """
     criteria = Criteria() if criteria is None else criteria
     e = errors(rollout, reference)
-    late = rollout.t >= criteria.settle_time - 1e-9 * _dt(rollout)
+    late = is_late(rollout.t, criteria.settle_time, _dt(rollout))
     inside = e.position <= criteria.tolerance
-    if criteria.heading_tolerance is not None:
+    if criteria.judges_heading:
         inside = inside & (jnp.abs(e.heading) <= criteria.heading_tolerance)
     gone = _diverged(rollout, e.position, criteria.bound)
     if criteria.u_max is None:
         sat = jnp.zeros((), rollout.u.dtype)
     else:
         sat = saturation_time(rollout, criteria.u_max)
+    late_position = jnp.where(late, e.position, 0.0)
     return ScenarioMetrics(
         rms_error=jnp.sqrt(jnp.mean(e.position**2)),
         max_error=jnp.max(e.position),
+        late_max_error=jnp.max(late_position),
+        late_rms_error=jnp.sqrt(jnp.sum(late_position**2) / jnp.maximum(jnp.sum(late), 1)),
         final_position_error=e.position[-1],
         final_heading_error=jnp.abs(e.heading[-1]),
         settling_time=_settling(e.position, criteria.tolerance, _dt(rollout)),
@@ -379,14 +269,16 @@ def scenario_metrics(rollout, reference, criteria=None):
     )
 
 
-_TOTALS = Running(fields=("ise_position", "final_position", "final_heading", "max_error", "finite"))
+_TOTALS = ("ise_position", "final_position", "final_heading", "max_error", "finite")
+_LATE = ("late_error", "late_heading", "late_rms")
 
 
 class RunningMetrics(NamedTuple):
     """The accumulator of :class:`ScenarioMetrics` for ``simulate(..., accumulate=...)``:
     the same metrics as :func:`scenario_metrics` of the stored run, reduced inside the scan.
-    The errors and finiteness come from :class:`Running`; settling, saturation and success
-    are folded in here.
+    The errors, the late terms and finiteness come from :class:`Running`; settling,
+    saturation and success are folded in here (success: diverged never, and the late
+    errors within the tolerances).
 
     Attributes:
         criteria: :class:`Criteria` (hashable: ``u_max`` a tuple or ``None``).
@@ -394,56 +286,47 @@ class RunningMetrics(NamedTuple):
 
     criteria: Criteria = Criteria()
 
-    def _ok(self, t, q, reference, late):
-        """Inside the tolerance, or before the settle time (the success condition)."""
+    @property
+    def _totals(self):
         c = self.criteria
-        position, heading = _sample_errors(reference, t, q)
-        inside = position <= c.tolerance
-        if c.heading_tolerance is not None:
-            inside = inside & (jnp.abs(heading) <= c.heading_tolerance)
-        return position, inside | ~late
+        fields = _TOTALS + _LATE + (("saturation_time",) if c.u_max is not None else ())
+        return Running(c.u_max, fields, c.settle_time)
 
     def init(self, reference, t0, q0):
-        c = self.criteria
-        position, ok = self._ok(t0, q0, reference, t0 >= c.settle_time)
+        position = _sample_errors(reference, t0, q0)[0]
         return {
-            "totals": _TOTALS.init(reference, t0, q0),
+            "totals": self._totals.init(reference, t0, q0),
             "count": jnp.ones((), position.dtype),  # samples so far (the same for a batch)
             # samples 0 … settled−1 may lie outside the tolerance, none after
-            "settled": jnp.where(position <= c.tolerance, 0, 1),
-            "saturated": jnp.zeros((), position.dtype),
-            "ok": ok,
+            "settled": jnp.where(position <= self.criteria.tolerance, 0, 1),
         }
 
     def update(self, acc, reference, k, t, q, u):
-        c = self.criteria
-        late = t >= c.settle_time - 1e-9 * t / (k + 1).astype(t.dtype)
-        position, ok = self._ok(t, q, reference, late)
-        saturated = acc["saturated"]
-        if c.u_max is not None:
-            hit = (jnp.abs(u[0]) >= c.u_max[0] * (1.0 - 1e-9)) | (
-                jnp.abs(u[1]) >= c.u_max[1] * (1.0 - 1e-9)
-            )
-            saturated = saturated + hit
+        position = _sample_errors(reference, t, q)[0]
         return {
-            "totals": _TOTALS.update(acc["totals"], reference, k, t, q, u),
+            "totals": self._totals.update(acc["totals"], reference, k, t, q, u),
             "count": acc["count"] + 1.0,
-            "settled": jnp.where(position <= c.tolerance, acc["settled"], k + 2),
-            "saturated": saturated,
-            "ok": acc["ok"] & ok,
+            "settled": jnp.where(position <= self.criteria.tolerance, acc["settled"], k + 2),
         }
 
     def result(self, acc, dt):
-        totals = _TOTALS.result(acc["totals"], dt)
-        gone = divergence(totals.max_error, totals.finite, self.criteria.bound)
-        outside_at_end = ~(totals.final_position <= self.criteria.tolerance)
+        c = self.criteria
+        totals = self._totals.result(acc["totals"], dt)
+        gone = divergence(totals.max_error, totals.finite, c.bound)
+        inside = totals.late_error <= c.tolerance
+        if c.judges_heading:
+            inside = inside & (totals.late_heading <= c.heading_tolerance)
+        outside_at_end = ~(totals.final_position <= c.tolerance)
+        sat = jnp.zeros_like(totals.max_error) if c.u_max is None else totals.saturation_time
         return ScenarioMetrics(
             rms_error=jnp.sqrt(totals.ise_position / (dt * acc["count"])),
             max_error=totals.max_error,
+            late_max_error=totals.late_error,
+            late_rms_error=totals.late_rms,
             final_position_error=totals.final_position,
             final_heading_error=totals.final_heading,
             settling_time=jnp.where(outside_at_end, jnp.inf, acc["settled"] * dt),
-            saturation_time=acc["saturated"] * dt,
-            success=~gone & acc["ok"],
+            saturation_time=sat,
+            success=~gone & inside,
             diverged=gone,
         )

@@ -134,7 +134,7 @@ def test_a_store_without_the_space_is_refused_before_the_study_runs(tmp_path, mo
         "diffwmr.validation.shutil.disk_usage", lambda path: SimpleNamespace(free=0)
     )
     calls = _count_calls(monkeypatch, study)
-    with pytest.raises(ValueError, match="needs about 46.6 GiB of disk in .*; it has 0 GiB"):
+    with pytest.raises(ValueError, match="needs about 61.5 GiB of disk in .*; it has 0 GiB"):
         study()
     assert calls == []
 
@@ -149,7 +149,7 @@ MEMORY = textwrap.dedent(
     from tests.test_montecarlo import CRIT, SETUP, SPEC
     make = mc.study_from_config
     tiny = dict(setup=SETUP._replace(steps=2), spec=SPEC,
-                criteria=CRIT._replace(tolerance=0.1, settle_time=0.0))
+                criteria=CRIT._replace(tolerance=0.1, settle_time=0.0, heading_tolerance=None))
     mc.study_from_config = lambda *a: make(*a)._replace(**tiny)
     config, out, n = sys.argv[1:]
     assert main(["montecarlo", "--config", config, "--n", n, "--out", out, "--no-plots",

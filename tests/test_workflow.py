@@ -147,11 +147,7 @@ def test_the_default_tuning_and_the_default_study_describe_the_same_conditions()
 def test_the_api_criteria_default_to_the_standard_ones():
     from diffwmr.metrics import Criteria
 
-    assert Criteria()._asdict() == {
-        **cfg.STANDARD_CRITERIA,
-        "heading_tolerance": None,
-        "u_max": None,
-    }
+    assert Criteria()._asdict() == {**cfg.STANDARD_CRITERIA, "u_max": None}
 
 
 def test_montecarlo_compares_two_gain_sets_on_the_same_scenarios(tmp_path):

@@ -35,6 +35,8 @@ from diffwmr.montecarlo.stats import (
     paired_comparison,
     quantile_ci,
     regressions,
+    significance,
+    significant_regression,
     summarize,
     wilson,
 )
@@ -72,6 +74,8 @@ __all__ = [
     "plot_study",
     "quantile_ci",
     "regressions",
+    "significance",
+    "significant_regression",
     "rollouts",
     "run",
     "study_from_config",

@@ -36,7 +36,7 @@ import numpy as np
 
 from diffwmr.files import dumps, plain, write_atomic
 from diffwmr.mapped import put, read
-from diffwmr.metrics import ScenarioMetrics
+from diffwmr.metrics import ScenarioMetrics, column_dtype
 
 FORMAT = 1  # the checkpoint format version
 STUDY = "study.json"
@@ -158,7 +158,7 @@ class Checkpoint:
                 path, f"its metadata {str(meta)[:200]} is not chunk {index} of this study"
             )
         for f, values in arrays.items():
-            kind = np.bool_ if f in ("success", "diverged") else np.float64
+            kind = column_dtype(f)
             if values.shape != (count,) or values.dtype != kind:
                 raise self._corrupt(
                     path,

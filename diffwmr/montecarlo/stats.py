@@ -19,8 +19,7 @@ import statistics
 import numpy as np
 
 from diffwmr.mapped import blocks
-from diffwmr.metrics import tail_count
-from diffwmr.montecarlo.study import METRICS
+from diffwmr.metrics import METRICS, REVERSED_HEADING, tail_count
 
 DIGIT = 16  # bits of the values' keys that one pass of the selection resolves
 COLLECT = 1 << 16  # a bucket of at most this many values is read whole and sorted
@@ -262,19 +261,48 @@ def histogram(values, bins):
     return counts, np.histogram_bin_edges(np.zeros(0), bins, (lo, hi))
 
 
-def headline(result, confidence=0.95):
-    """The numbers a study is judged by: success rate with its Wilson interval, the 95th
-    percentile of the largest position error with its interval (diverged runs count as
-    infinitely far), and the diverged count."""
-    n_success = _count(result.success)
-    worst = lambda: (
+def _worst_first(result, field):
+    """A block source of ``field``, diverged runs counted as infinitely far."""
+    return lambda: (
         np.where(d, np.inf, np.asarray(m, float))
-        for _, d, m in blocks(result.diverged, result.metrics["max_error"])
+        for _, d, m in blocks(result.diverged, result.metrics[field])
     )
-    p95, lo, hi = _quantile_ci(worst, result.n_scenarios, 0.95, confidence)
-    return {
-        "success_rate": n_success / result.n_scenarios,
-        "success_ci": list(wilson(n_success, result.n_scenarios, confidence)),
+
+
+def headline(result, confidence=0.95):
+    """The numbers a study is judged by, each with its interval where it has one:
+
+    - ``success_rate`` (Wilson interval) and ``n_diverged``;
+    - ``p95_late_error`` and ``p99_late_error``: percentiles of the largest position error
+      from the settle time on (m; diverged runs count as infinitely far), the headline
+      error — what success judges;
+    - ``rms_late_error``: the root-mean-square late position error over the regular runs (m);
+    - ``settling_p50``, ``settling_p95``: percentiles of the settling time (s; ``inf`` when
+      more than that share never settles);
+    - ``n_reversed``: regular runs that end tracking in reverse (final ``|e_φ| > π/2``);
+    - ``p95_max_error``: the whole run's largest error (kept; it mostly measures the start).
+    """
+    n = result.n_scenarios
+    n_success = _count(result.success)
+    out = {"success_rate": n_success / n, "success_ci": list(wilson(n_success, n, confidence))}
+    for q in (0.95, 0.99):
+        value, lo, hi = _quantile_ci(_worst_first(result, "late_max_error"), n, q, confidence)
+        out[f"p{round(q * 100)}_late_error"] = value
+        out[f"p{round(q * 100)}_late_error_ci"] = [lo, hi]
+    regular = lambda f: (
+        np.asarray(m, float)[~d] for _, d, m in blocks(result.diverged, result.metrics[f])
+    )
+    count, mean_square, _, _ = _sums(lambda: (x * x for x in regular("late_rms_error")))
+    out["rms_late_error"] = math.sqrt(mean_square) if count else None
+    for q in (0.5, 0.95):
+        settle = lambda: (np.where(np.isnan(x), np.inf, x) for x in regular("settling_time"))
+        value = _quantile_ci(settle, count, q, confidence)[0] if count else math.nan
+        out[f"settling_p{round(q * 100)}"] = value
+    out["n_reversed"] = sum(
+        int(np.count_nonzero(x > REVERSED_HEADING)) for x in regular("final_heading_error")
+    )
+    p95, lo, hi = _quantile_ci(_worst_first(result, "max_error"), n, 0.95, confidence)
+    return out | {
         "p95_max_error": p95,
         "p95_max_error_ci": [lo, hi],
         "n_diverged": _count(result.diverged),
@@ -360,25 +388,33 @@ def paired_comparison(a, b, confidence=0.95):
     }
 
 
+def significance(ci):
+    """``"significant"`` when a difference's interval ``[lo, hi]`` excludes 0, else
+    ``"not significant"`` (also when it is unknown)."""
+    lo, hi = ci
+    if lo is None or hi is None or not (lo > 0 or hi < 0):
+        return "not significant"
+    return "significant"
+
+
 def regressions(comparison, a="the first gains", b="the second gains"):
     """Plain-words sentences, one per headline metric in which ``b`` is worse than ``a``
     in a :func:`paired_comparison` (empty when it is worse in none): a lower success rate,
-    a 95th-percentile error beyond ``a``'s interval, more diverged scenarios."""
+    a 95th-percentile late error beyond ``a``'s interval, more diverged scenarios."""
     ha, hb = comparison["a"], comparison["b"]
     out = []
     diff = comparison["success"]
     if hb["success_rate"] < ha["success_rate"]:
         lo, hi = diff["ci"]
-        sure = "significantly" if hi is not None and hi < 0 else "not significantly"
         out.append(
             f"lower success rate with {b} than with {a}: {hb['success_rate']:.1%} vs "
-            f"{ha['success_rate']:.1%} ({sure}: the difference's "
+            f"{ha['success_rate']:.1%} ({significance(diff['ci'])}: the difference's "
             f"{comparison['confidence']:.0%} interval is [{_pct(lo)}, {_pct(hi)}])"
         )
-    if hb["p95_max_error"] > ha["p95_max_error_ci"][1]:
+    if significantly_larger_late_error(comparison):
         out.append(
-            f"larger 95th-percentile error with {b} than with {a}: "
-            f"{hb['p95_max_error']:.4g} m vs {ha['p95_max_error']:.4g} m (beyond its interval)"
+            f"larger 95th-percentile late error with {b} than with {a}: "
+            f"{hb['p95_late_error']:.4g} m vs {ha['p95_late_error']:.4g} m (beyond its interval)"
         )
     if hb["n_diverged"] > ha["n_diverged"]:
         out.append(
@@ -386,6 +422,24 @@ def regressions(comparison, a="the first gains", b="the second gains"):
             f"{ha['n_diverged']}"
         )
     return out
+
+
+def significantly_larger_late_error(comparison):
+    """Whether ``b``'s 95th-percentile late error lies beyond ``a``'s interval."""
+    ha, hb = comparison["a"], comparison["b"]
+    return hb["p95_late_error"] > ha["p95_late_error_ci"][1]
+
+
+def significant_regression(comparison):
+    """Whether ``b`` is significantly worse than ``a`` in a headline metric: a success
+    difference whose interval lies below 0, a 95th-percentile late error beyond ``a``'s
+    interval, or more diverged scenarios."""
+    hi = comparison["success"]["ci"][1]
+    return (
+        (hi is not None and hi < 0)
+        or significantly_larger_late_error(comparison)
+        or comparison["b"]["n_diverged"] > comparison["a"]["n_diverged"]
+    )
 
 
 def _pct(x):

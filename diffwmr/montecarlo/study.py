@@ -40,8 +40,9 @@ from jax.sharding import PartitionSpec as P
 
 from diffwmr import mapped
 from diffwmr._memo import memoised
-from diffwmr.metrics import Criteria, RunningMetrics, ScenarioMetrics
+from diffwmr.metrics import METRICS, Criteria, RunningMetrics, ScenarioMetrics, column_dtype
 from diffwmr.montecarlo import resume
+from diffwmr.montecarlo.stats import failure_indices, paired_comparison, summarize
 from diffwmr.scenarios import (
     ScenarioSpec,
     draw,
@@ -51,9 +52,6 @@ from diffwmr.scenarios import (
     spreads,
 )
 from diffwmr.validation import check_disk, check_memory, check_option_int, gains_from
-
-METRICS = tuple(f for f in ScenarioMetrics._fields if f not in ("success", "diverged"))
-"""The continuous per-scenario metrics that summaries describe."""
 
 
 class Result(NamedTuple):
@@ -85,15 +83,11 @@ class Result(NamedTuple):
     @property
     def failures(self):
         """Indices of every failed scenario (diverged ones included), ascending."""
-        from diffwmr.montecarlo.stats import failure_indices
-
         return failure_indices(self.success)[0]
 
     def summary(self, confidence=0.95, alpha=0.95):
         """Statistics of the study as a JSON-ready dict (see
         :func:`diffwmr.montecarlo.stats.summarize`)."""
-        from diffwmr.montecarlo.stats import summarize
-
         return summarize(self, confidence, alpha)
 
 
@@ -257,9 +251,7 @@ class Study:
     def _columns(self):
         """``{field: (n,) array}`` to fill: in memory (NaN, or False), or anonymous files in
         the store (created if missing; refused when its disk is too full)."""
-        dtypes = {
-            f: bool if f in ("success", "diverged") else np.float64 for f in ScenarioMetrics._fields
-        }
+        dtypes = {f: column_dtype(f) for f in ScenarioMetrics._fields}
         if self.store is not None:
             Path(self.store).mkdir(parents=True, exist_ok=True)
             check_disk(f"a study of {self.n} scenarios", self.n * BYTES_PER_SCENARIO, self.store)
@@ -343,8 +335,6 @@ def compare(
     Returns:
         ``(result_a, result_b, paired_comparison(result_a, result_b))``.
     """
-    from diffwmr.montecarlo.stats import paired_comparison
-
     study = Study(setup, spec, n, seed, criteria, chunk_size, devices, store)
     a, b = study(gains_a, progress), study(gains_b, progress)
     return a, b, paired_comparison(a, b, confidence)
