@@ -34,13 +34,15 @@ class Leaf(NamedTuple):
 
     Attributes:
         kind: ``"int"``, ``"float"``, ``"str"``, ``"vector"`` (a list of
-            numbers), ``"table"`` (checked downstream), ``"number_or_table"``.
+            numbers), ``"table"`` (checked downstream), ``"number_or_table"``,
+            ``"number_or_text"``, ``"texts"`` (a list of names).
         default: the value when the key is absent (``None``: absent).
         allowed: the error text of what it allows, e.g. ``"an integer in [1, 10000000]"``.
         test: a predicate on a value of the right kind (``None``: any).
-        choices: for a ``"str"``: the values allowed; for a ``"vector"`` or a ``"float"``:
-            ``("inf",)`` when infinite entries are allowed.
-        length: for a ``"vector"``: the number of entries.
+        choices: for a ``"str"``, ``"texts"`` or ``"number_or_text"``: the strings allowed;
+            for a ``"vector"`` or a ``"float"``: ``("inf",)`` when infinite entries are allowed.
+        length: for a ``"vector"``: the number of entries; for a ``"number_or_text"``: the
+            number's ``(low, high)``.
     """
 
     kind: str
@@ -48,7 +50,7 @@ class Leaf(NamedTuple):
     allowed: str = ""
     test: Callable | None = None
     choices: tuple = ()
-    length: int | None = None
+    length: Any = None
 
 
 def is_number(x):
@@ -114,6 +116,18 @@ def vector(
     return Leaf(
         "vector", default, allowed, test, choices=("inf",) if infinite_ok else (), length=length
     )
+
+
+def number_or_text(default, low, high, choices, unit=""):
+    """A number in ``[low, high]`` or one of the strings ``choices``."""
+    allowed = f"a number in [{low}, {high}]" + (f" ({unit})" if unit else "")
+    allowed += " or one of " + ", ".join(repr(c) for c in choices)
+    return Leaf("number_or_text", default, allowed, None, tuple(choices), (low, high))
+
+
+def texts(default, choices):
+    """A list of distinct strings, each one of ``choices``."""
+    return Leaf("texts", default, f"a list of distinct names among {list(choices)}", None, choices)
 
 
 def table(default=None):
@@ -185,8 +199,10 @@ def check_leaf(name, spec, value):
         if isinstance(value, bool) or not isinstance(value, int):
             wrong = "an integer"
     elif kind == "float":
-        infinite_ok = spec.choices == ("inf",) and value == math.inf
-        if not is_number(value) or not (math.isfinite(value) or infinite_ok):
+        infinite_ok = spec.choices == ("inf",) and is_number(value) and value == math.inf
+        if infinite_ok:
+            return None  # inf: "no limit", stored as absent (null in JSON, as it round-trips)
+        if not is_number(value) or not math.isfinite(value):
             wrong = "a number (finite)"
         else:
             value = float(value)
@@ -208,6 +224,19 @@ def check_leaf(name, spec, value):
     elif kind == "table":
         if not isinstance(value, dict):
             wrong = "a table"
+    elif kind == "number_or_text":
+        low, high = spec.length
+        if isinstance(value, str):
+            if value not in spec.choices:
+                wrong = spec.allowed
+        elif not (is_number(value) and low <= value <= high):
+            wrong = spec.allowed
+        else:
+            value = float(value)
+    elif kind == "texts":
+        ok = isinstance(value, list) and len(set(map(str, value))) == len(value) > 0
+        if not ok or not all(isinstance(v, str) and v in spec.choices for v in value):
+            wrong = spec.allowed
     elif kind == "number_or_table":
         if not ((is_number(value) and math.isfinite(value)) or isinstance(value, dict)):
             wrong = "a number or a table"
@@ -386,7 +415,9 @@ def criteria(table_):
     """The :class:`~diffwmr.metrics.Criteria` of a resolved ``[criteria]`` table."""
     from diffwmr.metrics import Criteria
 
-    return Criteria(**{k: v for k, v in table_.items() if v is not None})
+    # a null heading tolerance (inf in TOML) is "not judged"; the others default when absent
+    given = {k: v for k, v in table_.items() if v is not None or k == "heading_tolerance"}
+    return Criteria(**given)
 
 
 def scenarios_file(path):

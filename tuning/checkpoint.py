@@ -21,7 +21,7 @@ import numpy as np
 
 from diffwmr.files import write_atomic
 
-FORMAT = 2  # the checkpoint format version (2: history as records, lexicographic scores)
+FORMAT = 3  # the checkpoint format version (3: goal scores and validated candidates)
 PHASES = ("pso", "gradient", "done")
 RESULTS = (None, "box", "theta")
 MAX_BYTES = 256 * 2**20  # the largest uncompressed checkpoint read
@@ -97,12 +97,24 @@ def _check_meta(path, meta):
             isinstance(record, dict)
             and record.get("phase") in PHASES[:2]
             and record.get("iteration") == i + 1
-            and _finite(record.get("cost"))
-            and isinstance(record.get("diverged"), int)
-            and (record.get("validation") is None or _finite(record["validation"].get("cost")))
+            and _finite(record.get("loss"))
+            and _validated(record.get("validation"), record.get("candidate"))
         )
         if not ok:
             raise _corrupt(path, f"history record {i} is malformed")
+
+
+def _validated(validation, candidate):
+    """A record's validation and candidate: both absent, or a finite score and a list of
+    finite numbers."""
+    if validation is None:
+        return candidate is None
+    return (
+        isinstance(validation, dict)
+        and _finite(validation.get("score"))
+        and isinstance(candidate, list)
+        and all(_finite(x) for x in candidate)
+    )
 
 
 def _finite(x):

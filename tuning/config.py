@@ -37,7 +37,7 @@ import jax.numpy as jnp
 
 from diffwmr import config as cfg
 
-from . import gradient, objectives, parametrize, pso
+from . import goals, gradient, objectives, parametrize, pso
 
 METHODS = ("pso", "gradient", "hybrid")
 
@@ -57,12 +57,27 @@ def _objective_schema():
     schema["ise_position"] = cfg.number(0.1, 0)
     schema["ise_heading"] = cfg.number(0.001, 0)
     schema["late_error"] = cfg.number(10.0, 0)
-    schema["settle_time"] = cfg.number(cfg.STANDARD_CRITERIA["settle_time"], 0, unit="s")
+    # from when late_error counts, and when a scenario diverged: the criteria's unless given
+    schema["settle_time"] = cfg.number(None, 0, unit="s; default: criteria.settle_time")
     schema["u_max"] = cfg.vector(2, low=0, strict=True)
     schema["aggregate"] = cfg.text("cvar", objectives.AGGREGATES)
     schema["alpha"] = cfg.number(0.9)  # in [0, 1): checked with the objective
-    schema["bound"] = cfg.number(cfg.STANDARD_CRITERIA["bound"], 0, strict=True, unit="m")
+    schema["bound"] = cfg.number(None, 0, strict=True, unit="m; default: criteria.bound")
     return schema
+
+
+def _goals_schema():
+    defaults = goals.Goals()
+    limit = lambda unit: cfg.number(None, 0, strict=True, unit=unit + "; absent: no goal")
+    return {
+        "success": cfg.number_or_text("book", 0.0, 1.0, ("book", "none")),
+        "diverged": cfg.number_or_text(0.0, 0.0, 1.0, ("none",)),
+        "late_p95": limit("m"),
+        "saturation_time": limit("s"),
+        "effort": limit("m²/s + rad²/s"),
+        "soft": cfg.texts(list(defaults.soft), goals.SOFT),
+        "alpha": cfg.number(defaults.alpha, 0.0, 1.0),
+    }
 
 
 def _count(default, limit, low=1):
@@ -85,6 +100,7 @@ SCHEMA = {
         **cfg.SCENARIOS,
     },
     "criteria": cfg.CRITERIA,
+    "goals": _goals_schema(),
     "objective": _objective_schema(),
     "validation": {"n_scenarios": _count(1000, LIMITS["scenarios"], low=0)},
     "tuner": {

@@ -80,11 +80,12 @@ class GradientTuner(NamedTuple):
     result: Callable
 
 
-def gradient_tuner(loss, settings=None, validation_loss=None, opt=None):
+def gradient_tuner(loss, settings=None, validation_loss=None, opt=None, stepwise=False):
     """Build a :class:`GradientTuner` for ``loss(theta) -> scalar`` (and its validation).
 
     Args:
-        loss: the training loss of ``theta`` (d,); differentiable, finite gradients.
+        loss: the training loss of ``theta`` (d,); differentiable, finite gradients; with
+            ``stepwise``, ``loss(theta, step)`` (e.g. a surrogate annealed over the steps).
         settings: :class:`GradientSettings` (default: its defaults).
         validation_loss: ``theta -> scalar`` for early stopping and selection, or ``None``.
         opt: an ``optax.GradientTransformation``; default :func:`optimizer`.
@@ -92,6 +93,8 @@ def gradient_tuner(loss, settings=None, validation_loss=None, opt=None):
     settings = GradientSettings() if settings is None else settings
     _check(settings)
     opt = optimizer(settings) if opt is None else opt
+    if not stepwise:
+        loss = (lambda f: lambda theta, step: f(theta))(loss)
     value_and_grad = jax.value_and_grad(loss)
     validation = validation_loss
 
@@ -107,7 +110,7 @@ def gradient_tuner(loss, settings=None, validation_loss=None, opt=None):
         return validate(state) if validation is not None else state
 
     def step(state, _):
-        value, grad = value_and_grad(state.theta)
+        value, grad = value_and_grad(state.theta, state.step)
         better = value < state.best_loss
         updates, opt_state = opt.update(grad, state.opt_state, state.theta)
         state = state._replace(
@@ -141,7 +144,7 @@ def gradient_tuner(loss, settings=None, validation_loss=None, opt=None):
     @jax.jit
     def _final(state):
         # the loss at the final theta has not been evaluated yet
-        value = loss(state.theta)
+        value = loss(state.theta, state.step)
         better = value < state.best_loss
         return (
             jnp.where(better, state.theta, state.best_theta),

@@ -15,7 +15,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import gradient, objectives, pso
+from . import goals, gradient, pso
 
 
 class Progress(NamedTuple):
@@ -35,8 +35,9 @@ class Phase(NamedTuple):
         done: ``state -> int``, the iterations done.
         finished: ``state -> bool``.
         launch: ``(state, n) -> pending``: dispatch ``n`` iterations (asynchronously).
-        collect: ``pending -> (state, [(cost score, validation score or None)])``: wait for
-            them.
+        collect: ``pending -> (state, [(loss, validation score or None, candidate or
+            None)])``: wait for them; a validated iterate's candidate is its point (the
+            swarm's box coordinates, the gradient's ``theta``), a list of floats.
         trees: ``state -> {label: pytree}``, what a checkpoint saves.
     """
 
@@ -51,17 +52,21 @@ class Phase(NamedTuple):
 
 
 def records(phase, offset, scores):
-    """History records of a chunk: ``offset`` iterations came before it in the run."""
+    """History records of a chunk: ``offset`` iterations came before it in the run. Each is
+    ``{phase, iteration, loss, validation, candidate}``: the phase's loss (the swarm's exact
+    goal score of its best, the gradient's surrogate), and for a validated iterate its
+    :func:`tuning.goals.decode` d validation score and its point (else ``None``)."""
     out = []
-    for i, (value, validation) in enumerate(scores):
-        n_div, cost = objectives.decode(value)
-        record = {"phase": phase, "iteration": offset + i + 1, "cost": cost, "diverged": n_div}
-        if validation is None:
-            record["validation"] = None
-        else:
-            v_div, v_cost = objectives.decode(validation)
-            record["validation"] = {"cost": v_cost, "diverged": v_div}
-        out.append(record)
+    for i, (value, validation, candidate) in enumerate(scores):
+        out.append(
+            {
+                "phase": phase,
+                "iteration": offset + i + 1,
+                "loss": float(value),
+                "validation": None if validation is None else goals.decode(validation),
+                "candidate": candidate,
+            }
+        )
     return out
 
 
@@ -99,7 +104,7 @@ def run_phase(phase, progress, save, every, bar=None, callback=None):
             progress = Progress(state, progress.history + new)  # one value, replaced whole
             done = phase.done(state)
             if bar is not None:
-                bar.update(n, phase.name, new[-1]["cost"])
+                bar.update(n, phase.name, new[-1]["loss"])
             if _due(done, saved, phase.total, every) or phase.finished(state):
                 save(progress)
                 saved = done
@@ -137,7 +142,10 @@ def swarm_phase(problem, cfg, key):
     def collect(pending):
         state, best, validation = pending
         best = np.asarray(best).tolist()
-        return state, [(v, None) for v in best[:-1]] + [(best[-1], float(validation))]
+        point = np.asarray(state.global_position, float).tolist()
+        return state, [(v, None, None) for v in best[:-1]] + [
+            (best[-1], float(validation), point)
+        ]
 
     phase = Phase(
         name="pso",
@@ -158,9 +166,10 @@ def gradient_phase(problem, cfg):
     param = problem.param
     settings = gradient.GradientSettings(**cfg)
     tuner = gradient.gradient_tuner(
-        lambda th: problem.train(param.gains(th)),
+        lambda th, step: problem.surrogate(param.gains(th), step),
         settings,
         lambda th: problem.validation(param.gains(th)),
+        stepwise=True,
     )
 
     def launch(state, n):
@@ -171,7 +180,8 @@ def gradient_phase(problem, cfg):
         state, losses = pending
         losses = np.asarray(losses).tolist()
         validation = float(state.val_last)
-        return state, [(v, None) for v in losses[:-1]] + [(losses[-1], validation)]
+        point = np.asarray(state.theta, float).tolist()
+        return state, [(v, None, None) for v in losses[:-1]] + [(losses[-1], validation, point)]
 
     phase = Phase(
         name="gradient",

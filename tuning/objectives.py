@@ -140,48 +140,75 @@ def scenario_cost(setup, objective, gradient="auto"):
     """``cost(gains, scenario) -> (cost, diverged)``: the cost of ``setup`` in one scenario
     and whether it diverged. A diverged scenario's cost is 0 with an exactly zero gradient
     (it counts through ``diverged``, see :func:`score`); the gradient of a regular one is the
-    plain gradient (non-finite entries set to 0).
-
-    ``gradient`` picks how that gradient is computed when the cost is reverse-differentiated
-    (``jax.grad``): ``"forward"`` pushes one tangent per gain element through the rollout's
-    scan alongside the value (no per-step residuals stored: memory flat in the horizon, and
-    ≈ 3× cheaper than reverse mode for 2 gains on the CPU), ``"reverse"`` runs the scan's
-    adjoint; ``"auto"`` is forward mode for at most :data:`FORWARD_MODE_MAX_GAINS` gain
-    elements, all floating point, and reverse mode otherwise.
+    plain gradient (non-finite entries set to 0). ``gradient``: see :func:`scenario_values`.
     """
     check_objective(objective)
+    values = scenario_values(
+        setup,
+        cost_accumulator(objective),
+        lambda totals: (lambda c, d: (c[None], d))(*terms(objective, totals)),
+        gradient,
+    )
+
+    def cost(gains, scenario):
+        value, diverged = values(gains, scenario)
+        return value[0], diverged
+
+    return cost
+
+
+def scenario_values(setup, accumulate, values_of, gradient="auto"):
+    """``values(gains, scenario) -> ((m,) values, diverged)``: ``values_of(totals)`` of the
+    run of ``setup`` in one scenario (``totals`` accumulated by ``accumulate`` in the scan;
+    a scenario may follow a perturbed reference, its errors measured against it). The
+    values of a diverged scenario are 0 with an exactly zero gradient; the gradient of a
+    regular one is the plain gradient, non-finite entries set to 0 (the one home of that
+    rule, which every tuning objective and goal uses).
+
+    ``gradient`` picks how the gradient is computed when the values are
+    reverse-differentiated (``jax.grad``): ``"forward"`` pushes one tangent per gain element
+    through the rollout's scan alongside the value (no per-step residuals stored: memory
+    flat in the horizon, and ≈ 3× cheaper than reverse mode for 2 gains on the CPU),
+    ``"reverse"`` runs the scan's adjoint; ``"auto"`` is forward mode for at most
+    :data:`FORWARD_MODE_MAX_GAINS` gain elements, all floating point, and reverse mode
+    otherwise.
+    """
     if gradient not in GRADIENT_MODES:
         raise ValueError(f"gradient must be one of {GRADIENT_MODES}, got {gradient!r}")
-    accumulate = cost_accumulator(objective)
 
     def raw(gains, scenario):
-        # a scenario may follow a perturbed reference; its errors are measured against it
         totals = scenarios.simulate_scenario(setup, gains, scenario, accumulate=accumulate).value
-        return terms(objective, totals)
+        values, diverged = values_of(totals)
+        return values, diverged | ~jnp.all(jnp.isfinite(values))
 
     @jax.custom_vjp
-    def cost(gains, scenario):
+    def values(gains, scenario):
         value, diverged = raw(gains, scenario)
         return jnp.where(diverged, 0.0, value), diverged
 
     def fwd(gains, scenario):
+        # the residual: the Jacobian (forward mode) or the vjp function (reverse mode)
         if _forward_mode(gradient, gains):
-            (value, diverged), grads = _value_and_grad_forward(raw, gains, scenario)
+            (value, diverged), jacobian = _value_and_jacobian_forward(raw, gains, scenario)
         else:
-            (value, diverged), grads = jax.value_and_grad(raw, has_aux=True)(gains, scenario)
+            value, jacobian, diverged = jax.vjp(raw, gains, scenario, has_aux=True)
+        return (jnp.where(diverged, 0.0, value), diverged), (jacobian, diverged, scenario)
+
+    def bwd(residual, cts):
+        jacobian, diverged, scenario = residual
+        ct = cts[0]
+        if callable(jacobian):  # jax.vjp's function (a pytree of its residuals)
+            grads = jacobian(ct)[0]
+        else:
+            grads = jax.tree_util.tree_map(lambda j: jnp.tensordot(ct, j, axes=1), jacobian)
         # select, not multiply: a NaN or inf gradient of a divergent run becomes exactly 0
         grads = jax.tree_util.tree_map(
             lambda g: jnp.where(diverged | ~jnp.isfinite(g), 0.0, g), grads
         )
-        return (jnp.where(diverged, 0.0, value), diverged), (grads, scenario)
+        return grads, _zero_cotangent(scenario)
 
-    def bwd(residual, cts):
-        grads, scenario = residual
-        ct = cts[0]
-        return jax.tree_util.tree_map(lambda g: ct * g, grads), _zero_cotangent(scenario)
-
-    cost.defvjp(fwd, bwd)
-    return cost
+    values.defvjp(fwd, bwd)
+    return values
 
 
 def _forward_mode(gradient, gains):
@@ -194,18 +221,18 @@ def _forward_mode(gradient, gains):
     return inexact and 0 < size <= FORWARD_MODE_MAX_GAINS
 
 
-def _value_and_grad_forward(raw, gains, scenario):
-    """``((value, diverged), ∂value/∂gains)`` of ``raw(gains, scenario)`` by forward mode:
-    the rollout runs once, with one tangent per gain element (the unit vectors) vmapped
-    alongside it."""
+def _value_and_jacobian_forward(raw, gains, scenario):
+    """``((values (m,), diverged), ∂values/∂gains)`` of ``raw(gains, scenario)`` by forward
+    mode: the rollout runs once, with one tangent per gain element (the unit vectors)
+    vmapped alongside it; each gain leaf's Jacobian has the values' axis first."""
     flat, unravel = ravel_pytree(gains)
 
     def push(tangent):
         return jax.jvp(lambda x: raw(unravel(x), scenario), (flat,), (tangent,), has_aux=True)
 
     units = jnp.eye(flat.size, dtype=flat.dtype)
-    value, slopes, diverged = jax.vmap(push, out_axes=(None, 0, None))(units)
-    return (value, diverged), unravel(slopes)
+    value, slopes, diverged = jax.vmap(push, out_axes=(None, 1, None))(units)
+    return (value, diverged), jax.vmap(unravel)(slopes)
 
 
 def _zero_cotangent(tree):

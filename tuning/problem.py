@@ -13,9 +13,10 @@ import numpy as np
 from diffwmr import book, identified, scenarios
 from diffwmr import config as cfg
 from diffwmr._memo import memoised
+from diffwmr.montecarlo.study import criteria_for
 from diffwmr.validation import check_memory
 
-from . import objectives, parametrize
+from . import goals, objectives, parametrize
 from .config import config_hash
 
 # Rough bytes per scenario of a batched rollout's working set (carry, noise keys, totals),
@@ -25,26 +26,33 @@ BYTES_PER_ROLLOUT = 2048
 
 class Settings(NamedTuple):
     """A config turned into typed settings: the nominal ``setup`` (with the law's book gains
-    in one float dtype), the free-gain ``param``, the ``objective``, the scenario ``spec``
-    and the validation study's ``criteria``."""
+    in one float dtype), the free-gain ``param``, the ``objective`` (its settle time and
+    bound the criteria's), the scenario ``spec``, the ``criteria`` (with the actuator's
+    saturation levels) and the ``goals``."""
 
     setup: Any
     param: Any
     objective: Any
     spec: Any
     criteria: Any
+    goals: Any
 
 
 class Problem(NamedTuple):
-    """A built config: its :class:`Settings`, the scenario ``sets``, the two batched score
-    functions and the jitted ``costs(gains, batch) -> (costs, diverged)`` of every
-    scenario."""
+    """A built config: its :class:`Settings`, the scenario ``sets``, the exact goal scores
+    ``train(gains)`` and ``validation(gains)`` (:func:`tuning.goals.score`), the gradient
+    phase's ``surrogate(gains, step)``, the jitted ``costs(gains, batch) -> (costs,
+    diverged)`` of the objective in every scenario, and ``values(gains, batch) -> {goal:
+    raw value}`` (exact)."""
 
     settings: Settings
     sets: Any
     train: Any
     validation: Any
     costs: Any
+    surrogate: Any = None
+    values: Any = None
+    quantities: Any = None
 
     setup = property(lambda self: self.settings.setup)
     param = property(lambda self: self.settings.param)
@@ -75,14 +83,16 @@ def prepare(config):
         param = parametrize.poles(type(setup.gains), config["pole_design"], config["gains"])
     else:
         param = _free_gains(config["gains"], setup.controller, setup.gains)
-    objective = objectives.Objective(**config["objective"])
-    objectives.check_objective(objective)
     if config["tuner"]["method"] != "gradient":
         param.box_bounds  # noqa: B018 - the swarm needs finite bounds: refuse others now
     spec = cfg.scenario_spec(config["scenarios"], setup)
     scenarios.check(spec, setup)
-    criteria = cfg.criteria(config["criteria"])
+    criteria = criteria_for(cfg.criteria(config["criteria"]), spec, setup)
     criteria.check(setup.steps * setup.dt)
+    objective = objectives.Objective(**_judged_as_criteria(config["objective"], criteria))
+    objectives.check_objective(objective)
+    goal_set = _goals(config["goals"])
+    goals.check(goal_set, criteria.u_max)
     counts = config["scenarios"]
     particles = (
         config["tuner"]["pso"]["particles"] if config["tuner"]["method"] != "gradient" else 1
@@ -91,21 +101,85 @@ def prepare(config):
         f"tuning over {counts['n_train']} scenarios with {particles} particles at once",
         BYTES_PER_ROLLOUT * (particles * counts["n_train"] + counts["n_validation"]),
     )
-    return Settings(setup, param, objective, spec, criteria)
+    return Settings(setup, param, objective, spec, criteria, goal_set)
 
 
-def build(config):
-    """The :class:`Problem` of a resolved config (checked by :func:`prepare` first)."""
-    settings = prepare(config)
-    setup, objective = settings.setup, settings.objective
+def _judged_as_criteria(table, criteria):
+    """The ``[objective]`` table with its settle time and bound the criteria's: one may be
+    given only if it equals the criteria's (the objective must weigh what success judges)."""
+    table = dict(table)
+    for key in ("settle_time", "bound"):
+        own = getattr(criteria, key)
+        if table[key] is not None and table[key] != own:
+            raise ValueError(
+                f"config key objective.{key} = {table[key]!r} differs from criteria.{key} = "
+                f"{own!r}: the objective must judge what the criteria judge; set criteria.{key}"
+            )
+        table[key] = own
+    return table
+
+
+def _goals(table):
+    """The :class:`tuning.goals.Goals` of a resolved ``[goals]`` table."""
+    given = dict(table)
+    for key in ("success", "diverged"):
+        if given[key] == "none":
+            given[key] = None
+    given = {k: v for k, v in given.items() if v is not None or k in ("success", "diverged")}
+    given["soft"] = tuple(given["soft"])
+    return goals.Goals(**given)
+
+
+def build(config, settings=None):
+    """The :class:`Problem` of a resolved config (its :func:`prepare` d ``settings``, or
+    checked by :func:`prepare` here)."""
+    settings = prepare(config) if settings is None else settings
+    setup, objective, criteria, goal_set = (
+        settings.setup,
+        settings.objective,
+        settings.criteria,
+        settings.goals,
+    )
     counts = config["scenarios"]
     sets = objectives.split(
         settings.spec, setup, config["seed"], counts["n_train"], counts["n_validation"]
     )
-    train = objectives.objective_fn(setup, objective, sets.train)
-    validation = objectives.objective_fn(setup, objective, sets.validation)
+    q = goals.quantities(setup, objective, criteria, criteria.u_max)
+    sharding = scenarios.scenario_sharding()
+    batches = {
+        name: scenarios.shard(batch, sharding)
+        for name, batch in (("train", sets.train), ("validation", sets.validation))
+    }
+
+    def raw(gains, batch, temperature=None):
+        values, diverged = q(gains, batch)
+        return goals.raw_values(goal_set, objective, criteria, values, diverged, temperature)
+
+    values = jax.jit(raw)
+    book = {name: values(setup.gains, batch) for name, batch in batches.items()}
+
+    def exact(name):
+        n = counts[f"n_{name}"]
+        return lambda gains: goals.score(
+            *goals.normalised(goal_set, raw(gains, batches[name]), book[name], n)
+        )
+
+    steps = max(config["tuner"]["gradient"]["steps"], 1)
+    # the surrogate's scales: the book's smooth tail values (they do not depend on τ), its
+    # exact success rate (the threshold, and the failure goal's scale)
+    reference = values(setup.gains, batches["train"], criteria.tolerance)
+    reference |= {k: book["train"][k] for k in ("success", "failure")}
+
+    def surrogate(gains, step):
+        tau = goals.temperature(criteria.tolerance, step, steps)
+        smooth = raw(gains, batches["train"], tau)
+        hard, soft = goals.normalised(goal_set, smooth, reference, counts["n_train"])
+        return goals.surrogate_loss(hard, soft)
+
     costs = jax.jit(objectives.batch_costs(setup, objective))
-    return Problem(settings, sets, train, validation, costs)
+    return Problem(
+        settings, sets, exact("train"), exact("validation"), costs, surrogate, values, jax.jit(q)
+    )
 
 
 def cached_problem(config):

@@ -4,18 +4,24 @@ of book vs tuned gains, and the figures ``convergence.png`` and ``trajectories.p
 ``result.json``::
 
     controller, example, method, free      the law, its set-up, the tuner, the free gains
-    selected                               "tuned", or "book" when the tuned gains scored no
-                                            better on the validation scenarios
+    selected, selection                    "tuned", or "book" (and why: no candidate met the
+                                            goals better on validation, a hard goal unmet on
+                                            the paired study, or a significant regression)
+    goals                                  per goal: {goal, kind, threshold, book, tuned,
+                                            book_ci, tuned_ci, book_normalised,
+                                            tuned_normalised, met}, on the paired study's
+                                            scenarios
+    candidate_gains                        the rejected candidate's gains (when "book")
     gains, book_gains                      {free gain: value}, the result and the book's
     all_gains                              every field of the tuned gains
     train, validation                      {"book" | "tuned": {n_scenarios, n_diverged,
                                             mean, cvar, worst}} of the scenario costs
     study                                  the paired Monte Carlo study on held-out scenarios:
                                             {n_scenarios, seed, criteria, book, tuned
-                                            (each {success_rate, success_ci, p95_max_error,
-                                            p95_max_error_ci, n_diverged}), success_difference
-                                            {mean, ci}, warnings}
-    history                                [{phase, iteration, cost, diverged, validation}]
+                                            (each montecarlo.headline: success, late-error
+                                            percentiles, ...), success_difference {mean, ci,
+                                            significance}, warnings}
+    history                                [{phase, iteration, loss, validation, candidate}]
     wall_time_s, config
 """
 
@@ -26,8 +32,9 @@ import numpy as np
 
 from diffwmr import montecarlo, scenarios
 from diffwmr.files import save_figure
+from diffwmr.montecarlo.stats import quantile_ci, wilson
 
-from . import objectives
+from . import goals, objectives
 
 
 def validation_study(config, problem, tuned, progress=False):
@@ -87,18 +94,122 @@ def report(config, problem, design, history, wall, comparison):
             "success_difference": {
                 "mean": comparison["success"]["mean"],
                 "ci": comparison["success"]["ci"],
+                "significance": montecarlo.significance(comparison["success"]["ci"]),
             },
             "warnings": montecarlo.regressions(comparison, "the book gains", "the tuned gains"),
         }
     return result
 
 
+def goal_table(config, problem, tuned, comparison):
+    """The goals of the run judged on the paired study's scenarios (the validation set when
+    there is no study): :func:`tuning.goals.table` rows with each value's 95 % interval
+    (Wilson for rates, order statistics for the percentile, normal for means). A
+    book-relative success goal is unmet only when the paired difference is significantly
+    below 0."""
+    settings = problem.settings
+    n = config["validation"]["n_scenarios"]
+    if comparison is None:
+        batch, n = problem.sets.validation, config["scenarios"]["n_validation"]
+    else:
+        batch = scenarios.sample(settings.spec, settings.setup, config["seed"], n)
+    per = {
+        who: [np.asarray(x) for x in problem.quantities(gains, batch)]
+        for who, gains in (("book", settings.setup.gains), ("tuned", tuned))
+    }
+    values = {
+        who: goals.raw_values(
+            settings.goals, settings.objective, settings.criteria, q, d
+        )
+        for who, (q, d) in per.items()
+    }
+    rows = goals.table(settings.goals, values["book"], values["tuned"], n)
+    for row in rows:
+        for who, (q, d) in per.items():
+            row[f"{who}_ci"] = _interval(row["goal"], q, d, settings.criteria, n)
+        relative = row["goal"] == "success" and settings.goals.success == "book"
+        if relative and row["kind"] == "hard" and comparison is not None:
+            lower = comparison["success"]["ci"][1]
+            row["met"] = not (lower is not None and lower < 0)  # not significantly lower
+    return rows
+
+
+def _interval(goal, q, diverged, criteria, n):
+    """A goal value's 95 % interval over ``n`` scenarios (``None`` where it has none)."""
+    column = lambda name: q[:, goals.QUANTITIES.index(name)]
+    if goal == "success":
+        late = column("late_error") <= criteria.tolerance
+        if criteria.judges_heading:
+            late &= column("late_heading") <= criteria.heading_tolerance
+        return list(wilson(int(np.sum(late & ~diverged)), n))
+    if goal == "diverged":
+        return list(wilson(int(np.sum(diverged)), n))
+    if goal == "late_p95":
+        _, lo, hi = quantile_ci(np.where(diverged, np.inf, column("late_error")), 0.95)
+        return [lo, hi]
+    if goal in ("ise", "effort", "smoothness", "saturation_time"):
+        x = np.where(diverged, 0.0, column(goal))
+        half = 1.96 * np.std(x, ddof=1) / np.sqrt(n) if n > 1 else np.inf
+        return [float(np.mean(x) - half), float(np.mean(x) + half)]
+    return None
+
+
+def rejections(comparison, rows):
+    """Why tuned gains must not be returned (empty: they may): a hard goal unmet on the
+    paired study, or a significant regression in success, late error or divergence."""
+    out = [
+        f"hard goal {r['goal']} not met on the paired study: tuned {_fmt(r['tuned'], 4)} "
+        f"against the threshold {_fmt(r['threshold'], 4)}"
+        for r in rows
+        if r["kind"] == "hard" and not r["met"]
+    ]
+    if comparison is not None and montecarlo.significant_regression(comparison):
+        out += montecarlo.regressions(comparison, "the book gains", "the tuned gains")
+    return out
+
+
+def format_goals(result):
+    """A plain-text table of the goals: kind, threshold, book and tuned values, met."""
+    rows = [("goal", "kind", "threshold", "book", "tuned", "met")]
+    for r in result.get("goals") or []:
+        rows.append(
+            (
+                r["goal"],
+                r["kind"],
+                "–" if r["threshold"] is None else _fmt(r["threshold"], 4),
+                _with_ci(r["book"], r.get("book_ci")),
+                _with_ci(r["tuned"], r.get("tuned_ci")),
+                ("yes" if r["met"] else "NO")
+                + ("" if r["kind"] == "hard" else f" ({_fmt(r['tuned_normalised'], 3)} of book)"),
+            )
+        )
+    return _columns(rows)
+
+
+def _with_ci(value, ci):
+    if ci is None:
+        return _fmt(value, 4)
+    return f"{_fmt(value, 4)} [{_fmt(ci[0], 4)}, {_fmt(ci[1], 4)}]"
+
+
+def _columns(rows):
+    widths = [max(len(r[k]) for r in rows) for k in range(len(rows[0]))]
+    lines = [
+        "  ".join(c.rjust(w) if k else c.ljust(w) for k, (c, w) in enumerate(zip(r, widths)))
+        for r in rows
+    ]
+    lines.insert(1, "  ".join("-" * w for w in widths))
+    return "\n".join(lines)
+
+
 def format_table(result):
     """A plain-text table: book vs tuned gains, costs, divergence and the validation study."""
     aggregate = result["config"]["objective"]["aggregate"]
-    rows = [("", "book", "tuned")]
+    rejected = "candidate_gains" in result  # the columns then show the rejected candidate
+    rows = [("", "book", "candidate (rejected)" if rejected else "tuned")]
+    shown = result["candidate_gains"] if rejected else result["gains"]
     for name in result["free"]:
-        rows.append((name, _fmt(result["book_gains"][name]), _fmt(result["gains"][name])))
+        rows.append((name, _fmt(result["book_gains"][name]), _fmt(shown[name])))
     for part in ("train", "validation"):
         book, tuned = result[part]["book"], result[part]["tuned"]
         rows.append((f"{part} cost ({aggregate})", _fmt(book[aggregate]), _fmt(tuned[aggregate])))
@@ -118,20 +229,34 @@ def format_table(result):
                 *(montecarlo.format_success(study[w]) for w in ("book", "tuned")),
             )
         )
-        rows.append(("study p95 largest error [m]", *(_p95(study[w]) for w in ("book", "tuned"))))
-        rows.append(("study diverged", *(str(study[w]["n_diverged"]) for w in ("book", "tuned"))))
-    widths = [max(len(r[k]) for r in rows) for k in range(3)]
-    lines = [
-        "  ".join(c.rjust(w) if k else c.ljust(w) for k, (c, w) in enumerate(zip(r, widths)))
-        for r in rows
-    ]
-    lines.insert(1, "  ".join("-" * w for w in widths))
-    return "\n".join(lines)
+        for label, key in (("p95", "p95_late_error"), ("p99", "p99_late_error")):
+            rows.append(
+                (
+                    f"study {label} late error [m]",
+                    *(_with_ci(study[w][key], study[w][f"{key}_ci"]) for w in ("book", "tuned")),
+                )
+            )
+        for label, key in (("diverged", "n_diverged"), ("ending reversed", "n_reversed")):
+            rows.append((f"study {label}", *(str(study[w][key]) for w in ("book", "tuned"))))
+    text = _columns(rows)
+    if study is not None:
+        diff = study["success_difference"]
+        lo, hi = diff["ci"]
+        text += (
+            f"\npaired success difference (tuned − book): {_pct(diff['mean'])} "
+            f"[{_pct(lo)}, {_pct(hi)}], {diff['significance']}"
+        )
+    if result.get("goals"):
+        text += "\n\n" + format_goals(result)
+    selected = result.get("selected")
+    if selected is not None:
+        why = "; ".join(result.get("selection") or [])
+        text += f"\n\nselected: {selected}" + (f" ({why})" if why else "")
+    return text
 
 
-def _p95(h):
-    lo, hi = h["p95_max_error_ci"]
-    return f"{_fmt(h['p95_max_error'], 3)} [{_fmt(lo, 3)}, {_fmt(hi, 3)}]"
+def _pct(x):
+    return "?" if x is None else f"{x:+.2%}"
 
 
 def _fmt(value, digits=6):
@@ -143,53 +268,54 @@ def _fmt(value, digits=6):
 
 
 def plots(out, problem, tuned, result):
-    """``convergence.png`` (cost per iteration, validation points, the book gains' cost) and
+    """``convergence.png`` (the training loss per iteration; the validated candidates' largest
+    soft goal relative to the book's, the returned one starred; linear axes) and
     ``trajectories.png`` (book vs tuned on the book gains' three worst validation
     scenarios: paths and position error over time)."""
     from diffwmr.plot import _pyplot
 
     plt = _pyplot()
-    aggregate = result["config"]["objective"]["aggregate"]
     history = result["history"]
-    fig, ax = plt.subplots(figsize=(7.5, 4.2))
+    fig, (ax_loss, ax_val) = plt.subplots(1, 2, figsize=(12, 4.2))
     for phase, label, color in (
-        ("pso", "swarm: best (train)", "C1"),
-        ("gradient", "gradient: train", "C0"),
+        ("pso", "swarm: best's goal score (train)", "C1"),
+        ("gradient", "gradient: surrogate loss (train)", "C0"),
     ):
-        points = [(r["iteration"], r["cost"]) for r in history if r["phase"] == phase]
+        points = [(r["iteration"], r["loss"]) for r in history if r["phase"] == phase]
         if points:
-            ax.plot(*zip(*points), color=color, label=label)
+            ax_loss.plot(*zip(*points), color=color, label=label)
         checks = [
-            (r["iteration"], r["validation"]["cost"])
+            (r["iteration"], r["validation"]["max_soft"])
             for r in history
-            if r["phase"] == phase and r["validation"] is not None
+            if r["phase"] == phase and r["validation"] is not None and r["validation"]["feasible"]
         ]
         if checks:
-            ax.plot(
-                *zip(*checks),
-                "o",
-                ms=4,
-                color=color,
-                mfc="white",
-                label=f"{label.split(':')[0]}: validation",
-            )
-    ax.axhline(
-        result["train"]["book"][aggregate] or np.nan,
-        color="k",
-        ls="--",
-        lw=1,
-        label="book gains (train)",
+            ax_val.plot(*zip(*checks), "o-", ms=4, color=color, mfc="white", label=phase)
+        unmet = [
+            r["iteration"]
+            for r in history
+            if r["phase"] == phase and r["validation"] is not None and not r["validation"]["feasible"]
+        ]
+        if unmet:
+            ax_val.plot(unmet, [1.0] * len(unmet), "x", color=color, label=f"{phase}: hard goal unmet")
+    ax_val.axhline(1.0, color="k", ls="--", lw=1, label="book gains")
+    chosen = result.get("selected_iteration")
+    if chosen is not None:
+        record = history[chosen - 1]
+        ax_val.plot(
+            chosen, record["validation"]["max_soft"], "*", ms=14, color="C3", label="returned"
+        )
+    ax_loss.set(xlabel="iteration (generation, then gradient step)", ylabel="training loss")
+    ax_val.set(
+        xlabel="iteration",
+        ylabel="largest soft goal on validation (book = 1)",
+        title=f"selected: {result.get('selected')}",
     )
-    shown = [r["cost"] for r in history] + [result["train"]["book"][aggregate]]
-    positive = all(c is not None and c > 0 for c in shown)  # a log axis needs every cost > 0
-    ax.set(
-        xlabel="iteration (generation, then gradient step)",
-        ylabel=f"cost ({aggregate})",
-        yscale="log" if positive else "linear",
-    )
-    ax.set_title(f"Tuning {result['controller']} (example {result['example']})")
-    ax.grid(alpha=0.3, which="both")
-    ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0))
+    ax_loss.set_title(f"Tuning {result['controller']} (example {result['example']})")
+    for ax in (ax_loss, ax_val):
+        ax.ticklabel_format(axis="y", style="plain", useOffset=False)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
     fig.tight_layout()
     save_figure(fig, out / "convergence.png")
 

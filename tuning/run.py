@@ -25,7 +25,7 @@ from diffwmr.files import dumps, write_atomic, write_json
 from . import checkpoint, loop
 from .config import PRESETS, SCHEMA, config_hash, load_config, resolve
 from .problem import Problem, build, cached, cached_problem, prepare
-from .report import format_table, plots, report, validation_study
+from .report import format_table, goal_table, plots, rejections, report, validation_study
 
 PHASES = {"pso": ["pso"], "gradient": ["gradient"], "hybrid": ["pso", "gradient"]}
 
@@ -166,23 +166,70 @@ def tune(config, out, resume=False, progress=True, callback=None, figures=True):
     finally:
         bar.close()
     param = problem.param
-    to_design = param.design_from_box if meta["result"] == "box" else param.design
-    design = cached(digest, "design_" + meta["result"], lambda: jax.jit(to_design))(best)
-    # on the host, as the book's gains are: the tuners leave it committed to their device
-    # mesh, and every program below would compile again for the committed gains
-    design = jax.device_get(design)
-    # never worse than the book's gains on the held-out validation scenarios
-    score = cached(digest, "validation_score", lambda: jax.jit(problem.validation))
-    selected = "tuned"
-    if float(score(param.gains_of(param.template))) <= float(score(param.gains_of(design))):
-        design, selected = param.template, "book"
+    design, selected, reasons, chosen = select(
+        digest, problem, meta["history"], best, meta["result"]
+    )
     tuned = param.gains_of(design)
     comparison = validation_study(config, problem, tuned, progress)
+    goal_rows = goal_table(config, problem, tuned, comparison)
     result = report(
         config, problem, design, meta["history"], time.perf_counter() - start, comparison
     )
-    result["selected"] = selected
+    if selected == "tuned":
+        reasons = rejections(comparison, goal_rows)
+        if reasons:  # never "tuned" against a violated hard goal or a significant regression
+            selected, tuned = "book", param.gains_of(param.template)
+            result["candidate_gains"] = result["gains"]
+            result["gains"] = dict(result["book_gains"])
+            result["all_gains"] = {k: np.asarray(v) for k, v in tuned._asdict().items()}
+    result |= {
+        "selected": selected,
+        "selection": reasons,
+        "selected_iteration": chosen if selected == "tuned" else None,
+        "goals": goal_rows,
+    }
     write_json(out / "result.json", result)
     if figures:
         plots(out, problem, tuned, result)
     return result
+
+
+def select(digest, problem, history, best, space):
+    """The candidate that best meets the goals on the validation scenarios: every validated
+    iterate (the swarm's bests, the gradient's iterates) and the phase's result, against the
+    book's gains; ``(design, "tuned" | "book", reasons, iteration)``, the iteration of the
+    history record chosen (``None`` for the phase's result or the book)."""
+    param = problem.param
+    to_design = {
+        "box": cached(digest, "design_box", lambda: jax.jit(param.design_from_box)),
+        "theta": cached(digest, "design_theta", lambda: jax.jit(param.design)),
+    }
+    score = cached(digest, "validation_score", lambda: jax.jit(problem.validation))
+    spaces = {"pso": "box", "gradient": "theta"}
+    candidates = [
+        (
+            r["validation"]["score"],
+            to_design[spaces[r["phase"]]],
+            np.asarray(r["candidate"]),
+            r["iteration"],
+        )
+        for r in history
+        if r["validation"] is not None
+    ]
+    if space is not None:
+        final = to_design[space]
+        candidates.append((float(score(param.gains_of(final(best)))), final, best, None))
+    book_score = float(score(param.gains_of(param.template)))
+    if not candidates:
+        return param.template, "book", ["no candidate was validated"], None
+    value, convert, point, iteration = min(candidates, key=lambda c: c[0])
+    # on the host, as the book's gains are: the tuners leave it committed to their device
+    # mesh, and every program below would compile again for the committed gains
+    design = jax.device_get(convert(jnp.asarray(point, jnp.result_type(float))))
+    if not value < book_score:
+        why = (
+            "no candidate met the goals better than the book gains on validation (score "
+            f"{value:.6g} vs {book_score:.6g})"
+        )
+        return param.template, "book", [why], None
+    return design, "tuned", [], iteration

@@ -111,7 +111,7 @@ def _study_fn(setup, rebuild, criteria, chunk, scenarios):
     return jax.jit(chunk_fn, out_shardings=NamedSharding(scenarios.mesh, P()))
 
 
-def _criteria_for(criteria, spec, setup):
+def criteria_for(criteria, spec, setup):
     """``criteria`` with ``u_max`` taken from the actuator in use when not given, as a tuple
     (the criteria are static, hence hashable, in the compiled study)."""
     criteria = Criteria() if criteria is None else criteria
@@ -149,7 +149,7 @@ class Study:
         self.spreads, rebuild, structure = spreads(spec, setup)  # (checks the spec)
         self.setup, self.spec, self.n, self.seed = setup, spec, int(n), int(seed)
         self.store = store
-        self.criteria = _criteria_for(criteria, spec, setup)
+        self.criteria = criteria_for(criteria, spec, setup)
         self.criteria.check(setup.steps * setup.dt)
         sharding = scenario_sharding(devices)
         n_dev = self.n_devices = sharding.mesh.devices.size
