@@ -13,7 +13,15 @@ from collections.abc import Callable
 
 from diffwmr.simulate import Setup
 
-__all__ = ["EXAMPLES", "PROFILE_EXAMPLES", "Setup", "book_steps", "example", "profile_example"]
+__all__ = [
+    "EXAMPLES",
+    "LAW_EXAMPLES",
+    "PROFILE_EXAMPLES",
+    "Setup",
+    "book_steps",
+    "example",
+    "profile_example",
+]
 
 
 def book_steps(T, Ts):
@@ -24,6 +32,24 @@ def book_steps(T, Ts):
 EXAMPLES: dict[str, Callable[[], Setup]] = {}
 """The closed-loop examples: number → builder of its :class:`Setup`."""
 PROFILE_EXAMPLES: dict[str, Callable] = {}
+
+LAW_EXAMPLES = {
+    "reference_position": "3.1",
+    "intermediate_point": "3.3",
+    "intermediate_direction": "3.4",
+    "line_circle": "3.5",
+    "line_segments": "3.6",
+    "moving_point": "3.7",
+    "feedback_linearization": "3.8",
+    "linear_tracking": "3.9",
+    "nonlinear_tracking": "3.10",
+    "periodic_tracking": "3.11",
+    "four_state_tracking": "3.12",
+    "mpc_tracking": "3.13",
+    "pso_tracking": "3.14",
+    "visual_servoing": "3.16",
+}
+"""The first book example whose closed loop runs each law (tested against the examples)."""
 """The planning examples (3.17): number → builder of its
 :class:`~diffwmr.velocity_profile.ProfileProblem`."""
 

@@ -43,6 +43,8 @@ class Identified(NamedTuple):
         actuator: its :class:`~diffwmr.Actuator` (``tau``, ``delay``).
         nominal: the nominal model the controller believes in.
         params: name → value of every parameter; std: name → σ of the fitted ones.
+        sample_time: the logs' sample time (s), the unit of ``params["delay"]`` (``None``:
+            unknown, the delay is taken in the set-up's steps).
     """
 
     name: str
@@ -51,6 +53,7 @@ class Identified(NamedTuple):
     nominal: Any
     params: dict
     std: dict
+    sample_time: float | None = None
 
 
 def defaults(name, nominal):
@@ -182,14 +185,55 @@ def from_dict(data, path="model"):
             raise ValueError(f"{path}: std[{key!r}] must be a finite σ ≥ 0 of a parameter")
     params = {**defaults(name, nominal), **params}
     model, actuator = plant(name, params, nominal)
-    return Identified(name, model, actuator, nominal, params, std)
+    return Identified(name, model, actuator, nominal, params, std, _sample_time(data, path))
+
+
+def _sample_time(data, path):
+    """The logs' mean sample time (s) from ``model.json``'s ``logs`` entries (``None``
+    without them)."""
+    logs = data.get("logs")
+    if not isinstance(logs, list) or not logs:
+        return None
+    try:
+        spans = [(float(e["duration"]), int(e["samples"]) - 1) for e in logs]
+    except (TypeError, KeyError, ValueError):
+        raise ValueError(f"{path}: 'logs' entries need a duration (s) and samples") from None
+    duration, steps = sum(d for d, _ in spans), sum(k for _, k in spans)
+    if not (steps > 0 and _finite(duration) and duration > 0):
+        raise ValueError(f"{path}: 'logs' must span a positive duration over ≥ 2 samples")
+    return duration / steps
+
+
+def delay_steps(identified, dt):
+    """The identified transport delay in control steps of ``dt`` (s): the logged delay
+    (samples of the logs' sample time) rounded to the nearest step."""
+    delay = identified.params["delay"]
+    if identified.sample_time is None or delay == 0:
+        return int(delay)
+    return int(round(delay * identified.sample_time / dt))
+
+
+MISMATCH_FLOOR = 0.005
+"""The least relative half-width of a fitted parameter's mismatch (0.5 %): a fit's σ only
+covers the noise of its logs, not wear, load or temperature."""
+
+
+def conditions(identified, dt, k=3.0, floor=MISMATCH_FLOOR):
+    """The ``[scenarios]`` entries an identified robot is tuned and studied under — the one
+    home of them, which ``diffwmr tune --model`` and ``diffwmr montecarlo --model`` share:
+    ``mismatch`` of ``±max(k σ / value, floor)`` of each fitted field, and the identified
+    ``delay`` converted to steps of ``dt`` (s), fixed."""
+    mismatch = {name: max(h, floor) for name, h in mismatch_from_std(identified, k).items()}
+    d = delay_steps(identified, dt)
+    return {"mismatch": mismatch, "delay": [d, d]}
 
 
 def apply(setup, identified):
     """``setup`` with the identified plant as its nominal plant.
 
     The controller keeps the set-up's model (``controller_model``); the set-up's actuator
-    keeps its saturation and rate limit and takes the identified ``tau`` and ``delay``.
+    keeps its saturation and rate limit and takes the identified ``tau`` and ``delay`` (in
+    the set-up's steps, :func:`delay_steps`).
     """
     base = setup.options.get("controller_model", setup.model)
     if not isinstance(base, MODELS[identified.name]):
@@ -198,7 +242,8 @@ def apply(setup, identified):
             f"{identified.name}"
         )
     actuator = setup.options.get("actuator") or Actuator()
-    actuator = actuator._replace(tau=identified.actuator.tau, delay=identified.actuator.delay)
+    delay = delay_steps(identified, setup.dt)  # the logs' samples → the set-up's steps
+    actuator = actuator._replace(tau=identified.actuator.tau, delay=delay)
     options = {**setup.options, "controller_model": base, "actuator": actuator}
     return setup._replace(model=identified.model, options=options)
 

@@ -12,7 +12,7 @@ import tempfile
 from pathlib import Path
 
 from diffwmr import _xla, distributed
-from diffwmr.cli import check_out, command, describe_comparison, main
+from diffwmr.cli import check_out, command, main
 from diffwmr.files import lock
 
 TUNE_FILES = ("result.json", "checkpoint.npz", "config.json")
@@ -35,8 +35,19 @@ def _tune_configure(p):
     p.add_argument(
         "--model",
         metavar="MODEL.json",
-        help="an identified plant (diffwmr identify) as the nominal plant to tune for",
+        help="an identified plant (diffwmr identify) as the nominal plant to tune for, under "
+        "the conditions diffwmr montecarlo --model tests: mismatch ±K σ of the fit (at least "
+        "0.5 %%), the identified delay in the set-up's steps",
     )
+    p.add_argument(
+        "--mismatch-from-std",
+        type=float,
+        default=3.0,
+        metavar="K",
+        help="with --model: the plant mismatch in σ of the fit (default 3)",
+    )
+    p.add_argument("--controller", help="the law to tune (a name of diffwmr.controllers)")
+    p.add_argument("--example", help="the book's set-up it runs in (e.g. 3.8)")
     p.add_argument("--out", required=True, help="results directory")
     p.add_argument(
         "--resume",
@@ -70,10 +81,16 @@ def run_tune(args):
         config = tuning_config.load_config(args.config, args.preset)
     if args.scenarios:
         config = tuning_config.with_scenarios(config, cfg.scenarios_file(args.scenarios))
+    for key in ("controller", "example"):
+        if getattr(args, key) is not None:
+            config = tuning_config.resolve({**config, key: getattr(args, key)})
+    if args.controller is not None and args.example is None and args.config is None:
+        config = tuning_config.resolve({**config, "example": _book_example(args.controller)})
     if args.model:
         from diffwmr.montecarlo.config import read_json
 
-        config = tuning_config.resolve({**config, "model": read_json(args.model, "model")})
+        model = read_json(args.model, "model")
+        config = tuning_config.with_model(config, model, args.mismatch_from_std)
     from .problem import prepare
 
     prepare(config)  # every check before anything is written
@@ -95,17 +112,27 @@ def run_tune(args):
     if jax.process_index() != 0:  # every process has the result; process 0 reports it
         return
     print(f"{result['controller']} on example {result['example']} ({result['method']}):")
+    print("conditions: " + describe_conditions(result["conditions"]))
     print(format_table(result))
-    study = result["study"]
-    if study is not None:
-        comparison = {"a": study["book"], "b": study["tuned"],
-                      "success": {**study["success_difference"], "n_pairs": study["n_scenarios"]},
-                      "confidence": 0.95}
-        print(describe_comparison(comparison, "book gains", "tuned gains"))
     print(f"wrote {args.out}/result.json, convergence.png and trajectories.png")
 
 
 run_tune.configure = _tune_configure
+
+
+def describe_conditions(conditions):
+    """One line of a ``[scenarios]`` table: the entries that are set."""
+    shown = {k: v for k, v in conditions.items() if v is not None}
+    return ", ".join(f"{k} = {json.dumps(v)}" for k, v in shown.items())
+
+
+def _book_example(controller):
+    """The book example whose set-up ``controller`` comes from (its registry entry's)."""
+    from diffwmr import book
+
+    if controller not in book.LAW_EXAMPLES:
+        raise ValueError(f"--controller {controller} has no book set-up of its own; give --example")
+    return book.LAW_EXAMPLES[controller]
 
 
 @command(

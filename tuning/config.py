@@ -129,13 +129,16 @@ SCHEMA = {
 PRESETS = {
     # every [scenarios] and [criteria] key defaults to the standard conditions
     "default": {},
+    # a laggy robot (the standard conditions with a delay of 6 steps, 0.2 s), where the
+    # book's gains are measurably off the optimum; the soft goal: the failure rate
     "quick": {
-        "scenarios": {"n_train": 64, "n_validation": 64},
-        "validation": {"n_scenarios": 500},
+        "scenarios": {"n_train": 128, "n_validation": 128, "delay": [6, 6]},
+        "goals": {"soft": ["success"]},
+        "validation": {"n_scenarios": 1000},
         "tuner": {
             "checkpoint_every": 5,
             "pso": {"particles": 8, "generations": 6, "chunk": 3},
-            "gradient": {"steps": 20, "chunk": 5, "learning_rate": 0.1},
+            "gradient": {"steps": 10, "chunk": 5, "learning_rate": 0.1},
         },
     },
 }
@@ -173,6 +176,27 @@ def with_scenarios(config, tables):
     if "criteria" in tables:
         config["criteria"] = tables["criteria"]
     return resolve(config)
+
+
+def with_model(config, model, k=3.0):
+    """``config`` tuned for an identified plant (``model``: a ``model.json``'s contents): the
+    nominal plant, and the conditions a study of it is run under
+    (:func:`diffwmr.identified.conditions`: ±max(k σ, 0.5 %) mismatch, the identified delay in
+    the set-up's steps)."""
+    from diffwmr import book, identified
+
+    plant = identified.from_dict(model, "model")
+    dt = book.closed_loop_example(config["example"], "example").dt
+    config = copy.deepcopy(config)
+    config["model"] = model
+    config["scenarios"].update(identified.conditions(plant, dt, k))
+    return resolve(config)
+
+
+def conditions(config):
+    """The scenario conditions of a resolved config (its ``[scenarios]`` without the
+    counts), as printed and recorded in ``result.json``."""
+    return {k: v for k, v in config["scenarios"].items() if k not in ("n_train", "n_validation")}
 
 
 def config_hash(config):

@@ -12,6 +12,7 @@ of book vs tuned gains, and the figures ``convergence.png`` and ``trajectories.p
                                             tuned_normalised, met}, on the paired study's
                                             scenarios
     candidate_gains                        the rejected candidate's gains (when "book")
+    conditions                             the scenario conditions trained and studied under
     gains, book_gains                      {free gain: value}, the result and the book's
     all_gains                              every field of the tuned gains
     train, validation                      {"book" | "tuned": {n_scenarios, n_diverged,
@@ -35,6 +36,7 @@ from diffwmr.files import save_figure
 from diffwmr.montecarlo.stats import quantile_ci, wilson
 
 from . import goals, objectives
+from .config import conditions
 
 
 def validation_study(config, problem, tuned, progress=False):
@@ -79,6 +81,7 @@ def report(config, problem, design, history, wall, comparison):
         "book_gains": param.free_values(param.template),
         "all_gains": {k: np.asarray(v) for k, v in tuned._asdict().items()},
         **stats,
+        "conditions": conditions(config),
         "study": None,
         "history": history,
         "wall_time_s": wall,

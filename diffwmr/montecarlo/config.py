@@ -97,7 +97,9 @@ def study_from_config(config, scenarios=None, model=None, mismatch_from_std=None
     """The :class:`StudyConfig` of a config dict; ``scenarios``: the tables of a scenarios
     file (:func:`diffwmr.config.scenarios_file`) that replace the config's; ``model``: an
     identified plant (:func:`diffwmr.identified.load_model`) as the nominal plant, whose
-    σ times ``mismatch_from_std`` then sets the plant mismatch, if given."""
+    conditions (:func:`diffwmr.identified.conditions`: ±``mismatch_from_std`` σ of the fit,
+    3 by default, and the identified delay) replace the config's mismatch and delay — those
+    ``diffwmr tune --model`` trains under."""
     from diffwmr import book, identified
 
     config = resolve(config)
@@ -106,8 +108,8 @@ def study_from_config(config, scenarios=None, model=None, mismatch_from_std=None
     setup = book.closed_loop_example(study["example"], "study.example")
     if model is not None:
         setup = identified.apply(setup, model)
-        if mismatch_from_std is not None:
-            config["scenarios"]["mismatch"] = identified.mismatch_from_std(model, mismatch_from_std)
+        k = 3.0 if mismatch_from_std is None else mismatch_from_std
+        config["scenarios"].update(identified.conditions(model, setup.dt, k))
     elif mismatch_from_std is not None:
         raise ValueError("--mismatch-from-std needs --model (the identified plant and its σ)")
     if study["controller"] is not None:
