@@ -1,5 +1,5 @@
-"""The ``diffwmr`` command with the tuning subcommands: ``tune`` (and ``identify``) added to
-diffwmr's own (:mod:`diffwmr.cli`). The console script starts here, so that diffwmr itself
+"""The ``diffwmr`` command with the tuning subcommands: ``tune``, ``identify``, ``export``, added
+to diffwmr's own (:mod:`diffwmr.cli`). The console script starts here, so that diffwmr itself
 never imports the tuning package."""
 
 from __future__ import annotations
@@ -125,6 +125,22 @@ def _identify_configure(p):
 
 
 run_identify.configure = _identify_configure
+
+
+@command("export", "write a tuning run's gains as a ROS 2 parameters file (YAML)")
+def run_export(args):
+    from . import export_cli
+
+    export_cli.main(args)
+
+
+def _export_configure(p):
+    from . import export_cli
+
+    export_cli.configure(p)
+
+
+run_export.configure = _export_configure
 
 
 @contextlib.contextmanager

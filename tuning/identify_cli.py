@@ -21,7 +21,7 @@ from diffwmr.controllers import make
 from diffwmr.controllers.path import LineSegmentsGains
 from diffwmr.models import DiffDrive
 
-from . import identify
+from . import bags, identify
 
 SQUARE = 4.0  # UMBmark's square side (m)
 DT = 0.05  # demo sample time (s)
@@ -245,8 +245,9 @@ def configure(parser):
         action="append",
         default=[],
         metavar="FILE",
-        help="a logged run (CSV or NPZ); repeat for several",
+        help="a logged run (CSV, NPZ or a ROS bag); repeat for several",
     )
+    bags.add_flags(parser)
     parser.add_argument("--model", default="diff_drive", choices=sorted(identified.PARAMETERS))
     parser.add_argument(
         "--free", default=None, help="comma list of parameters to fit (default: all, and pose)"
@@ -287,7 +288,7 @@ def main(args):
         raise ValueError("give at least one --log FILE (or --demo)")
     nominal = identified.nominal_model(args.model, _pairs(args.nominal, "--nominal"))
     free = None if args.free is None else tuple(s.strip() for s in args.free.split(",") if s)
-    logs = [identify.read_log(p, args.model, nominal) for p in args.log]
+    logs = bags.read_logs(args.log, args.model, nominal, args)
     fit = identify.fit(logs, args.model, nominal, free, max_delay=args.max_delay)
     write(fit, logs, args.out)
     print(format_table(fit))
