@@ -2,6 +2,7 @@
 (tuning.export_cli). The bags are written by rosbags' own writers: ROS 2 sqlite3 and MCAP,
 ROS 1."""
 
+import argparse
 import contextlib
 import functools
 import importlib.util
@@ -15,7 +16,7 @@ import pytest
 
 import diffwmr as dw
 from diffwmr import actuators, files, identified
-from tuning import bags, cli, export_cli, identify
+from tuning import bags, cli, export_cli, identify, identify_cli
 
 needs_rosbags = pytest.mark.skipif(
     importlib.util.find_spec("rosbags") is None,
@@ -53,12 +54,13 @@ def write_csv(path):
 
 
 def write_bag(path, storage="mcap", cmd="Twist", stamped=True, keep=None, wheels=False,
-              odom_type="nav_msgs/msg/Odometry", poses=None, commands=None):
+              odom_type="nav_msgs/msg/Odometry", poses=None, commands=None, cmd_clock=0):
     """The run as a bag: ``/odom`` and ``/cmd_vel`` (a Twist, TwistStamped) or
     ``/joint_states``. ``stamped``: header stamps at the run's times, received a varying
     latency later; else stamps unset (zero), received at the run's times (a Twist, which has
     no header, always is). ``keep``: the command indices written (default all);
-    ``poses``/``commands``: how many are written."""
+    ``poses``/``commands``: how many are written; ``cmd_clock``: the commands' clock offset
+    (ns)."""
     from rosbags.typesys import Stores, get_typestore
 
     ros1 = storage == "ros1"
@@ -98,11 +100,11 @@ def write_bag(path, storage="mcap", cmd="Twist", stamped=True, keep=None, wheels
         if wheels:
             w_right, w_left = NOMINAL.wheel_rates(u[k, 0], u[k, 1])
             return T["sensor_msgs/msg/JointState"](
-                header=header(ns[k] if stamped else 0), name=["caster", *JOINTS],
+                header=header(ns[k] + cmd_clock if stamped else 0), name=["caster", *JOINTS],
                 position=np.zeros(3), velocity=np.array([9.0, w_left, w_right]), effort=np.zeros(0),
             )
         if cmd == "TwistStamped":
-            head = header(ns[k] if stamped else 0)
+            head = header(ns[k] + cmd_clock if stamped else 0)
             return T["geometry_msgs/msg/TwistStamped"](header=head, twist=twist(*u[k]))
         return twist(*u[k])
 
@@ -113,7 +115,7 @@ def write_bag(path, storage="mcap", cmd="Twist", stamped=True, keep=None, wheels
     stream = [(ns[k] + late(k, True), "/odom", odom(k)) for k in range(n_poses)]
     twist_only = cmd_type == "geometry_msgs/msg/Twist"
     picked = range(len(t) if commands is None else commands) if keep is None else keep
-    stream += [(ns[k] + late(k, not twist_only), cmd_topic, command(k)) for k in picked]
+    stream += [(ns[k] + cmd_clock + late(k, not twist_only), cmd_topic, command(k)) for k in picked]
     stream.sort(key=lambda m: m[0])
     serialize = store.serialize_ros1 if ros1 else store.serialize_cdr
     if ros1:
@@ -236,6 +238,36 @@ def test_a_command_gap_splits_the_bag_into_logs(tmp_path, csv_log):
     assert len(whole.t) == 60 and np.all(whole.u[20:32] == csv_log.u[19])
 
 
+def _identify_args(*argv):
+    parser = argparse.ArgumentParser()
+    identify_cli.configure(parser)
+    return parser.parse_args([*argv, "--out", "unused"])
+
+
+@needs_rosbags
+def test_identify_fits_every_piece_of_every_log(tmp_path, csv_log):
+    gap = write_bag(tmp_path / "gap", keep=[k for k in range(60) if not 20 <= k < 32])
+    csv = write_csv(tmp_path / "run.csv")
+    args = _identify_args("--log", str(gap), "--log", str(csv), "--cmd-timeout", "0.4")
+    logs = bags.read_logs(args.log, "diff_drive", NOMINAL, args)
+    assert [(log.name, len(log.t)) for log in logs] == [("gap#1", 28), ("gap#2", 28),
+                                                         ("run.csv", 60)]
+    args = _identify_args("--log", str(csv), "--wheels", "/joint_states", "--cmd", "/u")
+    with pytest.raises(ValueError, match="^--cmd, --wheels: for ROS bags, and no --log is one"):
+        bags.read_logs(args.log, "diff_drive", NOMINAL, args)
+
+
+@needs_rosbags
+def test_topics_on_two_clocks_are_refused_with_their_time_sources(tmp_path):
+    # odometry stamped on the epoch, commands received on a clock that started at 0
+    path = write_bag(tmp_path / "clocks", cmd="Twist", cmd_clock=10**9 - BASE)
+    with pytest.raises(ValueError, match=(
+        r"no 5 consecutive poses on /odom \(60 messages, header stamps 1700000000.000000000 to "
+        r"1700000002.950000000 s\) with a known input on /cmd_vel \(60 messages, receive times "
+        r"1.000000000 to 3.950000000 s, each held 0.5 s at most\)")):
+        bags.read_bag(path)
+
+
 @needs_rosbags
 @pytest.mark.parametrize(
     "make, kwargs, message",
@@ -253,7 +285,9 @@ def test_a_command_gap_splits_the_bag_into_logs(tmp_path, csv_log):
         (lambda p: write_bag(p, commands=3), {}, "topic /cmd_vel has 3 messages"),
         (lambda p: write_bag(p, keep=range(0, 60, 20)), {}, "topic /cmd_vel has 3 messages"),
         (lambda p: write_bag(p, keep=range(0, 60, 12)), {"cmd_timeout": 0.1},
-         r"no 5 consecutive poses on /odom \(60 messages\) with a known input on /cmd_vel"),
+         r"no 5 consecutive poses on /odom \(60 messages, header stamps 1700000000.0+ to "
+         r"1700000002.950000000 s\) with a known input on /cmd_vel \(5 messages, receive times "
+         r"1700000000.0+ to 1700000002.400000000 s, each held 0.1 s at most\)"),
         (lambda p: write_bag(p, poses=0, commands=0), {}, "topic /odom has 0 messages"),
         (lambda p: write_bag(p.with_suffix(".bag"), "ros1", poses=0, commands=0), {},
          r"b.bag: topic /odom has 0 messages"),

@@ -37,6 +37,9 @@ TWISTS = {
     "geometry_msgs/msg/TwistStamped": lambda m: m.twist,
 }
 JOINTS = ("sensor_msgs/msg/JointState",)
+FLAGS = {"odom": "/odom", "cmd": "/cmd_vel", "wheels": None, "joints": None,
+         "cmd_timeout": CMD_TIMEOUT}
+"""The bag flags of ``diffwmr identify`` and their defaults."""
 INSTALL = 'reading a ROS bag needs the rosbags package: pip install "diffwmr[ros]"'
 
 
@@ -89,10 +92,10 @@ def read_bag(
         raise ValueError(f"--odom and the input topic are both {odom}")
     nominal = identified.nominal_model(model, {}) if nominal is None else nominal
     messages = _read(path, {odom: POSES, source: JOINTS if wheels is not None else TWISTS})
-    t_pose, poses = _times(path, odom, messages[odom])
+    t_pose, poses, pose_clock = _times(path, odom, messages[odom])
     q = np.array([_pose(POSES[kind](m)) for kind, m in poses], float).reshape(-1, 3)
     q[:, 2] = np.unwrap(q[:, 2])
-    t_in, inputs = _times(path, source, messages[source])
+    t_in, inputs, input_clock = _times(path, source, messages[source])
     if wheels is not None:
         u = np.array([_joint_rates(path, wheels, m, joints) for _, m in inputs], float)
     else:
@@ -102,10 +105,12 @@ def read_bag(
     pieces = _held(t_pose, t_in, round(cmd_timeout * 1e9))
     pieces = [(keep, held) for keep, held in pieces if len(keep) >= MIN_SAMPLES]
     if not pieces:
+        span = lambda t: " to ".join(f"{x // 10**9}.{x % 10**9:09d}" for x in t[[0, -1]]) + " s"
         raise ValueError(
-            f"{path}: no {MIN_SAMPLES} consecutive poses on {odom} ({len(t_pose)} messages) "
-            f"with a known input on {source} ({len(t_in)} messages, each held "
-            f"{cmd_timeout} s at most); a log needs at least {MIN_SAMPLES} samples"
+            f"{path}: no {MIN_SAMPLES} consecutive poses on {odom} ({len(t_pose)} messages, "
+            f"{pose_clock} {span(t_pose)}) with a known input on {source} ({len(t_in)} "
+            f"messages, {input_clock} {span(t_in)}, each held {cmd_timeout} s at most); a log "
+            f"needs at least {MIN_SAMPLES} samples"
         )
     name = os.path.basename(os.path.normpath(str(path)))
     start = t_pose[pieces[0][0][0]]
@@ -137,9 +142,9 @@ def read_run(path, model="diff_drive", nominal=None, **topics):
 def add_flags(parser):
     """The bag topic flags of ``diffwmr identify``."""
     group = parser.add_argument_group("ROS bags (--log DIR, .mcap, .db3 or ROS 1 .bag)")
-    group.add_argument("--odom", default="/odom", help="pose topic (default: /odom)")
+    group.add_argument("--odom", default=FLAGS["odom"], help="pose topic (default: /odom)")
     group.add_argument(
-        "--cmd", default="/cmd_vel", help="Twist or TwistStamped command topic (default: /cmd_vel)"
+        "--cmd", default=FLAGS["cmd"], help="Twist or TwistStamped input topic (default: /cmd_vel)"
     )
     group.add_argument("--wheels", metavar="TOPIC", help="JointState topic of the wheel speeds")
     group.add_argument(
@@ -148,7 +153,7 @@ def add_flags(parser):
     group.add_argument(
         "--cmd-timeout",
         type=float,
-        default=CMD_TIMEOUT,
+        default=FLAGS["cmd_timeout"],
         metavar="S",
         help=f"longest an input is held; a longer gap splits the run (default: {CMD_TIMEOUT})",
     )
@@ -159,6 +164,9 @@ def read_logs(paths, model, nominal, args):
     topics from the flags of :func:`add_flags` in ``args``), a CSV or NPZ file's log."""
     from .logs import read_log
 
+    given = [f"--{k.replace('_', '-')}" for k, v in FLAGS.items() if getattr(args, k) != v]
+    if given and not any(is_bag(p) for p in paths):
+        raise ValueError(f"{', '.join(given)}: for ROS bags, and no --log is one")
     joints = None if args.joints is None else [s.strip() for s in args.joints.split(",")]
     topics = dict(
         odom=args.odom, cmd=args.cmd, wheels=args.wheels, joints=joints,
@@ -213,8 +221,8 @@ def _read(path, wanted):
 
 
 def _times(path, topic, messages):
-    """Times (int ns) and ``(type, message)`` of one topic's messages: every header stamp
-    when all are set, else the receive times."""
+    """Times (int ns), ``(type, message)`` of one topic's messages and the times' source:
+    every header stamp when all are set, else the receive times."""
     if len(messages) < MIN_SAMPLES:
         raise ValueError(
             f"{path}: topic {topic} has {len(messages)} messages; a log needs at least "
@@ -231,7 +239,8 @@ def _times(path, topic, messages):
             "its times would mix header stamps and receive times"
         )
     times = [r for r, _, _ in messages] if unset else stamps
-    return np.array(times, np.int64), [(kind, m) for _, kind, m in messages]
+    clock = "receive times" if unset else "header stamps"
+    return np.array(times, np.int64), [(kind, m) for _, kind, m in messages], clock
 
 
 def _stamp(message):
@@ -258,7 +267,8 @@ def _joint_rates(path, topic, message, joints):
         raise ValueError(
             f"{path}: topic {topic}: "
             + (f"no joint {', '.join(missing)}; its joints are {', '.join(names) or 'none'}"
-               if missing else f"{len(message.velocity)} velocities for {len(names)} joints")
+               if missing else f"{len(message.velocity)} velocities for {len(names)} joints "
+               "(JointState messages without velocities cannot give the wheel speeds)")
         )
     return tuple(message.velocity[names.index(j)] for j in joints)
 
