@@ -236,6 +236,11 @@ def test_a_command_gap_splits_the_bag_into_logs(tmp_path, csv_log):
         identify.read_log(path)
     (whole,) = bags.read_bag(path, cmd_timeout=0.7)  # the gap is within the hold
     assert len(whole.t) == 60 and np.all(whole.u[20:32] == csv_log.u[19])
+    for bad in (0.0, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="cmd_timeout must be a finite number > 0 .s."):
+            bags.read_bag(path, cmd_timeout=bad)
+    (whole,) = bags.read_bag(path, cmd_timeout=1e300)
+    assert len(whole.t) == 60
 
 
 def _identify_args(*argv):
@@ -443,4 +448,6 @@ def test_floats_are_written_as_yaml_doubles():
     assert [export_cli._scalar(x) for x in (5.0, 1e-05, 1e16, -2.5e-300, 0.1, 3)] == [
         "5.0", "1.0e-05", "1.0e+16", "-2.5e-300", "0.1", "3"]
     text = export_cli.ros_params({"y": 1.0, "on": [2.0]}, "/**")
-    assert text == '"/**":\n  ros__parameters:\n    "y": 1.0\n    "on": [2.0]\n'
+    assert text == '/**:\n  ros__parameters:\n    "y": 1.0\n    "on": [2.0]\n'
+    yaml = pytest.importorskip("yaml", reason="PyYAML (the test extra) loads the file")
+    assert yaml.safe_load(text) == {"/**": {"ros__parameters": {"y": 1.0, "on": [2.0]}}}

@@ -22,6 +22,7 @@ import jax
 import numpy as np
 
 from diffwmr import identified
+from diffwmr.validation import check_option_positive
 
 from .logs import COMMANDS, MIN_SAMPLES, Log
 
@@ -85,8 +86,7 @@ def read_bag(
         raise ValueError(f"wheel joint speeds drive a diff_drive model, not {model!r}")
     if wheels is not None and (joints is None or len(joints) != 2):
         raise ValueError(f"--wheels {wheels} needs --joints LEFT,RIGHT (two joint names)")
-    if not cmd_timeout > 0:
-        raise ValueError(f"cmd_timeout must be > 0 s, got {cmd_timeout}")
+    cmd_timeout = check_option_positive("cmd_timeout", cmd_timeout, "s")
     source = wheels if wheels is not None else cmd
     if source == odom:
         raise ValueError(f"--odom and the input topic are both {odom}")
@@ -102,7 +102,7 @@ def read_bag(
         u = np.array([_twist(TWISTS[kind](m)) for kind, m in inputs], float)
     _check(path, odom, "pose", q, t_pose, strict=True)
     _check(path, source, "input", u.reshape(-1, 2), t_in, strict=False)
-    pieces = _held(t_pose, t_in, round(cmd_timeout * 1e9))
+    pieces = _held(t_pose, t_in, round(min(cmd_timeout, 1e9) * 1e9))  # ns, within int64
     pieces = [(keep, held) for keep, held in pieces if len(keep) >= MIN_SAMPLES]
     if not pieces:
         span = lambda t: " to ".join(f"{x // 10**9}.{x % 10**9:09d}" for x in t[[0, -1]]) + " s"

@@ -87,7 +87,7 @@ def ros_params(gains, node, comment=""):
 
 
 def _key(name):
-    return f'"{name}"' if name in YAML11_WORDS or name.startswith("/") else name
+    return f'"{name}"' if name in YAML11_WORDS else name
 
 
 def _scalar(x):
