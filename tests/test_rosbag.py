@@ -80,10 +80,11 @@ def write_bag(path, storage="mcap", cmd="Twist", stamped=True, keep=None, wheels
         return T["geometry_msgs/msg/Twist"](linear=vec(x=v), angular=vec(z=w))
 
     def odom(k):
+        norm = 1 + k % 2  # a quaternion of any norm has the same yaw
         pose = T["geometry_msgs/msg/Pose"](
             position=T["geometry_msgs/msg/Point"](x=q[k, 0], y=q[k, 1], z=0.0),
             orientation=T["geometry_msgs/msg/Quaternion"](
-                x=0.0, y=0.0, z=np.sin(q[k, 2] / 2), w=np.cos(q[k, 2] / 2)
+                x=0.0, y=0.0, z=norm * np.sin(q[k, 2] / 2), w=norm * np.cos(q[k, 2] / 2)
             ),
         )
         head = header(ns[k] if stamped else 0)
@@ -335,33 +336,35 @@ def test_mixed_stamps_nan_and_backwards_times_are_refused(tmp_path):
     store = get_typestore(Stores.ROS2_HUMBLE)
     T = store.types
 
-    def odom(sec, x):
+    def odom(sec, x, w):
         msg = T["geometry_msgs/msg/PoseStamped"](
             header=T["std_msgs/msg/Header"](
                 stamp=T["builtin_interfaces/msg/Time"](sec=sec, nanosec=0), frame_id=""),
             pose=T["geometry_msgs/msg/Pose"](
                 position=T["geometry_msgs/msg/Point"](x=x, y=0.0, z=0.0),
-                orientation=T["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.0, w=1.0)),
+                orientation=T["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.0, w=w)),
         )
         return store.serialize_cdr(msg, "geometry_msgs/msg/PoseStamped")
 
-    def bag(name, secs, xs):
-        with Writer(tmp_path / name, version=9, storage_plugin=StoragePlugin.MCAP) as w:
-            c = w.add_connection("/odom", "geometry_msgs/msg/PoseStamped", typestore=store)
-            d = w.add_connection("/cmd_vel", "geometry_msgs/msg/Twist", typestore=store)
+    def bag(name, secs, xs, w=(1.0,) * 6):
+        with Writer(tmp_path / name, version=9, storage_plugin=StoragePlugin.MCAP) as writer:
+            c = writer.add_connection("/odom", "geometry_msgs/msg/PoseStamped", typestore=store)
+            d = writer.add_connection("/cmd_vel", "geometry_msgs/msg/Twist", typestore=store)
             v3 = T["geometry_msgs/msg/Vector3"](x=0.0, y=0.0, z=0.0)
             twist = store.serialize_cdr(T["geometry_msgs/msg/Twist"](linear=v3, angular=v3),
                                         "geometry_msgs/msg/Twist")
-            for i, (sec, x) in enumerate(zip(secs, xs)):
-                w.write(c, (i + 1) * 10**9, odom(sec, x))
-                w.write(d, (i + 1) * 10**9, twist)
+            for i, (sec, x, scale) in enumerate(zip(secs, xs, w)):
+                writer.write(c, (i + 1) * 10**9, odom(sec, x, float(scale)))
+                writer.write(d, (i + 1) * 10**9, twist)
         return tmp_path / name
 
     with pytest.raises(ValueError, match=r"/odom: 1 of 6 header stamps are unset"):
         bags.read_bag(bag("mixed", [1, 2, 0, 4, 5, 6], [0.0] * 6))
-    with pytest.raises(ValueError, match=r"/odom: a pose is NaN or infinite \(message 3\)"):
+    with pytest.raises(ValueError, match=r"/odom: a pose is NaN or infinite, or a zero quater"):
         bags.read_bag(bag("nan", range(1, 7), [0, 0, 0, np.nan, 0, 0]))
-    with pytest.raises(ValueError, match=r"/odom: times must increase strictly \(message 2\)"):
+    with pytest.raises(ValueError, match=r"a zero quaternion \(message 4, from 0\)"):
+        bags.read_bag(bag("unset", range(1, 7), [0.0] * 6, w=[1, 1, 1, 1, 0, 1]))
+    with pytest.raises(ValueError, match=r"/odom: times must increase strictly \(message 2,"):
         bags.read_bag(bag("back", [1, 2, 2, 4, 5, 6], [0.0] * 6))
     (log,) = bags.read_bag(bag("fine", range(1, 7), range(6)), model="ackermann", cmd_timeout=1)
     np.testing.assert_allclose(log.t, np.arange(6.0))  # odometry's stamps, from its first

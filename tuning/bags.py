@@ -100,8 +100,8 @@ def read_bag(
         u = np.array([_joint_rates(path, wheels, m, joints) for _, m in inputs], float)
     else:
         u = np.array([_twist(TWISTS[kind](m)) for kind, m in inputs], float)
-    _check(path, odom, "pose", q, t_pose, strict=True)
-    _check(path, source, "input", u.reshape(-1, 2), t_in, strict=False)
+    _check(path, odom, "a pose is NaN or infinite, or a zero quaternion", q, t_pose, True)
+    _check(path, source, "an input is NaN or infinite", u.reshape(-1, 2), t_in, False)
     pieces = _held(t_pose, t_in, round(min(cmd_timeout, 1e9) * 1e9))  # ns, within int64
     pieces = [(keep, held) for keep, held in pieces if len(keep) >= MIN_SAMPLES]
     if not pieces:
@@ -249,10 +249,12 @@ def _stamp(message):
 
 
 def _pose(pose):
-    """``(x, y, φ)`` of a ``geometry_msgs/Pose``: the yaw of its quaternion (rad)."""
+    """``(x, y, φ)`` of a ``geometry_msgs/Pose``: the yaw of its quaternion (rad), of any
+    norm; NaN for a zero quaternion (an unset orientation, refused by :func:`_check`)."""
     p, o = pose.position, pose.orientation
-    yaw = np.arctan2(2 * (o.w * o.z + o.x * o.y), 1 - 2 * (o.y * o.y + o.z * o.z))
-    return p.x, p.y, yaw
+    norm = o.w * o.w + o.x * o.x + o.y * o.y + o.z * o.z
+    yaw = np.arctan2(2 * (o.w * o.z + o.x * o.y), o.w * o.w + o.x * o.x - o.y * o.y - o.z * o.z)
+    return p.x, p.y, yaw if norm > 1e-12 else np.nan
 
 
 def _twist(twist):
@@ -273,19 +275,19 @@ def _joint_rates(path, topic, message, joints):
     return tuple(message.velocity[names.index(j)] for j in joints)
 
 
-def _check(path, topic, what, values, times, strict):
-    """No NaN and no time going backwards (nor standing still for the poses)."""
+def _check(path, topic, bad_value, values, times, strict):
+    """No NaN (``bad_value`` says what it means) and no time going backwards (nor standing
+    still, when ``strict``)."""
     bad = ~np.all(np.isfinite(values), axis=1)
     if bad.any():
-        raise ValueError(
-            f"{path}: topic {topic}: a {what} is NaN or infinite (message {int(np.argmax(bad))})"
-        )
+        first = int(np.argmax(bad))
+        raise ValueError(f"{path}: topic {topic}: {bad_value} (message {first}, from 0)")
     steps = np.diff(times)
     back = steps <= 0 if strict else steps < 0
     if back.any():
         raise ValueError(
             f"{path}: topic {topic}: times must increase{' strictly' if strict else ''} "
-            f"(message {int(np.argmax(back)) + 1})"
+            f"(message {int(np.argmax(back)) + 1}, from 0)"
         )
 
 
