@@ -113,6 +113,7 @@ LONGEST_FIRST = (
     "test_math.py",
     "test_readme.py",
     "test_scenarios.py",
+    "test_rosbag.py",
 )
 
 
