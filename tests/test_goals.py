@@ -84,10 +84,10 @@ def test_the_success_surrogate_tends_to_the_rate_as_the_temperature_falls():
     assert errors[2] < errors[0] and max(errors[1:]) < 0.005
 
 
-def test_the_temperature_anneals_from_the_tolerance_to_a_tenth():
-    assert float(goals.temperature(0.02, 0, 50)) == pytest.approx(0.02)
-    assert float(goals.temperature(0.02, 50, 50)) == pytest.approx(0.002)
-    assert float(goals.temperature(0.02, 25, 50)) == pytest.approx(0.02 / math.sqrt(10))
+def test_the_temperature_anneals_from_half_the_tolerance_to_a_twentieth():
+    assert float(goals.temperature(0.02, 0, 50)) == pytest.approx(0.01)
+    assert float(goals.temperature(0.02, 50, 50)) == pytest.approx(0.001)
+    assert float(goals.temperature(0.02, 25, 50)) == pytest.approx(0.01 / math.sqrt(10))
 
 
 def test_the_table_marks_an_impossible_goal_unmet():

@@ -332,13 +332,16 @@ def test_a_gradient_step_and_a_swarm_generation_run_under_debug_nans():
             # the nominal start lies on the divergence bound (5 m from the goal): some
             # scenarios diverge (the penalty path), some do not (the plain gradient)
             "scenarios": {"n_train": 4, "n_validation": 2, "q0_box": [0.2, 0.2, 0.3]},
-            "objective": {"smoothness": 1e-3, "bound": 5.0},
+            "criteria": {"bound": 5.0},
+            "objective": {"smoothness": 1e-3},
         }
     )
     problem = run.build(config)
     param = problem.param
     with jax.debug_nans(True):
-        tuner = gradient.gradient_tuner(lambda th: problem.train(param.gains(th)))
+        tuner = gradient.gradient_tuner(
+            lambda th, k: problem.surrogate(param.gains(th), k), stepwise=True
+        )
         state, losses = tuner.run(tuner.init(param.theta(param.template)), 1)
         assert np.all(np.isfinite(losses)) and np.all(np.isfinite(state.theta))
         lower, upper = param.box_bounds

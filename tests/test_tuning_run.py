@@ -68,7 +68,7 @@ def test_book_and_tuned_gains_share_every_compiled_program(tiny):
     """The tuned gains leave the tuner on its device mesh; the validation score, the report's
     costs and the validation study each run the book's and the tuned gains by one program."""
     traced = tiny[4]
-    for name in ("J", "cost", "chunk_fn"):
+    for name in ("validation_goal_score", "cost", "chunk_fn"):
         assert traced.count(name) == 1, (name, traced)
 
 
@@ -86,17 +86,27 @@ def _assert_prints_the_table_and_writes_the_results(config, out, printed, result
     for name in ("result.json", "convergence.png", "trajectories.png", "checkpoint.npz"):
         assert (out / name).stat().st_size > 0
     assert "zeta" in printed and "validation cost" in printed and "book" in printed
-    assert "study success" in printed and "paired comparison" in printed
+    assert "study success" in printed and "paired success difference" in printed
+    assert "conditions: " in printed and "selected: " in printed
     assert result["controller"] == "linear_tracking" and result["free"] == ["zeta", "g"]
     assert set(result["gains"]) == {"zeta", "g"}
     assert result["book_gains"] == {"zeta": 0.9, "g": 85.0}  # float32 digits as written
     n_iter = config["tuner"]["pso"]["generations"] + config["tuner"]["gradient"]["steps"]
     assert 0 < len(result["history"]) <= n_iter
     assert [r["iteration"] for r in result["history"]] == list(range(1, len(result["history"]) + 1))
-    assert set(result["history"][0]) == {"phase", "iteration", "cost", "diverged", "validation"}
-    cost = config["objective"]["aggregate"]
-    assert result["train"]["tuned"][cost] <= result["train"]["book"][cost]
-    assert result["validation"]["tuned"][cost] <= result["validation"]["book"][cost]
+    assert set(result["history"][0]) == {"phase", "iteration", "loss", "validation", "candidate"}
+    goals_ = {(r["goal"], r["kind"]) for r in result["goals"]}
+    assert goals_ == {("success", "hard"), ("diverged", "hard"), ("late_p95", "soft")}
+    if result["selected"] == "tuned":  # never against a hard goal or a significant regression
+        assert all(r["met"] for r in result["goals"] if r["kind"] == "hard")
+        assert result["selection"] == []
+        if result["selected_iteration"] is not None:  # else the phase's own result
+            chosen = result["history"][result["selected_iteration"] - 1]
+            assert chosen["validation"]["feasible"]
+            better = [r for r in result["history"] if r["validation"] is not None]
+            assert chosen["validation"]["score"] == min(r["validation"]["score"] for r in better)
+    else:
+        assert result["selection"] and result["gains"] == result["book_gains"]
     study = result["study"]
     assert study["n_scenarios"] == config["validation"]["n_scenarios"]
     for who in ("book", "tuned"):
@@ -114,11 +124,10 @@ def _assert_no_worse_on_fresh_scenarios(result, config):
     n = config["scenarios"]["n_validation"]  # the compiled costs of that batch size are reused
     fresh = scenarios.sample(problem.settings.spec, problem.setup, config["seed"] + 1000, n)
     tuned = problem.setup.gains._replace(**result["gains"])
-    book = objectives.summary(*problem.costs(problem.setup.gains, fresh), problem.objective)
-    new = objectives.summary(*problem.costs(tuned, fresh), problem.objective)
-    cost = problem.objective.aggregate
+    book = {k: float(v) for k, v in problem.values(problem.setup.gains, fresh).items()}
+    new = {k: float(v) for k, v in problem.values(tuned, fresh).items()}
     # the selection is made on the validation set: fresh scenarios allow sampling noise
-    assert new[cost] <= 1.05 * book[cost] and new["n_diverged"] <= book["n_diverged"]
+    assert new["late_p95"] <= 1.05 * book["late_p95"] and new["diverged"] <= book["diverged"]
 
 
 @pytest.mark.slow

@@ -132,7 +132,7 @@ PRESETS = {
     # a laggy robot (the standard conditions with a delay of 6 steps, 0.2 s), where the
     # book's gains are measurably off the optimum; the soft goal: the failure rate
     "quick": {
-        "scenarios": {"n_train": 128, "n_validation": 128, "delay": [6, 6]},
+        "scenarios": {"n_train": 200, "n_validation": 200, "delay": [6, 6]},
         "goals": {"soft": ["success"]},
         "validation": {"n_scenarios": 1000},
         "tuner": {

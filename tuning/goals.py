@@ -30,11 +30,12 @@ hard goal is violated, else ``s / (1 + s)`` with ``s = max_s g_s`` (every feasib
 scores below every infeasible one). The gradient phase minimises a smooth surrogate with an
 exact penalty (Nocedal & Wright, *Numerical Optimization*, §17.2): ``max_s g̃_s + μ Σ_h
 max(g̃_h − 1, 0)``, where the success rate is the mean of ``σ((tol − e_late)/τ)`` (and the
-same of the heading), with ``τ`` annealed geometrically from ``tol`` to ``tol / 10`` over the
-phase, and the 95th-percentile and CVaR goals use the Rockafellar–Uryasev form ``CVaR_α(X)
+same of the heading), with ``τ`` annealed geometrically from ``tol / 2`` to ``tol / 20`` over
+the phase, and the 95th-percentile and CVaR goals use the Rockafellar–Uryasev form ``CVaR_α(X)
 = t + E[(X − t)₊] / (1 − α)`` at ``t`` the α-quantile (Rockafellar & Uryasev, J. Risk 2(3),
 2000) — an upper bound of the percentile whose gradient is exact. The surrogate's
-normalisers are the book gains' surrogate values, so the book scores 1 there too.
+normalisers are the book gains' surrogate values at the same ``τ`` (from the book's
+per-scenario values, computed once), so the book scores 1 there too.
 """
 
 from __future__ import annotations
@@ -228,11 +229,19 @@ def normalised(goals, values, book, n):
     return hard, soft
 
 
+SLACK = 1e-5
+"""A hard goal counts as met up to ``g ≤ 1 + SLACK``: the rounding of a float32 rate (the
+book's own success goal is ``g = 1`` only to rounding)."""
+
+
 def score(hard, soft):
     """The exact lexicographic score: ``1 + Σ max(g_h − 1, 0)`` (capped at 1e6 a goal)
-    when a hard goal is violated, else ``s / (1 + s)``, ``s`` the largest soft goal."""
+    when a hard goal is violated (beyond :data:`SLACK`), else ``s / (1 + s)``, ``s`` the
+    largest soft goal."""
     s = jnp.max(jnp.stack(list(soft.values())))
-    excess = sum(jnp.minimum(jnp.maximum(g - 1.0, 0.0), 1e6) for g in hard.values())
+    excess = sum(
+        jnp.where(g > 1.0 + SLACK, jnp.minimum(g - 1.0, 1e6), 0.0) for g in hard.values()
+    )
     excess = jnp.asarray(excess, s.dtype)
     s = jnp.where(jnp.isfinite(s), s, 1e6)
     return jnp.where(excess > 0, 1.0 + excess, s / (1.0 + s))
@@ -255,10 +264,10 @@ def surrogate_loss(hard, soft):
 
 
 def temperature(tolerance, step, steps):
-    """The surrogate's ``τ`` (m) at gradient ``step`` of ``steps``: ``tol`` annealed
-    geometrically to ``tol / 10``."""
+    """The surrogate's ``τ`` (m) at gradient ``step`` of ``steps``: ``tol / 2`` annealed
+    geometrically to ``tol / 20``."""
     fraction = jnp.clip(jnp.asarray(step, float) / max(steps, 1), 0.0, 1.0)
-    return tolerance * 10.0 ** (-fraction)
+    return 0.5 * tolerance * 10.0 ** (-fraction)
 
 
 def table(goals, book, tuned, n):
@@ -282,7 +291,7 @@ def table(goals, book, tuned, n):
                 "tuned": tuned[name],
                 "book_normalised": float(hard_b[name]),
                 "tuned_normalised": float(hard_t[name]),
-                "met": bool(float(hard_t[name]) <= 1.0),
+                "met": bool(float(hard_t[name]) <= 1.0 + SLACK),
             }
         )
     for name in goals.soft:

@@ -160,19 +160,23 @@ def build(config, settings=None):
 
     def exact(name):
         n = counts[f"n_{name}"]
-        return lambda gains: goals.score(
-            *goals.normalised(goal_set, raw(gains, batches[name]), book[name], n)
-        )
+
+        def score(gains):
+            return goals.score(*goals.normalised(goal_set, raw(gains, batches[name]), book[name], n))
+
+        score.__name__ = f"{name}_goal_score"  # as the trace log names it
+        return score
 
     steps = max(config["tuner"]["gradient"]["steps"], 1)
-    # the surrogate's scales: the book's smooth tail values (they do not depend on τ), its
-    # exact success rate (the threshold, and the failure goal's scale)
-    reference = values(setup.gains, batches["train"], criteria.tolerance)
-    reference |= {k: book["train"][k] for k in ("success", "failure")}
+    # the book's per-scenario values on the training set: the surrogate's scales are the
+    # book's smooth values at the same τ (the book scores 1 there, as in the exact score)
+    book_q = jax.jit(q)(setup.gains, batches["train"])
 
     def surrogate(gains, step):
         tau = goals.temperature(criteria.tolerance, step, steps)
-        smooth = raw(gains, batches["train"], tau)
+        values, diverged = q(gains, batches["train"])
+        smooth = goals.raw_values(goal_set, objective, criteria, values, diverged, tau)
+        reference = goals.raw_values(goal_set, objective, criteria, *book_q, tau)
         hard, soft = goals.normalised(goal_set, smooth, reference, counts["n_train"])
         return goals.surrogate_loss(hard, soft)
 

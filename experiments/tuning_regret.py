@@ -1,0 +1,184 @@
+"""Tuning quality against exhaustive search: ``python -m experiments.tuning_regret``.
+
+For each two-gain law (Examples 3.9–3.12: ``zeta``, ``g``) and each condition (the standard
+conditions, and a laggy robot whose actuator delay is fixed at 6 steps), the success rate
+is measured on a dense log-spaced grid over the tuner's own box (``--grid`` points a side,
+``--scenarios`` paired scenarios a point, seeds disjoint from the tuner's), and the tuner
+(``diffwmr tune``'s swarm → gradient, goals: no divergence, success no lower than the book's,
+then the least failure rate) is run once. The grid's best point, the tuned gains and the
+book's are then judged again on ``--judge`` fresh scenarios (paired), so the grid's best is
+not flattered by its own selection (the winner's curse of ``grid²`` noisy estimates).
+
+Writes ``DIR/regret.json``, ``DIR/regret.md`` (the table) and ``DIR/landscape_<case>.png``
+(the success landscape with the book, tuned and grid-best points marked).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+
+from diffwmr import _xla
+
+LAWS = {"3.9": "linear_tracking", "3.10": "nonlinear_tracking", "3.11": "periodic_tracking",
+        "3.12": "four_state_tracking"}
+CONDITIONS = {"standard": {}, "laggy": {"delay": [6, 6]}}
+GRID_SEED, JUDGE_SEED = 101, 202  # the tuner trains on scenarios 2**30 … of seed 0
+
+
+def tuner_config(example, condition, args):
+    """The tuning config of a case: the standard budget, goals on success."""
+    return {
+        "controller": LAWS[example],
+        "example": example,
+        "scenarios": {"n_train": args.n_train, "n_validation": args.n_train, **CONDITIONS[condition]},
+        "goals": {"soft": ["success"]},
+        "validation": {"n_scenarios": 0},
+        "tuner": {
+            "pso": {"particles": args.particles, "generations": args.generations, "chunk": 5},
+            "gradient": {"steps": args.steps, "chunk": 5},
+        },
+    }
+
+
+def run_case(example, condition, args, out):
+    from diffwmr import montecarlo
+    from diffwmr_tuning import run
+
+    config = run.resolve(tuner_config(example, condition, args))
+    problem = run.cached_problem(config)
+    settings, param = problem.settings, problem.param
+    lower, upper = (np.asarray(b, float) for b in param.box_bounds)
+    axes = [np.linspace(lo, hi, args.grid) for lo, hi in zip(lower, upper)]
+    study = montecarlo.Study(
+        settings.setup, settings.spec, args.scenarios, GRID_SEED, settings.criteria, 8192, None
+    )
+    landscape = np.zeros((args.grid, args.grid))
+    start = time.perf_counter()
+    for i, a in enumerate(axes[0]):
+        for j, b in enumerate(axes[1]):
+            gains = param.gains_from_box(np.asarray([a, b]))
+            landscape[i, j] = float(np.mean(study(gains).success))
+    grid_s = time.perf_counter() - start
+    i, j = np.unravel_index(np.argmax(landscape), landscape.shape)
+    grid_best = param.gains_from_box(np.asarray([axes[0][i], axes[1][j]]))
+    start = time.perf_counter()
+    result = run.tune(config, out / f"tune_{example}_{condition}", progress=False, figures=False)
+    tune_s = time.perf_counter() - start
+    tuned = settings.setup.gains._replace(**result["gains"])
+    judge = montecarlo.Study(
+        settings.setup, settings.spec, args.judge, JUDGE_SEED, settings.criteria, 8192, None
+    )
+    judged = {w: judge(g) for w, g in (("book", settings.setup.gains), ("tuned", tuned),
+                                       ("grid_best", grid_best))}
+    diff = montecarlo.paired_comparison(judged["grid_best"], judged["tuned"])["success"]
+    pso, grad = config["tuner"]["pso"], config["tuner"]["gradient"]
+    n = config["scenarios"]["n_train"]
+    tuner_rollouts = (pso["particles"] * pso["generations"] + grad["steps"]) * n + (
+        sum(r["validation"] is not None for r in result["history"]) + 1
+    ) * config["scenarios"]["n_validation"]
+    free = param.names
+    case = {
+        "law": LAWS[example],
+        "example": example,
+        "condition": condition,
+        "free": list(free),
+        "grid": args.grid,
+        "scenarios_per_point": args.scenarios,
+        "grid_rollouts": args.grid**2 * args.scenarios,
+        "tuner_rollouts": int(tuner_rollouts),
+        "grid_s": grid_s,
+        "tune_s": tune_s,
+        "grid_best_on_grid": float(landscape[i, j]),
+        "book_gains": {k: float(v) for k, v in result["book_gains"].items()},
+        "tuned_gains": result["gains"],
+        "selected": result["selected"],
+        "grid_best_gains": {k: float(np.asarray(getattr(grid_best, k))) for k in free},
+        "judge_scenarios": args.judge,
+        "success": {w: float(np.mean(r.success)) for w, r in judged.items()},
+        "tuned_minus_grid_best": {"mean": diff["mean"], "ci": diff["ci"]},
+    }
+    _figure(out / f"landscape_{example}_{condition}.png", axes, landscape, param, case)
+    return case
+
+
+def _figure(path, axes, landscape, param, case):
+    from diffwmr.files import save_figure
+    from diffwmr.plot import _pyplot
+
+    plt = _pyplot()
+    names = case["free"]
+    values = [np.asarray([float(np.asarray(getattr(param.gains_from_box(
+        np.asarray([a, axes[1][0]])), names[0]))) for a in axes[0]]),
+        np.asarray([float(np.asarray(getattr(param.gains_from_box(
+            np.asarray([axes[0][0], b])), names[1]))) for b in axes[1]])]
+    fig, ax = plt.subplots(figsize=(6.4, 5))
+    mesh = ax.pcolormesh(values[1], values[0], 100 * landscape, shading="nearest", cmap="viridis")
+    fig.colorbar(mesh, ax=ax, label=f"success [%] ({case['scenarios_per_point']} scenarios)")
+    for label, key, style in (("book", "book_gains", "wo"), ("tuned", "tuned_gains", "r*"),
+                              ("grid best", "grid_best_gains", "c^")):
+        ax.plot(case[key][names[1]], case[key][names[0]], style, ms=10, mec="k", label=label)
+    ax.set(xscale="log", yscale="log", xlabel=names[1], ylabel=names[0],
+           title=f"{case['law']} ({case['example']}), {case['condition']} conditions")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    save_figure(fig, path)
+
+
+def table(cases):
+    """The Markdown table of the cases."""
+    lines = [
+        "| law | conditions | grid | book | grid best | tuned | tuned − grid best [95 % CI] "
+        "| rollouts: tuner / grid |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for c in cases:
+        s, d = c["success"], c["tuned_minus_grid_best"]
+        lo, hi = d["ci"]
+        lines.append(
+            f"| {c['law']} ({c['example']}) | {c['condition']} | {c['grid']}² × "
+            f"{c['scenarios_per_point']} | {s['book']:.1%} | {s['grid_best']:.1%} | "
+            f"{s['tuned']:.1%} | {d['mean']:+.1%} [{lo:+.1%}, {hi:+.1%}] | "
+            f"{c['tuner_rollouts']:,} / {c['grid_rollouts']:,} "
+            f"({c['tuner_rollouts'] / c['grid_rollouts']:.2f}) |"
+        )
+    return "\n".join(lines)
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--out", default="experiments/regret_results")
+    p.add_argument("--examples", default="3.9,3.10,3.11,3.12")
+    p.add_argument("--conditions", default="standard,laggy")
+    p.add_argument("--grid", type=int, default=40)
+    p.add_argument("--scenarios", type=int, default=1000)
+    p.add_argument("--judge", type=int, default=5000)
+    p.add_argument("--n-train", type=int, default=1000)
+    p.add_argument("--particles", type=int, default=24)
+    p.add_argument("--generations", type=int, default=20)
+    p.add_argument("--steps", type=int, default=20)
+    args = p.parse_args(argv)
+    _xla.use_every_core()
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    cases = []
+    for example in args.examples.split(","):
+        for condition in args.conditions.split(","):
+            case = run_case(example, condition, args, out)
+            cases.append(case)
+            print(table([case]).splitlines()[-1], flush=True)
+    from diffwmr.files import write_atomic
+
+    write_atomic(out / "regret.json", json.dumps({"args": vars(args), "cases": cases}, indent=1))
+    write_atomic(out / "regret.md", table(cases) + "\n")
+    print(table(cases))
+    return 0 if all(math.isfinite(c["success"]["tuned"]) for c in cases) else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
