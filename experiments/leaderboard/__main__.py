@@ -16,7 +16,7 @@ def main(argv=None):
     parser = argparse.ArgumentParser(
         prog="python -m experiments.leaderboard",
         description="Tune every tracking law of the book on the same scenarios, budget and "
-        "objective, then stress-test book vs tuned gains.",
+        "goals, then stress-test book vs tuned gains.",
     )
     parser.add_argument("--out", required=True, help="results directory")
     parser.add_argument("--quick", action="store_true", help="toy sizes, one law (the test suite)")

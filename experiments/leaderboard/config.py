@@ -1,4 +1,4 @@
-"""The leaderboard's config: the laws, the one training distribution, budget and objective,
+"""The leaderboard's config: the laws, the one training distribution, budget and goals,
 the stress study and the sweeps. ``FULL`` is the experiment; ``QUICK`` the same at toy sizes
 (one law), for the test suite. The resolved config is written to ``DIR/config.json``."""
 
@@ -36,30 +36,26 @@ TRAINING = {
     "actuator": {"u_max": [1.0, 15.0]},  # the book's saturation (Example 3.13): m/s, rad/s
 }
 
-OBJECTIVE = {  # position and heading ISE, a small effort term; CVaR at 0.9
-    "ise_position": 1.0,
-    "ise_heading": 0.01,
-    "late_error": 0.0,
-    "effort": 1e-4,
-    "aggregate": "cvar",
-    "alpha": 0.9,
-}
+# the default goals of diffwmr tune (tuning.goals): no divergence, success no lower than the
+# book gains', then the least 95th-percentile late error; success as the standard criteria
+# judge it (within 2 cm and 0.5 rad from 5 s on)
+GOALS = {}
 
 FULL = {
     "seed": 0,
     "laws": LAWS,
     "scenarios": TRAINING,
-    "objective": OBJECTIVE,
-    # the same budget for every law: swarm, then gradient (same objective evaluations)
+    "goals": GOALS,
+    # the same budget for every law: swarm, then gradient (the same goal evaluations)
     "tuning": {
-        "n_train": 48,
-        "n_validation": 64,
-        "validation_study": 500,
+        "n_train": 400,
+        "n_validation": 400,
+        "validation_study": 1000,
         "tuner": {
             "method": "hybrid",
             "checkpoint_every": 0,
-            "pso": {"particles": 10, "generations": 5, "chunk": 5},
-            "gradient": {"steps": 8, "chunk": 8, "learning_rate": 0.1},
+            "pso": {"particles": 12, "generations": 8, "chunk": 4},
+            "gradient": {"steps": 10, "chunk": 5, "learning_rate": 0.1},
         },
     },
     # the paired study book vs tuned: the training distribution, other seeds (held out)

@@ -40,9 +40,9 @@ def _gains(gains):
     return "; ".join(parts)
 
 
-def _p95(m):
-    lo, hi = m["p95_max_error_ci"]
-    return f"{_num(m['p95_max_error_m'])} [{_num(lo)}, {_num(hi)}]"
+def _interval(m, key):
+    lo, hi = m[f"{key}_ci"]
+    return f"{_num(m[f'{key}_m'])} [{_num(lo)}, {_num(hi)}]"
 
 
 def _mean(m):
@@ -51,41 +51,44 @@ def _mean(m):
 
 
 def table(board):
-    """The Markdown table of the leaderboard: one line per law and gain set."""
+    """The Markdown table of the leaderboard: one line per law and gain set, the late error
+    (what success judges) as the headline error."""
     c = board["criteria"]
     lines = [
-        "| law | gains | free: values | success [95 % CI] | p95 max error [m] [CI] "
-        "| RMS error [m] | time in saturation [s] | diverged | selected |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| law | gains | free: values | success [95 % CI] | p95 late error [m] [CI] "
+        "| p99 late error [m] | RMS late error [m] | diverged | reversed | selected |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for row in board["rows"]:
         for who in ("book", "tuned"):
             m = row[who]
             lines.append(
                 f"| {row['law'] if who == 'book' else ''} | {who} | {_gains(m['gains'])} "
-                f"| {montecarlo.format_success(m)} | {_p95(m)} | {_mean(m['rms_error_m'])} "
-                f"| {_mean(m['saturation_time_s'])} | {m['n_diverged']} of {m['n_scenarios']} "
+                f"| {montecarlo.format_success(m)} | {_interval(m, 'p95_late_error')} "
+                f"| {_num(m['p99_late_error_m'])} | {_mean(m['rms_late_error_m'])} "
+                f"| {m['n_diverged']} of {m['n_scenarios']} | {m['n_reversed']} "
                 f"| {row['selected'] if who == 'tuned' else ''} |"
             )
     lines += [
         "",
-        f"Success: within {c['tolerance']} m of the reference from {c['settle_time']} s on; "
-        f"diverged: ever {c['bound']} m off. Intervals: 95 % (Wilson for rates, order "
-        "statistics for the p95, normal for means: ± half-width).",
+        f"Success: within {c['tolerance']} m and {c['heading_tolerance']} rad of the reference "
+        f"from {c['settle_time']} s on; diverged: ever {c['bound']} m off. Late error: the "
+        "largest position error from the settle time on. Intervals: 95 % (Wilson for rates, "
+        "order statistics for percentiles, normal for means: ± half-width).",
         "",
-        "| law | objective on validation, CVaR₀.₉: book → tuned | Δ success (tuned − book) [CI] "
-        "| p95 error ratio tuned/book | Δ RMS error [m] [CI] | regressions |",
-        "|---|---|---|---|---|---|",
+        "| law | Δ success (tuned − book) [CI] | p95 late error tuned/book | Δ RMS late error "
+        "[m] [CI] | regressions |",
+        "|---|---|---|---|---|",
     ]
     for row in board["rows"]:
         d = row["improvement"]
-        s, r = d["success_rate"], d["rms_error_m"]
-        v = row["validation"]
+        s, r = d["success_rate"], d["rms_late_error_m"]
+        verdict = " (better)" if d.get("p95_late_error_better") else (
+            " (worse)" if d.get("p95_late_error_worse") else "")
         lines.append(
-            f"| {row['law']} | {_num(v['book']['cvar'])} → {_num(v['tuned']['cvar'])} "
-            f"| {_pct(s['mean'])} [{_pct(s['ci'][0])}, {_pct(s['ci'][1])}] "
-            f"| {_num(d['p95_max_error_ratio'])} | {_num(r['mean'])} [{_num(r['ci'][0])}, "
-            f"{_num(r['ci'][1])}] | {'; '.join(d['regressions']) or 'none'} |"
+            f"| {row['law']} | {_pct(s['mean'])} [{_pct(s['ci'][0])}, {_pct(s['ci'][1])}] "
+            f"| {_num(d['p95_late_error_ratio'])}{verdict} | {_num(r['mean'])} "
+            f"[{_num(r['ci'][0])}, {_num(r['ci'][1])}] | {'; '.join(d['regressions']) or 'none'} |"
         )
     if board.get("missing"):
         names = ", ".join(law.get("controller", law["example"]) for law in board["missing"])
@@ -98,7 +101,7 @@ def _pct(x):
 
 
 def robustness(path, rows):
-    """One column per stress axis: success rate (top) and p95 largest position error
+    """One column per stress axis: success rate (top) and p95 late position error
     (bottom) vs the axis, one colour per law, book gains dashed, tuned solid."""
     plt = _pyplot()
     from .config import AXES
@@ -115,11 +118,11 @@ def robustness(path, rows):
                 label = f"{row['law']}, {who}"
                 top.plot(s["values"], s[who]["success_rate"], style, marker="o", ms=3,
                          color=f"C{i}", label=label)
-                p95 = np.asarray(s[who]["p95_max_error_m"], float)
+                p95 = np.asarray(s[who]["p95_late_error_m"], float)
                 bottom.plot(s["values"], np.where(np.isfinite(p95), p95, np.nan), style,
                             marker="o", ms=3, color=f"C{i}")
         top.set(ylabel="success rate", ylim=(-0.03, 1.03), title=AXES[axis])
-        bottom.set(xlabel=AXES[axis], ylabel="p95 largest position error [m]")
+        bottom.set(xlabel=AXES[axis], ylabel="p95 late position error [m]", yscale="log")
         for ax in (top, bottom):
             ax.grid(alpha=0.3, which="both")
     handles, labels = grid[0, 0].get_legend_handles_labels()

@@ -23,7 +23,7 @@ Z95 = 1.959963984540054
 
 def tuning_config(exp, law):
     """The resolved :mod:`tuning.config` of one ``law`` of the experiment ``exp``: the same
-    scenarios, objective and budget for all."""
+    scenarios, goals and budget for all."""
     from diffwmr import book
 
     tuning = exp["tuning"]
@@ -38,7 +38,7 @@ def tuning_config(exp, law):
             "n_validation": tuning["n_validation"],
             **exp["scenarios"],
         },
-        "objective": exp["objective"],
+        "goals": exp["goals"],
         "validation": {"n_scenarios": tuning["validation_study"]},
         "tuner": tuning["tuner"],
     }
@@ -61,15 +61,22 @@ def _mean_ci(values):
 
 
 def stress_metrics(result):
-    """A study's numbers, each with its 95 % interval: success rate (Wilson), p95 largest
-    position error (order statistics), mean RMS error and time in saturation (normal), the
-    diverged count (Wilson interval of its rate)."""
+    """A study's numbers, each with its 95 % interval: success rate (Wilson), the p95 and
+    p99 late error (from the settle time on) and the whole run's p95 largest error (order
+    statistics), mean RMS late error and time in saturation (normal), the diverged count
+    (Wilson interval of its rate), the runs that end tracking in reverse."""
     head = montecarlo.headline(result)
     n = result.n_scenarios
     return {
         "n_scenarios": n,
         "success_rate": head["success_rate"],
         "success_ci": head["success_ci"],
+        "p95_late_error_m": head["p95_late_error"],
+        "p95_late_error_ci": head["p95_late_error_ci"],
+        "p99_late_error_m": head["p99_late_error"],
+        "p99_late_error_ci": head["p99_late_error_ci"],
+        "rms_late_error_m": _mean_ci(result.metrics["late_rms_error"]),
+        "n_reversed": head["n_reversed"],
         "p95_max_error_m": head["p95_max_error"],
         "p95_max_error_ci": head["p95_max_error_ci"],
         "rms_error_m": _mean_ci(result.metrics["rms_error"]),
@@ -80,34 +87,39 @@ def stress_metrics(result):
 
 
 def improvement(comparison):
-    """Tuned minus book on the same scenarios: success rate, RMS error and time in
-    saturation (paired mean differences with 95 % intervals), and the p95 error ratio."""
+    """Tuned minus book on the same scenarios: success rate, RMS late error and time in
+    saturation (paired mean differences with 95 % intervals), the p95 late error's ratio and
+    whether tuned lies beyond book's interval (a significant regression)."""
     metrics = comparison["metrics"]
-    a, b = comparison["a"]["p95_max_error"], comparison["b"]["p95_max_error"]
+    a, b = comparison["a"]["p95_late_error"], comparison["b"]["p95_late_error"]
+    lo, hi = comparison["a"]["p95_late_error_ci"]
     return {
         "success_rate": {k: comparison["success"][k] for k in ("mean", "ci")},
-        "rms_error_m": {k: metrics["rms_error"][k] for k in ("mean", "ci")},
+        "rms_late_error_m": {k: metrics["late_rms_error"][k] for k in ("mean", "ci")},
         "saturation_time_s": {k: metrics["saturation_time"][k] for k in ("mean", "ci")},
-        "p95_max_error_ratio": b / a if math.isfinite(a) and a > 0 else None,
+        "p95_late_error_ratio": b / a if math.isfinite(a) and a > 0 else None,
+        "p95_late_error_worse": bool(b > hi),
+        "p95_late_error_better": bool(b < lo),
         "regressions": montecarlo.regressions(comparison, "the book gains", "the tuned gains"),
     }
 
 
 def sweep(exp, setup, gains, n):
-    """Success rate and p95 largest error of each gain set along each stress axis alone:
-    ``{axis: {"values", "book"|"tuned": {"success_rate", "p95_max_error_m"}}}``."""
+    """Success rate and p95 late error of each gain set along each stress axis alone:
+    ``{axis: {"values", "book"|"tuned": {"success_rate", "p95_late_error_m"}}}``."""
     out = {}
     for axis in lb_config.AXES:
         values = exp["sweeps"][axis]
-        curves = {who: {"success_rate": [], "p95_max_error_m": []} for who in gains}
+        curves = {who: {"success_rate": [], "p95_late_error_m": []} for who in gains}
         for value in values:
             table = cfg.resolve(lb_config.sweep_table(exp["scenarios"], axis, value), cfg.SCENARIOS)
             spec = cfg.scenario_spec(table, setup)
-            study = montecarlo.Study(setup, spec, n, exp["stress"]["seed"], None, n, None)
+            criteria = cfg.criteria(cfg.resolve({}, cfg.CRITERIA))
+            study = montecarlo.Study(setup, spec, n, exp["stress"]["seed"], criteria, n, None)
             for who, g in gains.items():
                 head = montecarlo.headline(study(g))
                 curves[who]["success_rate"].append(head["success_rate"])
-                curves[who]["p95_max_error_m"].append(head["p95_max_error"])
+                curves[who]["p95_late_error_m"].append(head["p95_late_error"])
         out[axis] = {"values": list(values), **curves}
     return out
 
@@ -153,7 +165,9 @@ def law_row(exp, law, out, log):
     log(f"{name}: sweeps of {n_sweep} scenarios a point in {time.perf_counter() - tic:.0f} s")
     k = exp["worst_paths"]
     worst = {
-        who: np.argsort(np.where(r.diverged, np.inf, r.metrics["max_error"]))[::-1][:k].tolist()
+        who: np.argsort(np.where(r.diverged, np.inf, r.metrics["late_max_error"]))[::-1][
+            :k
+        ].tolist()
         for who, r in (("book", book_run), ("tuned", tuned_run))
     }
     return {
@@ -164,6 +178,7 @@ def law_row(exp, law, out, log):
         "book": {"gains": result["book_gains"], **stress_metrics(book_run)},
         "tuned": {"gains": result["gains"], **stress_metrics(tuned_run)},
         "validation": result["validation"],
+        "goals": result["goals"],
         "improvement": improvement(comparison),
         "sweeps": sweeps,
         "worst_scenarios": worst,
