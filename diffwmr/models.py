@@ -112,6 +112,23 @@ class WheelMismatch(NamedTuple):
         return self.plant.limit(u)
 
 
+def commanded(plant, controller_model):
+    """The plant as a controller believing in ``controller_model`` drives it.
+
+    A differential drive's command ``(v, ω)`` becomes wheel rates by the controller's model
+    (its track width and radii) and motion by the plant's wheels: a :class:`WheelMismatch`
+    (a :class:`WheelMismatch` controller model converts with its ``nominal``). ``None``, a
+    car, or a plant that is already a :class:`WheelMismatch` (its own ``nominal`` converts):
+    the plant itself. A car's conversion ``(v, ω) → (v, α)`` is the controller model's
+    :meth:`Ackermann.from_unicycle`.
+    """
+    if isinstance(controller_model, WheelMismatch):
+        controller_model = controller_model.nominal
+    if isinstance(plant, DiffDrive) and isinstance(controller_model, DiffDrive):
+        return WheelMismatch(controller_model, plant)
+    return plant
+
+
 class Ackermann(NamedTuple):
     """Rear-wheel bicycle (book eq. 2.19): ``ẋ = v cos φ``, ``ẏ = v sin φ``, ``φ̇ = (v/d) tan α``.
 

@@ -12,7 +12,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from diffwmr import _adjoint, actuators
+from diffwmr import _adjoint, actuators, models
 from diffwmr._math import wrap_angle
 from diffwmr.controllers.base import Controller
 from diffwmr.integrators import INTEGRATORS, get_integrator
@@ -62,7 +62,9 @@ class Noise(NamedTuple):
     process: Any = None
 
 
-def _check_args(model, controller, gains, q0, reference, dt, steps, integrator, noise, key):
+def _check_args(
+    model, controller_model, controller, gains, q0, reference, dt, steps, integrator, noise, key
+):
     if not isinstance(controller, Controller):
         raise TypeError(f"controller must be a diffwmr Controller, got {type(controller).__name__}")
     get_integrator(integrator)
@@ -88,14 +90,22 @@ def _check_args(model, controller, gains, q0, reference, dt, steps, integrator, 
             f"reference must have a sample(t) method (see diffwmr.references), got "
             f"{type(reference).__name__}"
         )
-    for method in ("derivative", "limit", "from_unicycle"):
-        if not callable(getattr(model, method, None)):
+    plants = {"model": model, "controller_model": controller_model}
+    if controller_model is None:
+        del plants["controller_model"]
+    for name, m in plants.items():
+        if not all(callable(getattr(m, f, None)) for f in ("derivative", "limit", "from_unicycle")):
             raise TypeError(
-                f"model must be a diffwmr model (DiffDrive, Ackermann), got {type(model).__name__}"
+                f"{name} must be a diffwmr model (DiffDrive, Ackermann), got {type(m).__name__}"
             )
+    if controller_model is not None and controller_model.command != model.command:
+        raise ValueError(
+            f"controller_model must be a model of the plant's kind (it takes "
+            f"{model.command!r} commands), got a {type(controller_model).__name__}"
+        )
     if is_concrete(gains) and controller.check is not None:
         controller.check(gains)
-    for name, tree in (("model", model), ("reference", reference)):
+    for name, tree in {**plants, "reference": reference}.items():
         check_real_finite(name, tree, numbers_only=True)
     needs_key = noise is not None and any(x is not None for x in noise)
     if needs_key and key is None:
@@ -302,8 +312,13 @@ def simulate(
         integrator: ``"euler"`` (the book's) or ``"rk4"``.
         actuator: optional :class:`~diffwmr.actuators.Actuator` (delay, filter, rate limit,
             saturation).
-        controller_model: the model the controller believes in, used to turn a ``(v, ω)``
-            command into ``(v, α)`` for an Ackermann plant; defaults to ``model``.
+        controller_model: the model the controller believes in, of the plant's kind. A
+            differential drive's turns the command ``(v, ω)`` into wheel rates, which the
+            plant's wheels (``r_right``, ``r_left``, ``L``) turn into its motion
+            (:func:`diffwmr.models.commanded`), so gradients in the plant's parameters are
+            its real sensitivities; an Ackermann's turns ``(v, ω)`` into ``(v, α)``.
+            ``None``: the controller believes in the plant (note: a :class:`DiffDrive`'s
+            ``L`` and ``r`` then cannot influence the run, their gradient is 0 — physics).
         noise: optional :class:`Noise`; needs ``key``.
         key: a JAX PRNG key for the noise; step ``k`` uses ``fold_in(key, k)``.
         wrap_heading: wrap the robot's heading to ``[-π, π)`` after every step.
@@ -326,7 +341,9 @@ def simulate(
         ``q0`` adds its leading axes to ``q`` and ``u``. With ``accumulate``: a
         :class:`Summary` ``(q, value)`` of the final pose and the accumulated result.
     """
-    _check_args(model, controller, gains, q0, reference, dt, steps, integrator, noise, key)
+    _check_args(
+        model, controller_model, controller, gains, q0, reference, dt, steps, integrator, noise, key
+    )
     if checkpoint_every is not None and (
         isinstance(checkpoint_every, bool)
         or not isinstance(checkpoint_every, numbers.Integral)
@@ -350,7 +367,7 @@ def simulate(
             ) from None
     run = partial(
         _rollout,
-        model,
+        models.commanded(model, controller_model),
         model if controller_model is None else controller_model,
         gains,
         reference=reference,

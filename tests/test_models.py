@@ -132,3 +132,57 @@ def test_ackermann_speed_scale_and_steering_gain_and_offset():
         got, [v * np.cos(0.4), v * np.sin(0.4), v / 0.3 * np.tan(alpha)], rtol=1e-12
     )
     assert len(jax.tree_util.tree_leaves(car)) == 2
+
+
+# --- controller_model on a differential drive: the nominal model's wheel rates drive the
+# plant's wheels (issue 30, deliver 3) ------------------------------------------------------
+
+EIGHT = dw.book.example("3.9")
+NOMINAL = EIGHT.model
+ROBOT = dw.DiffDrive(L=0.21, r=0.03, r_right=0.0305, r_left=0.0295)  # the README's robot
+
+
+def _eight(plant, steps=8, **options):  # the README's snippet at DIFFWMR_EXAMPLE_SIZE=8
+    return dw.simulate(
+        plant, EIGHT.controller, EIGHT.gains, EIGHT.q0, EIGHT.reference, dt=EIGHT.dt,
+        steps=steps, **options,
+    )
+
+
+def test_controller_model_of_a_diff_drive_is_the_wheel_mismatch():
+    believed = _eight(ROBOT, controller_model=NOMINAL)
+    by_hand = _eight(dw.models.WheelMismatch(NOMINAL, ROBOT))
+    np.testing.assert_allclose(believed.q, by_hand.q, rtol=0, atol=1e-13)
+    # the controller believing in the plant itself: the robot's own (exact) wheel rates
+    assert not np.allclose(believed.q, _eight(ROBOT).q, atol=1e-4)
+    np.testing.assert_array_equal(_eight(NOMINAL).q, EIGHT.run().q[:9])
+
+
+def _ise(plant, **options):
+    return dw.metrics.ise(_eight(plant, **options), EIGHT.reference)
+
+
+def test_gradient_wrt_the_plant_under_a_nominal_controller_is_central_differences():
+    """The README's model-gradient snippet: nonzero, and central differences in float64."""
+    grad = jax.grad(lambda p: _ise(p, controller_model=NOMINAL))(ROBOT)
+    for field in ("L", "r_right", "r_left"):
+        value, h = getattr(ROBOT, field), 1e-6
+        up = _ise(ROBOT._replace(**{field: value + h}), controller_model=NOMINAL)
+        down = _ise(ROBOT._replace(**{field: value - h}), controller_model=NOMINAL)
+        fd = (up - down) / (2 * h)
+        assert abs(getattr(grad, field)) > 1e-3, (field, getattr(grad, field))
+        np.testing.assert_allclose(getattr(grad, field), fd, rtol=1e-6)
+
+
+def test_a_kinematic_plants_track_width_cannot_move_the_loss_without_a_controller_model():
+    """Physics, not a lost gradient: a controller believing in the plant commands (v, ω),
+    which the kinematic model (book 2.2) follows whatever its L."""
+    assert jax.grad(_ise)(ROBOT).L == 0.0
+    assert jax.grad(lambda p: _ise(p, controller_model=NOMINAL))(ROBOT).L != 0.0
+
+
+def test_a_controller_model_of_another_kind_is_refused():
+    with pytest.raises(ValueError, match="controller_model must be a model of the plant's kind"):
+        _eight(ROBOT, controller_model=dw.Ackermann())
+    with pytest.raises(TypeError, match="controller_model must be a diffwmr model"):
+        _eight(ROBOT, controller_model="nominal")
