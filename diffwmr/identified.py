@@ -25,13 +25,15 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from diffwmr.actuators import Actuator
-from diffwmr.models import MODELS, DiffDrive, WheelMismatch
+from diffwmr.models import MODELS, WheelMismatch
+from diffwmr.validation import check_parameter
 
 PARAMETERS = {
     "diff_drive": ("r_right", "r_left", "L", "tau", "delay"),
     "ackermann": ("d", "speed_scale", "steer_gain", "steer_offset", "tau", "delay"),
 }
-"""The identifiable parameters of each model (units: m, m, m, s, steps; m, 1, 1, rad, s, steps)."""
+"""The identifiable parameters of each model (units: m, m, m, s, steps; m, 1, 1, rad, s, steps;
+physical ranges: :data:`diffwmr.validation.PARAMETER_RANGES`)."""
 
 
 class Identified(NamedTuple):
@@ -99,13 +101,9 @@ def nominal_model(name, values):
         raise ValueError(f"nominal {name} has no fields {unknown}; it has {list(cls._fields)}")
     for key, value in values.items():
         if value is not None and not _finite(value):
-            raise ValueError(f"nominal {key} must be a finite number, got {value!r}")
-    model = cls(**values)
-    positive = ("L", "r") if cls is DiffDrive else ("d", "alpha_max")
-    for key in positive:
-        if not getattr(model, key) > 0:
-            raise ValueError(f"nominal {key} must be > 0, got {getattr(model, key)!r}")
-    return model
+            raise ValueError(f"nominal[{key!r}] must be a finite number, got {value!r}")
+        check_parameter(f"nominal[{key!r}]", key, value)
+    return cls(**values)
 
 
 def _finite(x):
@@ -170,12 +168,10 @@ def from_dict(data, path="model"):
     for key, value in params.items():
         if not _finite(value):
             raise ValueError(f"{path}: params[{key!r}] must be a finite number, got {value!r}")
-        if key == "delay" and not (isinstance(value, int) and value >= 0):
-            raise ValueError(f"{path}: params['delay'] must be an integer ≥ 0 (steps), got {value}")
-        if key in ("r_right", "r_left", "L", "d") and not value > 0:
-            raise ValueError(f"{path}: params[{key!r}] must be > 0, got {value}")
-        if key == "tau" and not value >= 0:
-            raise ValueError(f"{path}: params['tau'] must be ≥ 0 (s), got {value}")
+        try:
+            check_parameter(f"params[{key!r}]", key, value)
+        except ValueError as err:
+            raise ValueError(f"{path}: {err}") from None
     std = {k: v for k, v in data["std"].items() if v is not None}
     for key, value in std.items():
         if key not in params or not _finite(value) or value < 0:

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 import numbers
+import warnings
 from functools import partial
 from typing import Any, NamedTuple
 
@@ -16,7 +17,13 @@ from diffwmr import _adjoint, actuators, models
 from diffwmr._math import wrap_angle
 from diffwmr.controllers.base import Controller
 from diffwmr.integrators import INTEGRATORS, get_integrator
-from diffwmr.validation import check_gains_like, check_real_finite, is_concrete
+from diffwmr.validation import (
+    check_gains_like,
+    check_model,
+    check_pose,
+    check_real_finite,
+    is_concrete,
+)
 
 
 class Rollout(NamedTuple):
@@ -84,6 +91,7 @@ def _check_args(
         q0_value = np.asarray(q0)
         if q0_value.ndim < 1 or q0_value.shape[-1] != 3:
             raise ValueError(f"q0 must have shape (3,) or (..., 3), got {q0_value.shape}")
+        check_pose("q0", q0_value)
     check_gains_like(gains, controller.default_gains)
     if not callable(getattr(reference, "sample", None)):
         raise TypeError(
@@ -107,6 +115,8 @@ def _check_args(
         controller.check(gains)
     for name, tree in {**plants, "reference": reference}.items():
         check_real_finite(name, tree, numbers_only=True)
+    for name, m in plants.items():
+        check_model(name, m)
     needs_key = noise is not None and any(x is not None for x in noise)
     if needs_key and key is None:
         raise ValueError("noise needs a PRNG key: pass key=jax.random.key(seed)")
@@ -390,7 +400,36 @@ def simulate(
     out_axes = Rollout(None, 0, 0) if accumulate is None else 0
     for _ in range(batch_dims):
         run = jax.vmap(run, out_axes=out_axes)
-    return run(q0)
+    out = run(q0)
+    _report_non_finite(out, dt)
+    return out
+
+
+def _report_non_finite(out, dt):
+    """A ``RuntimeWarning`` when a concrete rollout (not one under a trace) holds NaN or inf:
+    its closed loop left the float range, which a NaN alone would not say."""
+    if not is_concrete((out, dt)):
+        return
+    if isinstance(out, Rollout):
+        q = np.asarray(out.q)
+        finite = np.isfinite(q).all(-1).reshape(-1, q.shape[-2])  # (runs, steps + 1)
+        bad = ~finite.all(-1)
+        step = int(np.argmin(finite[bad], axis=-1).min()) if bad.any() else 0
+        where = f" at step {step} (t = {step * float(dt):.4g} s)"
+    else:
+        runs = int(np.prod(np.shape(out.q)[:-1]))
+        leaves = [np.asarray(x) for x in jax.tree_util.tree_leaves(out)]
+        inexact = [x for x in leaves if np.issubdtype(x.dtype, np.inexact)]
+        bad = ~np.concatenate([np.isfinite(x).reshape(runs, -1) for x in inexact], -1).all(-1)
+        where = ""
+    if bad.any():
+        warnings.warn(
+            f"simulate: {int(bad.sum())} of {bad.size} rollouts became non-finite{where}: the "
+            "closed loop left the float range (gains, start or plant beyond what it can "
+            "follow); the result holds NaN or inf",
+            RuntimeWarning,
+            stacklevel=3,
+        )
 
 
 class Setup(NamedTuple):

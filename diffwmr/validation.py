@@ -14,6 +14,7 @@ import numbers
 import os
 import shutil
 from collections.abc import Mapping
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -102,6 +103,93 @@ def check_option_temperature(temperature):
             f"{echo(temperature)}"
         )
     return float(temperature)
+
+
+# --- physical ranges of the plant's parameters ------------------------------------------------
+
+
+class Range(NamedTuple):
+    """A parameter's physical range: ``low < x ≤ high`` (``low ≤ x`` if ``closed_low``), in
+    ``unit``; ``integer``: an integer in ``[low, high]``."""
+
+    low: float
+    high: float
+    unit: str = ""
+    closed_low: bool = False
+    integer: bool = False
+
+    def text(self):
+        """The range in words, as errors say it."""
+        unit = f" ({self.unit})" if self.unit else ""
+        if self.integer:
+            return f"an integer in [{self.low:g}, {self.high:g}]{unit}"
+        return f"{'>=' if self.closed_low else '>'} {self.low:g} and <= {self.high:g}{unit}"
+
+
+PARAMETER_RANGES = {
+    "L": Range(0.0, 100.0, "m"),
+    "r": Range(0.0, 10.0, "m"),
+    "r_right": Range(0.0, 10.0, "m"),
+    "r_left": Range(0.0, 10.0, "m"),
+    "d": Range(0.0, 100.0, "m"),
+    "alpha_max": Range(0.0, math.pi / 2, "rad"),
+    "speed_scale": Range(0.0, 10.0),
+    "steer_gain": Range(0.0, 10.0),
+    "steer_offset": Range(-math.pi / 2, math.pi / 2, "rad"),
+    "tau": Range(0.0, 10.0, "s", closed_low=True),
+    "delay": Range(0, 1000, "steps", closed_low=True, integer=True),
+}
+"""The physical range of every parameter of the models (:mod:`diffwmr.models`) and of an
+identified plant (:data:`diffwmr.identified.PARAMETERS`), by field name: lengths and radii
+> 0 (a track width or wheelbase up to 100 m, a wheel up to 10 m), a steering limit up to
+π/2 (where ``tan α`` ends), speed and steering gains > 0 and at most 10 (a car that moves or
+steers backwards to its command is not a miscalibration), a steering offset within ±π/2, a
+lag of 0–10 s, a delay of 0–1000 samples."""
+
+POSE_BOUND = 1e6
+"""``|x|, |y|`` (m) and ``|φ|`` (rad) of a start ``q0``: beyond, float rounding eats the
+motion of a step (``1e30`` returned NaN)."""
+
+
+def check_parameter(where, name, value):
+    """Raise ValueError unless the concrete ``value`` (a number or an array) of the plant
+    parameter ``name`` lies in its :data:`PARAMETER_RANGES` range; ``where`` names it in the
+    error. A tracer or an unlisted name passes."""
+    allowed = PARAMETER_RANGES.get(name)
+    if allowed is None or value is None or not is_concrete(value):
+        return
+    array = np.asarray(value)
+    if allowed.integer:
+        ok = (
+            np.issubdtype(array.dtype, np.integer)
+            and bool(np.all(array >= allowed.low))
+            and bool(np.all(array <= allowed.high))
+        )
+    else:
+        x = array.astype(float)
+        above = x >= allowed.low if allowed.closed_low else x > allowed.low
+        ok = bool(np.all(above & (x <= allowed.high)))
+    if not ok:
+        raise ValueError(f"{where} must be {allowed.text()}, got {echo(value)}")
+
+
+def check_model(name, model):
+    """:func:`check_parameter` on every concrete, set field of a model NamedTuple (those of
+    a nested model, e.g. a :class:`~diffwmr.models.WheelMismatch`'s ``plant``, too), each
+    named ``name.field``."""
+    for field in getattr(model, "_fields", ()):
+        value = getattr(model, field)
+        if hasattr(value, "_fields"):
+            check_model(f"{name}.{field}", value)
+        elif value is not None:
+            check_parameter(f"{name}.{field}", field, value)
+
+
+def check_pose(name, q):
+    """Raise ValueError unless every entry of the concrete pose(s) ``q`` (..., 3) is within
+    ``±POSE_BOUND`` (m, m, rad)."""
+    if is_concrete(q) and not np.all(np.abs(np.asarray(q, dtype=float)) <= POSE_BOUND):
+        raise ValueError(f"{name} must lie within ±{POSE_BOUND:g} (m, m, rad), got {echo(q)}")
 
 
 # --- arrays and gains ----------------------------------------------------------------------
