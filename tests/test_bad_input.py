@@ -289,3 +289,28 @@ def test_book_example_gains_pass_their_law_check_and_nan_is_refused(num):
         setup._replace(steps=0).run()
     with pytest.raises(ValueError, match="q0 must be finite"):
         setup.run(q0=(math.nan, 0.0, 0.0))
+
+
+# --- make(name) of a law that needs dt (issue 30, deliver 5) ---------------------------------
+
+
+@pytest.mark.parametrize(
+    "name, num",
+    [
+        ("feedback_linearization", "3.8"),
+        ("mpc_tracking", "3.13"),
+        ("pso_tracking", "3.14"),
+        ("line_circle", "3.5"),
+    ],
+)
+def test_make_without_dt_takes_the_book_set_ups_and_says_so(name, num):
+    ts = book.example(num).dt
+    with pytest.warns(UserWarning, match=rf"{name}: dt={ts} s, the sampling time of Example {num}"):
+        ctrl = make(name)
+    assert ctrl.dt == ts
+    assert make(name, dt=0.01).dt == 0.01  # a dt given is used, silently
+
+
+def test_make_without_dt_of_a_law_with_no_book_set_up_says_what_is_missing():
+    with pytest.raises(TypeError, match=r"orientation_pi needs dt="):
+        make("orientation_pi")

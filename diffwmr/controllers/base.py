@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import functools
+import inspect
+import warnings
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
@@ -66,11 +68,16 @@ def stateless_init(gains, q0, reference):
 REGISTRY: dict[str, Callable[..., Controller]] = {}
 
 
-def register(name, tunable=(), bounds=None):
+BOOK_EXAMPLES: dict[str, str] = {}
+"""Registry name → the book example whose set-up builds the law (laws that need ``dt``:
+:func:`make` takes that set-up's sampling time when none is given)."""
+
+
+def register(name, tunable=(), bounds=None, book_example=None):
     """Register a controller factory under ``name``; every law it builds carries ``name``
     and its tunable gains (``tunable``: the fields a tuning run frees by default;
     ``bounds``: ``{field: (lo, hi)}`` for those searched elsewhere than a decade either side
-    of the book's value).
+    of the book's value; ``book_example``: the example number of its book set-up).
 
     The factory is memoised on its configuration when that is hashable, so that building the
     same law twice gives the same functions and jitted rollouts do not recompile (they are
@@ -95,15 +102,36 @@ def register(name, tunable=(), bounds=None):
             return cached(*args, **kwargs)
 
         REGISTRY[name] = build
+        if book_example is not None:
+            BOOK_EXAMPLES[name] = book_example
         return build
 
     return wrap
 
 
 def make(name, **config):
-    """Build the registered controller ``name`` with its factory's keyword ``config``."""
+    """Build the registered controller ``name`` with its factory's keyword ``config``.
+
+    A discrete law that needs ``dt`` and is not given one takes its book set-up's sampling
+    time (e.g. ``Ts = 0.033`` s of Example 3.8 for ``feedback_linearization``) and says so
+    in a ``UserWarning``; a law with no book set-up raises a TypeError asking for ``dt``.
+    """
     if name not in REGISTRY:
         raise ValueError(f"controller must be one of {sorted(REGISTRY)}, got {name!r}")
+    dt = inspect.signature(REGISTRY[name]).parameters.get("dt")
+    if "dt" not in config and dt is not None and dt.default is inspect.Parameter.empty:
+        if name not in BOOK_EXAMPLES:
+            raise TypeError(f"{name} needs dt= (s), its sampling time: no book set-up gives one")
+        from diffwmr import book  # the set-ups are built of the laws
+
+        num = BOOK_EXAMPLES[name]
+        config["dt"] = book.example(num).dt
+        warnings.warn(
+            f"{name}: dt={config['dt']} s, the sampling time of Example {num}'s set-up "
+            "(pass dt= for another)",
+            UserWarning,
+            stacklevel=2,
+        )
     return REGISTRY[name](**config)
 
 

@@ -159,7 +159,10 @@ def box_qp(P, c, lo, hi, x0, iterations):
 
 
 @register(
-    "mpc_tracking", tunable=("Q", "R"), bounds={"Q": (1e-2, 1e3), "R": (1e-5, 1e-1)}
+    "mpc_tracking",
+    tunable=("Q", "R"),
+    bounds={"Q": (1e-2, 1e3), "R": (1e-5, 1e-1)},
+    book_example="3.13",
 )
 def mpc_tracking(dt, horizon=4, v_max=1.0, omega_max=15.0, constrained=False, iterations=100):
     """Predictive trajectory tracking (book Example 3.13), see the module docstring.

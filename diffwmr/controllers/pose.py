@@ -371,7 +371,7 @@ _check_line_circle = gain_check(
 )
 
 
-@register("line_circle")
+@register("line_circle", book_example="3.5")
 def line_circle(dt, temperature=None):
     """Reference pose along a tangent line and a circular arc (book 3.2.3, Fig. 3.10, Ex. 3.5).
 

@@ -73,7 +73,7 @@ def scale_onto_limits(u, limits):
     return u / jnp.maximum(1.0, excess)
 
 
-@register("pso_tracking")
+@register("pso_tracking", book_example="3.14")
 def pso_tracking(
     dt,
     horizon=1,

@@ -379,7 +379,7 @@ class SpeedState(NamedTuple):
 _check_feedback_linearization = gain_check(positive=("k1", "k2", "k3", "k4"))
 
 
-@register("feedback_linearization", tunable=("k1", "k2", "k3", "k4"))
+@register("feedback_linearization", tunable=("k1", "k2", "k3", "k4"), book_example="3.8")
 def feedback_linearization(dt, v_min=1e-3, start="reference"):
     """Feedback linearisation with pole placement (book 3.24–3.34, Example 3.8).
 
