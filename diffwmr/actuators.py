@@ -17,9 +17,8 @@ from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
-from diffwmr.validation import is_concrete
+from diffwmr.validation import check_integers, check_option_int
 
 
 @jax.tree_util.register_dataclass
@@ -69,21 +68,17 @@ class ActuatorState(NamedTuple):
 
 def _as_delay(delay):
     if isinstance(delay, Delay):
-        steps, max_steps = delay.steps, delay.max_steps
+        steps = delay.steps
+        max_steps = check_option_int("Delay.max_steps", delay.max_steps, minimum=0)
     elif isinstance(delay, numbers.Integral) and not isinstance(delay, bool):
-        steps, max_steps = delay, delay
+        steps = max_steps = check_option_int("Actuator.delay", delay, minimum=0)
     else:
         raise TypeError(
             "Actuator.delay must be a non-negative int or a Delay(steps, max_steps) (a traced "
             f"or batched delay needs the static max_steps), got {type(delay).__name__}"
         )
-    if not isinstance(max_steps, numbers.Integral) or max_steps < 0:
-        raise ValueError(f"Delay.max_steps must be a non-negative integer, got {max_steps!r}")
-    if is_concrete(steps):
-        value = np.asarray(steps)
-        if np.any(value < 0) or np.any(value > max_steps) or np.any(value != np.round(value)):
-            raise ValueError(f"delay must be an integer in [0, {max_steps}] steps, got {steps!r}")
-    return Delay(steps, int(max_steps))
+    check_integers("delay", steps, 0, max_steps, "steps")
+    return Delay(steps, max_steps)
 
 
 def resolve(actuator):

@@ -8,8 +8,10 @@ class attribute ``command`` names the input the plant takes: ``"unicycle"`` for 
 A robot built differently from its nominal model (unequal wheels, another track width,
 a steering offset) is one of these models with its optional fields set: a
 :class:`DiffDrive`'s ``r_right``/``r_left`` (inside a :class:`WheelMismatch`, which turns the
-nominal model's commands into the plant's motion), an :class:`Ackermann`'s ``speed_scale``,
-``steer_gain``, ``steer_offset``. An optional field left ``None`` is absent from the pytree.
+nominal model's commands into the plant's motion; ``simulate(plant, …,
+controller_model=nominal)`` builds it, :func:`commanded`), an :class:`Ackermann`'s
+``speed_scale``, ``steer_gain``, ``steer_offset``. An optional field left ``None`` is absent
+from the pytree. Every field's physical range: :data:`diffwmr.validation.PARAMETER_RANGES`.
 """
 
 from __future__ import annotations

@@ -4,7 +4,6 @@
 from __future__ import annotations
 
 import math
-import numbers
 import warnings
 from functools import partial
 from typing import Any, NamedTuple
@@ -20,8 +19,11 @@ from diffwmr.integrators import INTEGRATORS, get_integrator
 from diffwmr.validation import (
     check_gains_like,
     check_model,
+    check_option_choice,
+    check_option_int,
     check_pose,
     check_real_finite,
+    check_scalar_positive,
     is_concrete,
 )
 
@@ -75,17 +77,13 @@ def _check_args(
     if not isinstance(controller, Controller):
         raise TypeError(f"controller must be a diffwmr Controller, got {type(controller).__name__}")
     get_integrator(integrator)
-    if isinstance(steps, bool) or not isinstance(steps, numbers.Integral) or steps < 1:
-        raise ValueError(f"steps must be a positive integer, got {steps!r}")
-    if is_concrete(dt):
-        dt_value = np.asarray(dt)
-        if dt_value.shape != () or not np.isfinite(dt_value) or dt_value <= 0:
-            raise ValueError(f"dt must be a positive, finite scalar (s), got {dt!r}")
-        if controller.dt is not None and not math.isclose(float(dt_value), controller.dt):
-            raise ValueError(
-                f"dt={float(dt_value)} differs from the sampling time dt={controller.dt} "
-                "the controller was built for"
-            )
+    check_option_int("steps", steps)
+    check_scalar_positive("dt", dt, "s")
+    if is_concrete(dt) and controller.dt is not None and not math.isclose(float(dt), controller.dt):
+        raise ValueError(
+            f"dt={float(dt)} differs from the sampling time dt={controller.dt} "
+            "the controller was built for"
+        )
     if is_concrete(q0):
         check_real_finite("q0", np.asarray(q0))
         q0_value = np.asarray(q0)
@@ -315,7 +313,8 @@ def simulate(
         model: the plant, :class:`~diffwmr.DiffDrive` or :class:`~diffwmr.Ackermann`.
         controller: a :class:`~diffwmr.controllers.Controller`.
         gains: the controller's gains pytree (e.g. ``controller.default_gains``).
-        q0: (3,) initial pose ``(x, y, φ)`` (m, m, rad); (..., 3) simulates a batch.
+        q0: (3,) initial pose ``(x, y, φ)`` (m, m, rad), each within ±1e6
+            (:data:`~diffwmr.validation.POSE_BOUND`); (..., 3) simulates a batch.
         reference: a reference pytree with ``sample(t)`` (see :mod:`diffwmr.references`).
         dt: sampling time (s), positive.
         steps: number of control steps, a positive integer.
@@ -350,20 +349,16 @@ def simulate(
         :class:`Rollout` with ``t`` (steps+1,), ``q`` (steps+1, 3), ``u`` (steps, 2); batched
         ``q0`` adds its leading axes to ``q`` and ``u``. With ``accumulate``: a
         :class:`Summary` ``(q, value)`` of the final pose and the accumulated result.
+        A result computed outside a trace that holds NaN or inf (the closed loop left the
+        float range) comes with a ``RuntimeWarning`` naming how many runs and the first
+        step. The model's parameters are checked against their physical ranges
+        (:data:`~diffwmr.validation.PARAMETER_RANGES`) where they are concrete.
     """
     _check_args(
         model, controller_model, controller, gains, q0, reference, dt, steps, integrator, noise, key
     )
-    if checkpoint_every is not None and (
-        isinstance(checkpoint_every, bool)
-        or not isinstance(checkpoint_every, numbers.Integral)
-        or checkpoint_every < 1
-    ):
-        raise ValueError(
-            f"checkpoint_every must be None or a positive integer, got {checkpoint_every!r}"
-        )
-    if adjoint not in _adjoint.ADJOINTS:
-        raise ValueError(f"adjoint must be one of {_adjoint.ADJOINTS}, got {adjoint!r}")
+    check_option_int("checkpoint_every", checkpoint_every, none_ok=True)
+    check_option_choice("adjoint", adjoint, _adjoint.ADJOINTS)
     if accumulate is not None:
         if not all(callable(getattr(accumulate, m, None)) for m in ("init", "update", "result")):
             raise TypeError(

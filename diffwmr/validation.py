@@ -66,11 +66,15 @@ def check_option_nonnegative(name, value, unit=""):
     return float(value)
 
 
-def check_option_int(name, value, minimum=1, maximum=None):
-    """A static configuration integer in ``[minimum, maximum]`` (a bool or float is refused)."""
+def check_option_int(name, value, minimum=1, maximum=None, none_ok=False):
+    """A static configuration integer in ``[minimum, maximum]`` (a bool or float is refused;
+    ``None`` passes if ``none_ok``)."""
+    if value is None and none_ok:
+        return None
     allowed = "a positive integer" if minimum == 1 else f"an integer >= {minimum}"
     if maximum is not None:
         allowed = f"an integer in [{minimum}, {maximum}]"
+    allowed = f"None or {allowed}" if none_ok else allowed
     if isinstance(value, bool) or not isinstance(value, numbers.Integral):
         raise TypeError(f"{name} must be {allowed}, got {echo(value)}")
     if value < minimum or (maximum is not None and value > maximum):
@@ -103,6 +107,35 @@ def check_option_temperature(temperature):
             f"{echo(temperature)}"
         )
     return float(temperature)
+
+
+# --- concrete values of the rollout's arguments and the plant's parameters --------------------
+
+
+def check_scalar_positive(name, value, unit=""):
+    """Raise ValueError unless the concrete ``value`` (a number or a 0-d array; a tracer
+    passes) is one real, finite number > 0."""
+    if not is_concrete(value):
+        return
+    array = np.asarray(value)
+    if array.shape != () or not np.isrealobj(array) or array.dtype.kind not in "iuf":
+        ok = False
+    else:
+        ok = bool(np.isfinite(array) and array > 0)
+    if not ok:
+        unit = f" ({unit})" if unit else ""
+        raise ValueError(f"{name} must be a positive, finite scalar{unit}, got {echo(value)}")
+
+
+def check_integers(name, value, low, high, unit=""):
+    """Raise ValueError unless every entry of the concrete ``value`` is a whole number in
+    ``[low, high]`` (a tracer passes)."""
+    if not is_concrete(value):
+        return
+    x = np.asarray(value, dtype=float)
+    if not np.all((x >= low) & (x <= high) & (x == np.round(x))):
+        unit = f" {unit}" if unit else ""
+        raise ValueError(f"{name} must be an integer in [{low}, {high}]{unit}, got {echo(value)}")
 
 
 # --- physical ranges of the plant's parameters ------------------------------------------------
