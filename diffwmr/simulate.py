@@ -349,7 +349,7 @@ def simulate(
         :class:`Rollout` with ``t`` (steps+1,), ``q`` (steps+1, 3), ``u`` (steps, 2); batched
         ``q0`` adds its leading axes to ``q`` and ``u``. With ``accumulate``: a
         :class:`Summary` ``(q, value)`` of the final pose and the accumulated result.
-        A result computed outside a trace that holds NaN or inf (the closed loop left the
+        A result computed outside a trace whose poses hold NaN or inf (the closed loop left the
         float range) comes with a ``RuntimeWarning`` naming how many runs and the first
         step. The model's parameters are checked against their physical ranges
         (:data:`~diffwmr.validation.PARAMETER_RANGES`) where they are concrete.
@@ -405,18 +405,16 @@ def _report_non_finite(out, dt):
     its closed loop left the float range, which a NaN alone would not say."""
     if not is_concrete((out, dt)):
         return
+    # the poses (a Summary's final pose: its value may hold an infinite settling time)
+    q = np.asarray(out.q)
+    where = ""
     if isinstance(out, Rollout):
-        q = np.asarray(out.q)
         finite = np.isfinite(q).all(-1).reshape(-1, q.shape[-2])  # (runs, steps + 1)
         bad = ~finite.all(-1)
         step = int(np.argmin(finite[bad], axis=-1).min()) if bad.any() else 0
         where = f" at step {step} (t = {step * float(dt):.4g} s)"
     else:
-        runs = int(np.prod(np.shape(out.q)[:-1]))
-        leaves = [np.asarray(x) for x in jax.tree_util.tree_leaves(out)]
-        inexact = [x for x in leaves if np.issubdtype(x.dtype, np.inexact)]
-        bad = ~np.concatenate([np.isfinite(x).reshape(runs, -1) for x in inexact], -1).all(-1)
-        where = ""
+        bad = ~np.isfinite(q).all(-1).reshape(-1)
     if bad.any():
         warnings.warn(
             f"simulate: {int(bad.sum())} of {bad.size} rollouts became non-finite{where}: the "

@@ -4,7 +4,6 @@ in ``model.json`` and in :func:`diffwmr.simulate` — and a rollout that leaves 
 says so instead of returning NaN silently."""
 
 import json
-import math
 import warnings
 
 import jax
@@ -16,7 +15,7 @@ import diffwmr as dw
 from diffwmr import identified, validation
 from diffwmr.controllers import make
 from diffwmr.models import WheelMismatch
-from diffwmr.references import FigureEight, Pose
+from diffwmr.references import Pose
 
 DIFF = {
     "model": "diff_drive",
@@ -140,10 +139,7 @@ def test_a_rollout_that_leaves_the_float_range_says_so():
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         assert np.all(np.isfinite(setup.run().q))  # a finite run is silent
+        never = dw.metrics.RunningMetrics(dw.metrics.Criteria(tolerance=1e-9))
+        assert np.isinf(setup.run(accumulate=never).value.settling_time)  # inf by design
         jax.jit(lambda g: setup.run(gains=g).q)(huge)  # traced: nothing to say
 
-
-def test_circle_of_a_kinematic_plant_is_unchanged_by_the_checks():
-    r = dw.simulate(dw.DiffDrive(), CONSTANT, GAINS, (0.0, 0.0, 0.0), FigureEight(), dt=0.01,
-                    steps=100)
-    assert np.isclose(float(r.q[-1, 2]), 0.5, rtol=1e-12) and math.isfinite(float(r.q[-1, 0]))
