@@ -114,8 +114,9 @@ def test_traced_plant_parameters_pass_unchecked():
     """Under jit and grad the value is unknown: the check steps aside (never a tracer error)."""
     final = jax.jit(lambda d: _run(dw.Ackermann(d=d)).q[-1, 2])
     assert np.isclose(final(0.2), 4 * 0.05 * 0.5, rtol=1e-9)  # the car's yaw rate is ω
-    assert np.isfinite(jax.grad(lambda L: _run(WheelMismatch(dw.DiffDrive(), dw.DiffDrive(L=L)))
-                                .q[-1, 2])(0.25))
+    heading = lambda L: _run(WheelMismatch(dw.DiffDrive(), dw.DiffDrive(L=L))).q[-1, 2]
+    # φ(T) = ω T L_n / L_p: dφ/dL_p = −ω T L_n / L_p²
+    assert np.isclose(jax.grad(heading)(0.25), -0.5 * 0.2 * 0.2 / 0.25**2, rtol=1e-9)
 
 
 @pytest.mark.parametrize("q0", [(1e30, 0.0, 0.0), (0.0, -2e6, 0.0), (0.0, 0.0, 1e30)])
