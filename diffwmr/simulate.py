@@ -84,12 +84,7 @@ def _check_args(
             f"dt={float(dt)} differs from the sampling time dt={controller.dt} "
             "the controller was built for"
         )
-    if is_concrete(q0):
-        check_real_finite("q0", np.asarray(q0))
-        q0_value = np.asarray(q0)
-        if q0_value.ndim < 1 or q0_value.shape[-1] != 3:
-            raise ValueError(f"q0 must have shape (3,) or (..., 3), got {q0_value.shape}")
-        check_pose("q0", q0_value)
+    check_pose("q0", q0)
     check_gains_like(gains, controller.default_gains)
     if not callable(getattr(reference, "sample", None)):
         raise TypeError(
@@ -97,8 +92,7 @@ def _check_args(
             f"{type(reference).__name__}"
         )
     plants = {"model": model, "controller_model": controller_model}
-    if controller_model is None:
-        del plants["controller_model"]
+    plants = {k: m for k, m in plants.items() if m is not None or k == "model"}
     for name, m in plants.items():
         if not all(callable(getattr(m, f, None)) for f in ("derivative", "limit", "from_unicycle")):
             raise TypeError(
@@ -349,10 +343,8 @@ def simulate(
         :class:`Rollout` with ``t`` (steps+1,), ``q`` (steps+1, 3), ``u`` (steps, 2); batched
         ``q0`` adds its leading axes to ``q`` and ``u``. With ``accumulate``: a
         :class:`Summary` ``(q, value)`` of the final pose and the accumulated result.
-        A result computed outside a trace whose poses hold NaN or inf (the closed loop left the
-        float range) comes with a ``RuntimeWarning`` naming how many runs and the first
-        step. The model's parameters are checked against their physical ranges
-        (:data:`~diffwmr.validation.PARAMETER_RANGES`) where they are concrete.
+        Poses computed outside a trace that hold NaN or inf come with a ``RuntimeWarning``.
+        Concrete model parameters are checked (:data:`~diffwmr.validation.PARAMETER_RANGES`).
     """
     _check_args(
         model, controller_model, controller, gains, q0, reference, dt, steps, integrator, noise, key
@@ -405,17 +397,13 @@ def _report_non_finite(out, dt):
     its closed loop left the float range, which a NaN alone would not say."""
     if not is_concrete((out, dt)):
         return
-    # the poses (a Summary's final pose: its value may hold an infinite settling time)
-    q = np.asarray(out.q)
-    where = ""
-    if isinstance(out, Rollout):
-        finite = np.isfinite(q).all(-1).reshape(-1, q.shape[-2])  # (runs, steps + 1)
-        bad = ~finite.all(-1)
-        step = int(np.argmin(finite[bad], axis=-1).min()) if bad.any() else 0
-        where = f" at step {step} (t = {step * float(dt):.4g} s)"
-    else:
-        bad = ~np.isfinite(q).all(-1).reshape(-1)
+    q = np.asarray(out.q)  # the poses (a Summary's value may hold an infinite settling time)
+    poses = q.shape[-2] if isinstance(out, Rollout) else 1
+    finite = np.isfinite(q).all(-1).reshape(-1, poses)  # (runs, poses)
+    bad = ~finite.all(-1)
     if bad.any():
+        step = int(np.argmin(finite[bad], axis=-1).min())
+        where = f" at step {step} (t = {step * float(dt):.4g} s)" if poses > 1 else ""
         warnings.warn(
             f"simulate: {int(bad.sum())} of {bad.size} rollouts became non-finite{where}: the "
             "closed loop left the float range (gains, start or plant beyond what it can "

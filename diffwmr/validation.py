@@ -219,9 +219,15 @@ def check_model(name, model):
 
 
 def check_pose(name, q):
-    """Raise ValueError unless every entry of the concrete pose(s) ``q`` (..., 3) is within
-    ``±POSE_BOUND`` (m, m, rad)."""
-    if is_concrete(q) and not np.all(np.abs(np.asarray(q, dtype=float)) <= POSE_BOUND):
+    """Raise unless the concrete pose(s) ``q`` are real, finite, of shape (3,) or (..., 3),
+    and every entry is within ``±POSE_BOUND`` (m, m, rad); a tracer passes."""
+    if not is_concrete(q):
+        return
+    value = np.asarray(q)
+    check_real_finite(name, value)
+    if value.ndim < 1 or value.shape[-1] != 3:
+        raise ValueError(f"{name} must have shape (3,) or (..., 3), got {value.shape}")
+    if not np.all(np.abs(value) <= POSE_BOUND):
         raise ValueError(f"{name} must lie within ±{POSE_BOUND:g} (m, m, rad), got {echo(q)}")
 
 
