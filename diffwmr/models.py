@@ -8,8 +8,10 @@ class attribute ``command`` names the input the plant takes: ``"unicycle"`` for 
 A robot built differently from its nominal model (unequal wheels, another track width,
 a steering offset) is one of these models with its optional fields set: a
 :class:`DiffDrive`'s ``r_right``/``r_left`` (inside a :class:`WheelMismatch`, which turns the
-nominal model's commands into the plant's motion), an :class:`Ackermann`'s ``speed_scale``,
-``steer_gain``, ``steer_offset``. An optional field left ``None`` is absent from the pytree.
+nominal model's commands into the plant's motion; ``simulate(plant, …,
+controller_model=nominal)`` builds it, :func:`commanded`), an :class:`Ackermann`'s
+``speed_scale``, ``steer_gain``, ``steer_offset``. An optional field left ``None`` is absent
+from the pytree. Every field's physical range: :data:`diffwmr.validation.PARAMETER_RANGES`.
 """
 
 from __future__ import annotations
@@ -110,6 +112,23 @@ class WheelMismatch(NamedTuple):
 
     def limit(self, u):
         return self.plant.limit(u)
+
+
+def commanded(plant, controller_model):
+    """The plant as a controller believing in ``controller_model`` drives it.
+
+    A differential drive's command ``(v, ω)`` becomes wheel rates by the controller's model
+    (its track width and radii) and motion by the plant's wheels: a :class:`WheelMismatch`
+    (a :class:`WheelMismatch` controller model converts with its ``nominal``). ``None``, a
+    car, or a plant that is already a :class:`WheelMismatch` (its own ``nominal`` converts):
+    the plant itself. A car's conversion ``(v, ω) → (v, α)`` is the controller model's
+    :meth:`Ackermann.from_unicycle`.
+    """
+    if isinstance(controller_model, WheelMismatch):
+        controller_model = controller_model.nominal
+    if isinstance(plant, DiffDrive) and isinstance(controller_model, DiffDrive):
+        return WheelMismatch(controller_model, plant)
+    return plant
 
 
 class Ackermann(NamedTuple):

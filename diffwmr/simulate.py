@@ -4,7 +4,7 @@
 from __future__ import annotations
 
 import math
-import numbers
+import warnings
 from functools import partial
 from typing import Any, NamedTuple
 
@@ -12,11 +12,20 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from diffwmr import _adjoint, actuators
+from diffwmr import _adjoint, actuators, models
 from diffwmr._math import wrap_angle
 from diffwmr.controllers.base import Controller
 from diffwmr.integrators import INTEGRATORS, get_integrator
-from diffwmr.validation import check_gains_like, check_real_finite, is_concrete
+from diffwmr.validation import (
+    check_gains_like,
+    check_model,
+    check_option_choice,
+    check_option_int,
+    check_pose,
+    check_real_finite,
+    check_scalar_positive,
+    is_concrete,
+)
 
 
 class Rollout(NamedTuple):
@@ -62,41 +71,44 @@ class Noise(NamedTuple):
     process: Any = None
 
 
-def _check_args(model, controller, gains, q0, reference, dt, steps, integrator, noise, key):
+def _check_args(
+    model, controller_model, controller, gains, q0, reference, dt, steps, integrator, noise, key
+):
     if not isinstance(controller, Controller):
         raise TypeError(f"controller must be a diffwmr Controller, got {type(controller).__name__}")
     get_integrator(integrator)
-    if isinstance(steps, bool) or not isinstance(steps, numbers.Integral) or steps < 1:
-        raise ValueError(f"steps must be a positive integer, got {steps!r}")
-    if is_concrete(dt):
-        dt_value = np.asarray(dt)
-        if dt_value.shape != () or not np.isfinite(dt_value) or dt_value <= 0:
-            raise ValueError(f"dt must be a positive, finite scalar (s), got {dt!r}")
-        if controller.dt is not None and not math.isclose(float(dt_value), controller.dt):
-            raise ValueError(
-                f"dt={float(dt_value)} differs from the sampling time dt={controller.dt} "
-                "the controller was built for"
-            )
-    if is_concrete(q0):
-        check_real_finite("q0", np.asarray(q0))
-        q0_value = np.asarray(q0)
-        if q0_value.ndim < 1 or q0_value.shape[-1] != 3:
-            raise ValueError(f"q0 must have shape (3,) or (..., 3), got {q0_value.shape}")
+    check_option_int("steps", steps)
+    check_scalar_positive("dt", dt, "s")
+    if is_concrete(dt) and controller.dt is not None and not math.isclose(float(dt), controller.dt):
+        raise ValueError(
+            f"dt={float(dt)} differs from the sampling time dt={controller.dt} "
+            "the controller was built for"
+        )
+    check_pose("q0", q0)
     check_gains_like(gains, controller.default_gains)
     if not callable(getattr(reference, "sample", None)):
         raise TypeError(
             f"reference must have a sample(t) method (see diffwmr.references), got "
             f"{type(reference).__name__}"
         )
-    for method in ("derivative", "limit", "from_unicycle"):
-        if not callable(getattr(model, method, None)):
+    plants = {"model": model, "controller_model": controller_model}
+    plants = {k: m for k, m in plants.items() if m is not None or k == "model"}
+    for name, m in plants.items():
+        if not all(callable(getattr(m, f, None)) for f in ("derivative", "limit", "from_unicycle")):
             raise TypeError(
-                f"model must be a diffwmr model (DiffDrive, Ackermann), got {type(model).__name__}"
+                f"{name} must be a diffwmr model (DiffDrive, Ackermann), got {type(m).__name__}"
             )
+    if controller_model is not None and controller_model.command != model.command:
+        raise ValueError(
+            f"controller_model must be a model of the plant's kind (it takes "
+            f"{model.command!r} commands), got a {type(controller_model).__name__}"
+        )
     if is_concrete(gains) and controller.check is not None:
         controller.check(gains)
-    for name, tree in (("model", model), ("reference", reference)):
+    for name, tree in {**plants, "reference": reference}.items():
         check_real_finite(name, tree, numbers_only=True)
+    for name, m in plants.items():
+        check_model(name, m)
     needs_key = noise is not None and any(x is not None for x in noise)
     if needs_key and key is None:
         raise ValueError("noise needs a PRNG key: pass key=jax.random.key(seed)")
@@ -295,15 +307,21 @@ def simulate(
         model: the plant, :class:`~diffwmr.DiffDrive` or :class:`~diffwmr.Ackermann`.
         controller: a :class:`~diffwmr.controllers.Controller`.
         gains: the controller's gains pytree (e.g. ``controller.default_gains``).
-        q0: (3,) initial pose ``(x, y, φ)`` (m, m, rad); (..., 3) simulates a batch.
+        q0: (3,) initial pose ``(x, y, φ)`` (m, m, rad), each within ±1e6
+            (:data:`~diffwmr.validation.POSE_BOUND`); (..., 3) simulates a batch.
         reference: a reference pytree with ``sample(t)`` (see :mod:`diffwmr.references`).
         dt: sampling time (s), positive.
         steps: number of control steps, a positive integer.
         integrator: ``"euler"`` (the book's) or ``"rk4"``.
         actuator: optional :class:`~diffwmr.actuators.Actuator` (delay, filter, rate limit,
             saturation).
-        controller_model: the model the controller believes in, used to turn a ``(v, ω)``
-            command into ``(v, α)`` for an Ackermann plant; defaults to ``model``.
+        controller_model: the model the controller believes in, of the plant's kind. A
+            differential drive's turns the command ``(v, ω)`` into wheel rates, which the
+            plant's wheels (``r_right``, ``r_left``, ``L``) turn into its motion
+            (:func:`diffwmr.models.commanded`), so gradients in the plant's parameters are
+            its real sensitivities; an Ackermann's turns ``(v, ω)`` into ``(v, α)``.
+            ``None``: the controller believes in the plant (note: a :class:`DiffDrive`'s
+            ``L`` and ``r`` then cannot influence the run, their gradient is 0 — physics).
         noise: optional :class:`Noise`; needs ``key``.
         key: a JAX PRNG key for the noise; step ``k`` uses ``fold_in(key, k)``.
         wrap_heading: wrap the robot's heading to ``[-π, π)`` after every step.
@@ -325,18 +343,14 @@ def simulate(
         :class:`Rollout` with ``t`` (steps+1,), ``q`` (steps+1, 3), ``u`` (steps, 2); batched
         ``q0`` adds its leading axes to ``q`` and ``u``. With ``accumulate``: a
         :class:`Summary` ``(q, value)`` of the final pose and the accumulated result.
+        Poses computed outside a trace that hold NaN or inf come with a ``RuntimeWarning``.
+        Concrete model parameters are checked (:data:`~diffwmr.validation.PARAMETER_RANGES`).
     """
-    _check_args(model, controller, gains, q0, reference, dt, steps, integrator, noise, key)
-    if checkpoint_every is not None and (
-        isinstance(checkpoint_every, bool)
-        or not isinstance(checkpoint_every, numbers.Integral)
-        or checkpoint_every < 1
-    ):
-        raise ValueError(
-            f"checkpoint_every must be None or a positive integer, got {checkpoint_every!r}"
-        )
-    if adjoint not in _adjoint.ADJOINTS:
-        raise ValueError(f"adjoint must be one of {_adjoint.ADJOINTS}, got {adjoint!r}")
+    _check_args(
+        model, controller_model, controller, gains, q0, reference, dt, steps, integrator, noise, key
+    )
+    check_option_int("checkpoint_every", checkpoint_every, none_ok=True)
+    check_option_choice("adjoint", adjoint, _adjoint.ADJOINTS)
     if accumulate is not None:
         if not all(callable(getattr(accumulate, m, None)) for m in ("init", "update", "result")):
             raise TypeError(
@@ -350,7 +364,7 @@ def simulate(
             ) from None
     run = partial(
         _rollout,
-        model,
+        models.commanded(model, controller_model),
         model if controller_model is None else controller_model,
         gains,
         reference=reference,
@@ -373,7 +387,30 @@ def simulate(
     out_axes = Rollout(None, 0, 0) if accumulate is None else 0
     for _ in range(batch_dims):
         run = jax.vmap(run, out_axes=out_axes)
-    return run(q0)
+    out = run(q0)
+    _report_non_finite(out, dt)
+    return out
+
+
+def _report_non_finite(out, dt):
+    """A ``RuntimeWarning`` when a concrete rollout (not one under a trace) holds NaN or inf:
+    its closed loop left the float range, which a NaN alone would not say."""
+    if not is_concrete((out, dt)):
+        return
+    q = np.asarray(out.q)  # the poses (a Summary's value may hold an infinite settling time)
+    poses = q.shape[-2] if isinstance(out, Rollout) else 1
+    finite = np.isfinite(q).all(-1).reshape(-1, poses)  # (runs, poses)
+    bad = ~finite.all(-1)
+    if bad.any():
+        step = int(np.argmin(finite[bad], axis=-1).min())
+        where = f" at step {step} (t = {step * float(dt):.4g} s)" if poses > 1 else ""
+        warnings.warn(
+            f"simulate: {int(bad.sum())} of {bad.size} rollouts became non-finite{where}: the "
+            "closed loop left the float range (gains, start or plant beyond what it can "
+            "follow); the result holds NaN or inf",
+            RuntimeWarning,
+            stacklevel=3,
+        )
 
 
 class Setup(NamedTuple):
