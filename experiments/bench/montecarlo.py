@@ -22,7 +22,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import resource
 import subprocess
 import sys
@@ -30,6 +29,8 @@ import time
 from pathlib import Path
 
 import numpy as np
+
+from experiments.bench import host as bench_host
 
 SPEC_ARGS = dict(
     q0_box=(0.3, 0.3, 1.0),
@@ -313,7 +314,7 @@ def main(argv=None):
     runs = distributed_runs(args.distributed_n, args.repeats)
     one, two = runs[1, 2], runs[2, 1]
     rate = lambda r: args.distributed_n * r["steps"] / r["s"]
-    host = f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPU cores"
+    host = bench_host()
     lines = [
         "# Monte Carlo benchmark (`python -m experiments.bench.montecarlo`)",
         "",

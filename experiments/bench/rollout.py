@@ -23,6 +23,7 @@ import numpy as np
 import diffwmr as dw
 from diffwmr import metrics
 from diffwmr.references import FigureEight
+from experiments.bench import host as bench_host
 
 STEPS, DT = 1000, 0.033
 ZETA, G = 0.9, 85.0
@@ -363,7 +364,7 @@ def main(argv=None):
 
     lines = [
         f"Device: {jax.devices()[0].device_kind} ({jax.default_backend()}), "
-        f"{os.cpu_count()} cores; float32; {STEPS} steps of {DT} s (book Example 3.9 law)",
+        f"{bench_host()}; float32; {STEPS} steps of {DT} s (book Example 3.9 law)",
         "",
     ]
     rows, py_rate, agree = bench_forward(batches, python_batch)

@@ -22,7 +22,6 @@ from __future__ import annotations
 import argparse
 import math
 import os
-import platform
 import time
 from importlib import metadata
 from pathlib import Path
@@ -37,8 +36,9 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from diffwmr import book, scenarios  # noqa: E402
+from experiments.bench import host as bench_host  # noqa: E402
 from tuning import gradient, objectives, parametrize, pso  # noqa: E402
-from tuning.run import _objective_schema  # noqa: E402
+from tuning.config import _objective_schema  # noqa: E402
 
 OUT = {
     "float64": Path(__file__).with_suffix(".md"),
@@ -297,7 +297,7 @@ def main(argv=None):
         f"# Tuning benchmarks ({args.dtype})",
         "",
         f"Example 3.9 law, {n} perturbed starts × {setup.steps} steps, {args.dtype}, "
-        f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores as "
+        f"{bench_host()} as "
         f"{jax.device_count()} {jax.default_backend()} device(s) (one per core, as the "
         f"`diffwmr` command sets up; the objective shards its scenarios over them), "
         f"jax {jax.__version__}. "
