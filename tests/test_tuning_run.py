@@ -23,20 +23,39 @@ def _tune_cli(argv):
     return rc, buffer.getvalue()
 
 
+PREPARED = []  # the configs prepare() checked during the tiny run
+
+
 @pytest.fixture(scope="module")
 def tiny(tmp_path_factory):
     """``diffwmr tune --config tiny.toml`` (:mod:`tests.tiny_tuning`): the config, the results
     directory, the CLI's printed table, the result and the functions traced for jit."""
+    from tuning import problem
+
     base = tmp_path_factory.mktemp("tiny")
     (base / "tiny.toml").write_text(tiny_tuning.TOML)
     out = base / "out"
     _memo._FUNCTIONS.clear()  # a fresh run, whatever this process tuned or studied before
-    with _traces() as traced:
-        rc, printed = _tune_cli(["--config", str(base / "tiny.toml"), "--out", str(out)])
+    original = problem.prepare
+
+    def counted(config):
+        PREPARED.append(config)
+        return original(config)
+
+    with pytest.MonkeyPatch.context() as patch:
+        for module in (problem, run):
+            patch.setattr(module, "prepare", counted)
+        with _traces() as traced:
+            rc, printed = _tune_cli(["--config", str(base / "tiny.toml"), "--out", str(out)])
     assert rc == 0
     config = run.load_config(base / "tiny.toml")
     result = json.loads((out / "result.json").read_text())
     return config, out, printed, result, traced
+
+
+def test_a_run_prepares_its_config_once(tiny):
+    """The config passes one gate (tuning.problem.prepare) and its settings serve the run."""
+    assert len(PREPARED) == 1 and PREPARED[0] == tiny[0]
 
 
 @contextlib.contextmanager

@@ -93,7 +93,7 @@ def run_tune(args):
         config = tuning_config.with_model(config, model, args.mismatch_from_std)
     from .problem import prepare
 
-    prepare(config)  # every check before anything is written
+    settings = prepare(config)  # every check before anything is written; once a run
     import jax
 
     if jax.process_index() == 0:  # the others write nothing into --out
@@ -101,7 +101,9 @@ def run_tune(args):
     ckpt = Path(args.out) / "checkpoint.npz"
     try:
         with _results_dir(args) as out:
-            result = tune(config, out, resume=args.resume, progress=not args.no_progress)
+            result = tune(
+                config, out, resume=args.resume, progress=not args.no_progress, settings=settings
+            )
     except KeyboardInterrupt:
         if ckpt.exists():
             message = f"interrupted: checkpoint saved in {ckpt}; continue with --resume"

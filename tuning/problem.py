@@ -186,9 +186,10 @@ def build(config, settings=None):
     )
 
 
-def cached_problem(config):
-    """:func:`build`, memoised for the few most recent configs (with their compiled pieces)."""
-    return cached(config_hash(config), "problem", lambda: build(config))
+def cached_problem(config, settings=None):
+    """:func:`build`, memoised for the few most recent configs (with their compiled pieces);
+    ``settings``: the config's, if :func:`prepare` d already."""
+    return cached(config_hash(config), "problem", lambda: build(config, settings))
 
 
 def _free_gains(free, controller, gains):

@@ -64,7 +64,7 @@ class _Bar:
             self.bar.close()
 
 
-def tune(config, out, resume=False, progress=True, callback=None, figures=True):
+def tune(config, out, resume=False, progress=True, callback=None, figures=True, settings=None):
     """Run the tuning described by a resolved ``config`` and write the results to ``out``.
 
     Args:
@@ -74,6 +74,8 @@ def tune(config, out, resume=False, progress=True, callback=None, figures=True):
         progress: show progress bars (tuning, then the validation study).
         callback: ``callback(phase, iteration)`` after every chunk (e.g. to stop a run).
         figures: write ``convergence.png`` and ``trajectories.png`` (batch runs may skip them).
+        settings: the config's :func:`prepare` d settings, if the caller has them (a config
+            is prepared once a run).
 
     Returns:
         The result dict that is written to ``out/result.json``.
@@ -85,7 +87,8 @@ def tune(config, out, resume=False, progress=True, callback=None, figures=True):
     out = Path(out)
     ckpt = out / "checkpoint.npz"
     digest = config_hash(config)
-    prepare(config)  # everything checkable is checked before anything is written or traced
+    if settings is None:  # everything checkable is checked before anything is written or traced
+        settings = prepare(config)
     arrays = {}
     tuner = config["tuner"]
     phases = PHASES[tuner["method"]]
@@ -101,7 +104,7 @@ def tune(config, out, resume=False, progress=True, callback=None, figures=True):
             "result": None,
             "history": [],
         }
-    problem = cached_problem(config)
+    problem = cached_problem(config, settings)
     if not resume:
         out.mkdir(parents=True, exist_ok=True)
         write_atomic(out / "config.json", dumps(config))
