@@ -17,6 +17,7 @@ import json
 import math
 import os
 import socket
+import stat
 import tempfile
 import zipfile
 from pathlib import Path
@@ -149,6 +150,56 @@ def _finite_or_null(value):
 def write_json(path, value):
     """Write ``value`` as strict JSON (:func:`dumps`) to ``path`` atomically."""
     write_atomic(path, dumps(value))
+
+
+MAX_JSON_BYTES = 64 * 2**20  # the largest JSON input read (a model, a result, a config)
+
+
+@contextlib.contextmanager
+def open_regular(path):
+    """``path`` opened for binary reading if it is a regular file (links followed); a FIFO,
+    a device or a directory is refused without blocking on it. ValueError naming ``path``."""
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK)
+    except OSError as err:
+        raise ValueError(f"{path}: cannot read it ({err.strerror or err})") from None
+    try:
+        if not stat.S_ISREG(os.fstat(fd).st_mode):
+            raise ValueError(f"{path}: is not a regular file")
+        f = os.fdopen(fd, "rb")
+    except BaseException:
+        os.close(fd)
+        raise
+    with f:
+        yield f
+
+
+def read_regular(path, limit, what="file"):
+    """The bytes of the regular file ``path`` (:func:`open_regular`), refused when it holds
+    more than ``limit`` bytes — before they are read."""
+    with open_regular(path) as f:
+        size = os.fstat(f.fileno()).st_size
+        if size > limit:
+            raise ValueError(f"{path}: holds {size} bytes; a {what} is at most {limit}")
+        return f.read(limit + 1)[:limit]
+
+
+def read_json(path, what):
+    """The JSON object of the file ``path`` (a ``what``: e.g. "tuning result"); ValueError
+    naming it when it is not a regular file, too large, not UTF-8, not JSON, nested too
+    deeply or not an object."""
+    data = read_regular(path, MAX_JSON_BYTES, what)
+    try:
+        value = json.loads(data.decode("utf-8"))
+    except UnicodeDecodeError as err:
+        raise ValueError(f"{path}: is not UTF-8 text (byte {err.start}); a {what} is JSON") from None
+    except json.JSONDecodeError as err:
+        raise ValueError(f"{path}: not a valid JSON {what}: {err}") from None
+    except RecursionError:
+        raise ValueError(f"{path}: nested too deeply to be a {what}") from None
+    if not isinstance(value, dict):
+        raise ValueError(f"{path}: a {what} must be a JSON object")
+    return value
 
 
 LOCK = ".lock"  # the lock file of a results directory (see :func:`lock`)

@@ -129,9 +129,9 @@ def save_model(path, name, params, std, nominal, free, rms_position, rms_heading
         "logs": list(logs),
         **extra,
     }
-    with open(path, "w") as fh:
-        json.dump(data, fh, indent=2)
-        fh.write("\n")
+    from diffwmr.files import write_atomic
+
+    write_atomic(path, json.dumps(data, indent=2) + "\n")
 
 
 def _number(v):
@@ -140,12 +140,9 @@ def _number(v):
 
 def load_model(path):
     """The :class:`Identified` plant of a ``model.json``; ValueError naming a bad entry."""
-    try:
-        with open(path) as fh:
-            data = json.load(fh)
-    except (OSError, json.JSONDecodeError, UnicodeDecodeError) as err:
-        raise ValueError(f"{path}: cannot read an identified model: {err}") from None
-    return from_dict(data, path)
+    from diffwmr.files import read_json
+
+    return from_dict(read_json(path, "identified model"), path)
 
 
 def from_dict(data, path="model"):

@@ -195,7 +195,7 @@ def test_a_library_resume_with_another_reference_is_refused(tmp_path):
 # --- 5, 10, 12, 13: logs ------------------------------------------------------------------
 
 
-CSV = "t,x,y,phi,v,omega\n" + "".join(f"{0.1 * k},{0.01 * k},0,0,0.1,0\n" for k in range(8))
+CSV = "t,x,y,phi,v,omega\n" + "".join(f"{k / 10},{k / 100},0,0,0.1,0\n" for k in range(8))
 
 
 def _log(tmp_path, text, name="run.csv"):
@@ -272,9 +272,9 @@ def test_oversized_logs_are_refused_before_they_are_read(tmp_path):
     bomb = tmp_path / "bomb.npz"
     with zipfile.ZipFile(bomb, "w", zipfile.ZIP_DEFLATED) as archive:
         with archive.open("t.npy", "w") as f:
-            np.lib.format.write_array(f, np.zeros(logs.MAX_SAMPLES + 100))
+            np.lib.format.write_array(f, np.zeros(2 * logs.MAX_SAMPLES))
     assert bomb.stat().st_size < 100_000
-    with pytest.raises(ValueError, match="bomb.npz: entry t.npy would unpack to"):
+    with pytest.raises(ValueError, match="bomb.npz: entry 't.npy' would unpack to"):
         logs.read_log(bomb)
     # a header that claims 10^12 values
     liar = tmp_path / "liar.npz"

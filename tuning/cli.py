@@ -5,7 +5,6 @@ never imports the tuning package."""
 from __future__ import annotations
 
 import contextlib
-import json
 import shutil
 import sys
 import tempfile
@@ -13,7 +12,7 @@ from pathlib import Path
 
 from diffwmr import _xla, distributed
 from diffwmr.cli import check_out, command, describe_comparison, main
-from diffwmr.files import lock
+from diffwmr.files import lock, read_json
 
 TUNE_FILES = ("result.json", "checkpoint.npz", "config.json")
 
@@ -61,18 +60,15 @@ def run_tune(args):
     saved = Path(args.out) / "config.json"
     if args.resume and args.config is None and args.preset is None and saved.exists():
         try:
-            config = tuning_config.resolve(json.loads(saved.read_text()))
-        except (json.JSONDecodeError, UnicodeDecodeError) as err:
-            raise ValueError(
-                f"{saved} is corrupt ({err}); resume with --config or --preset"
-            ) from None
+            raw = read_json(saved, "saved tuning config")
+        except ValueError as err:
+            raise ValueError(f"{err}; resume with --config or --preset") from None
+        config = tuning_config.resolve(raw)
     else:
         config = tuning_config.load_config(args.config, args.preset)
     if args.scenarios:
         config = tuning_config.with_scenarios(config, cfg.scenarios_file(args.scenarios))
     if args.model:
-        from diffwmr.montecarlo.config import read_json
-
         config = tuning_config.resolve({**config, "model": read_json(args.model, "model")})
     from .problem import prepare
 

@@ -4,13 +4,16 @@ measured pose and the commands sent, read and checked (:func:`read_log`)."""
 from __future__ import annotations
 
 import csv
+import math
 import os
+import zipfile
 from typing import Any, NamedTuple
 
 import jax
 import numpy as np
 
-from diffwmr import identified
+from diffwmr import files, identified
+from diffwmr.validation import echo
 
 MIN_SAMPLES = 5
 COMMANDS = {
@@ -32,23 +35,129 @@ class Log(NamedTuple):
     u: Any
 
 
-def _columns(path):
-    if str(path).endswith(".npz"):
-        with np.load(path) as data:
-            return {k: np.asarray(data[k], float).ravel() for k in data.files}
-    with open(path, newline="") as fh:
-        rows = list(csv.reader(row for row in fh if row.strip() and not row.startswith("#")))
-    if not rows:
-        raise ValueError(f"{path}: empty log")
-    header = [h.strip() for h in rows[0]]
+MAX_SAMPLES = 100_000
+"""The most samples a log may hold (over an hour at 20 Hz); a longer one is refused before
+it is parsed — split it, or down-sample it."""
+MAX_CSV_BYTES = 64 * 2**20  # the largest CSV log read
+_MAX_ENTRY = 8 * MAX_SAMPLES + 2**16  # the largest NPZ entry unpacked (float64 and header)
+
+
+def _csv_columns(path):
+    """``({name: float column}, file line of every sample)`` of a CSV log."""
+    data = files.read_regular(path, MAX_CSV_BYTES, "CSV log")
+    if b"\x00" in data:
+        raise ValueError(f"{path}: is not a text file (it holds NUL bytes); a log is CSV or NPZ")
     try:
-        values = np.array([[float(x) for x in row] for row in rows[1:]], float)
-    except ValueError as err:
-        raise ValueError(f"{path}: a value is not a number ({err})") from None
-    if values.size and values.shape[1] != len(header):
-        raise ValueError(f"{path}: rows have {values.shape[1]} values for {len(header)} columns")
-    values = values.reshape(-1, len(header))
-    return {h: values[:, i] for i, h in enumerate(header)}
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as err:
+        line = data[: err.start].count(b"\n") + 1
+        raise ValueError(f"{path}: is not UTF-8 text (line {line}); a CSV log is UTF-8") from None
+    kept = [
+        (number, line)
+        for number, line in enumerate(text.splitlines(), 1)
+        if line.strip() and not line.startswith("#")
+    ]
+    if not kept:
+        raise ValueError(f"{path}: empty log")
+    if len(kept) - 1 > MAX_SAMPLES:
+        raise ValueError(f"{path}: holds more than {MAX_SAMPLES} samples; split or down-sample it")
+    rows = list(csv.reader(line for _, line in kept))
+    header = [h.strip() for h in rows[0]]
+    for i, name in enumerate(header):
+        if name in header[:i]:
+            raise ValueError(
+                f"{path}: column {name} appears twice (columns {header.index(name) + 1} "
+                f"and {i + 1})"
+            )
+    values = np.empty((len(rows) - 1, len(header)))
+    for k, row in enumerate(rows[1:]):
+        number = kept[k + 1][0]
+        if len(row) != len(header):
+            raise ValueError(
+                f"{path}: line {number} has {len(row)} values for the {len(header)} columns "
+                f"{','.join(header)}"
+            )
+        for j, x in enumerate(row):
+            try:
+                values[k, j] = float(x)
+            except ValueError:
+                raise ValueError(
+                    f"{path}: line {number}, column {header[j]}: {echo(x)} is not a number"
+                ) from None
+    lines = np.asarray([number for number, _ in kept[1:]])
+    return {h: values[:, i] for i, h in enumerate(header)}, lines
+
+
+def _npz_entries(path):
+    """``{name: (ZipInfo, shape, dtype)}`` of an NPZ log, from the headers alone: nothing is
+    unpacked yet, and an entry that would unpack beyond a log's size is refused."""
+    with files.open_regular(path) as f:
+        try:
+            archive = zipfile.ZipFile(f)
+        except (zipfile.BadZipFile, OSError, EOFError) as err:
+            raise ValueError(f"{path}: is not an NPZ archive (a zip of .npy arrays): {err}") from None
+        entries = {}
+        with archive:
+            for info in archive.infolist():
+                name = info.filename
+                if not name.endswith(".npy"):
+                    raise ValueError(f"{path}: entry {echo(name)} is not a .npy array")
+                if info.file_size > _MAX_ENTRY:
+                    raise ValueError(
+                        f"{path}: entry {echo(name)} would unpack to {info.file_size} bytes; a "
+                        f"column holds at most {MAX_SAMPLES} samples"
+                    )
+                try:
+                    with archive.open(info) as entry:
+                        version = np.lib.format.read_magic(entry)
+                        read = (np.lib.format.read_array_header_1_0 if version == (1, 0)
+                                else np.lib.format.read_array_header_2_0)
+                        shape, _, dtype = read(entry)
+                except Exception as err:  # noqa: BLE001  (whatever a garbled zip or npy raises)
+                    raise ValueError(
+                        f"{path}: entry {echo(name)} is not a readable .npy array "
+                        f"({type(err).__name__}: {err})"
+                    ) from None
+                entries[name[: -len(".npy")]] = (info, shape, dtype)
+    return entries
+
+
+def _npz_column(path, name, entry):
+    """The 1-D float column ``name`` of an NPZ log, checked from its header before it is
+    unpacked."""
+    info, shape, dtype = entry
+    if dtype.hasobject:
+        raise ValueError(f"{path}: column {name} holds object values, not numbers")
+    if dtype.kind not in "biuf":
+        raise ValueError(f"{path}: column {name} holds {dtype.str} values, not numbers")
+    count = math.prod(shape)
+    if count > MAX_SAMPLES:
+        raise ValueError(
+            f"{path}: column {name} claims {count} values; a log holds at most {MAX_SAMPLES}"
+        )
+    if len(shape) != 1:
+        raise ValueError(f"{path}: column {name} has shape {tuple(shape)}; a column is 1-D")
+    with files.open_regular(path) as f, zipfile.ZipFile(f) as archive, archive.open(info) as e:
+        return np.asarray(np.lib.format.read_array(e, allow_pickle=False), float)
+
+
+def _columns(path, names):
+    """``({name: float column}, file line of every sample or None)`` of the columns ``names``
+    (those the log has) of a CSV or NPZ log, the columns of one length."""
+    if str(path).endswith(".npz"):
+        entries = _npz_entries(path)
+        columns = {n: _npz_column(path, n, entries[n]) for n in names if n in entries}
+        columns |= {n: None for n in entries if n not in columns}  # present, not needed
+        lines = None
+    else:
+        columns, lines = _csv_columns(path)
+    if columns.get("t") is not None:
+        for name, values in columns.items():
+            if values is not None and len(values) != len(columns["t"]):
+                raise ValueError(
+                    f"{path}: column {name} has {len(values)} values; t has {len(columns['t'])}"
+                )
+    return columns, lines
 
 
 def read_log(path, model="diff_drive", nominal=None):
@@ -62,10 +171,9 @@ def read_log(path, model="diff_drive", nominal=None):
     if model not in COMMANDS:
         raise ValueError(f"model must be one of {sorted(COMMANDS)}, got {model!r}")
     nominal = identified.nominal_model(model, {}) if nominal is None else nominal
-    try:
-        cols = _columns(path)
-    except OSError as err:
-        raise ValueError(f"{path}: cannot read the log: {err}") from None
+    wanted = {*POSE, *(n for c in COMMANDS[model] for n in c)}
+    cols, lines = _columns(path, wanted)
+    at = (lambda k: f"line {lines[k]}") if lines is not None else (lambda k: f"sample {k}")
     options = [c for c in COMMANDS[model] if all(n in cols for n in c)]
     missing = [n for n in POSE if n not in cols]
     if missing or not options:
@@ -83,11 +191,11 @@ def read_log(path, model="diff_drive", nominal=None):
         if not np.all(np.isfinite(col)):
             raise ValueError(
                 f"{path}: column {name} has NaN or infinite values "
-                f"(first at row {int(np.argmin(np.isfinite(col)))})"
+                f"(first at {at(int(np.argmin(np.isfinite(col))))})"
             )
     steps = np.diff(data["t"])
     if np.any(steps <= 0):
-        raise ValueError(f"{path}: t must increase strictly (row {int(np.argmax(steps <= 0)) + 1})")
+        raise ValueError(f"{path}: t must increase strictly ({at(int(np.argmax(steps <= 0)) + 1)})")
     a, b = data[options[0][0]], data[options[0][1]]
     if options[0] == ("wheel_right", "wheel_left"):
         a, b = nominal.from_wheel_rates(a, b)

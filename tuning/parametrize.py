@@ -21,6 +21,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from diffwmr.files import plain
+
 SCALES = ("linear", "log")
 _EDGE = 1e-6  # σ(θ) is kept in [ε, 1−ε] when a gain on a bound is mapped back to θ
 
@@ -140,8 +142,9 @@ class Parametrization(NamedTuple):
         return np.asarray(lower, float), np.asarray(upper, float)
 
     def free_values(self, design):
-        """Field → value (float or list) of the free fields of ``design``, for reports."""
-        return {f.name: np.asarray(getattr(design, f.name)).tolist() for f in self.fields}
+        """Field → value (float or list) of the free fields of ``design``, for reports: the
+        digits of their precision (a float32 ``0.9``, not ``0.8999999761581421``)."""
+        return {f.name: plain(getattr(design, f.name)) for f in self.fields}
 
 
 def parametrize(template, free, build=None):

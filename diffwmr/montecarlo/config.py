@@ -26,11 +26,10 @@ A TOML study config::
 
 from __future__ import annotations
 
-import json
-from pathlib import Path
 from typing import Any, NamedTuple
 
 from diffwmr import config as cfg
+from diffwmr.files import read_json
 from diffwmr.metrics import Criteria
 from diffwmr.montecarlo.study import MAX_SCENARIOS
 from diffwmr.scenarios import ScenarioSpec, check
@@ -132,17 +131,6 @@ def study_from_config(config, scenarios=None, model=None, mismatch_from_std=None
         seed=study["seed"],
         chunk_size=study["chunk_size"],
     )
-
-
-def read_json(path, what):
-    """The JSON object of file ``path``; ValueError naming it when it is unreadable."""
-    try:
-        data = json.loads(Path(path).read_text(encoding="utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as err:
-        raise ValueError(f"{path}: not a valid JSON {what}: {err}") from None
-    if not isinstance(data, dict):
-        raise ValueError(f"{path}: a {what} must be a JSON object")
-    return data
 
 
 def load_gains(path, study):
