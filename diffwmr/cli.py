@@ -117,6 +117,18 @@ def _montecarlo_configure(p):
         help="an identified plant (diffwmr identify) as the nominal plant",
     )
     p.add_argument(
+        "--controller",
+        metavar="NAME",
+        help="the law to study (default: the config's, else the one the --gains result was "
+        "tuned for, else the example's)",
+    )
+    p.add_argument(
+        "--example",
+        metavar="N",
+        help="the book's set-up to study (default: the config's, else the --gains result's, "
+        "else 3.9)",
+    )
+    p.add_argument(
         "--mismatch-from-std",
         type=float,
         metavar="K",
@@ -182,19 +194,28 @@ def run_montecarlo(args):
     from diffwmr import montecarlo as mc
     from diffwmr.files import lock
 
-    config = mc.load_config(args.config) if args.config else mc.PRESETS[args.preset or "default"]
+    raw = cfg.load_toml(args.config) if args.config else mc.PRESETS[args.preset or "default"]
     from diffwmr import identified
+    from diffwmr.files import read_json
 
+    given = args.gains or []
+    if len(given) > 2 or (args.compare and len(given) != 1):
+        raise ValueError("give --gains once (with --compare: book vs those) or twice (A vs B)")
+    tuned = {g: read_json(g, "tuning result") for g in given}
+    config = _law_to_study(mc.config.resolve(raw), raw, args, tuned)
     tables = cfg.scenarios_file(args.scenarios) if args.scenarios else None
     model = identified.load_model(args.model) if args.model else None
     study = mc.study_from_config(config, tables, model, args.mismatch_from_std)
     for flag in ("n", "seed"):
         if getattr(args, flag) is not None:
             study = study._replace(**{flag: getattr(args, flag)})
-    given = args.gains or []
-    if len(given) > 2 or (args.compare and len(given) != 1):
-        raise ValueError("give --gains once (with --compare: book vs those) or twice (A vs B)")
-    runs = {Path(g).parent.name or g: mc.load_gains(g, study) for g in given}
+    # labels say what each set is, and tell two results apart (even from one folder name)
+    labels = {g: "tuned gains" for g in given}
+    if len(given) == 2:
+        labels = {g: f"tuned gains {ab}" for g, ab in zip(given, "AB")}
+    runs = {f"{labels[g]} ({g})": mc.load_gains(g, study) for g in given}
+    if len(runs) < len(given):  # one file given twice
+        raise ValueError(f"--gains {given[0]} is given twice; give two results to compare")
     if args.compare or not runs:
         runs = {"book gains": study.setup.gains, **runs}
     out = Path(args.out)
@@ -214,7 +235,11 @@ def run_montecarlo(args):
     gains = {label: engine.gains(g) for label, g in runs.items()}
     identity = {"config": mc.config.resolve(config), "scenarios": tables}
     if first:
+        from diffwmr.validation import check_disk
+
         check_out(out, MONTECARLO_FILES, args.force, args.resume)
+        need = len(gains) * mc.study.disk_need(engine.n, -(-engine.n // engine.chunk))
+        check_disk(f"the files of a study of {engine.n} scenarios", need, out)
     with lock(out) if first else contextlib.nullcontext():
         if first and args.force and not args.resume:
             _remove(out, MONTECARLO_FILES)
@@ -236,6 +261,35 @@ def run_montecarlo(args):
             raise SystemExit(130) from None
         if first:
             _write_study(args, study, engine, identity, gains, results, out)
+
+
+def _law_to_study(config, raw, args, tuned):
+    """The resolved study ``config`` with the law and set-up to study: ``--controller`` and
+    ``--example`` where given, else the config's own (``raw``: as written), else those the
+    ``tuned`` results (``{path: result.json}``) were tuned for, with their law's options."""
+    from diffwmr import montecarlo as mc
+
+    study = dict(config["study"])
+    written = raw.get("study") if isinstance(raw.get("study"), dict) else {}
+    for key in ("controller", "example"):
+        if getattr(args, key) is not None:
+            study[key] = getattr(args, key)
+        elif key not in written and any(key in r for r in tuned.values()):
+            for path, result in tuned.items():
+                if not isinstance(result.get(key), str):
+                    raise ValueError(f"{path}: {key} must be a string, got {result.get(key)!r}")
+            values = {r[key] for r in tuned.values()}
+            if len(values) > 1:
+                raise ValueError(
+                    f"the --gains results were tuned for different {key}s "
+                    f"({', '.join(sorted(values))}); choose one with --{key}"
+                )
+            path, result = next(iter(tuned.items()))
+            study[key] = result[key]
+            if key == "controller" and "controller_options" not in written:
+                options = (result.get("config") or {}).get("controller_options")
+                study["controller_options"] = options if isinstance(options, dict) else None
+    return mc.config.resolve({**config, "study": study})
 
 
 def _remove(out, files):
@@ -316,7 +370,8 @@ def describe_comparison(comparison, label_a, label_b):
     ha, hb = comparison["a"], comparison["b"]
     lines = [
         f"paired comparison ({diff['n_pairs']} scenarios): success {label_b} − {label_a} = "
-        f"{diff['mean']:+.2%} [{lo:+.2%}, {hi:+.2%}]; p95 largest error "
+        f"{diff['mean']:+.2%} [{lo:+.2%}, {hi:+.2%}] ({mc.significance(lo, hi)}); "
+        f"p95 largest error "
         f"{ha['p95_max_error']:.4g} m vs {hb['p95_max_error']:.4g} m; diverged "
         f"{ha['n_diverged']} vs {hb['n_diverged']}"
     ]

@@ -420,7 +420,7 @@ def test_the_disk_estimate_counts_checkpoint_and_metrics(tmp_path, monkeypatch):
     free = n * mc.study.BYTES_PER_SCENARIO * 2  # the results twice: not the checkpoint too
     usage = types.SimpleNamespace(total=10 * free, used=0, free=free)
     monkeypatch.setattr(shutil, "disk_usage", lambda path: usage)
-    need = mc.study.disk_need(n, 8, gain_sets=1)
+    need = mc.study.disk_need(n, 8)
     assert need >= n * (3 * mc.study.BYTES_PER_SCENARIO + 8)  # results, checkpoint, metrics
     _one_line_error(["montecarlo", "--preset", "quick", "--n", str(n), "--out",
                      str(tmp_path / "o")], "of disk")

@@ -237,7 +237,11 @@ def test_cli_writes_summary_and_plots_and_reads_tuned_gains(tmp_path, capsys):
         ("[criteria]\ntolerance = 'tight'\n", None, "criteria.tolerance must be a number"),
         ("[sim]\nn = 3\n", None, r"unknown config section \[sim\]"),
         ("[scenarios]\nmismatch = {d = 0.1}\n", None, "mismatch parameter 'd' is not one of"),
-        ("", {"controller": "nonlinear_tracking", "gains": {"g": 1.0}}, "controller is 'linear"),
+        (
+            "[study]\ncontroller = 'linear_tracking'\n",
+            {"controller": "nonlinear_tracking", "gains": {"g": 1.0}},
+            "controller is 'linear",
+        ),
         ("", {"controller": "linear_tracking", "gains": {"K": 1.0}}, r"unknown gains \['K'\]"),
     ],
 )

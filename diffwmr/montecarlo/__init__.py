@@ -35,6 +35,7 @@ from diffwmr.montecarlo.stats import (
     paired_comparison,
     quantile_ci,
     regressions,
+    significance,
     summarize,
     wilson,
 )
@@ -74,6 +75,7 @@ __all__ = [
     "regressions",
     "rollouts",
     "run",
+    "significance",
     "study_from_config",
     "summarize",
     "validate_config",

@@ -360,6 +360,14 @@ def paired_comparison(a, b, confidence=0.95):
     }
 
 
+def significance(lo, hi):
+    """``"significant"`` when the interval ``[lo, hi]`` of a difference excludes 0, else
+    ``"not significant: the interval spans 0"``."""
+    if lo is not None and hi is not None and (lo > 0 or hi < 0):
+        return "significant"
+    return "not significant: the interval spans 0"
+
+
 def regressions(comparison, a="the first gains", b="the second gains"):
     """Plain-words sentences, one per headline metric in which ``b`` is worse than ``a``
     in a :func:`paired_comparison` (empty when it is worse in none): a lower success rate,

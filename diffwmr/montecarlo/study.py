@@ -140,6 +140,17 @@ def _check_run_args(n, chunk_size, seed):
 
 
 BYTES_PER_SCENARIO = 8 * len(METRICS) + 2  # six float64 metrics and two bool flags
+CHUNK_FILE_BYTES = 4096  # a checkpoint chunk's zip and .npy headers and metadata
+FIXED_BYTES = 4 * 2**20  # a study's summaries, comparison and two plots
+
+
+def disk_need(n, n_chunks):
+    """Bytes of disk one gain set of a study of ``n`` scenarios in ``n_chunks`` chunks takes
+    (an upper estimate): its per-scenario results in the store and their checkpoint (each
+    :data:`BYTES_PER_SCENARIO` a scenario, the chunks' headers), ``metrics.npz`` (the same
+    and the int64 index), the summaries and plots."""
+    results = n * BYTES_PER_SCENARIO
+    return 2 * results + n_chunks * CHUNK_FILE_BYTES + results + 8 * n + FIXED_BYTES
 
 
 class Study:
