@@ -42,7 +42,9 @@ class ScenarioSpec(NamedTuple):
             relative factor ``1 ± h``: a float ``h`` for every parameter, or a dict
             ``{parameter: h}`` such as ``{"L": 0.1, "r": 0.05}`` (±10 % track width, ±5 %
             wheel radius of a :class:`~diffwmr.DiffDrive`) or ``{"d": 0.1}`` (wheelbase of an
-            :class:`~diffwmr.Ackermann`). The controller keeps the nominal model; a
+            :class:`~diffwmr.Ackermann`); on a plant with each wheel's radius set (an
+            identified one) ``r`` is their common factor and scales both. The controller
+            keeps the nominal model; a
             differential drive's commands reach the plant through its wheels
             (:class:`WheelMismatch`).
         process_std: (3,) intensity of the Brownian pose disturbance (m/√s, m/√s, rad/√s;
@@ -104,7 +106,10 @@ def _mismatch(spec, model):
     """``{field: h}`` of the plant parameters to perturb (validated)."""
     fields = _perturbed_fields(model)
     if isinstance(spec.mismatch, numbers.Real):
-        spreads = dict.fromkeys(fields, float(spec.mismatch))
+        # (a plant with both wheels' radii set: ``r`` is their common factor, not perturbed
+        # once more by a spread meant for every parameter)
+        own = {"r_right", "r_left"} <= set(fields)
+        spreads = dict.fromkeys([f for f in fields if not (own and f == "r")], float(spec.mismatch))
     elif isinstance(spec.mismatch, dict):
         spreads = dict(spec.mismatch)
     else:
@@ -236,11 +241,13 @@ def draw(spec, setup, seed, index):
         base = nominal.plant if identified else nominal
         fields = _perturbed_fields(base)
         draws = jax.random.uniform(k_model, (len(fields),), dtype, -1.0, 1.0)
+        factors = {f: 1.0 + spreads.get(f, 0.0) * draw for f, draw in zip(fields, draws)}
+        if "r" in spreads:  # the common radius: it scales each wheel's own radius too
+            for f in ("r_right", "r_left"):
+                if f in factors:
+                    factors[f] = factors[f] * factors["r"]
         model = base._replace(
-            **{
-                f: jnp.asarray(getattr(base, f), dtype) * (1.0 + spreads.get(f, 0.0) * draw)
-                for f, draw in zip(fields, draws)
-            }
+            **{f: jnp.asarray(getattr(base, f), dtype) * factors[f] for f in fields}
         )
         if identified:
             model = WheelMismatch(nominal.nominal, model)

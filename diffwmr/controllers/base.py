@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import functools
+import sys
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
 import jax.numpy as jnp
+import numpy as np
 
 from diffwmr._math import sincos, wrap_angle
 from diffwmr.validation import (  # noqa: F401 - the laws' checks, re-exported for them
@@ -40,6 +42,8 @@ class Controller(NamedTuple):
         tunable: the gain fields a tuning run frees when its config names none.
         bounds: ``((field, (lo, hi)), …)`` search bounds of tunable fields that are not
             searched over a decade either side of the book's value.
+        options: the factory's arguments as text (set by :func:`register`): what tells
+            two builds of one law apart, e.g. in a checkpoint's fingerprint.
     """
 
     init: Callable
@@ -51,6 +55,7 @@ class Controller(NamedTuple):
     name: str | None = None
     tunable: tuple = ()
     bounds: tuple = ()
+    options: str = ""
 
 
 class NoState(NamedTuple):
@@ -82,7 +87,11 @@ def register(name, tunable=(), bounds=None):
     def wrap(factory):
         def named(*args, **kwargs):
             law = factory(*args, **kwargs)
-            return law._replace(name=name, tunable=tunable, bounds=tuple(bounds.items()))
+            with np.printoptions(threshold=sys.maxsize, floatmode="unique"):
+                options = repr((args, sorted(kwargs.items())))
+            return law._replace(
+                name=name, tunable=tunable, bounds=tuple(bounds.items()), options=options
+            )
 
         cached = functools.lru_cache(maxsize=None)(named)
 

@@ -9,9 +9,10 @@ they were computed and simulates only the others, so it returns bit for bit the
 :class:`~diffwmr.montecarlo.Result` of an uninterrupted one.
 
 The fingerprint (:func:`fingerprint`) is a SHA-256 of everything the numbers depend on:
-diffwmr's version, the caller's ``identity`` (the CLI passes the resolved config), the set-up
-and scenario distribution as far as their text shows, ``n``, seed, chunk size, device count,
-criteria, gains and the float precision. A checkpoint of another study, of an unknown format
+diffwmr's version, the caller's ``identity`` (the CLI passes the resolved config), the whole
+set-up by content (:func:`describe`: plant, law and its factory options, start, reference,
+horizon, step and every simulate option such as the integrator and actuator), the scenario
+distribution, ``n``, seed, chunk size, device count, criteria, gains and the float precision. A checkpoint of another study, of an unknown format
 or that does not read back as written is refused with a ValueError, never restarted or merged.
 
 A resumed study reads the saved chunks into its per-scenario arrays, in memory or on disk.
@@ -23,6 +24,8 @@ completed.
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 import hashlib
 import io
 import json
@@ -38,7 +41,7 @@ from diffwmr.files import dumps, plain, write_atomic
 from diffwmr.mapped import put, read
 from diffwmr.metrics import ScenarioMetrics
 
-FORMAT = 1  # the checkpoint format version
+FORMAT = 2  # the checkpoint format version (2: the fingerprint describes values by content)
 STUDY = "study.json"
 _CHUNK = re.compile(r"chunk_([0-9]{8})\.npz")
 _ENTRIES = {"meta.npy", *(f"{f}.npy" for f in ScenarioMetrics._fields)}
@@ -46,7 +49,7 @@ _ENTRIES = {"meta.npy", *(f"{f}.npy" for f in ScenarioMetrics._fields)}
 
 def fingerprint(study, gains, identity=None):
     """The SHA-256 (hex) of what the results of ``study`` (a :class:`Study`) with ``gains``
-    depend on; ``identity``: JSON-able data the set-up's text does not show (a config)."""
+    depend on; ``identity``: JSON-able data a caller adds (the CLI: its resolved config)."""
     from diffwmr import __version__
 
     setup = study.setup
@@ -54,29 +57,44 @@ def fingerprint(study, gains, identity=None):
         "format": FORMAT,
         "diffwmr": __version__,
         "identity": identity,
-        "setup": [
-            setup.name,
-            setup.controller.name,
-            setup.steps,
-            setup.dt,
-            repr(setup.model),
-            repr(setup.q0),
-            sorted(setup.options),
-        ],
-        "spec": repr(study.spec),
+        "setup": describe(setup._replace(title=None, gains=None)),
+        "spec": describe(study.spec),
         "n": study.n,
         "seed": study.seed,
         "chunk": study.chunk,
         "devices": study.n_devices,
         "criteria": study.criteria._asdict(),
-        "gains": [
-            [str(np.asarray(x).dtype), np.asarray(x).tolist()]
-            for x in jax.tree_util.tree_leaves(gains)
-        ],
+        "gains": describe(jax.tree_util.tree_leaves(gains)),
         "float": str(jnp.result_type(float)),
     }
     text = json.dumps(plain(described), sort_keys=True, allow_nan=True)
     return hashlib.sha256(text.encode()).hexdigest()
+
+
+def describe(value):
+    """``value`` (a set-up, a model, a reference, options …) as JSON data by its content, the
+    same in every process and run: NamedTuples and dataclasses by their fields, arrays by
+    dtype, shape and values, functions by their qualified name (a law's factory options are
+    its ``options`` text), anything else by its type and ``repr``."""
+    if value is None or isinstance(value, (str, bool, int, float)):
+        return value
+    if isinstance(value, dict):
+        return {str(k): describe(v) for k, v in value.items()}
+    if hasattr(value, "_fields"):
+        return [type(value).__qualname__, {f: describe(getattr(value, f)) for f in value._fields}]
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        fields = dataclasses.fields(value)
+        return [type(value).__qualname__, {f.name: describe(getattr(value, f.name)) for f in fields}]
+    if isinstance(value, (list, tuple)):
+        return [describe(v) for v in value]
+    if isinstance(value, (np.ndarray, np.generic, jax.Array)):
+        array = np.asarray(value)
+        return [array.dtype.str, list(array.shape), array.tolist()]
+    if isinstance(value, functools.partial):
+        return ["partial", describe(value.func), describe(value.args), describe(value.keywords)]
+    if callable(value):
+        return f"{getattr(value, '__module__', '')}.{getattr(value, '__qualname__', repr(value))}"
+    return f"{type(value).__qualname__}: {value!r}"
 
 
 class Checkpoint:
