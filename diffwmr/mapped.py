@@ -11,7 +11,9 @@ array — one in memory is simply read or written.
 
 from __future__ import annotations
 
+import errno
 import mmap
+import os
 import tempfile
 
 import numpy as np
@@ -26,8 +28,19 @@ FOLIO = 2 << 20  # bytes: the largest page-cache folio on x86-64 (a 2 MiB huge p
 
 def scratch(n, dtype, directory):
     """A writable (n,) array of ``dtype`` in an anonymous file in ``directory`` (its initial
-    values are zeros)."""
+    values are zeros). Its blocks are allocated first (``posix_fallocate``), so that a full
+    disk is an OSError here, not a SIGBUS when a page of the mapping is first written."""
+    size = max(int(n) * np.dtype(dtype).itemsize, 1)
     with tempfile.TemporaryFile(dir=directory) as file:
+        try:
+            os.posix_fallocate(file.fileno(), 0, size)
+        except OSError as err:
+            if err.errno not in (errno.EOPNOTSUPP, errno.EINVAL):  # (a file system without it)
+                raise OSError(
+                    err.errno,
+                    f"could not reserve {size} bytes in {directory} for a study's results: "
+                    f"{err.strerror or err}",
+                ) from None
         return np.memmap(file, dtype, mode="w+", shape=(n,))
 
 

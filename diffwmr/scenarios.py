@@ -28,6 +28,7 @@ from diffwmr._memo import memoised, value_key
 from diffwmr.actuators import Actuator, Delay
 from diffwmr.models import DiffDrive, WheelMismatch
 from diffwmr.simulate import Noise
+from diffwmr.validation import check_delay_within
 
 
 class ScenarioSpec(NamedTuple):
@@ -161,6 +162,10 @@ def check(spec, setup):
         )
     if spec.actuator is not None and not isinstance(spec.actuator, Actuator):
         raise ValueError(f"actuator must be a diffwmr.Actuator, got {spec.actuator!r}")
+    for where, actuator in (("actuator", spec.actuator), ("the set-up's actuator",
+                                                          setup.options.get("actuator"))):
+        if actuator is not None:
+            check_delay_within(where, actuator.delay, setup.steps)
 
 
 def resolve(spec, setup):

@@ -286,3 +286,15 @@ def check_disk(what, needed, directory):
             f"{what} needs about {needed / 2**30:.3g} GiB of disk in {directory}; it has "
             f"{free / 2**30:.3g} GiB free"
         )
+
+
+def check_delay_within(where, delay, steps):
+    """Raise ValueError unless the actuator delay ``delay`` (control steps: an integer, or a
+    :class:`~diffwmr.actuators.Delay` by its ``max_steps``) is at most the ``steps`` of the
+    run: a longer one never acts within it, and its command buffer is sized by it."""
+    longest = getattr(delay, "max_steps", delay)
+    if isinstance(longest, numbers.Integral) and not isinstance(longest, bool) and longest > steps:
+        raise ValueError(
+            f"{where}: an actuator delay of {int(longest)} steps is longer than the {steps} "
+            "steps of the run"
+        )

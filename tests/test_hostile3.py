@@ -522,3 +522,11 @@ def test_reported_gains_keep_their_precision_digits():
     template = TrackingGains(zeta=jnp.float32(0.9), g=jnp.float32(60.0))
     param = parametrize(template, {"zeta": (0.1, 2.0)})
     assert '"zeta": 0.9' in files.dumps(param.free_values(template))
+
+
+def test_a_fifo_planted_as_a_tuning_checkpoint_is_refused(tmp_path):
+    from tuning import checkpoint
+
+    os.mkfifo(tmp_path / "checkpoint.npz")
+    with _alarm(10), pytest.raises(ValueError, match="is corrupt .*not a regular file"):
+        checkpoint.load(tmp_path / "checkpoint.npz", "digest")

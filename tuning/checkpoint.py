@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from diffwmr.files import write_atomic
+from diffwmr.files import open_regular, write_atomic
 
 FORMAT = 2  # the checkpoint format version (2: history as records, lexicographic scores)
 PHASES = ("pso", "gradient", "done")
@@ -50,17 +50,19 @@ def load(path, digest):
         ValueError: corrupt or unreadable (naming why), of another format or config, or with
             metadata this version cannot continue from.
     """
-    try:
-        with zipfile.ZipFile(path) as archive:
-            infos = archive.infolist()
-            for info in infos:
-                if not _ENTRY.fullmatch(info.filename):
-                    raise _corrupt(path, f"unexpected entry {info.filename[:60]!r}")
-            if sum(info.file_size for info in infos) > MAX_BYTES:
-                raise _corrupt(path, f"it would unpack to more than {MAX_BYTES >> 20} MiB")
-        with np.load(path, allow_pickle=False) as data:
-            meta = json.loads(bytes(data["meta"]).decode())
-            arrays = {k: data[k] for k in data.files if k != "meta"}
+    try:  # (a FIFO or device planted as the checkpoint is refused, never waited on)
+        with open_regular(path) as f:
+            with zipfile.ZipFile(f) as archive:
+                infos = archive.infolist()
+                for info in infos:
+                    if not _ENTRY.fullmatch(info.filename):
+                        raise _corrupt(path, f"unexpected entry {info.filename[:60]!r}")
+                if sum(info.file_size for info in infos) > MAX_BYTES:
+                    raise _corrupt(path, f"it would unpack to more than {MAX_BYTES >> 20} MiB")
+            f.seek(0)
+            with np.load(f, allow_pickle=False) as data:
+                meta = json.loads(bytes(data["meta"]).decode())
+                arrays = {k: data[k] for k in data.files if k != "meta"}
     except ValueError as err:
         if str(err).startswith("checkpoint "):
             raise

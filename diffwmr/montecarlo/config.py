@@ -31,7 +31,7 @@ from typing import Any, NamedTuple
 from diffwmr import config as cfg
 from diffwmr.files import read_json
 from diffwmr.metrics import Criteria
-from diffwmr.montecarlo.study import MAX_SCENARIOS
+from diffwmr.montecarlo.study import MAX_CHUNK, MAX_SCENARIOS
 from diffwmr.scenarios import ScenarioSpec, check
 from diffwmr.validation import echo, gains_from
 
@@ -42,7 +42,7 @@ SCHEMA = {
         "controller_options": cfg.table(),
         "n_scenarios": cfg.integer(10_000, 1, MAX_SCENARIOS),
         "seed": cfg.integer(0, 0, cfg.SEED_LIMIT - 1),
-        "chunk_size": cfg.integer(8192, 1, MAX_SCENARIOS),
+        "chunk_size": cfg.integer(8192, 1, MAX_CHUNK),
     },
     "scenarios": cfg.SCENARIOS,
     "actuator": cfg.optional({k: v._replace(default=None) for k, v in cfg.ACTUATOR.items()}),

@@ -37,7 +37,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from diffwmr.files import dumps, plain, write_atomic
+from diffwmr.files import dumps, open_regular, plain, read_regular, write_atomic
 from diffwmr.mapped import put, read
 from diffwmr.metrics import ScenarioMetrics
 
@@ -128,8 +128,8 @@ class Checkpoint:
             self._start()
             return done
         try:
-            meta = json.loads(study.read_text(encoding="utf-8"))
-        except (UnicodeDecodeError, json.JSONDecodeError) as err:
+            meta = json.loads(read_regular(study, 2**20, "checkpoint's study.json").decode())
+        except (ValueError, RecursionError) as err:  # (JSON and UTF-8 errors are ValueErrors)
             raise self._corrupt(study, f"{type(err).__name__}: {err}") from None
         if not isinstance(meta, dict) or meta.get("format") != FORMAT:
             raise self._refuse(f"has format {_get(meta, 'format')!r}, this version writes {FORMAT}")
@@ -160,15 +160,17 @@ class Checkpoint:
         )
 
     def _read(self, path, index, count):
-        try:
-            with zipfile.ZipFile(path) as archive:
-                names = {info.filename for info in archive.infolist()}
-                size = sum(info.file_size for info in archive.infolist())
-            if names != _ENTRIES or size > 64 * count + 2**16:
-                raise ValueError(f"unexpected entries {sorted(names)[:10]} or size {size}")
-            with np.load(path, allow_pickle=False) as data:
-                meta = json.loads(bytes(data["meta"]).decode())
-                arrays = {f: data[f] for f in ScenarioMetrics._fields}
+        try:  # (a FIFO or device planted as a chunk is refused, never waited on)
+            with open_regular(path) as f:
+                with zipfile.ZipFile(f) as archive:
+                    names = {info.filename for info in archive.infolist()}
+                    size = sum(info.file_size for info in archive.infolist())
+                if names != _ENTRIES or size > 64 * count + 2**16:
+                    raise ValueError(f"unexpected entries {sorted(names)[:10]} or size {size}")
+                f.seek(0)
+                with np.load(f, allow_pickle=False) as data:
+                    meta = json.loads(bytes(data["meta"]).decode())
+                    arrays = {f: data[f] for f in ScenarioMetrics._fields}
         except Exception as err:  # noqa: BLE001  (whatever a garbled zip, npy or JSON raises)
             raise self._corrupt(path, f"{type(err).__name__}: {err}") from None
         if meta != {"fingerprint": self.digest, "index": index, "count": count}:

@@ -131,11 +131,14 @@ def _criteria_for(criteria, spec, setup):
 
 
 MAX_SCENARIOS = 10**9  # scenario indices are 32-bit; a study beyond this is refused
+MAX_CHUNK = 2**20
+"""The most scenarios simulated at once (a few hundred MB of device memory; throughput is
+flat long before it)."""
 
 
 def _check_run_args(n, chunk_size, seed):
     check_option_int("n", n, 1, MAX_SCENARIOS)
-    check_option_int("chunk_size", chunk_size, 1, MAX_SCENARIOS)
+    check_option_int("chunk_size", chunk_size, 1, MAX_CHUNK)
     check_option_int("seed", seed, 0, 2**32 - 1)
 
 
