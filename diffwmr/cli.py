@@ -32,30 +32,38 @@ def _example_configure(p):
 
 @command("example", "reproduce one of the book's worked examples: NPZ + PNG")
 def run_example(args):
+    from diffwmr import book
+    from diffwmr.files import lock
+
+    profile = args.num in book.PROFILE_EXAMPLES  # a planning example (3.17): a velocity profile
+    setup = book.profile_example(args.num) if profile else book.example(args.num)
+    out = Path(args.out)
+    check_out(out, ())  # (a file, or not writable: refused before anything runs)
+    with lock(out):
+        _write_example(args.num, setup, profile, out)
+
+
+def _write_example(num, setup, profile, out):
+    """Run example ``num`` (its ``setup``) and write its NPZ and PNG into ``out``."""
     import numpy as np
 
-    from diffwmr import book
+    from diffwmr.files import write_npz
     from diffwmr.plot import plot_rollout
 
-    out = Path(args.out)
-    stem = f"example_{args.num}"
-    if args.num in book.PROFILE_EXAMPLES:  # a planning example (3.17): a velocity profile
+    stem = f"example_{num}"
+    if profile:
         from diffwmr.velocity_profile import save_profile
 
-        setup = book.profile_example(args.num)
-        out.mkdir(parents=True, exist_ok=True)
         rollout = setup.run()
-        npz, png = save_profile(rollout, out, stem, title=f"Example {args.num}: {setup.title}")
+        npz, png = save_profile(rollout, out, stem, title=f"Example {num}: {setup.title}")
         print(
-            f"Example {args.num} ({setup.title}): {len(rollout.u)} points, "
+            f"Example {num} ({setup.title}): {len(rollout.u)} points, "
             f"total time {float(rollout.total_time):.4f} s"
         )
         print(f"wrote {npz} and {png}")
         return
-    setup = book.example(args.num)
-    out.mkdir(parents=True, exist_ok=True)
     rollout = setup.run()
-    np.savez(
+    write_npz(
         out / f"{stem}.npz",
         t=np.asarray(rollout.t),
         q=np.asarray(rollout.q),
@@ -67,13 +75,13 @@ def run_example(args):
     plot_rollout(
         rollout,
         setup.reference,
-        title=f"Example {args.num}: {setup.title}",
+        title=f"Example {num}: {setup.title}",
         command_names=names,
         path=out / f"{stem}.png",
     )
     q_end = np.asarray(rollout.q[-1])
     print(
-        f"Example {args.num} ({setup.title}): {setup.steps} steps of {setup.dt} s, "
+        f"Example {num} ({setup.title}): {setup.steps} steps of {setup.dt} s, "
         f"final pose ({q_end[0]:.4f}, {q_end[1]:.4f}, {q_end[2]:.4f})"
     )
     print(f"wrote {out / (stem + '.npz')} and {out / (stem + '.png')}")
@@ -166,7 +174,7 @@ MONTECARLO_FILES = (
 summary never outlives its metrics; a new study writes them in the reverse order."""
 
 
-def check_out(out, files, force, resume=False):
+def check_out(out, files, force=False, resume=False):
     """Refuse an output directory that holds another run's ``files`` (unless ``force`` or
     ``resume``), or that cannot be written — before anything runs."""
     out = Path(out)

@@ -75,6 +75,14 @@ def save_figure(fig, path, dpi=110):
     write_atomic(path, buffer.getvalue())
 
 
+def write_npz(path, **arrays):
+    """Write small NumPy arrays of any shape to ``path`` atomically, as ``np.savez`` does
+    (built in memory: for large 1-D columns, :func:`save_npz`)."""
+    buffer = io.BytesIO()
+    np.savez(buffer, **arrays)
+    write_atomic(path, buffer.getvalue())
+
+
 def save_npz(path, **arrays):
     """Write 1-D NumPy arrays to ``path`` atomically as the ``.npz`` that ``np.savez`` writes
     (one uncompressed ``NAME.npy`` entry each), block by block: memory does not grow with

@@ -71,6 +71,7 @@ def plot_rollout(rollout, reference=None, title=None, command_names=("v", "ω"),
         fig.suptitle(title)
     fig.tight_layout()
     if path is not None:
-        fig.savefig(path, dpi=110)
-        plt.close(fig)
+        from diffwmr.files import save_figure
+
+        save_figure(fig, path)  # atomically, never through a link
     return fig

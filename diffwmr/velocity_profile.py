@@ -406,8 +406,9 @@ def plot_velocity_profile(profile, title=None, path=None):
     fig.suptitle(title or f"optimal velocity profile, total time {float(p.total_time):.3f} s")
     fig.tight_layout()
     if path is not None:
-        fig.savefig(path, dpi=110)
-        plt.close(fig)
+        from diffwmr.files import save_figure
+
+        save_figure(fig, path)  # atomically, never through a link
     return fig
 
 
@@ -418,7 +419,9 @@ def save_profile(profile, out, stem, title=None):
 
     out = Path(out)
     npz, png = out / f"{stem}.npz", out / f"{stem}.png"
-    np.savez(
+    from diffwmr.files import write_npz
+
+    write_npz(
         npz,
         **{
             name: np.asarray(getattr(profile, name))

@@ -5,6 +5,7 @@ known truth and compares the fit with UMBmark's closed-form correction (Borenste
 
 from __future__ import annotations
 
+import io
 import math
 import os
 import time
@@ -16,6 +17,8 @@ import numpy as np
 import diffwmr as dw
 from diffwmr import actuators, identified, references
 from diffwmr._math import wrap_angle
+from diffwmr.cli import check_out
+from diffwmr.files import lock, save_figure, write_atomic, write_npz
 from diffwmr.book import example
 from diffwmr.controllers import make
 from diffwmr.controllers.path import LineSegmentsGains
@@ -27,6 +30,9 @@ SQUARE = 4.0  # UMBmark's square side (m)
 DT = 0.05  # demo sample time (s)
 TRUTH_SUBSTEPS = 10
 NOISE = (1e-3, 1e-3, 2e-3)  # demo pose noise σ (m, m, rad)
+FILES = ("model.json", "fit.png", "logs")  # what identify writes into --out
+MAX_DELAY = 20
+"""The longest delay searched (steps; each is a fit): a second at 20 Hz."""
 DEMO_TRUTH = {"r_right": 0.0303, "r_left": 0.03015, "L": 0.206, "tau": 0.08, "delay": 2}
 """The demo's robot: right wheel +1 %, left +0.5 %, track +3 % of ``DiffDrive()``, 80 ms
 lag, two steps (0.1 s) of delay."""
@@ -93,8 +99,7 @@ def plot(fit, logs, path):
     ax_p.set(title="position residual", xlabel="t (s)", ylabel="|fitted − logged| (mm)")
     ax_h.set(title="heading residual", xlabel="t (s)", ylabel="fitted − logged (mrad)")
     ax_p.legend(loc="upper left", bbox_to_anchor=(0.0, -0.18), ncols=n, frameon=False)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path)
 
 
 def format_table(fit, truth=None, umbmark=None):
@@ -178,6 +183,8 @@ def demo_logs(out, seed=0):
         "square_ccw.csv": (law, gains, (0.0, 0.0, 0.0), references.Waypoints(_square(False)), 1300),
         "figure_eight.npz": (eight.controller, eight.gains, eight.q0, eight.reference, 600),
     }
+    if os.path.islink(os.path.join(out, "logs")):
+        raise ValueError(f"{os.path.join(out, 'logs')} is a link; the demo writes its logs there")
     os.makedirs(os.path.join(out, "logs"), exist_ok=True)
     key = jax.random.key(seed)
     paths, ends = [], {}
@@ -203,13 +210,15 @@ def demo_logs(out, seed=0):
         cols = {"t": t, "x": q[:, 0], "y": q[:, 1], "phi": q[:, 2]}
         if name.endswith(".npz"):
             w_right, w_left = nominal.wheel_rates(u[:, 0], u[:, 1])
-            np.savez(path, **cols, wheel_right=w_right, wheel_left=w_left)
+            write_npz(path, **cols, wheel_right=w_right, wheel_left=w_left)
         else:
             cols.update(v=u[:, 0], omega=u[:, 1])
-            header = ",".join(cols)
+            text = io.StringIO()
             np.savetxt(
-                path, np.stack(list(cols.values()), 1), delimiter=",", header=header, comments=""
+                text, np.stack(list(cols.values()), 1), delimiter=",", header=",".join(cols),
+                comments="",
             )
+            write_atomic(path, text.getvalue())
             ends[name] = q[-1, :2] - believed[-1, :2]
         paths.append(path)
     return paths, ends
@@ -259,6 +268,9 @@ def configure(parser):
     parser.add_argument("--max-delay", type=int, default=5, help="delays searched (steps)")
     parser.add_argument("--demo", action="store_true", help="simulate logs and fit them")
     parser.add_argument("--out", required=True, metavar="DIR")
+    parser.add_argument(
+        "--force", action="store_true", help="write into an --out that holds another run's files"
+    )
     parser.add_argument("--seed", type=int, default=0)
 
 
@@ -276,7 +288,16 @@ def _pairs(text, what):
 
 
 def main(args):
-    """Run ``identify`` (argparse namespace of :func:`configure`); prints the table."""
+    """Run ``identify`` (argparse namespace of :func:`configure`); prints the table. Its
+    ``--out`` and bounds are checked, and ``--out`` locked, before any work."""
+    if not 0 <= args.max_delay <= MAX_DELAY:
+        raise ValueError(f"--max-delay must be in [0, {MAX_DELAY}] steps, got {args.max_delay}")
+    check_out(args.out, FILES, args.force)
+    with lock(args.out):
+        return _main(args)
+
+
+def _main(args):
     jax.config.update("jax_enable_x64", True)
     if args.demo:
         if args.log:
