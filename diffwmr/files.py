@@ -200,7 +200,9 @@ def read_json(path, what):
     try:
         value = json.loads(data.decode("utf-8"))
     except UnicodeDecodeError as err:
-        raise ValueError(f"{path}: is not UTF-8 text (byte {err.start}); a {what} is JSON") from None
+        raise ValueError(
+            f"{path}: is not UTF-8 text (byte {err.start}); a {what} is JSON"
+        ) from None
     except json.JSONDecodeError as err:
         raise ValueError(f"{path}: not a valid JSON {what}: {err}") from None
     except RecursionError:

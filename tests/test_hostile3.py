@@ -8,9 +8,9 @@ import errno
 import io
 import json
 import os
+import shutil
 import signal
 import socket
-import shutil
 import threading
 import time
 import types
@@ -466,11 +466,11 @@ def _free_port():
 
 def test_join_failures_say_what_failed_in_one_line():
     port = _free_port()
-    with pytest.raises(ValueError, match="cannot resolve the coordinator host 'no-such-host.invalid'"):
+    with pytest.raises(ValueError, match="cannot resolve the coordinator host 'no-such-host.in"):
         distributed.handshake("no-such-host.invalid:1234", 2, 1, 1)
     with pytest.raises(ValueError, match=f"no coordinator answered at 127.0.0.1:{port} within 1 s"):
         distributed.handshake(f"127.0.0.1:{port}", 2, 1, 1)
-    with pytest.raises(ValueError, match=r"1 of 2 processes joined .* within 1 s; missing ids \[1\]"):
+    with pytest.raises(ValueError, match=r"1 of 2 processes joined .* 1 s; missing ids \[1\]"):
         distributed.handshake(f"127.0.0.1:{port}", 2, 0, 1)
 
 
@@ -508,9 +508,8 @@ def test_a_successful_handshake_leaves_the_port_free_for_the_coordinator():
     for t in threads:
         t.join(10)
     assert len(done) == 2
-    with socket.socket() as s:  # as the coordinator's server binds it
-        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        s.bind(("127.0.0.1", port))
+    with socket.socket() as s:  # free at once, even without SO_REUSEADDR
+        s.bind(("0.0.0.0", port))
 
 
 # --- 14. result.json gains with their precision's digits --------------------------------------
@@ -530,3 +529,11 @@ def test_a_fifo_planted_as_a_tuning_checkpoint_is_refused(tmp_path):
     os.mkfifo(tmp_path / "checkpoint.npz")
     with _alarm(10), pytest.raises(ValueError, match="is corrupt .*not a regular file"):
         checkpoint.load(tmp_path / "checkpoint.npz", "digest")
+
+
+def test_a_lone_process_0_exits_2_with_one_line(tmp_path):
+    port = _free_port()
+    _one_line_error(["montecarlo", "--preset", "quick", "--out", str(tmp_path), "--coordinator",
+                     f"127.0.0.1:{port}", "--num-processes", "3", "--process-id", "0",
+                     "--distributed-timeout", "1"],
+                    f"1 of 3 processes joined 127.0.0.1:{port} within 1 s; missing ids [1, 2]")

@@ -17,11 +17,11 @@ import numpy as np
 import diffwmr as dw
 from diffwmr import actuators, identified, references
 from diffwmr._math import wrap_angle
-from diffwmr.cli import check_out
-from diffwmr.files import lock, save_figure, write_atomic, write_npz
 from diffwmr.book import example
+from diffwmr.cli import check_out
 from diffwmr.controllers import make
 from diffwmr.controllers.path import LineSegmentsGains
+from diffwmr.files import lock, save_figure, write_atomic, write_npz
 from diffwmr.models import DiffDrive
 
 from . import identify

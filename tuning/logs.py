@@ -95,7 +95,9 @@ def _npz_entries(path):
         try:
             archive = zipfile.ZipFile(f)
         except (zipfile.BadZipFile, OSError, EOFError) as err:
-            raise ValueError(f"{path}: is not an NPZ archive (a zip of .npy arrays): {err}") from None
+            raise ValueError(
+                f"{path}: is not an NPZ archive (a zip of .npy arrays): {err}"
+            ) from None
         entries = {}
         with archive:
             for info in archive.infolist():

@@ -12,8 +12,9 @@ The fingerprint (:func:`fingerprint`) is a SHA-256 of everything the numbers dep
 diffwmr's version, the caller's ``identity`` (the CLI passes the resolved config), the whole
 set-up by content (:func:`describe`: plant, law and its factory options, start, reference,
 horizon, step and every simulate option such as the integrator and actuator), the scenario
-distribution, ``n``, seed, chunk size, device count, criteria, gains and the float precision. A checkpoint of another study, of an unknown format
-or that does not read back as written is refused with a ValueError, never restarted or merged.
+distribution, ``n``, seed, chunk size, device count, criteria, gains and the float precision.
+A checkpoint of another study, of an unknown format or that does not read back as written is
+refused with a ValueError, never restarted or merged.
 
 A resumed study reads the saved chunks into its per-scenario arrays, in memory or on disk.
 In a run of several processes (:mod:`diffwmr.distributed`) process 0 reads and writes the
@@ -84,7 +85,8 @@ def describe(value):
         return [type(value).__qualname__, {f: describe(getattr(value, f)) for f in value._fields}]
     if dataclasses.is_dataclass(value) and not isinstance(value, type):
         fields = dataclasses.fields(value)
-        return [type(value).__qualname__, {f.name: describe(getattr(value, f.name)) for f in fields}]
+        values = {f.name: describe(getattr(value, f.name)) for f in fields}
+        return [type(value).__qualname__, values]
     if isinstance(value, (list, tuple)):
         return [describe(v) for v in value]
     if isinstance(value, (np.ndarray, np.generic, jax.Array)):
