@@ -161,7 +161,7 @@ def test_bad_logs_are_refused_naming_the_file(tmp_path, change, message):
 
 def test_unreadable_and_unknown_inputs_are_refused(tmp_path):
     (tmp_path / "text.csv").write_text("t,x,y,phi,v,omega\n0,1,2,3,four,5\n")
-    with pytest.raises(ValueError, match="text.csv: a value is not a number"):
+    with pytest.raises(ValueError, match="text.csv: line 2, column v: 'four' is not a number"):
         identify.read_log(tmp_path / "text.csv")
     with pytest.raises(ValueError, match="cannot read"):
         identify.read_log(tmp_path / "absent.csv")

@@ -62,7 +62,9 @@ def run_tune(args):
         try:
             raw = read_json(saved, "saved tuning config")
         except ValueError as err:
-            raise ValueError(f"{err}; resume with --config or --preset") from None
+            raise ValueError(
+                f"{saved} is corrupt ({err}); resume with --config or --preset"
+            ) from None
         config = tuning_config.resolve(raw)
     else:
         config = tuning_config.load_config(args.config, args.preset)
