@@ -177,7 +177,8 @@ def test_montecarlo_compares_two_gain_sets_on_the_same_scenarios(tmp_path):
     comparison = json.loads((out / "comparison.json").read_text())
     book_summary = json.loads((out / "summary.json").read_text())
     tuned_summary = json.loads((out / "summary_2.json").read_text())
-    assert comparison["label_a"] == "book gains" and comparison["label_b"] == "tuned"
+    assert comparison["label_a"] == "book gains"
+    assert comparison["label_b"] == f"tuned gains ({tuned})"  # what it is, and its file
     assert comparison["a"]["success_rate"] == book_summary["success_rate"]
     assert comparison["success"]["rate_a"] == book_summary["success_rate"]
     assert comparison["success"]["rate_b"] == tuned_summary["success_rate"]
