@@ -174,17 +174,19 @@ MONTECARLO_FILES = (
 summary never outlives its metrics; a new study writes them in the reverse order."""
 
 
-def check_out(out, files, force=False, resume=False):
+def check_out(out, files, force=False, resume=None):
     """Refuse an output directory that holds another run's ``files`` (unless ``force`` or
-    ``resume``), or that cannot be written — before anything runs."""
+    ``resume``; ``None``: the command cannot resume), or that cannot be written — before
+    anything runs."""
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise ValueError(f"--out {out} is a file, not a directory")
     found = [f for f in files if (out / f).exists()]
     if found and not (force or resume):
         raise ValueError(
-            f"--out {out} holds another run's files ({', '.join(found)}); pass --resume to "
-            "continue that run, --force to overwrite them, or choose another --out"
+            f"--out {out} holds another run's files ({', '.join(found)}); "
+            + ("" if resume is None else "pass --resume to continue that run, ")
+            + "--force to overwrite them, or choose another --out"
         )
     out.mkdir(parents=True, exist_ok=True)
     if not os.access(out, os.W_OK):
@@ -222,8 +224,6 @@ def run_montecarlo(args):
     if len(given) == 2:
         labels = {g: f"tuned gains {ab}" for g, ab in zip(given, "AB")}
     runs = {f"{labels[g]} ({g})": mc.load_gains(g, study) for g in given}
-    if len(runs) < len(given):  # one file given twice
-        raise ValueError(f"--gains {given[0]} is given twice; give two results to compare")
     if args.compare or not runs:
         runs = {"book gains": study.setup.gains, **runs}
     out = Path(args.out)

@@ -32,7 +32,8 @@ TRUTH_SUBSTEPS = 10
 NOISE = (1e-3, 1e-3, 2e-3)  # demo pose noise σ (m, m, rad)
 FILES = ("model.json", "fit.png", "logs")  # what identify writes into --out
 MAX_DELAY = 20
-"""The longest delay searched (steps; each is a fit): a second at 20 Hz."""
+"""The longest ``--max-delay`` (steps: a second at 20 Hz). Every delay searched is a fit: the
+demo's three logs take 21 s with the default 5 and 94 s with 20 on two shared cores."""
 DEMO_TRUTH = {"r_right": 0.0303, "r_left": 0.03015, "L": 0.206, "tau": 0.08, "delay": 2}
 """The demo's robot: right wheel +1 %, left +0.5 %, track +3 % of ``DiffDrive()``, 80 ms
 lag, two steps (0.1 s) of delay."""
