@@ -219,11 +219,10 @@ def run_montecarlo(args):
     for flag in ("n", "seed"):
         if getattr(args, flag) is not None:
             study = study._replace(**{flag: getattr(args, flag)})
-    # labels say what each set is, and tell two results apart (even from one folder name)
-    labels = {g: "tuned gains" for g in given}
-    if len(given) == 2:
-        labels = {g: f"tuned gains {ab}" for g, ab in zip(given, "AB")}
-    runs = {f"{labels[g]} ({g})": mc.load_gains(g, study) for g in given}
+    # labels say what each set is, and tell two results apart (even of one path)
+    marks = [""] if len(given) == 1 else [" A", " B"]
+    names = [f"tuned gains{mark} ({g})" for mark, g in zip(marks, given)]
+    runs = {name: mc.load_gains(g, study) for name, g in zip(names, given)}
     if args.compare or not runs:
         runs = {"book gains": study.setup.gains, **runs}
     out = Path(args.out)

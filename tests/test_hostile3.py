@@ -537,3 +537,12 @@ def test_a_lone_process_0_exits_2_with_one_line(tmp_path):
                      f"127.0.0.1:{port}", "--num-processes", "3", "--process-id", "0",
                      "--distributed-timeout", "1"],
                     f"1 of 3 processes joined 127.0.0.1:{port} within 1 s; missing ids [1, 2]")
+
+
+def test_one_result_given_twice_is_studied_twice_under_two_labels(tmp_path, short_studies):
+    a = _result_json(tmp_path / "r" / "result.json")
+    out, _ = _study(tmp_path, "--gains", a, "--gains", a)
+    comparison = json.loads((out / "comparison.json").read_text())
+    assert (comparison["label_a"], comparison["label_b"]) == (
+        f"tuned gains A ({a})", f"tuned gains B ({a})")
+    assert comparison["success"]["mean"] == 0.0
