@@ -294,7 +294,8 @@ def _law_to_study(config, raw, args, tuned):
             path, result = next(iter(tuned.items()))
             study[key] = result[key]
             if key == "controller" and "controller_options" not in written:
-                options = (result.get("config") or {}).get("controller_options")
+                tuning = result.get("config")
+                options = tuning.get("controller_options") if isinstance(tuning, dict) else None
                 study["controller_options"] = options if isinstance(options, dict) else None
     return mc.config.resolve({**config, "study": study})
 

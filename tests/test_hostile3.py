@@ -546,3 +546,16 @@ def test_one_result_given_twice_is_studied_twice_under_two_labels(tmp_path, shor
     assert (comparison["label_a"], comparison["label_b"]) == (
         f"tuned gains A ({a})", f"tuned gains B ({a})")
     assert comparison["success"]["mean"] == 0.0
+
+
+def test_a_result_brings_its_laws_factory_options(tmp_path, short_studies):
+    path = tmp_path / "r" / "result.json"
+    path.parent.mkdir()
+    path.write_text(json.dumps({
+        "controller": "nonlinear_tracking", "example": "3.10", "gains": {"Kx": 2.5},
+        "config": {"controller_options": {"schedule": "constant"}},
+    }))
+    out, _ = _study(tmp_path, "--gains", str(path))
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["setup"] == "3.10" and set(summary["gains"]) == {"Kx", "Ky", "Kphi"}
+    assert summary["gains"]["Kx"] == 2.5
