@@ -106,6 +106,7 @@ LONGEST_FIRST = (
     "test_montecarlo_store.py",
     "test_simulate.py",
     "test_hostile.py",
+    "test_hostile3.py",
     "test_fuzzy.py",
     "test_path.py",
     "test_workflow.py",
