@@ -16,7 +16,12 @@ from diffwmr import _adjoint, actuators
 from diffwmr._math import wrap_angle
 from diffwmr.controllers.base import Controller
 from diffwmr.integrators import INTEGRATORS, get_integrator
-from diffwmr.validation import check_gains_like, check_real_finite, is_concrete
+from diffwmr.validation import (
+    check_delay_within,
+    check_gains_like,
+    check_real_finite,
+    is_concrete,
+)
 
 
 class Rollout(NamedTuple):
@@ -327,6 +332,8 @@ def simulate(
         :class:`Summary` ``(q, value)`` of the final pose and the accumulated result.
     """
     _check_args(model, controller, gains, q0, reference, dt, steps, integrator, noise, key)
+    if actuator is not None and isinstance(steps, numbers.Integral):
+        check_delay_within("actuator", actuator.delay, steps)
     if checkpoint_every is not None and (
         isinstance(checkpoint_every, bool)
         or not isinstance(checkpoint_every, numbers.Integral)

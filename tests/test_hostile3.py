@@ -559,3 +559,14 @@ def test_a_result_brings_its_laws_factory_options(tmp_path, short_studies):
     summary = json.loads((out / "summary.json").read_text())
     assert summary["setup"] == "3.10" and set(summary["gains"]) == {"Kx", "Ky", "Kphi"}
     assert summary["gains"]["Kx"] == 2.5
+
+
+def test_simulate_refuses_an_actuator_delay_beyond_the_run_at_once():
+    import diffwmr as dw
+
+    tic = time.perf_counter()
+    with pytest.raises(ValueError, match="actuator: an actuator delay of 3000 steps is longer"):
+        SETUP.run(actuator=dw.Actuator(delay=3000))
+    with pytest.raises(ValueError, match="delay of 1000000000000 steps"):
+        SETUP.run(actuator=dw.Actuator(delay=dw.actuators.Delay(0, 10**12)))
+    assert time.perf_counter() - tic < 5
