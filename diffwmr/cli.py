@@ -32,30 +32,38 @@ def _example_configure(p):
 
 @command("example", "reproduce one of the book's worked examples: NPZ + PNG")
 def run_example(args):
+    from diffwmr import book
+    from diffwmr.files import lock
+
+    profile = args.num in book.PROFILE_EXAMPLES  # a planning example (3.17): a velocity profile
+    setup = book.profile_example(args.num) if profile else book.example(args.num)
+    out = Path(args.out)
+    check_out(out, ())  # (a file, or not writable: refused before anything runs)
+    with lock(out):
+        _write_example(args.num, setup, profile, out)
+
+
+def _write_example(num, setup, profile, out):
+    """Run example ``num`` (its ``setup``) and write its NPZ and PNG into ``out``."""
     import numpy as np
 
-    from diffwmr import book
+    from diffwmr.files import write_npz
     from diffwmr.plot import plot_rollout
 
-    out = Path(args.out)
-    stem = f"example_{args.num}"
-    if args.num in book.PROFILE_EXAMPLES:  # a planning example (3.17): a velocity profile
+    stem = f"example_{num}"
+    if profile:
         from diffwmr.velocity_profile import save_profile
 
-        setup = book.profile_example(args.num)
-        out.mkdir(parents=True, exist_ok=True)
         rollout = setup.run()
-        npz, png = save_profile(rollout, out, stem, title=f"Example {args.num}: {setup.title}")
+        npz, png = save_profile(rollout, out, stem, title=f"Example {num}: {setup.title}")
         print(
-            f"Example {args.num} ({setup.title}): {len(rollout.u)} points, "
+            f"Example {num} ({setup.title}): {len(rollout.u)} points, "
             f"total time {float(rollout.total_time):.4f} s"
         )
         print(f"wrote {npz} and {png}")
         return
-    setup = book.example(args.num)
-    out.mkdir(parents=True, exist_ok=True)
     rollout = setup.run()
-    np.savez(
+    write_npz(
         out / f"{stem}.npz",
         t=np.asarray(rollout.t),
         q=np.asarray(rollout.q),
@@ -67,13 +75,13 @@ def run_example(args):
     plot_rollout(
         rollout,
         setup.reference,
-        title=f"Example {args.num}: {setup.title}",
+        title=f"Example {num}: {setup.title}",
         command_names=names,
         path=out / f"{stem}.png",
     )
     q_end = np.asarray(rollout.q[-1])
     print(
-        f"Example {args.num} ({setup.title}): {setup.steps} steps of {setup.dt} s, "
+        f"Example {num} ({setup.title}): {setup.steps} steps of {setup.dt} s, "
         f"final pose ({q_end[0]:.4f}, {q_end[1]:.4f}, {q_end[2]:.4f})"
     )
     print(f"wrote {out / (stem + '.npz')} and {out / (stem + '.png')}")
@@ -117,6 +125,18 @@ def _montecarlo_configure(p):
         help="an identified plant (diffwmr identify) as the nominal plant",
     )
     p.add_argument(
+        "--controller",
+        metavar="NAME",
+        help="the law to study (default: the config's, else the one the --gains result was "
+        "tuned for, else the example's)",
+    )
+    p.add_argument(
+        "--example",
+        metavar="N",
+        help="the book's set-up to study (default: the config's, else the --gains result's, "
+        "else 3.9)",
+    )
+    p.add_argument(
         "--mismatch-from-std",
         type=float,
         metavar="K",
@@ -154,17 +174,19 @@ MONTECARLO_FILES = (
 summary never outlives its metrics; a new study writes them in the reverse order."""
 
 
-def check_out(out, files, force, resume=False):
+def check_out(out, files, force=False, resume=None):
     """Refuse an output directory that holds another run's ``files`` (unless ``force`` or
-    ``resume``), or that cannot be written — before anything runs."""
+    ``resume``; ``None``: the command cannot resume), or that cannot be written — before
+    anything runs."""
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise ValueError(f"--out {out} is a file, not a directory")
     found = [f for f in files if (out / f).exists()]
     if found and not (force or resume):
         raise ValueError(
-            f"--out {out} holds another run's files ({', '.join(found)}); pass --resume to "
-            "continue that run, --force to overwrite them, or choose another --out"
+            f"--out {out} holds another run's files ({', '.join(found)}); "
+            + ("" if resume is None else "pass --resume to continue that run, ")
+            + "--force to overwrite them, or choose another --out"
         )
     out.mkdir(parents=True, exist_ok=True)
     if not os.access(out, os.W_OK):
@@ -182,19 +204,25 @@ def run_montecarlo(args):
     from diffwmr import montecarlo as mc
     from diffwmr.files import lock
 
-    config = mc.load_config(args.config) if args.config else mc.PRESETS[args.preset or "default"]
+    raw = cfg.load_toml(args.config) if args.config else mc.PRESETS[args.preset or "default"]
     from diffwmr import identified
+    from diffwmr.files import read_json
 
+    given = args.gains or []
+    if len(given) > 2 or (args.compare and len(given) != 1):
+        raise ValueError("give --gains once (with --compare: book vs those) or twice (A vs B)")
+    tuned = {g: read_json(g, "tuning result") for g in given}
+    config = _law_to_study(mc.config.resolve(raw), raw, args, tuned)
     tables = cfg.scenarios_file(args.scenarios) if args.scenarios else None
     model = identified.load_model(args.model) if args.model else None
     study = mc.study_from_config(config, tables, model, args.mismatch_from_std)
     for flag in ("n", "seed"):
         if getattr(args, flag) is not None:
             study = study._replace(**{flag: getattr(args, flag)})
-    given = args.gains or []
-    if len(given) > 2 or (args.compare and len(given) != 1):
-        raise ValueError("give --gains once (with --compare: book vs those) or twice (A vs B)")
-    runs = {Path(g).parent.name or g: mc.load_gains(g, study) for g in given}
+    # labels say what each set is, and tell two results apart (even of one path)
+    marks = [""] if len(given) == 1 else [" A", " B"]
+    names = [f"tuned gains{mark} ({g})" for mark, g in zip(marks, given)]
+    runs = {name: mc.load_gains(g, study) for name, g in zip(names, given)}
     if args.compare or not runs:
         runs = {"book gains": study.setup.gains, **runs}
     out = Path(args.out)
@@ -214,7 +242,11 @@ def run_montecarlo(args):
     gains = {label: engine.gains(g) for label, g in runs.items()}
     identity = {"config": mc.config.resolve(config), "scenarios": tables}
     if first:
+        from diffwmr.validation import check_disk
+
         check_out(out, MONTECARLO_FILES, args.force, args.resume)
+        need = len(gains) * mc.study.disk_need(engine.n, -(-engine.n // engine.chunk))
+        check_disk(f"the files of a study of {engine.n} scenarios", need, out)
     with lock(out) if first else contextlib.nullcontext():
         if first and args.force and not args.resume:
             _remove(out, MONTECARLO_FILES)
@@ -236,6 +268,36 @@ def run_montecarlo(args):
             raise SystemExit(130) from None
         if first:
             _write_study(args, study, engine, identity, gains, results, out)
+
+
+def _law_to_study(config, raw, args, tuned):
+    """The resolved study ``config`` with the law and set-up to study: ``--controller`` and
+    ``--example`` where given, else the config's own (``raw``: as written), else those the
+    ``tuned`` results (``{path: result.json}``) were tuned for, with their law's options."""
+    from diffwmr import montecarlo as mc
+
+    study = dict(config["study"])
+    written = raw.get("study") if isinstance(raw.get("study"), dict) else {}
+    for key in ("controller", "example"):
+        if getattr(args, key) is not None:
+            study[key] = getattr(args, key)
+        elif key not in written and any(key in r for r in tuned.values()):
+            for path, result in tuned.items():
+                if not isinstance(result.get(key), str):
+                    raise ValueError(f"{path}: {key} must be a string, got {result.get(key)!r}")
+            values = {r[key] for r in tuned.values()}
+            if len(values) > 1:
+                raise ValueError(
+                    f"the --gains results were tuned for different {key}s "
+                    f"({', '.join(sorted(values))}); choose one with --{key}"
+                )
+            path, result = next(iter(tuned.items()))
+            study[key] = result[key]
+            if key == "controller" and "controller_options" not in written:
+                tuning = result.get("config")
+                options = tuning.get("controller_options") if isinstance(tuning, dict) else None
+                study["controller_options"] = options if isinstance(options, dict) else None
+    return mc.config.resolve({**config, "study": study})
 
 
 def _remove(out, files):
@@ -316,7 +378,8 @@ def describe_comparison(comparison, label_a, label_b):
     ha, hb = comparison["a"], comparison["b"]
     lines = [
         f"paired comparison ({diff['n_pairs']} scenarios): success {label_b} − {label_a} = "
-        f"{diff['mean']:+.2%} [{lo:+.2%}, {hi:+.2%}]; p95 largest error "
+        f"{diff['mean']:+.2%} [{lo:+.2%}, {hi:+.2%}] ({mc.significance(lo, hi)}); "
+        f"p95 largest error "
         f"{ha['p95_max_error']:.4g} m vs {hb['p95_max_error']:.4g} m; diverged "
         f"{ha['n_diverged']} vs {hb['n_diverged']}"
     ]

@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import math
+import numbers
 import warnings
 from functools import partial
 from typing import Any, NamedTuple
@@ -17,6 +18,7 @@ from diffwmr._math import wrap_angle
 from diffwmr.controllers.base import Controller
 from diffwmr.integrators import INTEGRATORS, get_integrator
 from diffwmr.validation import (
+    check_delay_within,
     check_gains_like,
     check_model,
     check_option_choice,
@@ -349,6 +351,8 @@ def simulate(
     _check_args(
         model, controller_model, controller, gains, q0, reference, dt, steps, integrator, noise, key
     )
+    if actuator is not None and isinstance(steps, numbers.Integral):
+        check_delay_within("actuator", actuator.delay, steps)
     check_option_int("checkpoint_every", checkpoint_every, none_ok=True)
     check_option_choice("adjoint", adjoint, _adjoint.ADJOINTS)
     if accumulate is not None:

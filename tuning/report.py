@@ -97,7 +97,7 @@ def report(config, problem, design, history, wall, comparison):
             "success_difference": {
                 "mean": comparison["success"]["mean"],
                 "ci": comparison["success"]["ci"],
-                "significance": montecarlo.significance(comparison["success"]["ci"]),
+                "significance": montecarlo.significance(*comparison["success"]["ci"]),
             },
             "warnings": montecarlo.regressions(comparison, "the book gains", "the tuned gains"),
         }

@@ -78,6 +78,7 @@ __all__ = [
     "significant_regression",
     "rollouts",
     "run",
+    "significance",
     "study_from_config",
     "summarize",
     "validate_config",

@@ -26,13 +26,12 @@ A TOML study config::
 
 from __future__ import annotations
 
-import json
-from pathlib import Path
 from typing import Any, NamedTuple
 
 from diffwmr import config as cfg
+from diffwmr.files import read_json
 from diffwmr.metrics import Criteria
-from diffwmr.montecarlo.study import MAX_SCENARIOS
+from diffwmr.montecarlo.study import MAX_CHUNK, MAX_SCENARIOS
 from diffwmr.scenarios import ScenarioSpec, check
 from diffwmr.validation import echo, gains_from
 
@@ -43,7 +42,7 @@ SCHEMA = {
         "controller_options": cfg.table(),
         "n_scenarios": cfg.integer(10_000, 1, MAX_SCENARIOS),
         "seed": cfg.integer(0, 0, cfg.SEED_LIMIT - 1),
-        "chunk_size": cfg.integer(8192, 1, MAX_SCENARIOS),
+        "chunk_size": cfg.integer(8192, 1, MAX_CHUNK),
     },
     "scenarios": cfg.SCENARIOS,
     "actuator": cfg.optional({k: v._replace(default=None) for k, v in cfg.ACTUATOR.items()}),
@@ -134,17 +133,6 @@ def study_from_config(config, scenarios=None, model=None, mismatch_from_std=None
         seed=study["seed"],
         chunk_size=study["chunk_size"],
     )
-
-
-def read_json(path, what):
-    """The JSON object of file ``path``; ValueError naming it when it is unreadable."""
-    try:
-        data = json.loads(Path(path).read_text(encoding="utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as err:
-        raise ValueError(f"{path}: not a valid JSON {what}: {err}") from None
-    if not isinstance(data, dict):
-        raise ValueError(f"{path}: a {what} must be a JSON object")
-    return data
 
 
 def load_gains(path, study):

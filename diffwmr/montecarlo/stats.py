@@ -388,13 +388,12 @@ def paired_comparison(a, b, confidence=0.95):
     }
 
 
-def significance(ci):
-    """``"significant"`` when a difference's interval ``[lo, hi]`` excludes 0, else
-    ``"not significant"`` (also when it is unknown)."""
-    lo, hi = ci
-    if lo is None or hi is None or not (lo > 0 or hi < 0):
-        return "not significant"
-    return "significant"
+def significance(lo, hi):
+    """``"significant"`` when the interval ``[lo, hi]`` of a difference excludes 0, else
+    ``"not significant: the interval spans 0"``."""
+    if lo is not None and hi is not None and (lo > 0 or hi < 0):
+        return "significant"
+    return "not significant: the interval spans 0"
 
 
 def regressions(comparison, a="the first gains", b="the second gains"):
@@ -408,7 +407,7 @@ def regressions(comparison, a="the first gains", b="the second gains"):
         lo, hi = diff["ci"]
         out.append(
             f"lower success rate with {b} than with {a}: {hb['success_rate']:.1%} vs "
-            f"{ha['success_rate']:.1%} ({significance(diff['ci'])}: the difference's "
+            f"{ha['success_rate']:.1%} ({significance(*diff['ci'])}: the difference's "
             f"{comparison['confidence']:.0%} interval is [{_pct(lo)}, {_pct(hi)}])"
         )
     if significantly_larger_late_error(comparison):

@@ -125,15 +125,29 @@ def criteria_for(criteria, spec, setup):
 
 
 MAX_SCENARIOS = 10**9  # scenario indices are 32-bit; a study beyond this is refused
+MAX_CHUNK = 2**20
+"""The most scenarios simulated at once (a few hundred MB of device memory; throughput is
+flat long before it)."""
 
 
 def _check_run_args(n, chunk_size, seed):
     check_option_int("n", n, 1, MAX_SCENARIOS)
-    check_option_int("chunk_size", chunk_size, 1, MAX_SCENARIOS)
+    check_option_int("chunk_size", chunk_size, 1, MAX_CHUNK)
     check_option_int("seed", seed, 0, 2**32 - 1)
 
 
 BYTES_PER_SCENARIO = 8 * len(METRICS) + 2  # six float64 metrics and two bool flags
+CHUNK_FILE_BYTES = 4096  # a checkpoint chunk's zip and .npy headers and metadata
+FIXED_BYTES = 4 * 2**20  # a study's summaries, comparison and two plots
+
+
+def disk_need(n, n_chunks):
+    """Bytes of disk one gain set of a study of ``n`` scenarios in ``n_chunks`` chunks takes
+    (an upper estimate): its per-scenario results in the store and their checkpoint (each
+    :data:`BYTES_PER_SCENARIO` a scenario, the chunks' headers), ``metrics.npz`` (the same
+    and the int64 index), the summaries and plots."""
+    results = n * BYTES_PER_SCENARIO
+    return 2 * results + n_chunks * CHUNK_FILE_BYTES + results + 8 * n + FIXED_BYTES
 
 
 class Study:
