@@ -1,17 +1,22 @@
 """System identification: fit the plant (wheel radii, track width or wheelbase and steering,
 actuator lag and delay, initial poses) to a robot's logged runs.
 
-Every log is replayed open-loop: its commands pass through diffwmr's actuator
-(:func:`diffwmr.actuators.apply`: delay, first-order lag) and drive the identified plant
-(:func:`diffwmr.identified.plant`), integrated by :func:`diffwmr.integrators.rk4` over
-``substeps`` sub-steps of each (possibly uneven) sample interval. The estimate minimises the
+Every log is replayed open-loop (:func:`replay`): its commands pass through the actuator's
+delay and first-order lag — by default the lag's exact continuous-time response inside each
+sample, so ``tau`` is the physical time constant — and drive the identified plant
+(:func:`diffwmr.identified.plant`), integrated by RK4 over ``substeps`` sub-steps of each
+(possibly uneven) sample interval. The estimate minimises the
 weighted squared pose residuals (heading wrapped) of all logs at once — runs padded to one
 length with zero-length steps and masked, vmapped — by Levenberg–Marquardt on ``jacfwd``
 Jacobians, from a small grid of starts. The integer delay is searched over ``0 … max_delay``
 (every candidate fitted, vmapped alongside the starts; the least cost wins). Each channel's
 noise σ (position, heading) is estimated from the first fit's residuals and the fit repeated
 with those weights; σ of the parameters is the Laplace approximation
-``cov = s² (JᵀJ)⁻¹`` at the optimum (``s²`` the residual variance per degree of freedom).
+``cov = s² (JᵀJ)⁻¹`` at the optimum (``s²`` the residual variance per degree of freedom),
+beside the sandwich σ that holds under misfit; the residuals are tested for whiteness and
+for correlation with the commands, and where they fail the larger σ is reported, with a
+warning (:mod:`tuning.residuals`). A fit that does not reproduce the logs, or whose delay
+sits at its search bound, is a failure (:attr:`Fit.failures`).
 
 Command scales per channel (slip): a differential drive's per-wheel scales are its effective
 rolling radii ``r_right``, ``r_left`` (slip included), and a ``(v, ω)`` scale would be the
@@ -32,8 +37,10 @@ from jax.flatten_util import ravel_pytree
 from diffwmr import actuators, identified
 from diffwmr._math import wrap_angle
 from diffwmr.actuators import Delay
+from diffwmr.identified import LAGS
 from diffwmr.integrators import rk4
 
+from . import residuals
 from .logs import COMMANDS, MIN_SAMPLES, POSE, Log, read_log  # noqa: F401 - re-exported
 from .parametrize import Free, parametrize
 
@@ -49,13 +56,58 @@ BOUNDS = {
     "pose": None,
 }
 _FLOOR = 1e-9  # least noise σ used as a weight (m, rad): noiseless logs stay well-posed
-_SINGULAR = 1e-10  # least eigenvalue of the normalised JᵀJ of identifiable parameters
 
 
-def replay(model, actuator, q0, u, dt, substeps=4):
+def replay(model, actuator, q0, u, dt, substeps=4, lag="continuous"):
     """Poses (n+1, 3) of the plant driven open-loop from ``q0`` by the commands ``u`` (n, 2),
-    each held over ``dt`` (n,) s (a zero ``dt`` holds the state: padding); the actuator
-    acts once per interval, the plant is integrated by RK4 over ``substeps`` sub-steps."""
+    each held over ``dt`` (n,) s (a zero ``dt`` holds the state: padding), from rest.
+
+    The actuator's delay acts once per interval. Its lag ``τ u̇* + u* = u`` (book 3.2.2),
+    ``lag`` one of :data:`~diffwmr.identified.LAGS`: ``"continuous"``, its exact response
+    inside each interval — for the delayed command ``c`` held over ``[t_k, t_k + h)`` the
+    applied command is ``u*(t) = c + (u*_k − c) exp(−(t − t_k)/τ)``, evaluated by each of the
+    ``substeps`` RK4 sub-steps at its stage times, so ``τ`` is the physical time constant;
+    ``"discrete"``, the simulator's actuator (:func:`diffwmr.actuators.apply`), the filter's
+    output updated once per interval and held over it (the ``τ`` it fits to a continuous
+    robot is about ``τ + h/2``)."""
+    if lag not in LAGS:
+        raise ValueError(f"lag must be one of {LAGS}, got {lag!r}")
+    if lag == "discrete" or actuator is None or actuator.tau is None:
+        return _replay_held(model, actuator, q0, u, dt, substeps)
+    if actuator.u_max is not None or actuator.rate_max is not None:
+        raise ValueError("the continuous-lag replay models an actuator's delay and lag only")
+    tau = jnp.broadcast_to(jnp.asarray(actuator.tau, q0.dtype), (2,))
+    active = tau > 0
+    rate = jnp.where(active, 1 / jnp.where(active, tau, 1.0), 0.0)  # 1/τ, 0: pass-through
+    delay_only = actuator._replace(tau=None)
+    state0 = (actuators.init(delay_only, jnp.zeros(2, q0.dtype)), jnp.zeros(2, q0.dtype))
+
+    def step(carry, inputs):
+        q, (state, start) = carry
+        command, h = inputs
+        held, state = actuators.apply(delay_only, state, command, h)
+        sub = h / substeps
+        half = jnp.where(active, jnp.exp(-0.5 * sub * rate), 0.0)  # decay over half a sub-step
+        at = lambda decay: model.limit(held + (start - held) * decay)
+
+        def rk4(_, carry):  # one sub-step; decay: exp(−(s − t_k)/τ) at its start s
+            q, decay = carry
+            mid, end = decay * half, decay * half * half
+            k1 = model.derivative(q, at(decay))
+            k2 = model.derivative(q + 0.5 * sub * k1, at(mid))
+            k3 = model.derivative(q + 0.5 * sub * k2, at(mid))
+            k4 = model.derivative(q + sub * k3, at(end))
+            return q + sub / 6 * (k1 + 2 * k2 + 2 * k3 + k4), end
+
+        q, decay = jax.lax.fori_loop(0, substeps, rk4, (q, active.astype(q0.dtype)))
+        return (q, (state, held + (start - held) * decay)), q
+
+    _, poses = jax.lax.scan(step, (q0, state0), (u, dt))
+    return jnp.concatenate([q0[None], poses])
+
+
+def _replay_held(model, actuator, q0, u, dt, substeps):
+    """:func:`replay` with the actuator's output held over each interval (``"discrete"``)."""
     state0 = actuators.init(actuator, jnp.zeros(2, q0.dtype))
 
     def step(carry, inputs):
@@ -107,10 +159,16 @@ def free_names(model, free):
 
 
 class Fit(NamedTuple):
-    """An identification: ``params`` (every parameter), ``std`` (σ of the free ones),
+    """An identification: ``params`` (every parameter), ``std`` (σ of the free ones: the
+    Laplace σ, or where the residual tests fail the larger of it and the sandwich σ),
     ``q0``/``q0_std`` (m, 3) initial poses, ``predicted`` (m, n, 3) replayed poses,
     ``rms_position``/``rms_heading`` and per log, ``sigma`` the noise σ (position m,
-    heading rad) used as weights, ``delay_cost`` delay → least weighted cost."""
+    heading rad) used as weights, ``delay_cost`` delay → least weighted cost, ``lag`` the
+    lag model (:data:`LAGS`), ``std_laplace`` and ``std_hac`` (sandwich, over
+    ``hac_bandwidth`` samples) the two σ, ``tests`` the residual tests
+    (:func:`tuning.residuals.tests`; None: residuals at the logs' resolution), ``log_noise``
+    the noise σ the logs show (:func:`tuning.residuals.log_noise`), ``warnings`` (the
+    model's structure does not fit) and ``failures`` (the fit is wrong), in plain words."""
 
     model: str
     nominal: Any
@@ -125,15 +183,23 @@ class Fit(NamedTuple):
     rms_per_log: list
     sigma: tuple
     delay_cost: dict
+    lag: str
+    std_laplace: dict
+    std_hac: dict
+    hac_bandwidth: float
+    tests: Any
+    log_noise: tuple
+    warnings: list
+    failures: list
 
 
-def _residuals(model, nominal, data, unknowns, fixed, delay, max_delay, weights, substeps):
+def _residuals(model, nominal, data, unknowns, fixed, delay, max_delay, weights, substeps, lag):
     """Weighted residuals (m·n·3,) of the unknowns (a NamedTuple) with delay ``delay``."""
     values = {**fixed, **{k: v for k, v in unknowns._asdict().items() if k != "pose"}}
     values["delay"] = Delay(delay, max_delay)
     plant, actuator = identified.plant(model, values, nominal)
     pose = unknowns.pose if "pose" in unknowns._fields else fixed["pose"]
-    predicted = jax.vmap(lambda q0, u, dt: replay(plant, actuator, q0, u, dt, substeps))(
+    predicted = jax.vmap(lambda q0, u, dt: replay(plant, actuator, q0, u, dt, substeps, lag))(
         pose, data.u, data.dt
     )
     error = jnp.concatenate(
@@ -189,6 +255,7 @@ def fit(
     iterations=30,
     starts=None,
     known=None,
+    lag="continuous",
 ):
     """Identify the plant from ``logs`` (:class:`Log`, e.g. from :func:`read_log`).
 
@@ -204,12 +271,15 @@ def fit(
             ``L``/``d``).
         known: ``{name: value}`` of fixed parameters other than nominal (e.g. a measured
             ``tau``); ``"pose"``: (m, 3) known initial poses (default: the first samples).
+        lag: the lag model of the replay (:data:`LAGS`).
 
     Raises:
         ValueError: bad arguments, or free parameters these logs cannot tell apart.
     """
     if not logs:
         raise ValueError("fit needs at least one log")
+    if lag not in LAGS:
+        raise ValueError(f"lag must be one of {LAGS}, got {lag!r}")
     nominal = identified.nominal_model(model, {}) if nominal is None else nominal
     free = free_names(model, identified.PARAMETERS[model] + ("pose",) if free is None else free)
     if not (isinstance(max_delay, int) and max_delay >= 0):
@@ -231,7 +301,7 @@ def fit(
     else:
         max_delay = int(known.get("delay", 0))
         delays = jnp.asarray([max_delay])
-    prog = _program(model, names, len(logs), max_delay, substeps, iterations)
+    prog = _program(model, names, len(logs), max_delay, substeps, iterations, lag)
     size = "L" if model == "diff_drive" else "d"
     grid = starts or [
         {"tau": tau, size: scale * float(fixed[size])}
@@ -254,21 +324,36 @@ def fit(
         weights = jnp.asarray([sigma[0], sigma[0], sigma[1]], dtype)
     delay = int(delays[best[0]])
     delay_cost = {int(d): float(c) for d, c in zip(delays, jnp.min(cost, axis=1))}
-    dof = 3 * float(jnp.sum(data.mask)) - jac.shape[1]
-    cov = _covariance(jac, float(jnp.sum(r * r)) / max(dof, 1.0), _labels(unknowns, len(logs)))
-    std = ravel_pytree(unknowns)[1](jnp.sqrt(jnp.diag(jnp.asarray(cov))))
-    params = {k: float(v) for k, v in fixed.items() if k != "pose"}
-    params.update({k: float(v) for k, v in unknowns._asdict().items() if k != "pose"})
-    params["delay"] = delay
-    sd = {k: float(v) for k, v in std._asdict().items() if k != "pose"}
-    if "delay" in free:
-        sd["delay"] = None
-    q0 = np.asarray(unknowns.pose if "pose" in names else fixed["pose"])
-    q0_std = np.asarray(std.pose) if "pose" in names else np.zeros_like(q0)
     err = np.array(predicted - data.q)
     err[..., 2] = np.asarray(wrap_angle(err[..., 2]))
     mask = np.asarray(data.mask, bool)
-    rms = [_rms(err[i][mask[i]]) for i in range(len(logs))]
+    errors = [err[i][mask[i]] for i in range(len(logs))]
+    total = _rms(err[mask])
+    at_resolution = all(x <= f for x, f in zip(total, residuals.RESOLUTION))
+    tested = (
+        None if at_resolution else residuals.tests(errors, [g.u for g in logs], COMMANDS[model][0])
+    )
+    noise = residuals.log_noise(logs)
+    warnings, failures = residuals.assess(tested, total, noise, delay, max_delay, "delay" in free)
+    try:
+        inverse = residuals.inverse_hessian(jac, _labels(unknowns, len(logs)))
+    except ValueError as err:  # a failed fit's own reason comes first
+        raise ValueError("; ".join([*failures, str(err)])) from None
+    dof = 3 * float(jnp.sum(data.mask)) - jac.shape[1]
+    laplace = float(jnp.sum(r * r)) / max(dof, 1.0) * inverse
+    hac, bandwidth = residuals.hac_covariance(jac, r, inverse, len(logs))
+    unravel = ravel_pytree(unknowns)[1]
+    sd_laplace = unravel(jnp.sqrt(jnp.diag(jnp.asarray(laplace))))
+    sd_hac = unravel(jnp.sqrt(jnp.diag(jnp.asarray(hac))))
+    widen = tested is not None and not tested["passed"]
+    std = jax.tree_util.tree_map(jnp.maximum, sd_laplace, sd_hac) if widen else sd_laplace
+    params = {k: float(v) for k, v in fixed.items() if k != "pose"}
+    params.update({k: float(v) for k, v in unknowns._asdict().items() if k != "pose"})
+    params["delay"] = delay
+    named = lambda sd: {k: float(v) for k, v in sd._asdict().items() if k != "pose"}
+    sd = {**named(std), **({"delay": None} if "delay" in free else {})}
+    q0 = np.asarray(unknowns.pose if "pose" in names else fixed["pose"])
+    q0_std = np.asarray(std.pose) if "pose" in names else np.zeros_like(q0)
     return Fit(
         model,
         nominal,
@@ -278,10 +363,18 @@ def fit(
         q0,
         q0_std,
         np.asarray(predicted),
-        *_rms(err[mask]),
-        rms,
+        *total,
+        [_rms(e) for e in errors],
         sigma,
         delay_cost,
+        lag,
+        named(sd_laplace),
+        named(sd_hac),
+        bandwidth,
+        tested,
+        noise,
+        warnings,
+        failures,
     )
 
 
@@ -301,7 +394,7 @@ class _Program(NamedTuple):
 
 
 @functools.lru_cache(maxsize=16)
-def _program(model, names, n_logs, max_delay, substeps, iterations):
+def _program(model, names, n_logs, max_delay, substeps, iterations, lag):
     """The jitted steps of :func:`fit` for one problem structure (shared between fits)."""
     unknowns = NamedTuple("Unknowns", [(f, Any) for f in names])
     shapes = {f: (n_logs, 3) if f == "pose" else () for f in names}
@@ -309,7 +402,9 @@ def _program(model, names, n_logs, max_delay, substeps, iterations):
     param = parametrize(template, {f: BOUNDS[f] for f in names})
 
     def residual(values, delay, weights, nominal, fixed, data):
-        return _residuals(model, nominal, data, values, fixed, delay, max_delay, weights, substeps)
+        return _residuals(
+            model, nominal, data, values, fixed, delay, max_delay, weights, substeps, lag
+        )
 
     def one(theta, delay, weights, *args):
         return _levenberg_marquardt(
@@ -341,27 +436,6 @@ def _labels(unknowns, n_logs):
         else:
             out.append(name)
     return out
-
-
-def _covariance(jac, s2, labels):
-    """Laplace covariance ``s² (JᵀJ)⁻¹``; ValueError naming the parameters the logs cannot
-    tell apart (a near-null direction of the scaled ``JᵀJ``)."""
-    h = np.asarray(jac.T @ jac)
-    d = np.sqrt(np.diag(h))
-    if np.any(d == 0):
-        raise ValueError(
-            f"the logs do not depend on {[labels[i] for i in np.flatnonzero(d == 0)]}"
-            ": fix them (leave them out of free)"
-        )
-    c = h / np.outer(d, d)
-    w, v = np.linalg.eigh(c)
-    if w[0] < _SINGULAR:
-        involved = [labels[i] for i in np.flatnonzero(np.abs(v[:, 0]) > 0.2)]
-        raise ValueError(
-            f"these logs cannot tell apart the free parameters {involved}: fix "
-            "some of them or add runs that excite them"
-        )
-    return s2 * np.linalg.inv(c) / np.outer(d, d)
 
 
 def _best(cost):

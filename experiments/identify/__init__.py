@@ -1,0 +1,1 @@
+"""Identification checks on a robot written independently of the library (NumPy alone)."""

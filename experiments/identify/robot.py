@@ -1,0 +1,73 @@
+"""A differential-drive robot written in NumPy alone, independent of diffwmr's code: its
+wheel rates follow a continuous first-order lag ``τ ẇ + w = w_cmd`` of the delayed wheel-rate
+commands, and the pose and the wheel rates are integrated together by classical RK4 at
+``substeps`` sub-steps per sample (book eq. 2.2 kinematics). It makes logs for
+identification checks whose structure is the physical one, not the library's discrete
+actuator."""
+
+from __future__ import annotations
+
+import numpy as np
+
+ISSUE_ROBOT = {"r_right": 0.0508, "r_left": 0.0493, "L": 0.309, "tau": 0.06, "delay": 1}
+"""The robot of issue 30: unequal wheels, a 60 ms continuous motor lag, one 50 ms sample of
+delay (nominal ``L = 0.3``, ``r = 0.05``)."""
+ISSUE_NOMINAL = {"L": 0.3, "r": 0.05}
+
+
+def commands(n, seed, dt=0.05, jitter=0.0):
+    """Sample times (n,) s and exciting ``(v, ω)`` commands (n, 2): random steps held 0.5–2 s
+    (they excite the lag) plus slow sines; ``jitter`` spreads the sample intervals by ±."""
+    rng = np.random.default_rng(seed)
+    t = np.cumsum(np.r_[0.0, dt * (1 + jitter * rng.uniform(-1, 1, n - 1))])
+    edges = np.cumsum(rng.uniform(0.5, 2.0, n))
+    level = rng.uniform(-1, 1, (n, 2))[np.searchsorted(edges, t)]
+    v = 0.25 + 0.12 * level[:, 0] + 0.05 * np.sin(0.7 * t + seed)
+    omega = 0.9 * level[:, 1] + 0.4 * np.sin(1.1 * t + 2 * seed)
+    return t, np.stack([v, omega], 1)
+
+
+def simulate(t, u, truth, nominal, q0=(0.0, 0.0, 0.0), substeps=10):
+    """Poses (n, 3) at the sample times ``t`` (n,) of the robot ``truth`` (``r_right``,
+    ``r_left``, ``L``, ``tau`` s, ``delay`` samples) driven by ``u`` (n, 2) ``(v, ω)``.
+
+    The command of sample k, turned into wheel rates with the ``nominal`` ``L`` and ``r``,
+    is applied from sample ``k + delay`` (zero before) and held over the sample interval;
+    the robot starts at rest at ``q0``.
+    """
+    r_r, r_l, track, tau = (truth[k] for k in ("r_right", "r_left", "L", "tau"))
+    delay = int(truth["delay"])
+    half = 0.5 * nominal["L"] * u[:, 1]
+    wheel = np.stack([u[:, 0] + half, u[:, 0] - half], 1) / nominal["r"]
+    wheel = np.concatenate([np.zeros((delay, 2)), wheel])[: len(t)]
+
+    def f(s, w_cmd):
+        x, y, phi, w_r, w_l = s
+        v, omega = 0.5 * (r_r * w_r + r_l * w_l), (r_r * w_r - r_l * w_l) / track
+        return np.array(
+            [
+                v * np.cos(phi),
+                v * np.sin(phi),
+                omega,
+                (w_cmd[0] - w_r) / tau,
+                (w_cmd[1] - w_l) / tau,
+            ]
+        )
+
+    s = np.r_[np.asarray(q0, float), 0.0, 0.0]
+    out = [s[:3].copy()]
+    for k in range(len(t) - 1):
+        h = (t[k + 1] - t[k]) / substeps
+        for _ in range(substeps):
+            k1 = f(s, wheel[k])
+            k2 = f(s + 0.5 * h * k1, wheel[k])
+            k3 = f(s + 0.5 * h * k2, wheel[k])
+            k4 = f(s + h * k3, wheel[k])
+            s = s + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        out.append(s[:3].copy())
+    return np.array(out)
+
+
+def noisy(q, sigma, seed):
+    """``q`` (n, 3) plus white Gaussian noise of σ ``sigma`` (3,) (m, m, rad)."""
+    return q + np.asarray(sigma) * np.random.default_rng(seed).standard_normal(q.shape)
