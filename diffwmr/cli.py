@@ -352,9 +352,9 @@ def build_parser():
 def main(argv=None):
     args = build_parser().parse_args(argv)
     try:
-        args.func(args)
+        code = args.func(args)  # a command may return its own exit status (identify: 3)
     except (ValueError, TypeError, OSError) as err:
         message = " ".join(str(err).splitlines())  # one line, whatever the message holds
         print(f"diffwmr {args.command}: error: {message}", file=sys.stderr)
         return 2
-    return 0
+    return code or 0

@@ -7,13 +7,26 @@ Ackermann plant is an :class:`~diffwmr.Ackermann` with its wheelbase ``d``, ``sp
 ``steer_gain`` and ``steer_offset``. Both take the actuator's first-order time constant
 ``tau`` (s, both channels) and transport delay ``delay`` (control steps).
 
+``lag`` says what ``tau`` is. ``"continuous"`` (what ``diffwmr identify`` fits by default):
+the physical time constant of ``τ u̇* + u* = u`` acting continuously inside each sample.
+``"discrete"``: the constant of the simulator's own actuator (:mod:`diffwmr.actuators`), the
+zero-order-hold filter updated once per step and held over it. The simulator's filter with
+the same ``τ`` matches the continuous one at the sample instants but applies, over each
+step, the value the continuous lag only reaches at its end, so it leads it by about
+``Ts/2``. :func:`apply` hands the simulator :func:`simulator_tau` instead,
+``τ_d = dt / ln(1 + dt/τ)`` (pole ``τ/(τ + dt)``: the held output lags the command by ``τ``
+plus the hold's ``dt/2``, as the continuous lag does), which of the mappings ``τ``,
+``τ + dt/2`` and this one drives the simulator's pose closest to the continuous robot's
+(tests/test_identify.py).
+
 ``model.json``::
 
     {"model": "diff_drive" | "ackermann",
      "params": {name: value},     # every parameter of PARAMETERS[model] (fixed ones nominal)
      "std": {name: σ},            # Laplace σ of the fitted ones (delay: null, an integer)
      "nominal": {name: value},    # the model the robot's commands were computed with
-     "free": [names], "rms_position": m, "rms_heading": rad, "logs": [{...}, ...]}
+     "lag": "continuous" | "discrete",  # what tau is (absent: "discrete", older files)
+     "free": [names], "rms_position": m, "rms_heading": rad, "logs": [{...}, ...], ...}
 """
 
 from __future__ import annotations
@@ -26,12 +39,15 @@ import numpy as np
 
 from diffwmr.actuators import Actuator
 from diffwmr.models import MODELS, DiffDrive, WheelMismatch
+from diffwmr.validation import check_option_positive
 
 PARAMETERS = {
     "diff_drive": ("r_right", "r_left", "L", "tau", "delay"),
     "ackermann": ("d", "speed_scale", "steer_gain", "steer_offset", "tau", "delay"),
 }
 """The identifiable parameters of each model (units: m, m, m, s, steps; m, 1, 1, rad, s, steps)."""
+LAGS = ("continuous", "discrete")
+"""What an identified ``tau`` is (module docstring)."""
 
 
 class Identified(NamedTuple):
@@ -43,6 +59,7 @@ class Identified(NamedTuple):
         actuator: its :class:`~diffwmr.Actuator` (``tau``, ``delay``).
         nominal: the nominal model the controller believes in.
         params: name → value of every parameter; std: name → σ of the fitted ones.
+        lag: ``"continuous"`` or ``"discrete"``, what ``tau`` is (module docstring).
     """
 
     name: str
@@ -51,6 +68,7 @@ class Identified(NamedTuple):
     nominal: Any
     params: dict
     std: dict
+    lag: str = "discrete"
 
 
 def defaults(name, nominal):
@@ -101,10 +119,12 @@ def nominal_model(name, values):
         if value is not None and not _finite(value):
             raise ValueError(f"nominal {key} must be a finite number, got {value!r}")
     model = cls(**values)
-    positive = ("L", "r") if cls is DiffDrive else ("d", "alpha_max")
+    positive = ("L", "r", "r_right", "r_left") if cls is DiffDrive else ("d", "alpha_max")
     for key in positive:
-        if not getattr(model, key) > 0:
-            raise ValueError(f"nominal {key} must be > 0, got {getattr(model, key)!r}")
+        if getattr(model, key) is not None:
+            check_option_positive(
+                f"nominal {key}", getattr(model, key), "m" if key != "alpha_max" else "rad"
+            )
     return model
 
 
@@ -176,20 +196,34 @@ def from_dict(data, path="model"):
             raise ValueError(f"{path}: params[{key!r}] must be > 0, got {value}")
         if key == "tau" and not value >= 0:
             raise ValueError(f"{path}: params['tau'] must be ≥ 0 (s), got {value}")
+    lag = data.get("lag", "discrete")
+    if lag not in LAGS:
+        raise ValueError(f"{path}: lag must be one of {list(LAGS)}, got {lag!r}")
     std = {k: v for k, v in data["std"].items() if v is not None}
     for key, value in std.items():
         if key not in params or not _finite(value) or value < 0:
             raise ValueError(f"{path}: std[{key!r}] must be a finite σ ≥ 0 of a parameter")
     params = {**defaults(name, nominal), **params}
     model, actuator = plant(name, params, nominal)
-    return Identified(name, model, actuator, nominal, params, std)
+    return Identified(name, model, actuator, nominal, params, std, lag)
+
+
+def simulator_tau(identified, dt):
+    """The time constant (s) of the simulator's discrete filter, stepping ``dt`` s, for the
+    identified lag: ``dt / ln(1 + dt/τ)`` of a continuous ``τ`` (module docstring), ``τ``
+    itself of a discrete one."""
+    tau = identified.actuator.tau
+    if identified.lag == "discrete" or not tau > 0:
+        return tau
+    return dt / math.log1p(dt / tau)
 
 
 def apply(setup, identified):
     """``setup`` with the identified plant as its nominal plant.
 
     The controller keeps the set-up's model (``controller_model``); the set-up's actuator
-    keeps its saturation and rate limit and takes the identified ``tau`` and ``delay``.
+    keeps its saturation and rate limit and takes the identified ``delay`` and lag, its
+    ``tau`` converted to the set-up's step (:func:`simulator_tau`).
     """
     base = setup.options.get("controller_model", setup.model)
     if not isinstance(base, MODELS[identified.name]):
@@ -198,7 +232,8 @@ def apply(setup, identified):
             f"{identified.name}"
         )
     actuator = setup.options.get("actuator") or Actuator()
-    actuator = actuator._replace(tau=identified.actuator.tau, delay=identified.actuator.delay)
+    tau = simulator_tau(identified, setup.dt)
+    actuator = actuator._replace(tau=tau, delay=identified.actuator.delay)
     options = {**setup.options, "controller_model": base, "actuator": actuator}
     return setup._replace(model=identified.model, options=options)
 

@@ -115,7 +115,7 @@ run_tune.configure = _tune_configure
 def run_identify(args):
     from . import identify_cli
 
-    identify_cli.main(args)
+    return identify_cli.main(args)
 
 
 def _identify_configure(p):

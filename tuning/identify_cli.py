@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import math
 import os
+import sys
 import time
 
 import jax
@@ -23,6 +24,7 @@ from diffwmr.models import DiffDrive
 
 from . import identify
 
+POOR_FIT_EXIT = 3  # the exit status of a failed fit (bad input: 2)
 SQUARE = 4.0  # UMBmark's square side (m)
 DT = 0.05  # demo sample time (s)
 TRUTH_SUBSTEPS = 10
@@ -59,8 +61,24 @@ def write(fit, logs, out):
         entries,
         noise_std={"position": fit.sigma[0], "heading": fit.sigma[1]},
         delay_cost={str(k): v for k, v in fit.delay_cost.items()},
+        **quality(fit),
     )
     plot(fit, logs, os.path.join(out, "fit.png"))
+
+
+def quality(fit):
+    """model.json's entries on the fit's quality: the lag model, both σ, the residual tests,
+    the noise the logs show, the warnings and failures (:class:`~tuning.identify.Fit`)."""
+    return {
+        "lag": fit.lag,
+        "std_laplace": fit.std_laplace,
+        "std_hac": fit.std_hac,
+        "hac_bandwidth": fit.hac_bandwidth,
+        "residual_tests": fit.tests,
+        "log_noise_std": {"position": fit.log_noise[0], "heading": fit.log_noise[1]},
+        "warnings": list(fit.warnings),
+        "failures": list(fit.failures),
+    }
 
 
 def plot(fit, logs, path):
@@ -257,6 +275,18 @@ def configure(parser):
         help="nominal model fields, e.g. L=0.2,r=0.03 (default: the model's)",
     )
     parser.add_argument("--max-delay", type=int, default=5, help="delays searched (steps)")
+    parser.add_argument(
+        "--lag",
+        default="continuous",
+        choices=identified.LAGS,
+        help="the lag's model: 'continuous' (the physical time constant, default) or "
+        "'discrete' (the simulator's filter, updated once per sample)",
+    )
+    parser.add_argument(
+        "--accept-poor-fit",
+        action="store_true",
+        help="write model.json even when the fit failed (it says why); otherwise exit 3",
+    )
     parser.add_argument("--demo", action="store_true", help="simulate logs and fit them")
     parser.add_argument("--out", required=True, metavar="DIR")
     parser.add_argument("--seed", type=int, default=0)
@@ -288,7 +318,17 @@ def main(args):
     nominal = identified.nominal_model(args.model, _pairs(args.nominal, "--nominal"))
     free = None if args.free is None else tuple(s.strip() for s in args.free.split(",") if s)
     logs = [identify.read_log(p, args.model, nominal) for p in args.log]
-    fit = identify.fit(logs, args.model, nominal, free, max_delay=args.max_delay)
-    write(fit, logs, args.out)
+    fit = identify.fit(logs, args.model, nominal, free, max_delay=args.max_delay, lag=args.lag)
     print(format_table(fit))
+    for warning in fit.warnings:
+        print(f"warning: {warning}")
+    for failure in fit.failures:
+        print(f"diffwmr identify: poor fit: {failure}", file=sys.stderr)
+    if fit.failures and not args.accept_poor_fit:
+        print(
+            "diffwmr identify: no model.json written (--accept-poor-fit writes it anyway)",
+            file=sys.stderr,
+        )
+        return POOR_FIT_EXIT
+    write(fit, logs, args.out)
     return 0
