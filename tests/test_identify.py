@@ -15,7 +15,8 @@ import diffwmr as dw
 from diffwmr import actuators, book, identified, scenarios
 from diffwmr.controllers import make
 from diffwmr.references import Pose
-from tuning import identify, identify_cli
+from experiments.identify import robot
+from tuning import identify, identify_cli, residuals
 
 NOMINAL = dw.DiffDrive()
 TRUTH = {"r_right": 0.0306, "r_left": 0.0297, "L": 0.21, "tau": 0.12, "delay": 2}
@@ -176,6 +177,8 @@ def test_model_json_round_trips_into_a_setup_that_simulates(noiseless_fit, tmp_p
     assert (tmp_path / "fit.png").stat().st_size > 10_000
     data = json.loads((tmp_path / "model.json").read_text())
     assert set(data) >= {"model", "params", "std", "nominal", "rms_position", "rms_heading", "logs"}
+    assert data["lag"] == "continuous" and data["failures"] == [] and "residual_tests" in data
+    assert set(data["std_laplace"]) == set(data["std_hac"]) == {"r_right", "r_left", "L", "tau"}
     plant = identified.load_model(tmp_path / "model.json")
     assert plant.params == noiseless_fit.params and plant.params["delay"] == 2
     ctrl = make("constant")
@@ -194,8 +197,11 @@ def test_model_json_round_trips_into_a_setup_that_simulates(noiseless_fit, tmp_p
     )
     tuned = identified.apply(setup, plant)
     run = tuned.run()
-    # the same as the plant built by hand: nominal conversion, real wheels, lag and delay
+    # the same as the plant built by hand: nominal conversion, real wheels, lag and delay,
+    # the continuous lag handed to the simulator's discrete filter as dt / ln(1 + dt/τ)
     p = noiseless_fit.params
+    tau = 0.05 / np.log1p(0.05 / p["tau"])
+    assert tuned.options["actuator"].tau == pytest.approx(tau, rel=1e-12)
     real = NOMINAL._replace(L=p["L"], r_right=p["r_right"], r_left=p["r_left"])
     by_hand = dw.simulate(
         dw.models.WheelMismatch(NOMINAL, real),
@@ -205,7 +211,7 @@ def test_model_json_round_trips_into_a_setup_that_simulates(noiseless_fit, tmp_p
         Pose(),
         dt=0.05,
         steps=60,
-        actuator=dw.Actuator(tau=p["tau"], delay=2),
+        actuator=dw.Actuator(tau=tau, delay=2),
         controller_model=NOMINAL,
         integrator="rk4",
     )
@@ -213,7 +219,9 @@ def test_model_json_round_trips_into_a_setup_that_simulates(noiseless_fit, tmp_p
     # and the fit's replay at one RK4 step per sample is simulate's rollout
     actuator = actuators.resolve(tuned.options["actuator"])
     commands = jnp.broadcast_to(jnp.asarray([0.3, 0.5]), (60, 2))
-    replayed = identify.replay(tuned.model, actuator, jnp.zeros(3), commands, jnp.full(60, 0.05), 1)
+    replayed = identify.replay(
+        tuned.model, actuator, jnp.zeros(3), commands, jnp.full(60, 0.05), 1, lag="discrete"
+    )
     np.testing.assert_allclose(run.q[:, :2], replayed[:, :2], rtol=0, atol=1e-12)
     assert not np.allclose(run.q, setup.run().q, atol=1e-2)
     # σ → a Monte Carlo mismatch about the identified plant
@@ -235,6 +243,8 @@ def test_load_model_refuses_bad_files(tmp_path, noiseless_fit):
         (lambda d: d["params"].update(delay=1.5), "integer"),
         (lambda d: d["params"].update(wheelbase=1.0), "unknown params"),
         (lambda d: d["nominal"].update(r=float("nan")), "finite"),
+        (lambda d: d["nominal"].update(r_left=0.0), "nominal r_left must be a finite number > 0"),
+        (lambda d: d.update(lag="zoh"), "lag must be one of"),
     ]:
         data = json.loads(json.dumps(good))
         change(data)
@@ -348,7 +358,9 @@ def test_model_json_reaches_tune_and_montecarlo_through_the_command(noiseless_fi
     settings = tuning_problem.prepare(config)
     assert isinstance(settings.setup.model, dw.models.WheelMismatch)
     np.testing.assert_allclose(settings.setup.model.plant.r_right, plant.params["r_right"])
-    assert settings.setup.options["actuator"].tau == pytest.approx(plant.params["tau"])
+    assert plant.lag == "continuous"
+    tau = identified.simulator_tau(plant, settings.setup.dt)
+    assert settings.setup.options["actuator"].tau == pytest.approx(tau)
     # the standard mismatch perturbs each wheel of an identified plant
     assert set(settings.spec.mismatch) == {"L", "r_right", "r_left"}
     study = mc.study_from_config(mc.PRESETS["quick"], model=plant, mismatch_from_std=3.0)
@@ -378,3 +390,209 @@ def test_model_json_reaches_tune_and_montecarlo_through_the_command(noiseless_fi
         )
     assert code == 0, err.getvalue()
     assert json.loads((out / "summary.json").read_text())["n_scenarios"] == 8
+
+
+# --- a robot of its own: continuous lag, finer integrator (experiments/identify/robot.py) ---
+
+ROBOT_NOMINAL = {"L": NOMINAL.L, "r": NOMINAL.r}
+ROBOT_NOISE = (2e-4, 2e-4, 4e-4)  # m, m, rad: a motion-capture system's
+
+
+@functools.cache
+def robot_logs(noise=ROBOT_NOISE):
+    """Logs of the NumPy robot (TRUTH: unequal wheels, a 120 ms continuous lag, 2 samples of
+    delay; RK4 at 10 sub-steps of the pose and wheel rates together), uneven samples, step
+    commands, noise; the shapes of :func:`logs`, so the fits share one compiled program."""
+    out = []
+    for i, n in enumerate((70, 55)):
+        t, u = robot.commands(n, i, jitter=0.3)
+        q = robot.simulate(t, u, TRUTH, ROBOT_NOMINAL, q0=STARTS[i])
+        out.append(identify.Log(f"robot{i}", t, robot.noisy(q, noise, 100 + i), u))
+    return out
+
+
+def test_the_continuous_replay_is_the_independent_robot():
+    """The replay's exact intra-sample lag (4 RK4 sub-steps) is the NumPy robot's ODE (10
+    sub-steps) to 1e-7 m; the discrete filter, held over each sample, is mm away."""
+    plant, act = identified.plant("diff_drive", TRUTH, NOMINAL)
+    for log in robot_logs(noise=(0.0, 0.0, 0.0)):
+        args = (jnp.asarray(log.q[0]), jnp.asarray(log.u[:-1]), jnp.diff(log.t), 4)
+        act = actuators.resolve(act)
+        continuous = identify.replay(plant, act, *args)
+        np.testing.assert_allclose(continuous, log.q, rtol=0, atol=1e-7)
+        discrete = identify.replay(plant, act, *args, lag="discrete")
+        assert np.abs(np.asarray(discrete) - log.q).max() > 1e-3
+
+
+@pytest.fixture(scope="module")
+def robot_fits():
+    return {
+        lag: identify.fit(robot_logs(), free=FREE, max_delay=3, lag=lag) for lag in identified.LAGS
+    }
+
+
+def test_continuous_lag_logs_give_the_truth_within_3_sigma(robot_fits):
+    fit = robot_fits["continuous"]
+    assert fit.lag == "continuous" and fit.params["delay"] == 2
+    for name in ("r_right", "r_left", "L", "tau"):
+        assert abs(fit.params[name] - TRUTH[name]) < 3 * fit.std[name], (name, fit.params, fit.std)
+    assert fit.tests["passed"] and fit.warnings == [] and fit.failures == []
+    assert fit.std == {**fit.std_laplace, "delay": None}
+    np.testing.assert_allclose(fit.log_noise, ROBOT_NOISE[1:], rtol=0.25)
+
+
+def test_the_discrete_lag_on_those_logs_warns_and_widens_sigma(robot_fits):
+    """The wrong structure: the residuals are not white (the warning), σ is the larger
+    sandwich σ, and τ is the discrete filter's, ≈ dt / ln(1 + dt/τ) = τ + dt/2 − …"""
+    fit = robot_fits["discrete"]
+    assert fit.warnings and "not white noise" in fit.warnings[0] and not fit.tests["passed"]
+    assert fit.failures == []
+    assert all(fit.std[k] >= fit.std_laplace[k] for k in fit.std_laplace)
+    assert fit.std["tau"] > 1.2 * fit.std_laplace["tau"]
+    dt = np.mean(np.concatenate([np.diff(g.t) for g in robot_logs()]))
+    assert fit.params["tau"] == pytest.approx(dt / np.log1p(dt / TRUTH["tau"]), rel=0.02)
+    assert abs(fit.params["tau"] - TRUTH["tau"]) > 10 * fit.std["tau"]
+
+
+def test_the_simulator_gets_the_tau_that_drives_it_closest_to_the_continuous_robot():
+    """Of the simulator's discrete filters τ_d = τ, τ + dt/2 and dt / ln(1 + dt/τ) (what
+    identified.apply hands it), the last keeps its pose (RK4, one step per sample: the
+    simulator's rollout) closest to the continuous robot's, for lags shorter and longer
+    than the step."""
+    plant, _ = identified.plant("diff_drive", TRUTH, NOMINAL)
+    model = identified.Identified("diff_drive", plant, dw.Actuator(tau=0.0), NOMINAL, {}, {})
+    for tau, dt in ((0.02, 0.05), (0.12, 0.05), (0.06, 0.1)):
+        t, u = robot.commands(int(20 / dt), 3, dt=dt)
+        q = robot.simulate(t, u, {**TRUTH, "tau": tau}, ROBOT_NOMINAL)
+        converted = identified.simulator_tau(
+            model._replace(actuator=dw.Actuator(tau=tau), lag="continuous"), dt
+        )
+        assert identified.simulator_tau(model._replace(actuator=dw.Actuator(tau=tau)), dt) == tau
+        error = {}
+        for name, tau_d in (("same", tau), ("half", tau + dt / 2), ("log", converted)):
+            act = actuators.resolve(dw.Actuator(tau=tau_d, delay=TRUTH["delay"]))
+            replayed = identify.replay(
+                plant, act, jnp.zeros(3), jnp.asarray(u[:-1]), jnp.diff(t), 1, lag="discrete"
+            )
+            error[name] = np.sqrt(np.mean((np.asarray(replayed)[:, :2] - q[:, :2]) ** 2))
+        assert error["log"] < min(error["same"], error["half"]), (tau, dt, error)
+
+
+def test_ljung_box_is_its_closed_form_and_chi_square_on_white_noise():
+    rng = np.random.default_rng(0)
+    e = rng.standard_normal(200)
+    d = e - e.mean()
+    rho = [sum(d[t] * d[t + k] for t in range(200 - k)) / sum(d * d) for k in range(1, 11)]
+    by_hand = 200 * 202 * sum(r * r / (200 - k) for k, r in enumerate(rho, 1))
+    assert residuals.ljung_box(e, 10) == pytest.approx(by_hand, rel=1e-12)
+    for x in (0.5, 3.0, 12.0):  # χ² tails in closed form: dof 2 and 4
+        assert residuals.chi2_sf(x, 2) == pytest.approx(np.exp(-x / 2), rel=1e-12)
+        assert residuals.chi2_sf(x, 4) == pytest.approx(np.exp(-x / 2) * (1 + x / 2), rel=1e-12)
+    q = np.array([residuals.ljung_box(rng.standard_normal(500), 10) for _ in range(400)])
+    assert abs(q.mean() - 10) < 0.8  # χ²(10): mean 10, σ of the mean of 400 draws 0.22
+    p = np.array([residuals.chi2_sf(x, 10) for x in q])
+    assert 0.02 < np.mean(p < 0.05) < 0.09
+    ar = np.zeros(500)
+    for t in range(1, 500):
+        ar[t] = 0.5 * ar[t - 1] + rng.standard_normal()
+    assert residuals.chi2_sf(residuals.ljung_box(ar, 10), 10) < 1e-10
+
+
+def test_the_input_cross_correlation_test_holds_its_level_for_a_smooth_input():
+    """White residuals against an AR(1) input (ρ = 0.9): n ρᵀT⁻¹ρ rejects 5 % at p < 0.05,
+    where the plain n Σρ² (no T) rejects about 3 times as often; residuals that follow the input fail."""
+    rng = np.random.default_rng(1)
+
+    def ar1(n):
+        x = np.zeros(n)
+        for t in range(1, n):
+            x[t] = 0.9 * x[t - 1] + rng.standard_normal()
+        return x
+
+    ours, plain = [], []
+    for _ in range(300):
+        e, u = rng.standard_normal(400), ar1(400)
+        statistic, dof = residuals.cross_statistic(e, u, 10)
+        ours.append(residuals.chi2_sf(statistic, dof))
+        plain.append(
+            residuals.chi2_sf(400 * np.sum(residuals.cross_correlation(e, u, 10) ** 2), 10)
+        )
+    assert 0.02 < np.mean(np.array(ours) < 0.05) < 0.09
+    assert np.mean(np.array(plain) < 0.05) > 0.1
+    u = ar1(400)
+    e = 0.3 * np.r_[0.0, 0.0, u[:-2]] + rng.standard_normal(400)
+    assert residuals.chi2_sf(*residuals.cross_statistic(e, u, 10)) < 1e-6
+    assert residuals.cross_statistic(e, np.ones(400), 10) == (0.0, 0)
+
+
+def test_the_sandwich_sigma_holds_for_correlated_residuals_where_laplace_does_not():
+    """The mean of AR(1) residuals (ρ = 0.8, three channels): the Laplace σ is √((1−ρ)/(1+ρ))
+    = 1/3 of the error's spread, the sandwich σ about all of it; on white residuals both."""
+    rng = np.random.default_rng(2)
+    n = 300
+    jac = np.ones((3 * n, 1))
+    for rho, laplace_ratio in ((0.8, (2.5, 3.5)), (0.0, (0.85, 1.15))):
+        z_hac, z_laplace = [], []
+        for _ in range(200):
+            e = np.zeros((n, 3))
+            e[0] = rng.standard_normal(3) / np.sqrt(1 - rho**2)
+            for t in range(1, n):
+                e[t] = rho * e[t - 1] + rng.standard_normal(3)
+            mean = e.mean()
+            r = (e - mean).ravel()
+            inverse = np.array([[1 / (3 * n)]])
+            cov, _ = residuals.hac_covariance(jac, r, inverse, 1)
+            z_hac.append(mean / np.sqrt(cov[0, 0]))
+            z_laplace.append(mean / np.sqrt(r @ r / (3 * n - 1) / (3 * n)))
+        assert 0.8 < np.std(z_hac) < 1.3, (rho, np.std(z_hac))
+        assert laplace_ratio[0] < np.std(z_laplace) < laplace_ratio[1], (rho, np.std(z_laplace))
+
+
+def test_assess_names_poor_fits_and_a_delay_at_its_bound():
+    noise = (1e-3, 2e-3)
+    assert residuals.assess(None, (1.4e-3, 2e-3), noise, 2, 5, True) == ([], [])
+    _, failures = residuals.assess(None, (2.44, 2e-3), noise, 2, 5, True)
+    assert len(failures) == 1 and "rms position residual 2.44e+03 mm" in failures[0]
+    _, failures = residuals.assess(None, (1e-3, 0.5), noise, 2, 5, True)
+    assert len(failures) == 1 and "heading" in failures[0]
+    _, failures = residuals.assess(None, (1e-3, 2e-3), noise, 5, 5, True)
+    assert len(failures) == 1 and "search bound" in failures[0]
+    assert residuals.assess(None, (1e-3, 2e-3), noise, 5, 5, False) == ([], [])
+    assert residuals.assess(None, (1e-3, 2e-3), noise, 0, 0, True) == ([], [])
+
+
+def _identify(args):
+    from tuning import cli
+
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        code = cli.main(["identify", *args])
+    return code, out.getvalue(), err.getvalue()
+
+
+def test_a_non_physical_nominal_is_refused_before_any_work(tmp_path):
+    code, _, err = _identify(
+        ["--log", str(tmp_path / "absent.csv"), "--nominal", "r_left=-0.03", "--out", str(tmp_path)]
+    )
+    assert code == 2 and "nominal r_left must be a finite number > 0 (m), got -0.03" in err
+    assert len(err.strip().splitlines()) == 1
+
+
+def test_t_in_milliseconds_fails_the_fit_with_exit_3(tmp_path):
+    """The README's log format with t in ms: rms metres, delay at its bound — exit 3 and no
+    model.json, unless --accept-poor-fit (then model.json says why)."""
+    paths = []
+    for log in _noisy(logs(), 5):
+        path = tmp_path / f"{log.name}.csv"
+        _write_csv(path, {**_columns(log), "t": 1000 * log.t})
+        paths.append(path)
+    common = [arg for p in paths for arg in ("--log", str(p))]
+    common += ["--free", ",".join(FREE), "--max-delay", "3", "--out", str(tmp_path / "id")]
+    code, out, err = _identify(common)
+    assert code == 3, (out, err)
+    assert "poor fit: the rms position residual" in err and "t is in seconds" in err
+    assert not (tmp_path / "id" / "model.json").exists()
+    code, _, err = _identify([*common, "--accept-poor-fit"])
+    assert code == 0, err
+    data = json.loads((tmp_path / "id" / "model.json").read_text())
+    assert data["failures"] and "rms position residual" in data["failures"][0]
