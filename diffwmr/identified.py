@@ -23,7 +23,8 @@ plus the hold's ``dt/2``, as the continuous lag does), which of the mappings ``�
 
     {"model": "diff_drive" | "ackermann",
      "params": {name: value},     # every parameter of PARAMETERS[model] (fixed ones nominal)
-     "std": {name: σ},            # Laplace σ of the fitted ones (delay: null, an integer)
+     "std": {name: σ},            # σ of the fitted ones (delay: null, an integer): Laplace,
+                                  # or the sandwich σ where the residual tests failed
      "nominal": {name: value},    # the model the robot's commands were computed with
      "lag": "continuous" | "discrete",  # what tau is (absent: "discrete", older files)
      "free": [names], "rms_position": m, "rms_heading": rad, "logs": [{...}, ...], ...}
@@ -244,6 +245,8 @@ def mismatch_from_std(identified, k):
 
     Covers the model's fitted fields (``r_right``, ``r_left``, ``L``; ``d``, ``speed_scale``,
     ``steer_gain``); ``steer_offset``, ``tau`` and ``delay`` are not relative model fields.
+    ``σ`` is model.json's ``std``: the sandwich σ where the fit's residual tests failed (its
+    ``std_laplace`` is not used).
     """
     if not (_finite(k) and k >= 0):
         raise ValueError(f"k must be a finite number ≥ 0 (standard deviations), got {k!r}")

@@ -251,6 +251,11 @@ def test_load_model_refuses_bad_files(tmp_path, noiseless_fit):
         (tmp_path / "bad.json").write_text(json.dumps(data))
         with pytest.raises(ValueError, match=message):
             identified.load_model(tmp_path / "bad.json")
+    old = {k: v for k, v in good.items() if k != "lag"}  # written before the lag was recorded
+    assert (
+        identified.from_dict(old).lag == "discrete"
+        and identified.from_dict(good).lag == "continuous"
+    )
     car = book.example("3.9")._replace(model=dw.Ackermann())
     with pytest.raises(ValueError, match="identified model is a diff_drive"):
         identified.apply(car, identified.load_model(tmp_path / "model.json"))
@@ -294,6 +299,11 @@ def test_cli_demo_flags_and_errors(tmp_path):
     args = parser.parse_args(["--out", str(tmp_path), "--log", "x.csv", "--nominal", "L"])
     with pytest.raises(ValueError, match="name=value"):
         identify_cli.main(args)
+    args = parser.parse_args(["--out", str(tmp_path)])
+    assert args.lag == "continuous" and not args.accept_poor_fit
+    assert parser.parse_args(["--out", "o", "--lag", "discrete"]).lag == "discrete"
+    with pytest.raises(SystemExit), contextlib.redirect_stderr(io.StringIO()):
+        parser.parse_args(["--out", "o", "--lag", "zoh"])
 
 
 @pytest.mark.parametrize(
@@ -500,7 +510,8 @@ def test_ljung_box_is_its_closed_form_and_chi_square_on_white_noise():
 
 def test_the_input_cross_correlation_test_holds_its_level_for_a_smooth_input():
     """White residuals against an AR(1) input (ρ = 0.9): n ρᵀT⁻¹ρ rejects 5 % at p < 0.05,
-    where the plain n Σρ² (no T) rejects about 3 times as often; residuals that follow the input fail."""
+    where the plain n Σρ² (no T) rejects about 3 times as often; residuals that follow the
+    input fail."""
     rng = np.random.default_rng(1)
 
     def ar1(n):
