@@ -508,6 +508,15 @@ def test_ljung_box_is_its_closed_form_and_chi_square_on_white_noise():
     assert residuals.chi2_sf(residuals.ljung_box(ar, 10), 10) < 1e-10
 
 
+def test_residual_tests_of_a_constant_channel_are_zero_not_nan():
+    rng = np.random.default_rng(3)
+    errors = [np.c_[rng.standard_normal((60, 2)), np.zeros(60)]]
+    out = residuals.tests(errors, [np.c_[rng.standard_normal(60), np.ones(60)]], ("v", "omega"))
+    json.dumps(out, allow_nan=False)
+    assert out["whiteness"]["heading"]["statistic"] == 0 and out["whiteness"]["heading"]["p"] == 1
+    assert out["cross_correlation"]["x~omega"]["dof"] == 0 and out["lags"] == 12
+
+
 def test_the_input_cross_correlation_test_holds_its_level_for_a_smooth_input():
     """White residuals against an AR(1) input (ρ = 0.9): n ρᵀT⁻¹ρ rejects 5 % at p < 0.05,
     where the plain n Σρ² (no T) rejects about 3 times as often; residuals that follow the

@@ -8,9 +8,9 @@
   autocorrelations (Ljung, *System Identification*, 2nd ed. 1999, §16.6).
   Statistics and degrees of freedom add up over logs (independent runs); a test fails
   below the level :data:`LEVEL` / (number of tests) (Bonferroni).
-- A noise σ read off the logs alone, without any model: the robust spread of third
-  differences (``var Δ³e = 20 σ²`` for white noise; the path's own third differences, of
-  order ``Ts³`` × jerk, are small and sparse and the median ignores them).
+- A noise σ read off the logs alone, without any model: the robust spread of normalised
+  third divided differences (white noise's σ; the path's own, of order ``Ts³`` × jerk, are
+  small and sparse, and the median ignores them).
 - The sandwich covariance ``H⁻¹ S H⁻¹`` (Huber–White) of the least-squares estimate,
   ``H = JᵀJ``, ``S`` the Newey–West (1987) long-run covariance of the scores ``g_t = J_tᵀ r_t``
   over lags (Bartlett weights) with Andrews' (1991) AR(1) plug-in bandwidth; it holds when
@@ -44,6 +44,8 @@ def autocorrelation(e, lags):
     """Sample autocorrelations ``ρ_1 … ρ_lags`` of ``e`` (n,) (mean removed, biased form)."""
     e = np.asarray(e, float) - np.mean(e)
     c0 = e @ e
+    if c0 == 0:  # a constant channel: no correlation to measure
+        return np.zeros(lags)
     return np.array([e[:-k] @ e[k:] / c0 for k in range(1, lags + 1)])
 
 
@@ -59,6 +61,8 @@ def cross_correlation(e, u, lags):
     e = np.asarray(e, float) - np.mean(e)
     u = np.asarray(u, float) - np.mean(u)
     scale = np.sqrt((e @ e) * (u @ u))
+    if scale == 0:
+        return np.zeros(lags)
     return np.array([e[k:] @ u[:-k] / scale for k in range(1, lags + 1)])
 
 
@@ -182,9 +186,9 @@ def hac_covariance(jac, r, inverse, n_logs):
     rho = np.clip(rho, -0.97, 0.97)
     alpha = np.sum(4 * rho**2 / ((1 - rho) ** 6 * (1 + rho) ** 2)) / np.sum(1 / (1 - rho) ** 4)
     bandwidth = float(min(1.1447 * (alpha * n) ** (1 / 3), max(n / 4, 1.0)))
-    s = np.einsum("mtp,mtq->pq", g, g)
-    for lag_ in range(1, int(np.ceil(bandwidth))):
-        gamma = np.einsum("mtp,mtq->pq", g[:, lag_:], g[:, :-lag_])
+    s = np.tensordot(g, g, ([0, 1], [0, 1]))
+    for lag_ in range(1, int(np.ceil(bandwidth))):  # at most 11.7 n^{1/3} (|ρ| ≤ 0.97)
+        gamma = np.tensordot(g[:, lag_:], g[:, :-lag_], ([0, 1], [0, 1]))
         s += (1 - lag_ / bandwidth) * (gamma + gamma.T)
     return inverse @ s @ inverse * big_n / max(big_n - p, 1), bandwidth
 
@@ -200,8 +204,9 @@ def assess(tested, rms, noise, delay, max_delay, delay_free):
         warnings.append(
             f"the residuals are not white noise (failed: {', '.join(tested['failed'])}; "
             f"{worst[0]} p = {worst[1]['p']:.2g}): the model's structure does not fit these "
-            "logs (an unmodelled lag, delay or slip, or the wrong --lag), so σ is widened to "
-            "the sandwich σ (std); the Laplace σ (std_laplace) would claim too much precision"
+            "logs (an unmodelled lag, delay or slip, or the wrong lag model --lag). σ (std) "
+            "is widened to the sandwich σ, which allows for correlated residuals but not for "
+            "the bias a wrong model gives: the estimates may be off by more than any σ"
         )
     expected = (np.sqrt(2) * noise[0], noise[1])
     for what, unit, scale, got, want, floor in zip(
