@@ -7,13 +7,27 @@ Ackermann plant is an :class:`~diffwmr.Ackermann` with its wheelbase ``d``, ``sp
 ``steer_gain`` and ``steer_offset``. Both take the actuator's first-order time constant
 ``tau`` (s, both channels) and transport delay ``delay`` (control steps).
 
+``lag`` says what ``tau`` is. ``"continuous"`` (what ``diffwmr identify`` fits by default):
+the physical time constant of ``τ u̇* + u* = u`` acting continuously inside each sample.
+``"discrete"``: the constant of the simulator's own actuator (:mod:`diffwmr.actuators`), the
+zero-order-hold filter updated once per step and held over it. The simulator's filter with
+the same ``τ`` matches the continuous one at the sample instants but applies, over each
+step, the value the continuous lag only reaches at its end, so it leads it by about
+``Ts/2``. :func:`apply` hands the simulator :func:`simulator_tau` instead,
+``τ_d = dt / ln(1 + dt/τ)`` (pole ``τ/(τ + dt)``: the held output lags the command by ``τ``
+plus the hold's ``dt/2``, as the continuous lag does), which of the mappings ``τ``,
+``τ + dt/2`` and this one drives the simulator's pose closest to the continuous robot's
+(tests/test_identify.py).
+
 ``model.json``::
 
     {"model": "diff_drive" | "ackermann",
      "params": {name: value},     # every parameter of PARAMETERS[model] (fixed ones nominal)
-     "std": {name: σ},            # Laplace σ of the fitted ones (delay: null, an integer)
+     "std": {name: σ},            # σ of the fitted ones (delay: null, an integer): Laplace,
+                                  # or the sandwich σ where the residual tests failed
      "nominal": {name: value},    # the model the robot's commands were computed with
-     "free": [names], "rms_position": m, "rms_heading": rad, "logs": [{...}, ...]}
+     "lag": "continuous" | "discrete",  # what tau is (absent: "discrete", older files)
+     "free": [names], "rms_position": m, "rms_heading": rad, "logs": [{...}, ...], ...}
 """
 
 from __future__ import annotations
@@ -34,6 +48,8 @@ PARAMETERS = {
 }
 """The identifiable parameters of each model (units: m, m, m, s, steps; m, 1, 1, rad, s, steps;
 physical ranges: :data:`diffwmr.validation.PARAMETER_RANGES`)."""
+LAGS = ("continuous", "discrete")
+"""What an identified ``tau`` is (module docstring)."""
 
 
 class Identified(NamedTuple):
@@ -47,6 +63,7 @@ class Identified(NamedTuple):
         params: name → value of every parameter; std: name → σ of the fitted ones.
         sample_time: the logs' sample time (s), the unit of ``params["delay"]`` (``None``:
             unknown, the delay is taken in the set-up's steps).
+        lag: ``"continuous"`` or ``"discrete"``, what ``tau`` is (module docstring).
     """
 
     name: str
@@ -56,6 +73,7 @@ class Identified(NamedTuple):
     params: dict
     std: dict
     sample_time: float | None = None
+    lag: str = "discrete"
 
 
 def defaults(name, nominal):
@@ -172,13 +190,16 @@ def from_dict(data, path="model"):
             check_parameter(f"params[{key!r}]", key, value)
         except ValueError as err:
             raise ValueError(f"{path}: {err}") from None
+    lag = data.get("lag", "discrete")
+    if lag not in LAGS:
+        raise ValueError(f"{path}: lag must be one of {list(LAGS)}, got {lag!r}")
     std = {k: v for k, v in data["std"].items() if v is not None}
     for key, value in std.items():
         if key not in params or not _finite(value) or value < 0:
             raise ValueError(f"{path}: std[{key!r}] must be a finite σ ≥ 0 of a parameter")
     params = {**defaults(name, nominal), **params}
     model, actuator = plant(name, params, nominal)
-    return Identified(name, model, actuator, nominal, params, std, _sample_time(data, path))
+    return Identified(name, model, actuator, nominal, params, std, _sample_time(data, path), lag)
 
 
 def _sample_time(data, path):
@@ -221,12 +242,23 @@ def conditions(identified, dt, k=3.0, floor=MISMATCH_FLOOR):
     return {"mismatch": mismatch, "delay": [d, d]}
 
 
+def simulator_tau(identified, dt):
+    """The time constant (s) of the simulator's discrete filter, stepping ``dt`` s, for the
+    identified lag: ``dt / ln(1 + dt/τ)`` of a continuous ``τ`` (module docstring), ``τ``
+    itself of a discrete one."""
+    tau = identified.actuator.tau
+    if identified.lag == "discrete" or not tau > 0:
+        return tau
+    return dt / math.log1p(dt / tau)
+
+
 def apply(setup, identified):
     """``setup`` with the identified plant as its nominal plant.
 
     The controller keeps the set-up's model (``controller_model``); the set-up's actuator
-    keeps its saturation and rate limit and takes the identified ``tau`` and ``delay`` (in
-    the set-up's steps, :func:`delay_steps`).
+    keeps its saturation and rate limit and takes the identified lag and ``delay``: ``tau``
+    converted to the set-up's step (:func:`simulator_tau`), the delay to its steps
+    (:func:`delay_steps`).
     """
     base = setup.options.get("controller_model", setup.model)
     if not isinstance(base, MODELS[identified.name]):
@@ -235,8 +267,9 @@ def apply(setup, identified):
             f"{identified.name}"
         )
     actuator = setup.options.get("actuator") or Actuator()
+    tau = simulator_tau(identified, setup.dt)
     delay = delay_steps(identified, setup.dt)  # the logs' samples → the set-up's steps
-    actuator = actuator._replace(tau=identified.actuator.tau, delay=delay)
+    actuator = actuator._replace(tau=tau, delay=delay)
     options = {**setup.options, "controller_model": base, "actuator": actuator}
     return setup._replace(model=identified.model, options=options)
 
@@ -247,6 +280,8 @@ def mismatch_from_std(identified, k):
 
     Covers the model's fitted fields (``r_right``, ``r_left``, ``L``; ``d``, ``speed_scale``,
     ``steer_gain``); ``steer_offset``, ``tau`` and ``delay`` are not relative model fields.
+    ``σ`` is model.json's ``std``: the sandwich σ where the fit's residual tests failed (its
+    ``std_laplace`` is not used).
     """
     if not (_finite(k) and k >= 0):
         raise ValueError(f"k must be a finite number ≥ 0 (standard deviations), got {k!r}")

@@ -142,7 +142,7 @@ def _book_example(controller):
 def run_identify(args):
     from . import identify_cli
 
-    identify_cli.main(args)
+    return identify_cli.main(args)
 
 
 def _identify_configure(p):
