@@ -340,6 +340,7 @@ def _write_study(args, study, engine, identity, gains, results, out):
             "processes": jax.process_count(),
             "fingerprint": fingerprint(engine, gains[label], identity),
             "seconds": result.seconds,
+            "conditions": study.conditions,
         } | result.summary()
     comparison = None
     if len(results) == 2:
@@ -354,6 +355,8 @@ def _write_study(args, study, engine, identity, gains, results, out):
             out,
             study=f"{study.n} scenarios of {name}",
         )
+    if study.conditions is not None:
+        print("conditions: " + describe_conditions(study.conditions))
     for (path, summary), (label, result) in zip(summaries.items(), results.items()):
         write_json(path, summary)
         lo, hi = summary["success_ci"]
@@ -368,9 +371,18 @@ def _write_study(args, study, engine, identity, gains, results, out):
     print(f"wrote {out}")
 
 
+def describe_conditions(conditions):
+    """One line of a ``[scenarios]`` table: the entries that are set (the counts left out)."""
+    import json
+
+    shown = {k: v for k, v in conditions.items() if v is not None and not k.startswith("n_")}
+    return ", ".join(f"{k} = {json.dumps(v)}" for k, v in shown.items())
+
+
 def describe_comparison(comparison, label_a, label_b):
     """The printed lines of a paired comparison: the success difference with its interval,
-    each side's 95th-percentile error, and a warning for every headline metric that got worse."""
+    each side's 95th-percentile late error, diverged and reversed runs, and a warning for
+    every headline metric that got worse."""
     from diffwmr import montecarlo as mc
 
     diff = comparison["success"]
@@ -379,9 +391,10 @@ def describe_comparison(comparison, label_a, label_b):
     lines = [
         f"paired comparison ({diff['n_pairs']} scenarios): success {label_b} − {label_a} = "
         f"{diff['mean']:+.2%} [{lo:+.2%}, {hi:+.2%}] ({mc.significance(lo, hi)}); "
-        f"p95 largest error "
-        f"{ha['p95_max_error']:.4g} m vs {hb['p95_max_error']:.4g} m; diverged "
-        f"{ha['n_diverged']} vs {hb['n_diverged']}"
+        f"p95 late error "
+        f"{ha['p95_late_error']:.4g} m vs {hb['p95_late_error']:.4g} m; diverged "
+        f"{ha['n_diverged']} vs {hb['n_diverged']}; ending reversed "
+        f"{ha['n_reversed']} vs {hb['n_reversed']}"
     ]
     for sentence in mc.regressions(comparison, label_a, label_b):
         lines.append(f"warning: {sentence}")

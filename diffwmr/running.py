@@ -79,7 +79,9 @@ _LATE_TERMS = {
 _FOLDS = {"sum": jnp.add, "last": lambda old, value: value, "max": jnp.maximum}
 _PER_DT = ("smoothness",)  # Σ Δu² / dt; the other sums are rectangle rules (× dt)
 _AS_IS = ("final_position", "final_heading", "max_error", "late_error", "late_heading", "finite")
-_NEEDS = {"violation": "u_max", "saturation_time": "u_max"} | {n: "settle_time" for n in _LATE_TERMS}
+_NEEDS = {"violation": "u_max", "saturation_time": "u_max"} | {
+    n: "settle_time" for n in _LATE_TERMS
+}
 
 
 def sample_squared_errors(reference, t, q):

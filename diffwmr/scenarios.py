@@ -162,8 +162,10 @@ def check(spec, setup):
         )
     if spec.actuator is not None and not isinstance(spec.actuator, Actuator):
         raise ValueError(f"actuator must be a diffwmr.Actuator, got {spec.actuator!r}")
-    for where, actuator in (("actuator", spec.actuator), ("the set-up's actuator",
-                                                          setup.options.get("actuator"))):
+    for where, actuator in (
+        ("actuator", spec.actuator),
+        ("the set-up's actuator", setup.options.get("actuator")),
+    ):
         if actuator is not None:
             check_delay_within(where, actuator.delay, setup.steps)
 

@@ -25,8 +25,12 @@ import numpy as np
 
 from diffwmr import _xla
 
-LAWS = {"3.9": "linear_tracking", "3.10": "nonlinear_tracking", "3.11": "periodic_tracking",
-        "3.12": "four_state_tracking"}
+LAWS = {
+    "3.9": "linear_tracking",
+    "3.10": "nonlinear_tracking",
+    "3.11": "periodic_tracking",
+    "3.12": "four_state_tracking",
+}
 CONDITIONS = {"standard": {}, "laggy": {"delay": [6, 6]}}
 GRID_SEED, JUDGE_SEED = 101, 202  # the tuner trains on scenarios 2**30 … of seed 0
 
@@ -36,7 +40,11 @@ def tuner_config(example, condition, args):
     return {
         "controller": LAWS[example],
         "example": example,
-        "scenarios": {"n_train": args.n_train, "n_validation": args.n_train, **CONDITIONS[condition]},
+        "scenarios": {
+            "n_train": args.n_train,
+            "n_validation": args.n_train,
+            **CONDITIONS[condition],
+        },
         "goals": {"soft": ["success"]},
         "validation": {"n_scenarios": 0},
         "tuner": {
@@ -47,8 +55,9 @@ def tuner_config(example, condition, args):
 
 
 def run_case(example, condition, args, out):
-    from diffwmr import montecarlo
     from diffwmr_tuning import run
+
+    from diffwmr import montecarlo
 
     config = run.resolve(tuner_config(example, condition, args))
     problem = run.cached_problem(config)
@@ -74,8 +83,10 @@ def run_case(example, condition, args, out):
     judge = montecarlo.Study(
         settings.setup, settings.spec, args.judge, JUDGE_SEED, settings.criteria, 8192, None
     )
-    judged = {w: judge(g) for w, g in (("book", settings.setup.gains), ("tuned", tuned),
-                                       ("grid_best", grid_best))}
+    judged = {
+        w: judge(g)
+        for w, g in (("book", settings.setup.gains), ("tuned", tuned), ("grid_best", grid_best))
+    }
     diff = montecarlo.paired_comparison(judged["grid_best"], judged["tuned"])["success"]
     pso, grad = config["tuner"]["pso"], config["tuner"]["gradient"]
     n = config["scenarios"]["n_train"]
@@ -113,18 +124,40 @@ def _figure(path, axes, landscape, param, case):
 
     plt = _pyplot()
     names = case["free"]
-    values = [np.asarray([float(np.asarray(getattr(param.gains_from_box(
-        np.asarray([a, axes[1][0]])), names[0]))) for a in axes[0]]),
-        np.asarray([float(np.asarray(getattr(param.gains_from_box(
-            np.asarray([axes[0][0], b])), names[1]))) for b in axes[1]])]
+    values = [
+        np.asarray(
+            [
+                float(
+                    np.asarray(getattr(param.gains_from_box(np.asarray([a, axes[1][0]])), names[0]))
+                )
+                for a in axes[0]
+            ]
+        ),
+        np.asarray(
+            [
+                float(
+                    np.asarray(getattr(param.gains_from_box(np.asarray([axes[0][0], b])), names[1]))
+                )
+                for b in axes[1]
+            ]
+        ),
+    ]
     fig, ax = plt.subplots(figsize=(6.4, 5))
     mesh = ax.pcolormesh(values[1], values[0], 100 * landscape, shading="nearest", cmap="viridis")
     fig.colorbar(mesh, ax=ax, label=f"success [%] ({case['scenarios_per_point']} scenarios)")
-    for label, key, style in (("book", "book_gains", "wo"), ("tuned", "tuned_gains", "r*"),
-                              ("grid best", "grid_best_gains", "c^")):
+    for label, key, style in (
+        ("book", "book_gains", "wo"),
+        ("tuned", "tuned_gains", "r*"),
+        ("grid best", "grid_best_gains", "c^"),
+    ):
         ax.plot(case[key][names[1]], case[key][names[0]], style, ms=10, mec="k", label=label)
-    ax.set(xscale="log", yscale="log", xlabel=names[1], ylabel=names[0],
-           title=f"{case['law']} ({case['example']}), {case['condition']} conditions")
+    ax.set(
+        xscale="log",
+        yscale="log",
+        xlabel=names[1],
+        ylabel=names[0],
+        title=f"{case['law']} ({case['example']}), {case['condition']} conditions",
+    )
     ax.legend(fontsize=8)
     fig.tight_layout()
     save_figure(fig, path)

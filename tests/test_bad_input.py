@@ -338,8 +338,10 @@ KNOWN = {
     ("controllers/mpc.py", "gain R must be 2 weights > 0, got {}"),
     ("controllers/mpc.py", "gain a_r must be in [0, 1), got {}"),
     ("controllers/path.py", "reference.points must be (n, 2) waypoints with n >= 2, got shape {}"),
-    ("controllers/pose.py", "gain curve_zone must be > 2 R (the arc lies inside the zone), got "
-     "curve_zone={}, R={}"),
+    (
+        "controllers/pose.py",
+        "gain curve_zone must be > 2 R (the arc lies inside the zone), got curve_zone={}, R={}",
+    ),
     ("controllers/pso_control.py", "gain {} must be {} weights >= 0, got {}"),
     ("controllers/tracking.py", "gain a must be > 2, got {}"),
     ("controllers/tracking.py", "gain n must be a positive integer (1, 2, …), got {}"),

@@ -3,15 +3,15 @@ identified robot, and the objective's judging settings."""
 
 import math
 
+import diffwmr_tuning.run as run
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from diffwmr_tuning import goals
 
-import diffwmr_tuning.run as run
 from diffwmr import book, identified, metrics, montecarlo
 from diffwmr.simulate import Rollout
-from diffwmr_tuning import goals
 
 CRITERIA = metrics.Criteria(tolerance=0.02, settle_time=1.0, heading_tolerance=0.5)
 
@@ -30,9 +30,10 @@ def _batch(late, heading=None, diverged=None):
     return jnp.asarray(q), jnp.asarray(d)
 
 
-def _values(late, heading=None, diverged=None, g=goals.Goals(), temperature=None):
+def _values(late, heading=None, diverged=None, g=None, temperature=None):
     from diffwmr_tuning.objectives import Objective
 
+    g = goals.Goals() if g is None else g
     q, d = _batch(late, heading, diverged)
     return goals.raw_values(g, Objective(), CRITERIA, q, d, temperature)
 
@@ -199,8 +200,9 @@ def test_the_identified_delay_is_converted_to_the_set_ups_steps():
 
 
 def test_tune_and_montecarlo_share_the_identified_robots_conditions():
-    from diffwmr.montecarlo import config as mc_config
     from diffwmr_tuning import config as tuning_config
+
+    from diffwmr.montecarlo import config as mc_config
 
     model = _model_json()
     tuned = tuning_config.with_model(tuning_config.load_config(), model, 3.0)

@@ -61,9 +61,9 @@ def short_studies(monkeypatch):
 
 def _result_json(path, controller="linear_tracking", example="3.9", gains=None):
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps({
-        "controller": controller, "example": example, "gains": gains or {"g": 40.0}
-    }))
+    path.write_text(
+        json.dumps({"controller": controller, "example": example, "gains": gains or {"g": 40.0}})
+    )
     return str(path)
 
 
@@ -72,8 +72,16 @@ def _study(tmp_path, *flags):
     config.write_text(STUDY)
     out = tmp_path / "out"
     code, stdout, err = _cli(
-        ["montecarlo", "--config", str(config), "--out", str(out), "--no-plots",
-         "--no-progress", *flags]
+        [
+            "montecarlo",
+            "--config",
+            str(config),
+            "--out",
+            str(out),
+            "--no-plots",
+            "--no-progress",
+            *flags,
+        ]
     )
     assert code == 0, err
     return out, stdout
@@ -88,8 +96,7 @@ def test_two_gain_sets_in_folders_of_one_name_are_both_studied_and_compared(
     a = _result_json(tmp_path / "runs1" / "mine" / "result.json", gains={"g": 40.0})
     b = _result_json(tmp_path / "runs2" / "mine" / "result.json", gains={"g": 80.0})
     out, stdout = _study(tmp_path, "--gains", a, "--gains", b)
-    first, second = (json.loads((out / f).read_text()) for f in ("summary.json",
-                                                                 "summary_2.json"))
+    first, second = (json.loads((out / f).read_text()) for f in ("summary.json", "summary_2.json"))
     assert (first["gains"]["g"], second["gains"]["g"]) == (40.0, 80.0)
     comparison = json.loads((out / "comparison.json").read_text())
     assert comparison["label_a"] != comparison["label_b"]
@@ -101,12 +108,15 @@ def test_compare_labels_the_book_gains_by_what_they_are_not_by_a_folder_name(
 ):
     tuned = _result_json(tmp_path / "book gains" / "result.json", gains={"g": 80.0})
     out, stdout = _study(tmp_path, "--gains", tuned, "--compare")
-    book_summary, tuned_summary = (json.loads((out / f).read_text())
-                                   for f in ("summary.json", "summary_2.json"))
+    book_summary, tuned_summary = (
+        json.loads((out / f).read_text()) for f in ("summary.json", "summary_2.json")
+    )
     assert book_summary["gains_from"] == "book gains"
     assert book_summary["gains"]["g"] == SETUP.gains.g
-    assert tuned_summary["gains_from"].startswith("tuned gains") and tuned_summary["gains"][
-        "g"] == 80.0
+    assert (
+        tuned_summary["gains_from"].startswith("tuned gains")
+        and tuned_summary["gains"]["g"] == 80.0
+    )
     lines = [line for line in stdout.splitlines() if line.startswith("book gains:")]
     assert len(lines) == 1  # the tuned gains' line is not printed as the book's
 
@@ -115,24 +125,44 @@ def test_compare_labels_the_book_gains_by_what_they_are_not_by_a_folder_name(
 
 
 def test_a_result_is_studied_with_the_law_and_set_up_it_was_tuned_for(tmp_path, short_studies):
-    gains = _result_json(tmp_path / "r" / "result.json", controller="nonlinear_tracking",
-                         gains={"g": 20.0})
+    gains = _result_json(
+        tmp_path / "r" / "result.json", controller="nonlinear_tracking", gains={"g": 20.0}
+    )
     out, _ = _study(tmp_path, "--gains", gains)
     summary = json.loads((out / "summary.json").read_text())
     assert summary["controller"] == "nonlinear_tracking" and summary["gains"]["g"] == 20.0
     # told otherwise: the given law, and a result of another law is refused
-    _one_line_error(["montecarlo", "--config", str(tmp_path / "mc.toml"), "--controller",
-                     "linear_tracking", "--gains", gains, "--out", str(tmp_path / "o2")],
-                    "holds gains of controller 'nonlinear_tracking'")
+    _one_line_error(
+        [
+            "montecarlo",
+            "--config",
+            str(tmp_path / "mc.toml"),
+            "--controller",
+            "linear_tracking",
+            "--gains",
+            gains,
+            "--out",
+            str(tmp_path / "o2"),
+        ],
+        "holds gains of controller 'nonlinear_tracking'",
+    )
 
 
 def test_a_comparison_whose_interval_spans_zero_says_not_significant():
     from diffwmr.cli import describe_comparison
 
-    side = {"p95_max_error": 0.1, "n_diverged": 0, "success_rate": 0.5,
-            "p95_max_error_ci": [0.09, 0.11]}
-    comparison = {"a": side, "b": side, "confidence": 0.95,
-                  "success": {"mean": 0.01, "ci": [-0.02, 0.04], "n_pairs": 100}}
+    side = {
+        "p95_max_error": 0.1,
+        "n_diverged": 0,
+        "success_rate": 0.5,
+        "p95_max_error_ci": [0.09, 0.11],
+    }
+    comparison = {
+        "a": side,
+        "b": side,
+        "confidence": 0.95,
+        "success": {"mean": 0.01, "ci": [-0.02, 0.04], "n_pairs": 100},
+    }
     assert "not significant" in describe_comparison(comparison, "A", "B")
     comparison["success"] = {"mean": 0.05, "ci": [0.02, 0.08], "n_pairs": 100}
     assert "not significant" not in describe_comparison(comparison, "A", "B")
@@ -215,12 +245,18 @@ def test_a_duplicate_csv_column_is_refused(tmp_path):
     [
         (b"t,x,y,phi,v,omega\n0,0,0,\xff\xfe,0,0\n", "run.csv: is not UTF-8 text (line 2)"),
         (b"\x89PNG\r\n\x1a\n\x00\x00\x00\rIHDR", "run.csv: is not a text file"),
-        (CSV.replace("0.2,0.02,0,0,0.1,0\n", "0.2,0.02,0,0\n"),
-         "run.csv: line 4 has 4 values for the 6 columns"),
-        (CSV.replace("0.3,0.03,0,0,0.1,0\n", "0.3,0.03,0,nan,0.1,0\n"),
-         "run.csv: column phi has NaN or infinite values (first at line 5)"),
-        (CSV.replace("0.3,0.03,0,0,0.1,0\n", "0.3,0.03,0,a,0.1,0\n"),
-         "run.csv: line 5, column phi: 'a' is not a number"),
+        (
+            CSV.replace("0.2,0.02,0,0,0.1,0\n", "0.2,0.02,0,0\n"),
+            "run.csv: line 4 has 4 values for the 6 columns",
+        ),
+        (
+            CSV.replace("0.3,0.03,0,0,0.1,0\n", "0.3,0.03,0,nan,0.1,0\n"),
+            "run.csv: column phi has NaN or infinite values (first at line 5)",
+        ),
+        (
+            CSV.replace("0.3,0.03,0,0,0.1,0\n", "0.3,0.03,0,a,0.1,0\n"),
+            "run.csv: line 5, column phi: 'a' is not a number",
+        ),
         (CSV.replace("0.4,", "0.3,"), "run.csv: t must increase strictly (line 6)"),
     ],
 )
@@ -318,12 +354,18 @@ DEEP = "[" * 100_000 + "]" * 100_000
 def test_deeply_nested_json_gives_one_line(tmp_path):
     deep = tmp_path / "deep.json"
     deep.write_text(DEEP)
-    _one_line_error(["montecarlo", "--preset", "quick", "--model", str(deep), "--out",
-                     str(tmp_path / "a")], "deep.json: nested too deeply")
-    _one_line_error(["montecarlo", "--preset", "quick", "--gains", str(deep), "--out",
-                     str(tmp_path / "b")], "deep.json: nested too deeply")
-    _one_line_error(["tune", "--preset", "quick", "--model", str(deep), "--out",
-                     str(tmp_path / "c")], "deep.json: nested too deeply")
+    _one_line_error(
+        ["montecarlo", "--preset", "quick", "--model", str(deep), "--out", str(tmp_path / "a")],
+        "deep.json: nested too deeply",
+    )
+    _one_line_error(
+        ["montecarlo", "--preset", "quick", "--gains", str(deep), "--out", str(tmp_path / "b")],
+        "deep.json: nested too deeply",
+    )
+    _one_line_error(
+        ["tune", "--preset", "quick", "--model", str(deep), "--out", str(tmp_path / "c")],
+        "deep.json: nested too deeply",
+    )
     (tmp_path / "d").mkdir()
     (tmp_path / "d" / "config.json").write_text(DEEP)
     _one_line_error(["tune", "--resume", "--out", str(tmp_path / "d")], "nested too deeply")
@@ -340,12 +382,19 @@ def _victim(tmp_path):
 
 def _fake_fit():
     return types.SimpleNamespace(
-        model="diff_drive", nominal=identified.nominal_model("diff_drive", {}),
-        free=("L",), params={"r_right": 0.03, "r_left": 0.03, "L": 0.2, "tau": 0.0,
-                             "delay": 0},
-        std={"L": 1e-3}, q0=np.zeros((1, 3)), q0_std=np.zeros((1, 3)),
-        predicted=np.zeros((1, 8, 3)), rms_position=1e-3, rms_heading=1e-3,
-        rms_per_log=[(1e-3, 1e-3)], sigma=(1e-3, 1e-3), delay_cost={0: 1.0},
+        model="diff_drive",
+        nominal=identified.nominal_model("diff_drive", {}),
+        free=("L",),
+        params={"r_right": 0.03, "r_left": 0.03, "L": 0.2, "tau": 0.0, "delay": 0},
+        std={"L": 1e-3},
+        q0=np.zeros((1, 3)),
+        q0_std=np.zeros((1, 3)),
+        predicted=np.zeros((1, 8, 3)),
+        rms_position=1e-3,
+        rms_heading=1e-3,
+        rms_per_log=[(1e-3, 1e-3)],
+        sigma=(1e-3, 1e-3),
+        delay_cost={0: 1.0},
     )
 
 
@@ -386,10 +435,13 @@ def test_identify_checks_its_out_before_any_work(tmp_path, monkeypatch):
     (out / "model.json").unlink()
     with files.lock(out):
         _one_line_error(["identify", "--log", log, "--out", str(out)], "in use by another run")
-    _one_line_error(["identify", "--log", log, "--out", str(tmp_path / "run.csv")],
-                    "is a file, not a directory")
-    _one_line_error(["identify", "--log", log, "--out", str(out), "--max-delay", "100000"],
-                    "--max-delay must be")
+    _one_line_error(
+        ["identify", "--log", log, "--out", str(tmp_path / "run.csv")], "is a file, not a directory"
+    )
+    _one_line_error(
+        ["identify", "--log", log, "--out", str(out), "--max-delay", "100000"],
+        "--max-delay must be",
+    )
 
 
 def test_example_writes_through_no_link(tmp_path):
@@ -422,8 +474,9 @@ def test_the_disk_estimate_counts_checkpoint_and_metrics(tmp_path, monkeypatch):
     monkeypatch.setattr(shutil, "disk_usage", lambda path: usage)
     need = mc.study.disk_need(n, 8)
     assert need >= n * (3 * mc.study.BYTES_PER_SCENARIO + 8)  # results, checkpoint, metrics
-    _one_line_error(["montecarlo", "--preset", "quick", "--n", str(n), "--out",
-                     str(tmp_path / "o")], "of disk")
+    _one_line_error(
+        ["montecarlo", "--preset", "quick", "--n", str(n), "--out", str(tmp_path / "o")], "of disk"
+    )
 
 
 # --- 10. bounds ----------------------------------------------------------------------------
@@ -450,8 +503,10 @@ def test_a_fifo_planted_as_a_chunk_file_is_refused_not_waited_on(tmp_path):
     chunk = tmp_path / "c" / "chunk_00000001.npz"
     chunk.unlink()
     os.mkfifo(chunk)
-    with _alarm(20), pytest.raises(ValueError, match="chunk_00000001.npz is corrupt .*not a "
-                                                     "regular file"):
+    with (
+        _alarm(20),
+        pytest.raises(ValueError, match="chunk_00000001.npz is corrupt .*not a regular file"),
+    ):
         mc.run(SETUP, n=8, criteria=CRIT, chunk_size=4, checkpoint=tmp_path / "c")
 
 
@@ -485,10 +540,12 @@ def test_two_processes_claiming_one_id_are_named():
         except ValueError as err:
             errors[name] = str(err)
 
-    threads = [threading.Thread(target=run, args=("coordinator", 0)),
-               threading.Thread(target=run, args=("zero", 0, 0.5)),
-               threading.Thread(target=run, args=("one", 1, 0.3)),
-               threading.Thread(target=run, args=("other one", 1, 0.6))]
+    threads = [
+        threading.Thread(target=run, args=("coordinator", 0)),
+        threading.Thread(target=run, args=("zero", 0, 0.5)),
+        threading.Thread(target=run, args=("one", 1, 0.3)),
+        threading.Thread(target=run, args=("other one", 1, 0.6)),
+    ]
     for t in threads:
         t.start()
     for t in threads:
@@ -501,8 +558,12 @@ def test_two_processes_claiming_one_id_are_named():
 def test_a_successful_handshake_leaves_the_port_free_for_the_coordinator():
     port = _free_port()
     done = []
-    threads = [threading.Thread(target=lambda r=r: done.append(
-        distributed.handshake(f"127.0.0.1:{port}", 2, r, 5))) for r in (0, 1)]
+    threads = [
+        threading.Thread(
+            target=lambda r=r: done.append(distributed.handshake(f"127.0.0.1:{port}", 2, r, 5))
+        )
+        for r in (0, 1)
+    ]
     for t in threads:
         t.start()
     for t in threads:
@@ -533,10 +594,24 @@ def test_a_fifo_planted_as_a_tuning_checkpoint_is_refused(tmp_path):
 
 def test_a_lone_process_0_exits_2_with_one_line(tmp_path):
     port = _free_port()
-    _one_line_error(["montecarlo", "--preset", "quick", "--out", str(tmp_path), "--coordinator",
-                     f"127.0.0.1:{port}", "--num-processes", "3", "--process-id", "0",
-                     "--distributed-timeout", "1"],
-                    f"1 of 3 processes joined 127.0.0.1:{port} within 1 s; missing ids [1, 2]")
+    _one_line_error(
+        [
+            "montecarlo",
+            "--preset",
+            "quick",
+            "--out",
+            str(tmp_path),
+            "--coordinator",
+            f"127.0.0.1:{port}",
+            "--num-processes",
+            "3",
+            "--process-id",
+            "0",
+            "--distributed-timeout",
+            "1",
+        ],
+        f"1 of 3 processes joined 127.0.0.1:{port} within 1 s; missing ids [1, 2]",
+    )
 
 
 def test_one_result_given_twice_is_studied_twice_under_two_labels(tmp_path, short_studies):
@@ -544,17 +619,25 @@ def test_one_result_given_twice_is_studied_twice_under_two_labels(tmp_path, shor
     out, _ = _study(tmp_path, "--gains", a, "--gains", a)
     comparison = json.loads((out / "comparison.json").read_text())
     assert (comparison["label_a"], comparison["label_b"]) == (
-        f"tuned gains A ({a})", f"tuned gains B ({a})")
+        f"tuned gains A ({a})",
+        f"tuned gains B ({a})",
+    )
     assert comparison["success"]["mean"] == 0.0
 
 
 def test_a_result_brings_its_laws_factory_options(tmp_path, short_studies):
     path = tmp_path / "r" / "result.json"
     path.parent.mkdir()
-    path.write_text(json.dumps({
-        "controller": "nonlinear_tracking", "example": "3.10", "gains": {"Kx": 2.5},
-        "config": {"controller_options": {"schedule": "constant"}},
-    }))
+    path.write_text(
+        json.dumps(
+            {
+                "controller": "nonlinear_tracking",
+                "example": "3.10",
+                "gains": {"Kx": 2.5},
+                "config": {"controller_options": {"schedule": "constant"}},
+            }
+        )
+    )
     out, _ = _study(tmp_path, "--gains", str(path))
     summary = json.loads((out / "summary.json").read_text())
     assert summary["setup"] == "3.10" and set(summary["gains"]) == {"Kx", "Ky", "Kphi"}

@@ -143,4 +143,3 @@ def test_a_rollout_that_leaves_the_float_range_says_so():
         never = dw.metrics.RunningMetrics(dw.metrics.Criteria(tolerance=1e-9))
         assert np.isinf(setup.run(accumulate=never).value.settling_time)  # inf by design
         jax.jit(lambda g: setup.run(gains=g).q)(huge)  # traced: nothing to say
-

@@ -144,8 +144,14 @@ ROBOT = dw.DiffDrive(L=0.21, r=0.03, r_right=0.0305, r_left=0.0295)  # the READM
 
 def _eight(plant, steps=8, **options):  # the README's snippet at DIFFWMR_EXAMPLE_SIZE=8
     return dw.simulate(
-        plant, EIGHT.controller, EIGHT.gains, EIGHT.q0, EIGHT.reference, dt=EIGHT.dt,
-        steps=steps, **options,
+        plant,
+        EIGHT.controller,
+        EIGHT.gains,
+        EIGHT.q0,
+        EIGHT.reference,
+        dt=EIGHT.dt,
+        steps=steps,
+        **options,
     )
 
 

@@ -40,7 +40,10 @@ def run():
     u = np.stack([0.3 + 0.1 * np.sin(0.9 * t), 1.6 + 0.8 * np.sin(1.3 * t)], 1)
     model, act = identified.plant("diff_drive", TRUTH, NOMINAL)
     q = identify.replay(
-        model, actuators.resolve(act), jnp.array([0.1, 0.2, 0.3]), jnp.asarray(u[:-1]),
+        model,
+        actuators.resolve(act),
+        jnp.array([0.1, 0.2, 0.3]),
+        jnp.asarray(u[:-1]),
         jnp.diff(t),
     )
     return t, np.asarray(q), u
@@ -53,8 +56,18 @@ def write_csv(path):
     return path
 
 
-def write_bag(path, storage="mcap", cmd="Twist", stamped=True, keep=None, wheels=False,
-              odom_type="nav_msgs/msg/Odometry", poses=None, commands=None, cmd_clock=0):
+def write_bag(
+    path,
+    storage="mcap",
+    cmd="Twist",
+    stamped=True,
+    keep=None,
+    wheels=False,
+    odom_type="nav_msgs/msg/Odometry",
+    poses=None,
+    commands=None,
+    cmd_clock=0,
+):
     """The run as a bag: ``/odom`` and ``/cmd_vel`` (a Twist, TwistStamped) or
     ``/joint_states``. ``stamped``: header stamps at the run's times, received a varying
     latency later; else stamps unset (zero), received at the run's times (a Twist, which has
@@ -92,7 +105,8 @@ def write_bag(path, storage="mcap", cmd="Twist", stamped=True, keep=None, wheels
             return T[odom_type](header=head, pose=pose)
         cov = np.zeros(36)
         return T[odom_type](
-            header=head, child_frame_id="base_link",
+            header=head,
+            child_frame_id="base_link",
             pose=T["geometry_msgs/msg/PoseWithCovariance"](pose=pose, covariance=cov),
             twist=T["geometry_msgs/msg/TwistWithCovariance"](twist=twist(0.0, 0.0), covariance=cov),
         )
@@ -101,16 +115,22 @@ def write_bag(path, storage="mcap", cmd="Twist", stamped=True, keep=None, wheels
         if wheels:
             w_right, w_left = NOMINAL.wheel_rates(u[k, 0], u[k, 1])
             return T["sensor_msgs/msg/JointState"](
-                header=header(ns[k] + cmd_clock if stamped else 0), name=["caster", *JOINTS],
-                position=np.zeros(3), velocity=np.array([9.0, w_left, w_right]), effort=np.zeros(0),
+                header=header(ns[k] + cmd_clock if stamped else 0),
+                name=["caster", *JOINTS],
+                position=np.zeros(3),
+                velocity=np.array([9.0, w_left, w_right]),
+                effort=np.zeros(0),
             )
         if cmd == "TwistStamped":
             head = header(ns[k] + cmd_clock if stamped else 0)
             return T["geometry_msgs/msg/TwistStamped"](header=head, twist=twist(*u[k]))
         return twist(*u[k])
 
-    cmd_topic, cmd_type = ("/joint_states", "sensor_msgs/msg/JointState") if wheels else (
-        "/cmd_vel", f"geometry_msgs/msg/{cmd}")
+    cmd_topic, cmd_type = (
+        ("/joint_states", "sensor_msgs/msg/JointState")
+        if wheels
+        else ("/cmd_vel", f"geometry_msgs/msg/{cmd}")
+    )
     late = lambda k, has_header: LATENCY * (1 + k % 3) if stamped and has_header else 0
     n_poses = len(t) if poses is None else poses
     stream = [(ns[k] + late(k, True), "/odom", odom(k)) for k in range(n_poses)]
@@ -192,8 +212,19 @@ def test_a_known_plant_is_recovered_from_a_bag_exactly_as_from_csv(tmp_path, csv
     path = write_bag(tmp_path / "run", "mcap", "TwistStamped")
     out = tmp_path / "fit"
     with contextlib.redirect_stdout(io.StringIO()):
-        code = cli.main(["identify", "--log", str(path), "--free", ",".join(FREE),
-                         "--max-delay", "0", "--out", str(out)])
+        code = cli.main(
+            [
+                "identify",
+                "--log",
+                str(path),
+                "--free",
+                ",".join(FREE),
+                "--max-delay",
+                "0",
+                "--out",
+                str(out),
+            ]
+        )
     assert code == 0
     from_bag = json.loads((out / "model.json").read_text())["params"]
     from_csv = identify.fit([csv_log], free=FREE, max_delay=0)  # the same compiled problem
@@ -256,8 +287,11 @@ def test_identify_fits_every_piece_of_every_log(tmp_path, csv_log):
     csv = write_csv(tmp_path / "run.csv")
     args = _identify_args("--log", str(gap), "--log", str(csv), "--cmd-timeout", "0.4")
     logs = bags.read_logs(args.log, "diff_drive", NOMINAL, args)
-    assert [(log.name, len(log.t)) for log in logs] == [("gap#1", 28), ("gap#2", 28),
-                                                         ("run.csv", 60)]
+    assert [(log.name, len(log.t)) for log in logs] == [
+        ("gap#1", 28),
+        ("gap#2", 28),
+        ("run.csv", 60),
+    ]
     args = _identify_args("--log", str(csv), "--wheels", "/joint_states", "--cmd", "/u")
     with pytest.raises(ValueError, match="^--cmd, --wheels: for ROS bags, and no --log is one"):
         bags.read_logs(args.log, "diff_drive", NOMINAL, args)
@@ -267,10 +301,14 @@ def test_identify_fits_every_piece_of_every_log(tmp_path, csv_log):
 def test_topics_on_two_clocks_are_refused_with_their_time_sources(tmp_path):
     # odometry stamped on the epoch, commands received on a clock that started at 0
     path = write_bag(tmp_path / "clocks", cmd="Twist", cmd_clock=10**9 - BASE)
-    with pytest.raises(ValueError, match=(
-        r"no 5 consecutive poses on /odom \(60 messages, header stamps 1700000000.000000000 to "
-        r"1700000002.950000000 s\) with a known input on /cmd_vel \(60 messages, receive times "
-        r"1.000000000 to 3.950000000 s, each held 0.5 s at most\)")):
+    with pytest.raises(
+        ValueError,
+        match=(
+            r"no 5 consecutive poses on /odom \(60 messages, header stamps 1700000000.000000000 to "
+            r"1700000002.950000000 s\) with a known input on /cmd_vel \(60 messages, receive times "
+            r"1.000000000 to 3.950000000 s, each held 0.5 s at most\)"
+        ),
+    ):
         bags.read_bag(path)
 
 
@@ -278,25 +316,43 @@ def test_topics_on_two_clocks_are_refused_with_their_time_sources(tmp_path):
 @pytest.mark.parametrize(
     "make, kwargs, message",
     [
-        (lambda p: write_bag(p), {"odom": "/pose"},
-         r"b: no topic /pose; the bag has /cmd_vel \(geometry_msgs/msg/Twist\), /odom \(nav_"),
-        (lambda p: write_bag(p, wheels=True), {"cmd": "/joint_states"},
-         r"b: topic /joint_states is sensor_msgs/msg/JointState, not one of geometry_msgs/msg/Tw"),
-        (lambda p: write_bag(p, wheels=True), {"odom": "/joint_states", "wheels": "/odom",
-                                               "joints": JOINTS},
-         r"topic /joint_states is sensor_msgs/msg/JointState, not one of nav_msgs/msg/Odom"),
-        (lambda p: write_bag(p), {"cmd": "/odom", "odom": "/odom"},
-         "--odom and the input topic are both /odom"),
+        (
+            lambda p: write_bag(p),
+            {"odom": "/pose"},
+            r"b: no topic /pose; the bag has /cmd_vel \(geometry_msgs/msg/Twist\), /odom \(nav_",
+        ),
+        (
+            lambda p: write_bag(p, wheels=True),
+            {"cmd": "/joint_states"},
+            r"b: topic /joint_states is sensor_msgs/msg/JointState, not one of "
+            r"geometry_msgs/msg/Tw",
+        ),
+        (
+            lambda p: write_bag(p, wheels=True),
+            {"odom": "/joint_states", "wheels": "/odom", "joints": JOINTS},
+            r"topic /joint_states is sensor_msgs/msg/JointState, not one of nav_msgs/msg/Odom",
+        ),
+        (
+            lambda p: write_bag(p),
+            {"cmd": "/odom", "odom": "/odom"},
+            "--odom and the input topic are both /odom",
+        ),
         (lambda p: write_bag(p, poses=4), {}, "topic /odom has 4 messages; a log needs at least 5"),
         (lambda p: write_bag(p, commands=3), {}, "topic /cmd_vel has 3 messages"),
         (lambda p: write_bag(p, keep=range(0, 60, 20)), {}, "topic /cmd_vel has 3 messages"),
-        (lambda p: write_bag(p, keep=range(0, 60, 12)), {"cmd_timeout": 0.1},
-         r"no 5 consecutive poses on /odom \(60 messages, header stamps 1700000000.0+ to "
-         r"1700000002.950000000 s\) with a known input on /cmd_vel \(5 messages, receive times "
-         r"1700000000.0+ to 1700000002.400000000 s, each held 0.1 s at most\)"),
+        (
+            lambda p: write_bag(p, keep=range(0, 60, 12)),
+            {"cmd_timeout": 0.1},
+            r"no 5 consecutive poses on /odom \(60 messages, header stamps 1700000000.0+ to "
+            r"1700000002.950000000 s\) with a known input on /cmd_vel \(5 messages, receive times "
+            r"1700000000.0+ to 1700000002.400000000 s, each held 0.1 s at most\)",
+        ),
         (lambda p: write_bag(p, poses=0, commands=0), {}, "topic /odom has 0 messages"),
-        (lambda p: write_bag(p.with_suffix(".bag"), "ros1", poses=0, commands=0), {},
-         r"b.bag: topic /odom has 0 messages"),
+        (
+            lambda p: write_bag(p.with_suffix(".bag"), "ros1", poses=0, commands=0),
+            {},
+            r"b.bag: topic /odom has 0 messages",
+        ),
     ],
 )
 def test_malformed_bags_are_refused_by_name(tmp_path, make, kwargs, message):
@@ -339,10 +395,12 @@ def test_mixed_stamps_nan_and_backwards_times_are_refused(tmp_path):
     def odom(sec, x, w):
         msg = T["geometry_msgs/msg/PoseStamped"](
             header=T["std_msgs/msg/Header"](
-                stamp=T["builtin_interfaces/msg/Time"](sec=sec, nanosec=0), frame_id=""),
+                stamp=T["builtin_interfaces/msg/Time"](sec=sec, nanosec=0), frame_id=""
+            ),
             pose=T["geometry_msgs/msg/Pose"](
                 position=T["geometry_msgs/msg/Point"](x=x, y=0.0, z=0.0),
-                orientation=T["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.0, w=w)),
+                orientation=T["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.0, w=w),
+            ),
         )
         return store.serialize_cdr(msg, "geometry_msgs/msg/PoseStamped")
 
@@ -351,8 +409,9 @@ def test_mixed_stamps_nan_and_backwards_times_are_refused(tmp_path):
             c = writer.add_connection("/odom", "geometry_msgs/msg/PoseStamped", typestore=store)
             d = writer.add_connection("/cmd_vel", "geometry_msgs/msg/Twist", typestore=store)
             v3 = T["geometry_msgs/msg/Vector3"](x=0.0, y=0.0, z=0.0)
-            twist = store.serialize_cdr(T["geometry_msgs/msg/Twist"](linear=v3, angular=v3),
-                                        "geometry_msgs/msg/Twist")
+            twist = store.serialize_cdr(
+                T["geometry_msgs/msg/Twist"](linear=v3, angular=v3), "geometry_msgs/msg/Twist"
+            )
             for i, (sec, x, scale) in enumerate(zip(secs, xs, w)):
                 writer.write(c, (i + 1) * 10**9, odom(sec, x, float(scale)))
                 writer.write(d, (i + 1) * 10**9, twist)
@@ -407,8 +466,17 @@ def test_export_writes_gains_that_load_back_as_ros_parameters(tmp_path):
     files.write_json(tmp_path / "result.json", RESULT)
     target = tmp_path / "gains.yaml"
     with contextlib.redirect_stdout(io.StringIO()) as out:
-        code = cli.main(["export", "--gains", str(tmp_path / "result.json"),
-                         "--ros-params", str(target), "--node", "/robot/tracker"])
+        code = cli.main(
+            [
+                "export",
+                "--gains",
+                str(tmp_path / "result.json"),
+                "--ros-params",
+                str(target),
+                "--node",
+                "/robot/tracker",
+            ]
+        )
     assert code == 0 and "wrote 7 parameters of node /robot/tracker" in out.getvalue()
     loaded = yaml.safe_load(target.read_text())  # YAML 1.1, as ROS 2 launch reads it
     params = loaded["/robot/tracker"]["ros__parameters"]
@@ -426,8 +494,10 @@ def test_export_writes_gains_that_load_back_as_ros_parameters(tmp_path):
         assert cli.main(["export", "--gains", str(tmp_path), "--ros-params", str(target)]) == 2
     assert "exists; pass --force" in err.getvalue()
     with contextlib.redirect_stdout(io.StringIO()):
-        assert cli.main(["export", "--gains", str(tmp_path), "--ros-params", str(target),
-                         "--force"]) == 0
+        assert (
+            cli.main(["export", "--gains", str(tmp_path), "--ros-params", str(target), "--force"])
+            == 0
+        )
     assert list(yaml.safe_load(target.read_text())) == ["mpc_tracking"]
 
 
@@ -449,7 +519,13 @@ def test_export_refuses_what_ros_cannot_load(tmp_path, gains, node, message):
 
 def test_floats_are_written_as_yaml_doubles():
     assert [export_cli._scalar(x) for x in (5.0, 1e-05, 1e16, -2.5e-300, 0.1, 3)] == [
-        "5.0", "1.0e-05", "1.0e+16", "-2.5e-300", "0.1", "3"]
+        "5.0",
+        "1.0e-05",
+        "1.0e+16",
+        "-2.5e-300",
+        "0.1",
+        "3",
+    ]
     text = export_cli.ros_params({"y": 1.0, "on": [2.0]}, "/**")
     assert text == '/**:\n  ros__parameters:\n    "y": 1.0\n    "on": [2.0]\n'
     yaml = pytest.importorskip("yaml", reason="PyYAML (the test extra) loads the file")

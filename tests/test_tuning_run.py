@@ -10,7 +10,7 @@ import pytest
 
 from diffwmr import _memo, scenarios
 from tests import tiny_tuning
-from tuning import checkpoint, cli, objectives, run
+from tuning import checkpoint, cli, run
 
 
 def _tune_cli(argv):

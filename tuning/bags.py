@@ -38,8 +38,13 @@ TWISTS = {
     "geometry_msgs/msg/TwistStamped": lambda m: m.twist,
 }
 JOINTS = ("sensor_msgs/msg/JointState",)
-FLAGS = {"odom": "/odom", "cmd": "/cmd_vel", "wheels": None, "joints": None,
-         "cmd_timeout": CMD_TIMEOUT}
+FLAGS = {
+    "odom": "/odom",
+    "cmd": "/cmd_vel",
+    "wheels": None,
+    "joints": None,
+    "cmd_timeout": CMD_TIMEOUT,
+}
 """The bag flags of ``diffwmr identify`` and their defaults."""
 INSTALL = 'reading a ROS bag needs the rosbags package: pip install "diffwmr[ros]"'
 
@@ -169,14 +174,20 @@ def read_logs(paths, model, nominal, args):
         raise ValueError(f"{', '.join(given)}: for ROS bags, and no --log is one")
     joints = None if args.joints is None else [s.strip() for s in args.joints.split(",")]
     topics = dict(
-        odom=args.odom, cmd=args.cmd, wheels=args.wheels, joints=joints,
+        odom=args.odom,
+        cmd=args.cmd,
+        wheels=args.wheels,
+        joints=joints,
         cmd_timeout=args.cmd_timeout,
     )
     return [
         log
         for path in paths
-        for log in (read_bag(path, model, nominal, **topics) if is_bag(path)
-                    else [read_log(path, model, nominal)])
+        for log in (
+            read_bag(path, model, nominal, **topics)
+            if is_bag(path)
+            else [read_log(path, model, nominal)]
+        )
     ]
 
 
@@ -268,9 +279,12 @@ def _joint_rates(path, topic, message, joints):
     if missing or len(message.velocity) != len(names):
         raise ValueError(
             f"{path}: topic {topic}: "
-            + (f"no joint {', '.join(missing)}; its joints are {', '.join(names) or 'none'}"
-               if missing else f"{len(message.velocity)} velocities for {len(names)} joints "
-               "(JointState messages without velocities cannot give the wheel speeds)")
+            + (
+                f"no joint {', '.join(missing)}; its joints are {', '.join(names) or 'none'}"
+                if missing
+                else f"{len(message.velocity)} velocities for {len(names)} joints "
+                "(JointState messages without velocities cannot give the wheel speeds)"
+            )
         )
     return tuple(message.velocity[names.index(j)] for j in joints)
 

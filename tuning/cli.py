@@ -11,7 +11,7 @@ import tempfile
 from pathlib import Path
 
 from diffwmr import _xla, distributed
-from diffwmr.cli import check_out, command, main
+from diffwmr.cli import check_out, command, describe_conditions, main
 from diffwmr.files import lock, read_json
 
 TUNE_FILES = ("result.json", "checkpoint.npz", "config.json")
@@ -118,12 +118,6 @@ def run_tune(args):
 
 
 run_tune.configure = _tune_configure
-
-
-def describe_conditions(conditions):
-    """One line of a ``[scenarios]`` table: the entries that are set."""
-    shown = {k: v for k, v in conditions.items() if v is not None}
-    return ", ".join(f"{k} = {json.dumps(v)}" for k, v in shown.items())
 
 
 def _book_example(controller):

@@ -53,7 +53,15 @@ from . import objectives
 HARD = ("success", "diverged", "late_p95", "saturation_time", "effort")
 SOFT = ("late_p95", "late_cvar", "success", "ise", "effort", "smoothness", "cost")
 PENALTY = 10.0  # μ of the surrogate's exact penalty
-QUANTITIES = ("late_error", "late_heading", "ise", "effort", "smoothness", "saturation_time", "cost")
+QUANTITIES = (
+    "late_error",
+    "late_heading",
+    "ise",
+    "effort",
+    "smoothness",
+    "saturation_time",
+    "cost",
+)
 """Per-scenario values every goal is computed from (columns of :func:`quantities`)."""
 
 
@@ -91,7 +99,9 @@ class Goals(NamedTuple):
 def check(goals, criteria_u_max):
     """Raise ValueError naming the ``goals.*`` key at fault."""
     if isinstance(goals.success, str) and goals.success != "book":
-        raise ValueError(f"goals.success must be 'book', 'none' or in [0, 1], got {goals.success!r}")
+        raise ValueError(
+            f"goals.success must be 'book', 'none' or in [0, 1], got {goals.success!r}"
+        )
     if isinstance(goals.success, float) and not 0.0 <= goals.success <= 1.0:
         raise ValueError(f"goals.success must be in [0, 1], got {goals.success!r}")
     if not goals.soft:
@@ -206,7 +216,9 @@ def raw_values(goals, objective, criteria, q, diverged, temperature=None):
         "effort": mean("effort"),
         "smoothness": mean("smoothness"),
         "saturation_time": mean("saturation_time"),
-        "cost": objectives.aggregate(_col(q, "cost"), objective.aggregate, objective.alpha, regular),
+        "cost": objectives.aggregate(
+            _col(q, "cost"), objective.aggregate, objective.alpha, regular
+        ),
     }
 
 
@@ -239,9 +251,7 @@ def score(hard, soft):
     when a hard goal is violated (beyond :data:`SLACK`), else ``s / (1 + s)``, ``s`` the
     largest soft goal."""
     s = jnp.max(jnp.stack(list(soft.values())))
-    excess = sum(
-        jnp.where(g > 1.0 + SLACK, jnp.minimum(g - 1.0, 1e6), 0.0) for g in hard.values()
-    )
+    excess = sum(jnp.where(g > 1.0 + SLACK, jnp.minimum(g - 1.0, 1e6), 0.0) for g in hard.values())
     excess = jnp.asarray(excess, s.dtype)
     s = jnp.where(jnp.isfinite(s), s, 1e6)
     return jnp.where(excess > 0, 1.0 + excess, s / (1.0 + s))
@@ -253,7 +263,12 @@ def decode(value):
     excess of its hard goals (0 when feasible)."""
     value = float(value)
     if value < 1.0:
-        return {"score": value, "feasible": True, "max_soft": value / (1.0 - value), "violation": 0.0}
+        return {
+            "score": value,
+            "feasible": True,
+            "max_soft": value / (1.0 - value),
+            "violation": 0.0,
+        }
     return {"score": value, "feasible": False, "max_soft": None, "violation": value - 1.0}
 
 

@@ -234,7 +234,10 @@ def demo_logs(out, seed=0):
             cols.update(v=u[:, 0], omega=u[:, 1])
             text = io.StringIO()
             np.savetxt(
-                text, np.stack(list(cols.values()), 1), delimiter=",", header=",".join(cols),
+                text,
+                np.stack(list(cols.values()), 1),
+                delimiter=",",
+                header=",".join(cols),
                 comments="",
             )
             write_atomic(path, text.getvalue())

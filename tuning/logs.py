@@ -112,8 +112,11 @@ def _npz_entries(path):
                 try:
                     with archive.open(info) as entry:
                         version = np.lib.format.read_magic(entry)
-                        read = (np.lib.format.read_array_header_1_0 if version == (1, 0)
-                                else np.lib.format.read_array_header_2_0)
+                        read = (
+                            np.lib.format.read_array_header_1_0
+                            if version == (1, 0)
+                            else np.lib.format.read_array_header_2_0
+                        )
                         shape, _, dtype = read(entry)
                 except Exception as err:  # noqa: BLE001  (whatever a garbled zip or npy raises)
                     raise ValueError(

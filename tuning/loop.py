@@ -143,9 +143,7 @@ def swarm_phase(problem, cfg, key):
         state, best, validation = pending
         best = np.asarray(best).tolist()
         point = np.asarray(state.global_position, float).tolist()
-        return state, [(v, None, None) for v in best[:-1]] + [
-            (best[-1], float(validation), point)
-        ]
+        return state, [(v, None, None) for v in best[:-1]] + [(best[-1], float(validation), point)]
 
     phase = Phase(
         name="pso",

@@ -162,7 +162,9 @@ def build(config, settings=None):
         n = counts[f"n_{name}"]
 
         def score(gains):
-            return goals.score(*goals.normalised(goal_set, raw(gains, batches[name]), book[name], n))
+            return goals.score(
+                *goals.normalised(goal_set, raw(gains, batches[name]), book[name], n)
+            )
 
         score.__name__ = f"{name}_goal_score"  # as the trace log names it
         return score

@@ -121,9 +121,7 @@ def goal_table(config, problem, tuned, comparison):
         for who, gains in (("book", settings.setup.gains), ("tuned", tuned))
     }
     values = {
-        who: goals.raw_values(
-            settings.goals, settings.objective, settings.criteria, q, d
-        )
+        who: goals.raw_values(settings.goals, settings.objective, settings.criteria, q, d)
         for who, (q, d) in per.items()
     }
     rows = goals.table(settings.goals, values["book"], values["tuned"], n)
@@ -297,10 +295,14 @@ def plots(out, problem, tuned, result):
         unmet = [
             r["iteration"]
             for r in history
-            if r["phase"] == phase and r["validation"] is not None and not r["validation"]["feasible"]
+            if r["phase"] == phase
+            and r["validation"] is not None
+            and not r["validation"]["feasible"]
         ]
         if unmet:
-            ax_val.plot(unmet, [1.0] * len(unmet), "x", color=color, label=f"{phase}: hard goal unmet")
+            ax_val.plot(
+                unmet, [1.0] * len(unmet), "x", color=color, label=f"{phase}: hard goal unmet"
+            )
     ax_val.axhline(1.0, color="k", ls="--", lw=1, label="book gains")
     chosen = result.get("selected_iteration")
     if chosen is not None:

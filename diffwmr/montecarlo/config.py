@@ -58,7 +58,8 @@ PRESETS = {
 
 class StudyConfig(NamedTuple):
     """A study as read from a config: the set-up, its controller's registry name, the
-    scenario spec, criteria, ``n``, ``seed`` and ``chunk_size``."""
+    scenario spec, criteria, ``n``, ``seed``, ``chunk_size`` and the resolved
+    ``[scenarios]`` table it was built from (``conditions``: printed and recorded)."""
 
     setup: Any
     controller_name: str
@@ -67,6 +68,7 @@ class StudyConfig(NamedTuple):
     n: int
     seed: int
     chunk_size: int
+    conditions: dict | None = None
 
 
 def resolve(config):
@@ -132,6 +134,7 @@ def study_from_config(config, scenarios=None, model=None, mismatch_from_std=None
         n=study["n_scenarios"],
         seed=study["seed"],
         chunk_size=study["chunk_size"],
+        conditions=config["scenarios"],
     )
 
 
