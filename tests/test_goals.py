@@ -239,3 +239,32 @@ def test_an_objective_settle_time_other_than_the_criterias_is_refused():
 def test_bad_goals_are_refused_naming_the_key(table, message):
     with pytest.raises(ValueError, match=message):
         run.prepare(run.resolve({"goals": table}))
+
+
+def test_an_unmet_hard_goal_or_a_significant_regression_rejects_the_tuned_gains():
+    from diffwmr_tuning.report import rejections
+
+    head = {
+        "success_rate": 0.9,
+        "p95_late_error": 0.02,
+        "p95_late_error_ci": [0.019, 0.021],
+        "n_diverged": 0,
+    }
+    comparison = {
+        "confidence": 0.95,
+        "a": head,
+        "b": dict(head),
+        "success": {"mean": 0.0, "ci": [-0.01, 0.01]},
+    }
+    met = [{"goal": "success", "kind": "hard", "met": True, "tuned": 0.9, "threshold": 0.9}]
+    assert rejections(comparison, met) == []
+    unmet = [dict(met[0], met=False)]
+    assert "hard goal success not met" in rejections(comparison, unmet)[0]
+    worse = dict(
+        comparison,
+        b=dict(head, p95_late_error=0.03, success_rate=0.85),
+        success={"mean": -0.05, "ci": [-0.07, -0.03]},
+    )
+    reasons = rejections(worse, met)
+    assert any("lower success rate" in r for r in reasons)
+    assert any("late error" in r for r in reasons)
