@@ -22,8 +22,9 @@ def _tune_configure(p):
     source.add_argument("--config", help="TOML tuning config (see the README)")
     source.add_argument(
         "--preset",
-        help="built-in config: 'default' (1000 scenarios of the standard conditions, about a "
-        "minute cold on two cores, 35 s warm) or 'quick' (a smoke run, 35 s cold, 12 s warm)",
+        help="built-in config: 'default' (Example 3.9's law, 1000 scenarios of the standard "
+        "conditions) or 'quick' (a laggy robot, delay 6 steps, 200 scenarios: tuning for "
+        "success where the book's gains are off the optimum); `time` a run for its duration",
     )
     p.add_argument(
         "--scenarios",

@@ -13,8 +13,9 @@ Config (every key optional; the defaults are the ``default`` preset)::
     [scenarios]                         # n_train, n_validation and the distribution table
     n_train = 1000                      # that diffwmr montecarlo reads too; each key
     n_validation = 500                  # defaults to the standard conditions
-    [criteria]                          # success of the validation study (as montecarlo's)
-    [objective]                         # tuning.objectives.Objective: weights, aggregate
+    [criteria]                          # success and divergence (as montecarlo's)
+    [goals]                             # tuning.goals.Goals: hard goals, soft = [...]
+    [objective]                         # the "cost" goal's weights and aggregate
     [validation]                        # the paired study after tuning: n_scenarios
     [tuner]
     method = "hybrid"                   # "pso", "gradient" or "hybrid" (swarm, then gradient)
