@@ -153,7 +153,10 @@ def test_a_comparison_whose_interval_spans_zero_says_not_significant():
 
     side = {
         "p95_max_error": 0.1,
+        "p95_late_error": 0.03,
+        "p95_late_error_ci": [0.02, 0.04],
         "n_diverged": 0,
+        "n_reversed": 0,
         "success_rate": 0.5,
         "p95_max_error_ci": [0.09, 0.11],
     }
@@ -395,6 +398,14 @@ def _fake_fit():
         rms_per_log=[(1e-3, 1e-3)],
         sigma=(1e-3, 1e-3),
         delay_cost={0: 1.0},
+        lag="continuous",
+        std_laplace={"L": 1e-3},
+        std_hac={"L": 1e-3},
+        hac_bandwidth=1,
+        tests={},
+        log_noise=(1e-3, 1e-3),
+        warnings=(),
+        failures=(),
     )
 
 

@@ -243,7 +243,7 @@ def test_load_model_refuses_bad_files(tmp_path, noiseless_fit):
         (lambda d: d["params"].update(delay=1.5), "integer"),
         (lambda d: d["params"].update(wheelbase=1.0), "unknown params"),
         (lambda d: d["nominal"].update(r=float("nan")), "finite"),
-        (lambda d: d["nominal"].update(r_left=0.0), "nominal r_left must be a finite number > 0"),
+        (lambda d: d["nominal"].update(r_left=0.0), r"nominal\['r_left'\] must be > 0"),
         (lambda d: d.update(lag="zoh"), "lag must be one of"),
     ]:
         data = json.loads(json.dumps(good))
@@ -374,7 +374,9 @@ def test_model_json_reaches_tune_and_montecarlo_through_the_command(noiseless_fi
     # the standard mismatch perturbs each wheel of an identified plant
     assert set(settings.spec.mismatch) == {"L", "r_right", "r_left"}
     study = mc.study_from_config(mc.PRESETS["quick"], model=plant, mismatch_from_std=3.0)
-    assert study.spec.mismatch == identified.mismatch_from_std(plant, 3.0)
+    # ±3σ of the fit, floored at 0.5 % (the noiseless fit's σ is ~1e-16)
+    assert study.spec.mismatch == identified.conditions(plant, study.setup.dt, 3.0)["mismatch"]
+    assert set(study.spec.mismatch.values()) == {identified.MISMATCH_FLOOR}
     assert study.setup.model == settings.setup.model
     with pytest.raises(ValueError, match="needs --model"):
         mc.study_from_config(mc.PRESETS["quick"], mismatch_from_std=3.0)
@@ -594,7 +596,7 @@ def test_a_non_physical_nominal_is_refused_before_any_work(tmp_path):
     code, _, err = _identify(
         ["--log", str(tmp_path / "absent.csv"), "--nominal", "r_left=-0.03", "--out", str(tmp_path)]
     )
-    assert code == 2 and "nominal r_left must be a finite number > 0 (m), got -0.03" in err
+    assert code == 2 and "nominal['r_left'] must be > 0 and <= 10 (m), got -0.03" in err
     assert len(err.strip().splitlines()) == 1
 
 

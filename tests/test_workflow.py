@@ -12,6 +12,7 @@ from diffwmr import book
 from diffwmr import config as cfg
 from diffwmr import montecarlo as mc
 from diffwmr.files import write_json
+from diffwmr.montecarlo.study import criteria_for
 from tuning import cli
 from tuning import config as tuning_config
 from tuning import problem as tuning_problem
@@ -125,12 +126,14 @@ def test_one_scenarios_file_sets_the_conditions_of_both_commands(tmp_path):
     tune = tuning_config.with_scenarios(tuning_config.load_config(preset="quick"), tables)
     settings = tuning_problem.prepare(tune)
     study = mc.study_from_config(mc.PRESETS["quick"], tables)
-    assert settings.spec == study.spec and settings.criteria == study.criteria
+    # the study adds the actuator's saturation levels to its criteria as it runs, as tune does
+    study_criteria = criteria_for(study.criteria, study.spec, study.setup)
+    assert settings.spec == study.spec and settings.criteria == study_criteria
     assert study.spec.q0_box == (0.5, 0.5, 1.0) and study.spec.delay == (0, 2)
     assert study.spec.actuator.u_max == (0.8, float("inf")) and study.criteria.tolerance == 0.03
     # untouched keys keep the standard conditions, in both
     assert study.spec.measurement_std == tuple(cfg.STANDARD_SCENARIOS["measurement_std"])
-    assert tune["scenarios"]["n_train"] == 64  # the counts stay the config's
+    assert tune["scenarios"]["n_train"] == 200  # the counts stay the config's
     bad = tmp_path / "bad.toml"
     bad.write_text("[study]\nn_scenarios = 3\n")
     with pytest.raises(ValueError, match=r"unknown table \[study\]"):
@@ -140,7 +143,8 @@ def test_one_scenarios_file_sets_the_conditions_of_both_commands(tmp_path):
 def test_the_default_tuning_and_the_default_study_describe_the_same_conditions():
     settings = tuning_problem.prepare(tuning_config.load_config())
     study = mc.study_from_config(mc.PRESETS["default"])
-    assert settings.spec == study.spec and settings.criteria == study.criteria
+    study_criteria = criteria_for(study.criteria, study.spec, study.setup)
+    assert settings.spec == study.spec and settings.criteria == study_criteria
     assert settings.setup.name == study.setup.name
 
 
