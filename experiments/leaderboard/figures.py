@@ -97,7 +97,7 @@ def table(board):
 
 
 def _pct(x):
-    return "–" if x is None else f"{x:+.1%}"
+    return "–" if x is None else f"{x:+.2%}"
 
 
 def robustness(path, rows):
