@@ -99,6 +99,9 @@ def test_quick_preset_prints_the_table_and_writes_the_results(tmp_path):
     config = run.load_config(preset="quick")
     _assert_prints_the_table_and_writes_the_results(config, tmp_path, printed, result)
     _assert_no_worse_on_fresh_scenarios(result, config)
+    # the laggy robot: tuning does something, significantly, on its paired study
+    assert result["selected"] == "tuned"
+    assert result["study"]["success_difference"]["ci"][0] > 0
 
 
 def _assert_prints_the_table_and_writes_the_results(config, out, printed, result):
@@ -115,7 +118,8 @@ def _assert_prints_the_table_and_writes_the_results(config, out, printed, result
     assert [r["iteration"] for r in result["history"]] == list(range(1, len(result["history"]) + 1))
     assert set(result["history"][0]) == {"phase", "iteration", "loss", "validation", "candidate"}
     goals_ = {(r["goal"], r["kind"]) for r in result["goals"]}
-    assert goals_ == {("success", "hard"), ("diverged", "hard"), ("late_p95", "soft")}
+    soft = {(name, "soft") for name in config["goals"]["soft"]}
+    assert goals_ == {("success", "hard"), ("diverged", "hard")} | soft
     if result["selected"] == "tuned":  # never against a hard goal or a significant regression
         assert all(r["met"] for r in result["goals"] if r["kind"] == "hard")
         assert result["selection"] == []

@@ -96,7 +96,12 @@ class Goals(NamedTuple):
         return out
 
 
-def check(goals, criteria_u_max):
+def _other_limits(objective, u_max):
+    """Whether the objective's limit penalty judges other command limits than ``u_max``."""
+    return bool(objective.limit) and tuple(objective.u_max) != tuple(u_max)
+
+
+def check(goals, criteria_u_max, objective):
     """Raise ValueError naming the ``goals.*`` key at fault."""
     if isinstance(goals.success, str) and goals.success != "book":
         raise ValueError(
@@ -111,8 +116,14 @@ def check(goals, criteria_u_max):
             raise ValueError(f"goals.soft must be among {list(SOFT)}, got {name!r}")
     if not 0.0 <= goals.alpha < 1.0:
         raise ValueError(f"goals.alpha must lie in [0, 1), got {goals.alpha}")
-    if "saturation_time" in goals.hard() and criteria_u_max is None:
-        raise ValueError("goals.saturation_time needs a saturation (scenarios.actuator.u_max)")
+    if "saturation_time" in goals.hard():
+        if criteria_u_max is None:
+            raise ValueError("goals.saturation_time needs a saturation (scenarios.actuator.u_max)")
+        if _other_limits(objective, criteria_u_max):
+            raise ValueError(
+                "goals.saturation_time judges the actuator's saturation "
+                f"{tuple(criteria_u_max)}; objective.u_max {tuple(objective.u_max)} differs"
+            )
 
 
 def accumulator(objective, settle_time, u_max):
@@ -120,13 +131,8 @@ def accumulator(objective, settle_time, u_max):
     totals too, for the ``cost`` goal); ``u_max``: the saturation levels, or ``None``."""
     own = ("late_error", "late_heading", "ise_position", "effort", "smoothness")
     fields = set(own) | set(objectives.cost_accumulator(objective).fields)
-    if u_max is not None:
-        fields.add("saturation_time")
-    if objective.limit and u_max is not None and tuple(objective.u_max) != tuple(u_max):
-        raise ValueError(
-            "objective.u_max must equal the actuator's saturation when goals judge the time "
-            f"in saturation: {tuple(objective.u_max)} vs {tuple(u_max)}"
-        )
+    if u_max is not None and not _other_limits(objective, u_max):
+        fields.add("saturation_time")  # (one set of limits: the limit penalty's, if it has any)
     limits = tuple(objective.u_max) if objective.limit else u_max
     return Running(limits, tuple(sorted(fields)), float(settle_time))
 

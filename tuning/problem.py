@@ -92,7 +92,7 @@ def prepare(config):
     objective = objectives.Objective(**_judged_as_criteria(config["objective"], criteria))
     objectives.check_objective(objective)
     goal_set = _goals(config["goals"])
-    goals.check(goal_set, criteria.u_max)
+    goals.check(goal_set, criteria.u_max, objective)
     counts = config["scenarios"]
     particles = (
         config["tuner"]["pso"]["particles"] if config["tuner"]["method"] != "gradient" else 1
