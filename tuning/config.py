@@ -138,7 +138,7 @@ PRESETS = {
         "validation": {"n_scenarios": 1000},
         "tuner": {
             "checkpoint_every": 5,
-            "pso": {"particles": 8, "generations": 6, "chunk": 3},
+            "pso": {"particles": 12, "generations": 8, "chunk": 4},
             "gradient": {"steps": 10, "chunk": 5, "learning_rate": 0.1},
         },
     },

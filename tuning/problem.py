@@ -146,17 +146,19 @@ def build(config, settings=None):
     )
     q = goals.quantities(setup, objective, criteria, criteria.u_max)
     sharding = scenarios.scenario_sharding()
-    batches = {
-        name: scenarios.shard(batch, sharding)
-        for name, batch in (("train", sets.train), ("validation", sets.validation))
-    }
+    batches = {"train": sets.train, "validation": sets.validation}
+
+    def per_scenario(gains, batch):  # each device simulates its share (inside a trace)
+        return q(gains, scenarios.shard(batch, sharding))
 
     def raw(gains, batch, temperature=None):
-        values, diverged = q(gains, batch)
+        values, diverged = per_scenario(gains, batch)
         return goals.raw_values(goal_set, objective, criteria, values, diverged, temperature)
 
     values = jax.jit(raw)
-    book = {name: values(setup.gains, batch) for name, batch in batches.items()}
+    # the book's values are constants of the scores (on the host: across processes the batch
+    # is sharded over devices a process cannot address, and a program cannot close over them)
+    book = {name: _on_host(values(setup.gains, batch)) for name, batch in batches.items()}
 
     def exact(name):
         n = counts[f"n_{name}"]
@@ -172,11 +174,11 @@ def build(config, settings=None):
     steps = max(config["tuner"]["gradient"]["steps"], 1)
     # the book's per-scenario values on the training set: the surrogate's scales are the
     # book's smooth values at the same τ (the book scores 1 there, as in the exact score)
-    book_q = jax.jit(q)(setup.gains, batches["train"])
+    book_q = _on_host(jax.jit(per_scenario)(setup.gains, batches["train"]))
 
     def surrogate(gains, step):
         tau = goals.temperature(criteria.tolerance, step, steps)
-        values, diverged = q(gains, batches["train"])
+        values, diverged = per_scenario(gains, batches["train"])
         smooth = goals.raw_values(goal_set, objective, criteria, values, diverged, tau)
         reference = goals.raw_values(goal_set, objective, criteria, *book_q, tau)
         hard, soft = goals.normalised(goal_set, smooth, reference, counts["n_train"])
@@ -185,6 +187,17 @@ def build(config, settings=None):
     costs = jax.jit(objectives.batch_costs(setup, objective))
     return Problem(
         settings, sets, exact("train"), exact("validation"), costs, surrogate, values, jax.jit(q)
+    )
+
+
+def _on_host(tree):
+    """``tree``'s arrays as NumPy arrays, gathered from every process."""
+    if jax.process_count() == 1:
+        return jax.device_get(tree)
+    from jax.experimental import multihost_utils
+
+    return jax.tree_util.tree_map(
+        lambda x: np.asarray(multihost_utils.process_allgather(x, tiled=True)), tree
     )
 
 
