@@ -273,7 +273,7 @@ def test_tune_on_two_processes_gives_the_tune_of_two_devices_in_one(tmp_path):
     outputs = outputs[1:]  # the two processes' outputs
     a, b = (json.loads((d / "result.json").read_text()) for d in (two, one))
     assert a["gains"] == pytest.approx(b["gains"], rel=1e-12, abs=1e-12)
-    costs = [[r["cost"] for r in x["history"]] for x in (a, b)]
+    costs = [[r["loss"] for r in x["history"]] for x in (a, b)]
     assert len(costs[0]) == 4 and np.allclose(costs[0], costs[1], rtol=1e-12, atol=0)
     assert a["study"]["tuned"] == b["study"]["tuned"] and a["selected"] == b["selected"]
     assert sorted(p.name for p in two.iterdir() if p.suffix == ".json") == [
