@@ -220,8 +220,11 @@ def select(digest, problem, history, best, space):
         if r["validation"] is not None
     ]
     if space is not None:
-        final = to_design[space]
-        candidates.append((float(score(param.gains_of(final(best)))), final, best, None))
+        # on the host, as every candidate: the phase leaves its result on its device mesh,
+        # and the score would compile again for committed gains
+        final, best = to_design[space], np.asarray(jax.device_get(best))
+        design = jax.device_get(final(jnp.asarray(best, jnp.result_type(float))))
+        candidates.append((float(score(param.gains_of(design))), final, best, None))
     book_score = float(score(param.gains_of(param.template)))
     if not candidates:
         return param.template, "book", ["no candidate was validated"], None
