@@ -125,14 +125,51 @@ def test_a_checkpoint_with_nan_values_is_refused(tmp_path):
         {"phase": "bogus"},
         {"result": "elsewhere"},
         {"history": "garbage"},
-        {"history": [{"phase": "pso", "iteration": 7, "cost": 1.0, "diverged": 0}]},
-        {"history": [{"phase": "pso", "iteration": 1, "cost": "x", "diverged": 0}]},
+        {
+            "history": [
+                {"phase": "pso", "iteration": 7, "loss": 1.0, "validation": None, "candidate": None}
+            ]
+        },
+        {
+            "history": [
+                {"phase": "pso", "iteration": 1, "loss": "x", "validation": None, "candidate": None}
+            ]
+        },
+        {
+            "history": [
+                {
+                    "phase": "pso",
+                    "iteration": 1,
+                    "loss": 0.5,
+                    "validation": {"score": 0.5},
+                    "candidate": ["nan"],
+                }
+            ]
+        },
     ],
 )
 def test_crafted_metadata_is_refused_as_corrupt(tmp_path, change):
     path = _saved(tmp_path, {**META, **change})
     with pytest.raises(ValueError, match="is corrupt"):
         checkpoint.load(path, "h")
+
+
+def test_well_formed_history_records_load(tmp_path):
+    record = {
+        "phase": "pso",
+        "iteration": 1,
+        "loss": 0.5,
+        "validation": {"score": 0.5},
+        "candidate": [0.1, 4.4],
+    }
+    path = _saved(
+        tmp_path,
+        {
+            **META,
+            "history": [record, {**record, "iteration": 2, "validation": None, "candidate": None}],
+        },
+    )
+    assert checkpoint.load(path, "h")[0]["history"][0] == record
 
 
 def test_a_garbled_checkpoint_is_reported_as_corrupt_not_foreign(tmp_path):
