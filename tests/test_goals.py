@@ -268,3 +268,17 @@ def test_an_unmet_hard_goal_or_a_significant_regression_rejects_the_tuned_gains(
     reasons = rejections(worse, met)
     assert any("lower success rate" in r for r in reasons)
     assert any("late error" in r for r in reasons)
+
+
+def test_each_law_names_the_book_example_it_runs_in():
+    for law, number in book.LAW_EXAMPLES.items():
+        assert book.example(number).controller.name == law
+
+
+def test_tune_controller_picks_its_book_set_up_or_refuses_in_one_line(capsys):
+    from diffwmr_tuning import cli
+
+    assert cli._book_example("nonlinear_tracking") == "3.10"
+    code = cli.main(["tune", "--controller", "orientation_pi", "--out", "unused"])
+    assert code == 2
+    assert "no book set-up of its own; give --example" in capsys.readouterr().err
