@@ -256,6 +256,12 @@ def format_table(result):
     return text
 
 
+def _soft_or_nan(score):
+    """The largest soft goal of an exact goal score, NaN when a hard goal is unmet."""
+    decoded = goals.decode(score)
+    return decoded["max_soft"] if decoded["feasible"] else float("nan")
+
+
 def _pct(x):
     return "?" if x is None else f"{x:+.2%}"
 
@@ -279,10 +285,12 @@ def plots(out, problem, tuned, result):
     history = result["history"]
     fig, (ax_loss, ax_val) = plt.subplots(1, 2, figsize=(12, 4.2))
     for phase, label, color in (
-        ("pso", "swarm: best's goal score (train)", "C1"),
-        ("gradient", "gradient: surrogate loss (train)", "C0"),
+        ("pso", "swarm: best's largest soft goal (train; NaN: a hard goal unmet)", "C1"),
+        ("gradient", "gradient: surrogate (largest soft goal + penalty, train)", "C0"),
     ):
-        points = [(r["iteration"], r["loss"]) for r in history if r["phase"] == phase]
+        # both on the book = 1 scale: the swarm's exact score decoded, the surrogate as is
+        shown = (lambda r: _soft_or_nan(r["loss"])) if phase == "pso" else (lambda r: r["loss"])
+        points = [(r["iteration"], shown(r)) for r in history if r["phase"] == phase]
         if points:
             ax_loss.plot(*zip(*points), color=color, label=label)
         checks = [
@@ -310,7 +318,11 @@ def plots(out, problem, tuned, result):
         ax_val.plot(
             chosen, record["validation"]["max_soft"], "*", ms=14, color="C3", label="returned"
         )
-    ax_loss.set(xlabel="iteration (generation, then gradient step)", ylabel="training loss")
+    ax_loss.axhline(1.0, color="k", ls="--", lw=1, label="book gains")
+    ax_loss.set(
+        xlabel="iteration (generation, then gradient step)",
+        ylabel="training loss (book = 1)",
+    )
     ax_val.set(
         xlabel="iteration",
         ylabel="largest soft goal on validation (book = 1)",
