@@ -278,7 +278,7 @@ def plots(out, problem, tuned, result):
     """``convergence.png`` (the training loss per iteration; the validated candidates' largest
     soft goal relative to the book's, the returned one starred; linear axes) and
     ``trajectories.png`` (book vs tuned on the book gains' three worst validation
-    scenarios: paths and position error over time)."""
+    scenarios by late error: paths and position error over time)."""
     from diffwmr.plot import _pyplot
 
     plt = _pyplot()
@@ -337,8 +337,9 @@ def plots(out, problem, tuned, result):
     save_figure(fig, out / "convergence.png")
 
     setup, batch = problem.setup, problem.sets.validation
-    costs, diverged = (np.asarray(x) for x in problem.costs(setup.gains, batch))
-    picks = np.argsort(np.where(diverged, np.inf, costs))[-3:][::-1]  # the book gains' worst
+    q, diverged = (np.asarray(x) for x in problem.quantities(setup.gains, batch))
+    late = q[:, goals.QUANTITIES.index("late_error")]  # what success judges
+    picks = np.argsort(np.where(diverged, np.inf, late))[-3:][::-1]  # the book gains' worst
     chosen = jax.tree_util.tree_map(lambda x: x[picks], batch)
     runs = {
         who: scenarios.replay(setup, gains, chosen)
@@ -381,7 +382,8 @@ def plots(out, problem, tuned, result):
     ax_err.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.12), ncol=3)
     tuned_text = ", ".join(f"{k} = {_fmt(v, 4)}" for k, v in result["gains"].items())
     fig.suptitle(
-        f"{result['controller']}, tuned {tuned_text}: the book gains' 3 worst validation scenarios",
+        f"{result['controller']}, tuned {tuned_text}: "
+        "the book gains' 3 worst validation scenarios (by late error)",
         fontsize=10,
     )
     fig.tight_layout()
