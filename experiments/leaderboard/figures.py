@@ -133,9 +133,9 @@ def robustness(path, rows):
     save_figure(fig, path)
 
 
-def paths(path, rows, replays, seed):
+def paths(path, rows, replays, seed, settle_time):
     """One panel per law: the reference and, for each gain set, its worst stress scenario
-    (largest position error) driven by those gains."""
+    (largest position error from ``settle_time`` s on, the late error) driven by those gains."""
     plt = _pyplot()
     n = len(rows)
     cols = min(n, 4)
@@ -150,9 +150,9 @@ def paths(path, rows, replays, seed):
                                                seed)
             for j, i in enumerate(worst[who]):
                 q = np.asarray(rollout.q[j])
-                e = float(np.nanmax(np.asarray(err[j])))
+                e = float(np.nanmax(np.asarray(err[j])[t >= settle_time - 1e-9 * setup.dt]))
                 ax.plot(q[:, 0], q[:, 1], style, color=color, lw=1.2,
-                        label=f"{who}: scenario {i}, max error {_num(e)} m")
+                        label=f"{who}: scenario {i}, late error {_num(e)} m")
                 ax.plot(q[0, 0], q[0, 1], "o", color=color, ms=4)
         ax.set(xlabel="x [m]", ylabel="y [m]", aspect="equal", title=row["law"])
         pad = 0.6
@@ -162,7 +162,7 @@ def paths(path, rows, replays, seed):
         ax.legend(fontsize=7, loc="lower center", framealpha=0.9)
     for ax in list(grid.flat)[n:]:
         ax.axis("off")
-    fig.suptitle("Worst stress scenario of each gain set (largest position error; dots: starts)",
+    fig.suptitle("Worst stress scenario of each gain set (largest late error; dots: starts)",
                  fontsize=11)
     fig.tight_layout()
     save_figure(fig, path)

@@ -229,7 +229,8 @@ def experiment(exp, out, log=print, only=None, partial=False):
     }
     replays = [(*replay_inputs(exp, law, row), row["worst_scenarios"])
                for law, row in zip(laws, rows)]
-    figures.paths(out / "paths.png", rows, replays, exp["stress"]["seed"])
+    settle = board["criteria"]["settle_time"]
+    figures.paths(out / "paths.png", rows, replays, exp["stress"]["seed"], settle)
     figures.robustness(out / "robustness.png", rows)
     board["assembly_wall_time_s"] = time.perf_counter() - tic
     board["wall_time_s"] = sum(r["wall_time_s"] for r in rows) + board["assembly_wall_time_s"]
