@@ -1,6 +1,7 @@
 """Tuning quality against exhaustive search: ``python -m experiments.tuning_regret``.
 
-For each two-gain law (Examples 3.9–3.12: ``zeta``, ``g``) and each condition (the standard
+For each two-parameter law (Examples 3.9–3.12: ``zeta``, ``g``; feedback linearisation, 3.8,
+with both axes on one pole pair: ``wn``, ``zeta``) and each condition (the standard
 conditions, and a laggy robot whose actuator delay is fixed at 6 steps), the success rate
 is measured on a dense log-spaced grid over the tuner's own box (``--grid`` points a side,
 ``--scenarios`` paired scenarios a point, seeds disjoint from the tuner's), and the tuner
@@ -25,11 +26,12 @@ import numpy as np
 
 from diffwmr import _xla
 
-LAWS = {
-    "3.9": "linear_tracking",
-    "3.10": "nonlinear_tracking",
-    "3.11": "periodic_tracking",
-    "3.12": "four_state_tracking",
+LAWS = {  # example → the law and, for 3.8, its two-parameter pole design
+    "3.8": {"controller": "feedback_linearization", "pole_design": "wn_zeta_tied"},
+    "3.9": {"controller": "linear_tracking"},
+    "3.10": {"controller": "nonlinear_tracking"},
+    "3.11": {"controller": "periodic_tracking"},
+    "3.12": {"controller": "four_state_tracking"},
 }
 CONDITIONS = {"standard": {}, "laggy": {"delay": [6, 6]}}
 GRID_SEED, JUDGE_SEED = 101, 202  # the tuner trains on scenarios 2**30 … of seed 0
@@ -38,7 +40,7 @@ GRID_SEED, JUDGE_SEED = 101, 202  # the tuner trains on scenarios 2**30 … of s
 def tuner_config(example, condition, args):
     """The tuning config of a case: the standard budget, goals on success."""
     return {
-        "controller": LAWS[example],
+        **LAWS[example],
         "example": example,
         "scenarios": {
             "n_train": args.n_train,
@@ -63,39 +65,45 @@ def run_case(example, condition, args, out):
     problem = run.cached_problem(config)
     settings, param = problem.settings, problem.param
     lower, upper = (np.asarray(b, float) for b in param.box_bounds)
-    axes = [np.linspace(lo, hi, args.grid) for lo, hi in zip(lower, upper)]
+    axes = [np.linspace(lo, hi, args.grid) for lo, hi in zip(lower, upper)]  # log-spaced
     study = montecarlo.Study(
         settings.setup, settings.spec, args.scenarios, GRID_SEED, settings.criteria, 8192, None
     )
+    design_at = lambda a, b: param.design_from_box(np.asarray([a, b]))
     landscape = np.zeros((args.grid, args.grid))
     start = time.perf_counter()
     for i, a in enumerate(axes[0]):
         for j, b in enumerate(axes[1]):
-            gains = param.gains_from_box(np.asarray([a, b]))
-            landscape[i, j] = float(np.mean(study(gains).success))
+            landscape[i, j] = float(np.mean(study(param.gains_of(design_at(a, b))).success))
     grid_s = time.perf_counter() - start
     i, j = np.unravel_index(np.argmax(landscape), landscape.shape)
-    grid_best = param.gains_from_box(np.asarray([axes[0][i], axes[1][j]]))
+    grid_best = design_at(axes[0][i], axes[1][j])
     start = time.perf_counter()
     result = run.tune(config, out / f"tune_{example}_{condition}", progress=False, figures=False)
     tune_s = time.perf_counter() - start
-    tuned = settings.setup.gains._replace(**result["gains"])
+    tuned = type(settings.setup.gains)(**result["all_gains"])
     judge = montecarlo.Study(
         settings.setup, settings.spec, args.judge, JUDGE_SEED, settings.criteria, 8192, None
     )
     judged = {
         w: judge(g)
-        for w, g in (("book", settings.setup.gains), ("tuned", tuned), ("grid_best", grid_best))
+        for w, g in (
+            ("book", settings.setup.gains),
+            ("tuned", tuned),
+            ("grid_best", param.gains_of(grid_best)),
+        )
     }
     diff = montecarlo.paired_comparison(judged["grid_best"], judged["tuned"])["success"]
     pso, grad = config["tuner"]["pso"], config["tuner"]["gradient"]
     n = config["scenarios"]["n_train"]
+    validated = sum(r["validation"] is not None for r in result["history"])
+    checked = 1 + config["validation"]["candidates"]  # the paired check: book + candidates
     tuner_rollouts = (pso["particles"] * pso["generations"] + grad["steps"]) * n + (
-        sum(r["validation"] is not None for r in result["history"]) + 1
+        validated + 1 + checked
     ) * config["scenarios"]["n_validation"]
     free = param.names
     case = {
-        "law": LAWS[example],
+        "law": LAWS[example]["controller"],
         "example": example,
         "condition": condition,
         "free": list(free),
@@ -109,7 +117,7 @@ def run_case(example, condition, args, out):
         "book_gains": {k: float(v) for k, v in result["book_gains"].items()},
         "tuned_gains": result["gains"],
         "selected": result["selected"],
-        "grid_best_gains": {k: float(np.asarray(getattr(grid_best, k))) for k in free},
+        "grid_best_gains": {k: float(v) for k, v in param.free_values(grid_best).items()},
         "judge_scenarios": args.judge,
         "success": {w: float(np.mean(r.success)) for w, r in judged.items()},
         "tuned_minus_grid_best": {"mean": diff["mean"], "ci": diff["ci"]},
@@ -124,23 +132,10 @@ def _figure(path, axes, landscape, param, case):
 
     plt = _pyplot()
     names = case["free"]
+    free = lambda a, b: param.free_values(param.design_from_box(np.asarray([a, b])))
     values = [
-        np.asarray(
-            [
-                float(
-                    np.asarray(getattr(param.gains_from_box(np.asarray([a, axes[1][0]])), names[0]))
-                )
-                for a in axes[0]
-            ]
-        ),
-        np.asarray(
-            [
-                float(
-                    np.asarray(getattr(param.gains_from_box(np.asarray([axes[0][0], b])), names[1]))
-                )
-                for b in axes[1]
-            ]
-        ),
+        np.asarray([float(free(a, axes[1][0])[names[0]]) for a in axes[0]]),
+        np.asarray([float(free(axes[0][0], b)[names[1]]) for b in axes[1]]),
     ]
     fig, ax = plt.subplots(figsize=(6.4, 5))
     mesh = ax.pcolormesh(values[1], values[0], 100 * landscape, shading="nearest", cmap="viridis")
@@ -178,7 +173,7 @@ def table(cases):
             f"{c['scenarios_per_point']} | {s['book']:.1%} | {s['grid_best']:.1%} | "
             f"{s['tuned']:.1%} | {d['mean']:+.1%} [{lo:+.1%}, {hi:+.1%}] | "
             f"{c['tuner_rollouts']:,} / {c['grid_rollouts']:,} "
-            f"({c['tuner_rollouts'] / c['grid_rollouts']:.2f}) |"
+            f"({c['tuner_rollouts'] / c['grid_rollouts']:.3f}) |"
         )
     return "\n".join(lines)
 
@@ -186,29 +181,31 @@ def table(cases):
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--out", default="experiments/regret_results")
-    p.add_argument("--examples", default="3.9,3.10,3.11,3.12")
+    p.add_argument("--examples", default="3.8,3.9,3.10,3.11,3.12")
     p.add_argument("--conditions", default="standard,laggy")
     p.add_argument("--grid", type=int, default=40)
     p.add_argument("--scenarios", type=int, default=1000)
     p.add_argument("--judge", type=int, default=5000)
     p.add_argument("--n-train", type=int, default=1000)
-    p.add_argument("--particles", type=int, default=24)
-    p.add_argument("--generations", type=int, default=20)
-    p.add_argument("--steps", type=int, default=20)
+    # the leaderboard's budget (diffwmr tune's swarm → gradient), on 1000 training scenarios
+    p.add_argument("--particles", type=int, default=12)
+    p.add_argument("--generations", type=int, default=8)
+    p.add_argument("--steps", type=int, default=10)
     args = p.parse_args(argv)
     _xla.use_every_core()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    from diffwmr.files import write_atomic
+
     cases = []
     for example in args.examples.split(","):
         for condition in args.conditions.split(","):
             case = run_case(example, condition, args, out)
             cases.append(case)
             print(table([case]).splitlines()[-1], flush=True)
-    from diffwmr.files import write_atomic
-
-    write_atomic(out / "regret.json", json.dumps({"args": vars(args), "cases": cases}, indent=1))
-    write_atomic(out / "regret.md", table(cases) + "\n")
+            record = {"args": vars(args), "cases": cases}  # each case kept as it ends
+            write_atomic(out / "regret.json", json.dumps(record, indent=1))
+            write_atomic(out / "regret.md", table(cases) + "\n")
     print(table(cases))
     return 0 if all(math.isfinite(c["success"]["tuned"]) for c in cases) else 1
 

@@ -83,7 +83,8 @@ def test_pole_designs_start_at_the_books_poles(by):
     g = p.gains(p.theta(p.template))
     np.testing.assert_allclose([g.k1, g.k2, g.k3, g.k4], [5.0, 4.0, 5.0, 4.0], rtol=1e-9)
     # any design is a stable double integrator: k1, k2 > 0
-    wild = jax.vmap(p.gains)(3.0 * jax.random.normal(jax.random.key(1), (100, 4)))
+    n_free = len(p.names)
+    wild = jax.vmap(p.gains)(3.0 * jax.random.normal(jax.random.key(1), (100, n_free)))
     assert bool(jnp.all((wild.k1 > 0) & (wild.k2 > 0) & (wild.k3 > 0) & (wild.k4 > 0)))
 
 

@@ -281,7 +281,16 @@ class PolePairDesign(NamedTuple):
     im_y: Any = 1.0
 
 
-POLE_DESIGNS = ("wn_zeta", "locations")
+class TiedPoleDesign(NamedTuple):
+    """Both axes of feedback linearisation on one pole pair: ``ω_x = ω_y = wn`` (rad/s),
+    ``ζ_x = ζ_y = zeta``, so the law has two free parameters (the regret experiment's
+    (ω_n, ζ) grid). The defaults are the book's poles ``−2 ± i``."""
+
+    wn: Any = math.sqrt(5.0)
+    zeta: Any = 2.0 / math.sqrt(5.0)
+
+
+POLE_DESIGNS = ("wn_zeta", "wn_zeta_tied", "locations")
 
 
 def poles(gains_type, by="wn_zeta", bounds=None, design=None):
@@ -289,13 +298,14 @@ def poles(gains_type, by="wn_zeta", bounds=None, design=None):
 
     ``by="wn_zeta"`` (:class:`PoleDesign`): ``k1 = ω_x²``, ``k2 = 2 ζ_x ω_x``, ``k3 = ω_y²``,
     ``k4 = 2 ζ_y ω_y``, ``ω`` and ``ζ`` on log scales (default bounds ``ω ∈ [0.2, 10]`` rad/s,
-    ``ζ ∈ [0.2, 3]``). ``by="locations"`` (:class:`PolePairDesign`): the poles
+    ``ζ ∈ [0.2, 3]``); ``by="wn_zeta_tied"`` (:class:`TiedPoleDesign`): the same with one
+    ``(wn, zeta)`` for both axes. ``by="locations"`` (:class:`PolePairDesign`): the poles
     ``re ± i im`` through :func:`diffwmr.poles.double_integrator_gains` (default bounds
     ``re ∈ [−10, −0.1]``, ``im ∈ [0, 5]``). Every design is stable.
 
     Args:
         gains_type: the law's gains NamedTuple class, with fields ``k1 … k4``.
-        by: ``"wn_zeta"`` or ``"locations"``.
+        by: one of :data:`POLE_DESIGNS`.
         bounds: field → ``(lo, hi)`` overriding the default bounds.
         design: the starting design (default: the book's poles ``−2 ± i``).
     """
@@ -312,6 +322,14 @@ def poles(gains_type, by="wn_zeta", bounds=None, design=None):
             k1, k2 = d.wn_x**2, 2.0 * d.zeta_x * d.wn_x
             k3, k4 = d.wn_y**2, 2.0 * d.zeta_y * d.wn_y
             return gains_type(k1=k1, k2=k2, k3=k3, k4=k4)
+
+    elif by == "wn_zeta_tied":
+        template = TiedPoleDesign() if design is None else design
+        free = {"wn": (0.2, 10.0, "log"), "zeta": (0.2, 3.0, "log")}
+
+        def build(d):
+            k1, k2 = d.wn**2, 2.0 * d.zeta * d.wn
+            return gains_type(k1=k1, k2=k2, k3=k1, k4=k2)
 
     elif by == "locations":
         from diffwmr.poles import conjugate_pair, double_integrator_gains
