@@ -256,10 +256,26 @@ def test_an_unmet_hard_goal_or_a_significant_regression_rejects_the_tuned_gains(
         "b": dict(head),
         "success": {"mean": 0.0, "ci": [-0.01, 0.01]},
     }
-    met = [{"goal": "success", "kind": "hard", "met": True, "tuned": 0.9, "threshold": 0.9}]
+    met = [
+        {
+            "goal": "success",
+            "kind": "hard",
+            "met": True,
+            "tuned": 0.9,
+            "book": 0.9,
+            "threshold": 0.9,
+            "book_normalised": 1.0,
+            "tuned_normalised": 1.0,
+        }
+    ]
     assert rejections(comparison, met) == []
-    unmet = [dict(met[0], met=False)]
+    unmet = [dict(met[0], met=False, tuned=0.89, tuned_normalised=1.1)]
     assert "hard goal success not met" in rejections(comparison, unmet)[0]
+    # a hard goal the book misses too: refused only when the tuned gains miss it by more
+    diverged = dict(met[0], goal="diverged", threshold=0.0, met=False, book_normalised=3.0)
+    assert rejections(comparison, [dict(diverged, tuned_normalised=2.0)]) == []
+    assert rejections(comparison, [dict(diverged, tuned_normalised=3.0)]) == []
+    assert "hard goal diverged" in rejections(comparison, [dict(diverged, tuned_normalised=4.0)])[0]
     worse = dict(
         comparison,
         b=dict(head, p95_late_error=0.03, success_rate=0.85),
@@ -268,6 +284,31 @@ def test_an_unmet_hard_goal_or_a_significant_regression_rejects_the_tuned_gains(
     reasons = rejections(worse, met)
     assert any("lower success rate" in r for r in reasons)
     assert any("late error" in r for r in reasons)
+
+
+def test_the_first_candidate_that_passes_the_paired_check_is_returned():
+    from diffwmr_tuning.run import first_passing
+
+    row = lambda met: {
+        "goal": "diverged",
+        "kind": "hard",
+        "met": met,
+        "tuned": 0.0 if met else 0.01,
+        "book": 0.0,
+        "threshold": 0.0,
+        "book_normalised": 1.0,
+        "tuned_normalised": 1.0 if met else 2.0,
+    }
+    passes = {"a": False, "b": True, "c": True}
+    check = lambda design: (None, [row(passes[design])])
+    reasons = []
+    checked, passed = first_passing([("a", 3), ("b", None), ("c", 7)], check, reasons)
+    assert passed and [c[:2] for c in checked] == [("a", 3), ("b", None)]
+    assert len(reasons) == 1 and reasons[0].startswith("candidate 1 (iteration 3): hard goal")
+    reasons = []
+    checked, passed = first_passing([("a", 3)], check, reasons)
+    assert not passed and len(checked) == 1 and reasons
+    assert first_passing([], check, []) == ([], False)
 
 
 def test_each_law_names_the_book_example_it_runs_in():

@@ -122,7 +122,7 @@ def _assert_prints_the_table_and_writes_the_results(config, out, printed, result
     assert goals_ == {("success", "hard"), ("diverged", "hard")} | soft
     if result["selected"] == "tuned":  # never against a hard goal or a significant regression
         assert all(r["met"] for r in result["goals"] if r["kind"] == "hard")
-        assert result["selection"] == []
+        assert all(why.startswith("candidate ") for why in result["selection"])  # refused first
         if result["selected_iteration"] is not None:  # else the phase's own result
             chosen = result["history"][result["selected_iteration"] - 1]
             assert chosen["validation"]["feasible"]

@@ -6,7 +6,8 @@ Config (every key optional; the defaults are the ``default`` preset)::
     seed = 0                            # scenarios, swarm and split are fixed by it
     controller = "linear_tracking"      # a name in diffwmr.controllers.REGISTRY
     example = "3.9"                     # the book's set-up: the nominal scenario, book gains
-    pole_design = "none"                # feedback_linearization: "wn_zeta" or "locations"
+    pole_design = "none"                # feedback_linearization: "wn_zeta", "wn_zeta_tied",
+                                        # or "locations"
     [controller_options]                # keyword arguments of the controller's factory
     [gains]                             # the free gains (or pole-design fields) and bounds;
     zeta = { lo = 0.1, hi = 10.0, scale = "log" }   # default: the law's tunable gains
@@ -16,7 +17,8 @@ Config (every key optional; the defaults are the ``default`` preset)::
     [criteria]                          # success and divergence (as montecarlo's)
     [goals]                             # tuning.goals.Goals: hard goals, soft = [...]
     [objective]                         # the "cost" goal's weights and aggregate
-    [validation]                        # the paired study after tuning: n_scenarios
+    [validation]                        # the paired study after tuning: n_scenarios, and
+    candidates = 3                      # how many of the best candidates it may check
     [tuner]
     method = "hybrid"                   # "pso", "gradient" or "hybrid" (swarm, then gradient)
     checkpoint_every = 10               # iterations (generations or steps); 0: phase ends only
@@ -103,7 +105,12 @@ SCHEMA = {
     "criteria": cfg.CRITERIA,
     "goals": _goals_schema(),
     "objective": _objective_schema(),
-    "validation": {"n_scenarios": _count(1000, LIMITS["scenarios"], low=0)},
+    "validation": {
+        "n_scenarios": _count(1000, LIMITS["scenarios"], low=0),
+        # the validation's best candidates, best first, checked on the paired study until
+        # one passes (tuning.report.rejections); none passes: the book's gains
+        "candidates": _count(3, LIMITS["iterations"]),
+    },
     "tuner": {
         "method": cfg.text("hybrid", METHODS),
         "checkpoint_every": _count(10, LIMITS["iterations"], low=0),

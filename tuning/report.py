@@ -4,7 +4,8 @@ of book vs tuned gains, and the figures ``convergence.png`` and ``trajectories.p
 ``result.json``::
 
     controller, example, method, free      the law, its set-up, the tuner, the free gains
-    selected, selection                    "tuned", or "book" (and why: no candidate met the
+    selected, selection                    "tuned", or "book"; why each candidate checked was
+                                            refused (no candidate met the
                                             goals better on validation, a hard goal unmet on
                                             the paired study, or a significant regression)
     goals                                  per goal: {goal, kind, threshold, book, tuned,
@@ -39,27 +40,50 @@ from . import goals, objectives
 from .config import conditions
 
 
-def validation_study(config, problem, tuned, progress=False):
-    """Book vs tuned gains on ``config["validation"]["n_scenarios"]`` held-out scenarios of
-    the tuning distribution (scenarios ``0 …`` of the run's seed, which the tuner never saw),
-    judged by the config's criteria; the :func:`diffwmr.montecarlo.paired_comparison` dict,
-    or ``None`` for ``n_scenarios = 0``."""
-    n = config["validation"]["n_scenarios"]
-    if n == 0:
-        return None
-    settings = problem.settings
-    book, tuned_result, comparison = montecarlo.compare(
-        settings.setup,
-        settings.spec,
-        settings.setup.gains,
-        tuned,
-        n=n,
-        seed=config["seed"],
-        criteria=settings.criteria,
-        progress=progress,
-    )
-    del book, tuned_result
-    return comparison
+class PairedCheck:
+    """Candidates against the book's gains on ``config["validation"]["n_scenarios"]``
+    held-out scenarios of the tuning distribution (scenarios ``0 …`` of the run's seed, which
+    the tuner never saw; the validation set when ``n_scenarios = 0``), judged by the config's
+    criteria. The book's run is made once; ``check(tuned)`` returns ``(comparison, rows)``:
+    the :func:`diffwmr.montecarlo.paired_comparison` dict (``None`` without a study) and the
+    goals' rows (:func:`tuning.goals.table`) with each value's 95 % interval (Wilson for
+    rates, order statistics for the percentile, normal for means)."""
+
+    def __init__(self, config, problem, progress=False):
+        settings = problem.settings
+        self.problem, self.progress = problem, progress
+        self.n = config["validation"]["n_scenarios"]
+        self.study = None
+        if self.n == 0:
+            batch, self.n_rows = problem.sets.validation, config["scenarios"]["n_validation"]
+        else:
+            self.study = montecarlo.Study(
+                settings.setup, settings.spec, self.n, config["seed"], settings.criteria, 8192, None
+            )
+            self.book = self.study(settings.setup.gains, progress)
+            batch = scenarios.sample(settings.spec, settings.setup, config["seed"], self.n)
+            self.n_rows = self.n
+        self.batch = batch
+        self.book_quantities = self._quantities(settings.setup.gains)
+
+    def _quantities(self, gains):
+        return [np.asarray(x) for x in self.problem.quantities(gains, self.batch)]
+
+    def __call__(self, tuned):
+        settings = self.problem.settings
+        comparison = None
+        if self.study is not None:
+            comparison = montecarlo.paired_comparison(self.book, self.study(tuned, self.progress))
+        per = {"book": self.book_quantities, "tuned": self._quantities(tuned)}
+        values = {
+            who: goals.raw_values(settings.goals, settings.objective, settings.criteria, q, d)
+            for who, (q, d) in per.items()
+        }
+        rows = goals.table(settings.goals, values["book"], values["tuned"], self.n_rows)
+        for row in rows:
+            for who, (q, d) in per.items():
+                row[f"{who}_ci"] = _interval(row["goal"], q, d, settings.criteria, self.n_rows)
+        return comparison, rows
 
 
 def report(config, problem, design, history, wall, comparison):
@@ -104,37 +128,6 @@ def report(config, problem, design, history, wall, comparison):
     return result
 
 
-def goal_table(config, problem, tuned, comparison):
-    """The goals of the run judged on the paired study's scenarios (the validation set when
-    there is no study): :func:`tuning.goals.table` rows with each value's 95 % interval
-    (Wilson for rates, order statistics for the percentile, normal for means). A
-    book-relative success goal is unmet only when the paired difference is significantly
-    below 0."""
-    settings = problem.settings
-    n = config["validation"]["n_scenarios"]
-    if comparison is None:
-        batch, n = problem.sets.validation, config["scenarios"]["n_validation"]
-    else:
-        batch = scenarios.sample(settings.spec, settings.setup, config["seed"], n)
-    per = {
-        who: [np.asarray(x) for x in problem.quantities(gains, batch)]
-        for who, gains in (("book", settings.setup.gains), ("tuned", tuned))
-    }
-    values = {
-        who: goals.raw_values(settings.goals, settings.objective, settings.criteria, q, d)
-        for who, (q, d) in per.items()
-    }
-    rows = goals.table(settings.goals, values["book"], values["tuned"], n)
-    for row in rows:
-        for who, (q, d) in per.items():
-            row[f"{who}_ci"] = _interval(row["goal"], q, d, settings.criteria, n)
-        relative = row["goal"] == "success" and settings.goals.success == "book"
-        if relative and row["kind"] == "hard" and comparison is not None:
-            lower = comparison["success"]["ci"][1]
-            row["met"] = not (lower is not None and lower < 0)  # not significantly lower
-    return rows
-
-
 def _interval(goal, q, diverged, criteria, n):
     """A goal value's 95 % interval over ``n`` scenarios (``None`` where it has none)."""
     column = lambda name: q[:, goals.QUANTITIES.index(name)]
@@ -157,12 +150,19 @@ def _interval(goal, q, diverged, criteria, n):
 
 def rejections(comparison, rows):
     """Why tuned gains must not be returned (empty: they may): a hard goal unmet on the
-    paired study, or a significant regression in success, late error or divergence."""
+    paired study (success no lower than the book's means its point estimate; a hard goal the
+    book's gains miss as well rejects only tuned gains that miss it by more), or a
+    significant regression in success, late error or divergence."""
+    def refused(row):
+        book_misses = row["book_normalised"] > 1.0 + goals.SLACK
+        no_worse = row["tuned_normalised"] <= row["book_normalised"] + goals.SLACK
+        return row["kind"] == "hard" and not row["met"] and not (book_misses and no_worse)
+
     out = [
         f"hard goal {r['goal']} not met on the paired study: tuned {_fmt(r['tuned'], 4)} "
-        f"against the threshold {_fmt(r['threshold'], 4)}"
+        f"against the threshold {_fmt(r['threshold'], 4)} (book {_fmt(r['book'], 4)})"
         for r in rows
-        if r["kind"] == "hard" and not r["met"]
+        if refused(r)
     ]
     if comparison is not None and montecarlo.significant_regression(comparison):
         out += montecarlo.regressions(comparison, "the book gains", "the tuned gains")

@@ -4,8 +4,10 @@ checkpoints, exact resume, progress, and a paired validation study of the result
 The results directory receives ``config.json`` (the resolved config), ``checkpoint.npz``
 (from iteration 0 on), ``result.json`` (:mod:`tuning.report`), ``convergence.png`` and
 ``trajectories.png``, each written atomically. The result is never worse than the book's
-gains on the validation scenarios: when the tuned gains score no better there, the book's are
-returned (``result["selected"] = "book"``). A run resumed from its checkpoint ends bit for
+gains: the candidates that meet the goals better than the book's on the validation scenarios
+are checked, best first, on a paired study of held-out scenarios (``[validation]``), and the
+first with every hard goal met and no significant regression is returned; when none passes,
+the book's gains are (``result["selected"] = "book"``). A run resumed from its checkpoint ends bit for
 bit where the uninterrupted run ends, even after a SIGKILL (:mod:`tuning.loop`). A checkpoint
 that cannot be read, or one of another config or precision, is refused (ValueError), never
 silently restarted.
@@ -25,7 +27,7 @@ from diffwmr.files import dumps, write_atomic, write_json
 from . import checkpoint, loop
 from .config import PRESETS, SCHEMA, config_hash, load_config, resolve
 from .problem import Problem, build, cached, cached_problem, prepare
-from .report import format_table, goal_table, plots, rejections, report, validation_study
+from .report import PairedCheck, format_table, plots, rejections, report
 
 PHASES = {"pso": ["pso"], "gradient": ["gradient"], "hybrid": ["pso", "gradient"]}
 
@@ -169,26 +171,28 @@ def tune(config, out, resume=False, progress=True, callback=None, figures=True, 
     finally:
         bar.close()
     param = problem.param
-    design, selected, reasons, chosen = select(
-        digest, problem, meta["history"], best, meta["result"]
+    book_gains = param.gains_of(param.template)
+    ranked, reasons = candidates(digest, problem, meta["history"], best, meta["result"])
+    check = PairedCheck(config, problem, progress)
+    checked, passed = first_passing(
+        ranked[: config["validation"]["candidates"]], lambda c: check(param.gains_of(c)), reasons
     )
-    tuned = param.gains_of(design)
-    comparison = validation_study(config, problem, tuned, progress)
-    goal_rows = goal_table(config, problem, tuned, comparison)
+    # the report shows the candidate returned, else the best one refused (or the book's)
+    shown, iteration, comparison, goal_rows = (
+        checked[-1 if passed else 0] if checked else (param.template, None, *check(book_gains))
+    )
     result = report(
-        config, problem, design, meta["history"], time.perf_counter() - start, comparison
+        config, problem, shown, meta["history"], time.perf_counter() - start, comparison
     )
-    if selected == "tuned":
-        reasons = rejections(comparison, goal_rows)
-        if reasons:  # never "tuned" against a violated hard goal or a significant regression
-            selected, tuned = "book", param.gains_of(param.template)
-            result["candidate_gains"] = result["gains"]
-            result["gains"] = dict(result["book_gains"])
-            result["all_gains"] = {k: np.asarray(v) for k, v in tuned._asdict().items()}
+    tuned = param.gains_of(shown if passed else param.template)
+    if checked and not passed:
+        result["candidate_gains"] = result["gains"]
+        result["gains"] = dict(result["book_gains"])
+        result["all_gains"] = {k: np.asarray(v) for k, v in tuned._asdict().items()}
     result |= {
-        "selected": selected,
+        "selected": "tuned" if passed else "book",
         "selection": reasons,
-        "selected_iteration": chosen if selected == "tuned" else None,
+        "selected_iteration": iteration if passed else None,
         "goals": goal_rows,
     }
     write_json(out / "result.json", result)
@@ -197,11 +201,28 @@ def tune(config, out, resume=False, progress=True, callback=None, figures=True, 
     return result
 
 
-def select(digest, problem, history, best, space):
-    """The candidate that best meets the goals on the validation scenarios: every validated
-    iterate (the swarm's bests, the gradient's iterates) and the phase's result, against the
-    book's gains; ``(design, "tuned" | "book", reasons, iteration)``, the iteration of the
-    history record chosen (``None`` for the phase's result or the book)."""
+def first_passing(ranked, check, reasons):
+    """Check ``ranked`` candidates ``[(design, iteration)]`` in order with ``check(design)``
+    → ``(comparison, goal_rows)`` until one has no :func:`~tuning.report.rejections`;
+    ``(checked, passed)``: ``[(design, iteration, comparison, goal_rows)]`` up to that one,
+    whether the last passed. Each refusal is appended to ``reasons``."""
+    checked = []
+    for rank, (candidate, iteration) in enumerate(ranked):
+        comparison, goal_rows = check(candidate)
+        checked.append((candidate, iteration, comparison, goal_rows))
+        refused = rejections(comparison, goal_rows)
+        if not refused:  # never "tuned" against a violated hard goal or a regression
+            return checked, True
+        where = "the phase's result" if iteration is None else f"iteration {iteration}"
+        reasons += [f"candidate {rank + 1} ({where}): {why}" for why in refused]
+    return checked, False
+
+
+def candidates(digest, problem, history, best, space):
+    """The candidates that meet the goals better than the book's gains on the validation
+    scenarios, best first: every validated iterate (the swarm's bests, the gradient's
+    iterates) and the phase's result; ``([(design, iteration)], reasons)``, the iteration of
+    the history record (``None`` for the phase's result), and why there is none."""
     param = problem.param
     to_design = {
         "box": cached(digest, "design_box", lambda: jax.jit(param.design_from_box)),
@@ -209,7 +230,7 @@ def select(digest, problem, history, best, space):
     }
     score = cached(digest, "validation_score", lambda: jax.jit(problem.validation))
     spaces = {"pso": "box", "gradient": "theta"}
-    candidates = [
+    found = [
         (
             r["validation"]["score"],
             to_design[spaces[r["phase"]]],
@@ -224,18 +245,24 @@ def select(digest, problem, history, best, space):
         # and the score would compile again for committed gains
         final, best = to_design[space], np.asarray(jax.device_get(best))
         design = jax.device_get(final(jnp.asarray(best, jnp.result_type(float))))
-        candidates.append((float(score(param.gains_of(design))), final, best, None))
+        found.append((float(score(param.gains_of(design))), final, best, None))
+    if not found:
+        return [], ["no candidate was validated"]
     book_score = float(score(param.gains_of(param.template)))
-    if not candidates:
-        return param.template, "book", ["no candidate was validated"], None
-    value, convert, point, iteration = min(candidates, key=lambda c: c[0])
-    # on the host, as the book's gains are: the tuners leave it committed to their device
-    # mesh, and every program below would compile again for the committed gains
-    design = jax.device_get(convert(jnp.asarray(point, jnp.result_type(float))))
-    if not value < book_score:
-        why = (
+    better, seen = [], set()
+    for c in sorted(found, key=lambda c: c[0]):  # a swarm's best stays best for generations
+        if c[0] < book_score and (c[1], c[2].tobytes()) not in seen:
+            seen.add((c[1], c[2].tobytes()))
+            better.append(c)
+    if not better:
+        value = min(c[0] for c in found)
+        return [], [
             "no candidate met the goals better than the book gains on validation (score "
             f"{value:.6g} vs {book_score:.6g})"
-        )
-        return param.template, "book", [why], None
-    return design, "tuned", [], iteration
+        ]
+    # on the host, as the book's gains are: the tuners leave them committed to their device
+    # mesh, and every program below would compile again for the committed gains
+    to_host = lambda convert, point: jax.device_get(
+        convert(jnp.asarray(point, jnp.result_type(float)))
+    )
+    return [(to_host(convert, point), iteration) for _, convert, point, iteration in better], []
