@@ -1,6 +1,7 @@
 """Tuning runs: configs, results directory, checkpoints, bit-exact resume, the CLI."""
 
 import contextlib
+import copy
 import json
 import logging
 
@@ -39,8 +40,10 @@ def tiny(tmp_path_factory):
     original = problem.prepare
 
     def counted(config):
-        PREPARED.append(config)
-        return original(config)
+        PREPARED.append(copy.deepcopy(config))
+        settings = original(config)
+        config.clear()  # unreadable from here on: the run must read only the settings
+        return settings
 
     with pytest.MonkeyPatch.context() as patch:
         for module in (problem, run):
@@ -54,8 +57,10 @@ def tiny(tmp_path_factory):
 
 
 def test_a_run_prepares_its_config_once(tiny):
-    """The config passes one gate (tuning.problem.prepare) and its settings serve the run."""
+    """The config passes one gate (tuning.problem.prepare) and its settings serve the run:
+    the fixture's run succeeded with the dict emptied once prepared."""
     assert len(PREPARED) == 1 and PREPARED[0] == tiny[0]
+    assert tiny[3]["config"] == tiny[0]  # the record is the settings' copy
 
 
 @contextlib.contextmanager

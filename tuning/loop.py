@@ -118,12 +118,13 @@ def run_phase(phase, progress, save, every, bar=None, callback=None):
 
 
 def swarm_phase(problem, cfg, key):
-    """The swarm :class:`Phase` of a problem, and its ``init() -> PSOState`` (the book's
+    """The swarm :class:`Phase` of a problem (``cfg``: its
+    :class:`~tuning.problem.SwarmSettings`), and its ``init() -> PSOState`` (the book's
     gains are particle 0: the swarm never ends worse than them)."""
     param = problem.param
     lower, upper = param.box_bounds
-    swarm = pso.pso(cfg["particles"], lower, upper, cfg["boundary"])
-    params = pso.PSOParams(cfg["inertia"], cfg["cognitive"], cfg["social"], cfg["max_speed"])
+    swarm = pso.pso(cfg.particles, lower, upper, cfg.boundary)
+    params = pso.PSOParams(cfg.inertia, cfg.cognitive, cfg.social, cfg.max_speed)
     k_init, k_run = jax.random.split(key)
 
     @jax.jit
@@ -147,10 +148,10 @@ def swarm_phase(problem, cfg, key):
 
     phase = Phase(
         name="pso",
-        total=cfg["generations"],
-        chunk=cfg["chunk"],
+        total=cfg.generations,
+        chunk=cfg.chunk,
         done=lambda s: int(s.generation),
-        finished=lambda s: int(s.generation) >= cfg["generations"],
+        finished=lambda s: int(s.generation) >= cfg.generations,
         launch=launch,
         collect=collect,
         trees=lambda s: {"pso": s},
@@ -158,11 +159,11 @@ def swarm_phase(problem, cfg, key):
     return phase, init
 
 
-def gradient_phase(problem, cfg):
-    """The gradient :class:`Phase` of a problem and its tuner (its checkpoints save the
+def gradient_phase(problem, settings):
+    """The gradient :class:`Phase` of a problem (``settings``: its
+    :class:`~tuning.gradient.GradientSettings`) and its tuner (its checkpoints save the
     state as ``"gradient"``; a run adds the previous phase's result)."""
     param = problem.param
-    settings = gradient.GradientSettings(**cfg)
     tuner = gradient.gradient_tuner(
         lambda th, step: problem.surrogate(param.gains(th), step),
         settings,

@@ -4,6 +4,7 @@ built with its compiled pieces (:func:`build`, memoised by :func:`cached_problem
 
 from __future__ import annotations
 
+import json
 from typing import Any, NamedTuple
 
 import jax
@@ -16,19 +17,62 @@ from diffwmr._memo import memoised
 from diffwmr.montecarlo.study import criteria_for
 from diffwmr.validation import check_memory
 
-from . import goals, objectives, parametrize
-from .config import config_hash
+from . import goals, gradient, objectives, parametrize
+from .config import conditions, config_hash
 
 # Rough bytes per scenario of a batched rollout's working set (carry, noise keys, totals),
 # for the memory estimate of the swarm's evaluation of every particle at once.
 BYTES_PER_ROLLOUT = 2048
 
 
+class SwarmSettings(NamedTuple):
+    """``[tuner.pso]``: the swarm's size, length, chunking, coefficients and boundary rule
+    (:mod:`tuning.pso`)."""
+
+    particles: int
+    generations: int
+    chunk: int
+    inertia: float
+    cognitive: float
+    social: float
+    max_speed: float
+    boundary: str
+
+
+class RunSettings(NamedTuple):
+    """What a run needs besides the problem: the ``seed``, the scenario counts, the paired
+    check (``[validation]``: ``n_scenarios``, ``candidates``), the tuner (``method``, its
+    ``phases`` in order, ``checkpoint_every``, the ``swarm`` and ``gradient`` settings), the
+    law's ``controller`` and ``example`` names, the scenario ``conditions``, and, for the
+    record only (``config.json``, ``result["config"]``), the resolved ``config`` (a copy)
+    and its ``digest``."""
+
+    seed: int
+    n_train: int
+    n_validation: int
+    n_check: int
+    candidates: int
+    method: str
+    phases: tuple
+    checkpoint_every: int
+    swarm: SwarmSettings
+    gradient: Any
+    controller: str
+    example: str
+    conditions: dict
+    config: dict
+    digest: str
+
+
+PHASES = {"pso": ("pso",), "gradient": ("gradient",), "hybrid": ("pso", "gradient")}
+
+
 class Settings(NamedTuple):
-    """A config turned into typed settings: the nominal ``setup`` (with the law's book gains
-    in one float dtype), the free-gain ``param``, the ``objective`` (its settle time and
-    bound the criteria's), the scenario ``spec``, the ``criteria`` (with the actuator's
-    saturation levels) and the ``goals``."""
+    """A config turned into typed settings, the one thing a run reads after
+    :func:`prepare`: the nominal ``setup`` (with the law's book gains in one float dtype),
+    the free-gain ``param``, the ``objective`` (its settle time and bound the criteria's),
+    the scenario ``spec``, the ``criteria`` (with the actuator's saturation levels), the
+    ``goals`` and the :class:`RunSettings` ``run``."""
 
     setup: Any
     param: Any
@@ -36,6 +80,7 @@ class Settings(NamedTuple):
     spec: Any
     criteria: Any
     goals: Any
+    run: RunSettings
 
 
 class Problem(NamedTuple):
@@ -101,7 +146,28 @@ def prepare(config):
         f"tuning over {counts['n_train']} scenarios with {particles} particles at once",
         BYTES_PER_ROLLOUT * (particles * counts["n_train"] + counts["n_validation"]),
     )
-    return Settings(setup, param, objective, spec, criteria, goal_set)
+    return Settings(setup, param, objective, spec, criteria, goal_set, _run_settings(config))
+
+
+def _run_settings(config):
+    tuner, validation = config["tuner"], config["validation"]
+    return RunSettings(
+        seed=config["seed"],
+        n_train=config["scenarios"]["n_train"],
+        n_validation=config["scenarios"]["n_validation"],
+        n_check=validation["n_scenarios"],
+        candidates=validation["candidates"],
+        method=tuner["method"],
+        phases=PHASES[tuner["method"]],
+        checkpoint_every=tuner["checkpoint_every"],
+        swarm=SwarmSettings(**tuner["pso"]),
+        gradient=gradient.GradientSettings(**tuner["gradient"]),
+        controller=config["controller"],
+        example=config["example"],
+        conditions=conditions(config),
+        config=json.loads(json.dumps(config)),
+        digest=config_hash(config),
+    )
 
 
 def _judged_as_criteria(table, criteria):
@@ -130,20 +196,19 @@ def _goals(table):
     return goals.Goals(**given)
 
 
-def build(config, settings=None):
-    """The :class:`Problem` of a resolved config (its :func:`prepare` d ``settings``, or
-    checked by :func:`prepare` here)."""
-    settings = prepare(config) if settings is None else settings
+def build(settings):
+    """The :class:`Problem` of :func:`prepare` d ``settings`` (a resolved config is prepared
+    here first)."""
+    settings = _settings(settings)
     setup, objective, criteria, goal_set = (
         settings.setup,
         settings.objective,
         settings.criteria,
         settings.goals,
     )
-    counts = config["scenarios"]
-    sets = objectives.split(
-        settings.spec, setup, config["seed"], counts["n_train"], counts["n_validation"]
-    )
+    run = settings.run
+    counts = {"n_train": run.n_train, "n_validation": run.n_validation}
+    sets = objectives.split(settings.spec, setup, run.seed, run.n_train, run.n_validation)
     q = goals.quantities(setup, objective, criteria, criteria.u_max)
     sharding = scenarios.scenario_sharding()
     batches = {"train": sets.train, "validation": sets.validation}
@@ -171,7 +236,7 @@ def build(config, settings=None):
         score.__name__ = f"{name}_goal_score"  # as the trace log names it
         return score
 
-    steps = max(config["tuner"]["gradient"]["steps"], 1)
+    steps = max(run.gradient.steps, 1)
     # the book's per-scenario values on the training set: the surrogate's scales are the
     # book's smooth values at the same τ (the book scores 1 there, as in the exact score)
     book_q = _on_host(jax.jit(per_scenario)(setup.gains, batches["train"]))
@@ -201,10 +266,15 @@ def _on_host(tree):
     )
 
 
-def cached_problem(config, settings=None):
+def cached_problem(settings):
     """:func:`build`, memoised for the few most recent configs (with their compiled pieces);
-    ``settings``: the config's, if :func:`prepare` d already."""
-    return cached(config_hash(config), "problem", lambda: build(config, settings))
+    ``settings``: :func:`prepare` d, or a resolved config."""
+    settings = _settings(settings)
+    return cached(settings.run.digest, "problem", lambda: build(settings))
+
+
+def _settings(settings):
+    return settings if isinstance(settings, Settings) else prepare(settings)
 
 
 def _free_gains(free, controller, gains):

@@ -37,11 +37,10 @@ from diffwmr.files import save_figure
 from diffwmr.montecarlo.stats import quantile_ci, wilson
 
 from . import goals, objectives
-from .config import conditions
 
 
 class PairedCheck:
-    """Candidates against the book's gains on ``config["validation"]["n_scenarios"]``
+    """Candidates against the book's gains on ``[validation] n_scenarios``
     held-out scenarios of the tuning distribution (scenarios ``0 …`` of the run's seed, which
     the tuner never saw; the validation set when ``n_scenarios = 0``), judged by the config's
     criteria. The book's run is made once; ``check(tuned)`` returns ``(comparison, rows)``:
@@ -49,19 +48,19 @@ class PairedCheck:
     goals' rows (:func:`tuning.goals.table`) with each value's 95 % interval (Wilson for
     rates, order statistics for the percentile, normal for means)."""
 
-    def __init__(self, config, problem, progress=False):
-        settings = problem.settings
+    def __init__(self, settings, problem, progress=False):
+        run = settings.run
         self.problem, self.progress = problem, progress
-        self.n = config["validation"]["n_scenarios"]
+        self.n = run.n_check
         self.study = None
         if self.n == 0:
-            batch, self.n_rows = problem.sets.validation, config["scenarios"]["n_validation"]
+            batch, self.n_rows = problem.sets.validation, run.n_validation
         else:
             self.study = montecarlo.Study(
-                settings.setup, settings.spec, self.n, config["seed"], settings.criteria, 8192, None
+                settings.setup, settings.spec, self.n, run.seed, settings.criteria, 8192, None
             )
             self.book = self.study(settings.setup.gains, progress)
-            batch = scenarios.sample(settings.spec, settings.setup, config["seed"], self.n)
+            batch = scenarios.sample(settings.spec, settings.setup, run.seed, self.n)
             self.n_rows = self.n
         self.batch = batch
         self.book_quantities = self._quantities(settings.setup.gains)
@@ -86,7 +85,7 @@ class PairedCheck:
         return comparison, rows
 
 
-def report(config, problem, design, history, wall, comparison):
+def report(settings, problem, design, history, wall, comparison):
     """The ``result.json`` dict (see the module docstring)."""
     param, setup, objective, sets = problem.param, problem.setup, problem.objective, problem.sets
     tuned = param.gains_of(design)
@@ -96,25 +95,26 @@ def report(config, problem, design, history, wall, comparison):
             who: objectives.summary(*problem.costs(gains, batch), objective)
             for who, gains in (("book", setup.gains), ("tuned", tuned))
         }
+    run = settings.run
     result = {
-        "controller": config["controller"],
-        "example": config["example"],
-        "method": config["tuner"]["method"],
+        "controller": run.controller,
+        "example": run.example,
+        "method": run.method,
         "free": list(param.names),
         "gains": param.free_values(design),
         "book_gains": param.free_values(param.template),
         "all_gains": {k: np.asarray(v) for k, v in tuned._asdict().items()},
         **stats,
-        "conditions": conditions(config),
+        "conditions": run.conditions,
         "study": None,
         "history": history,
         "wall_time_s": wall,
-        "config": config,
+        "config": run.config,
     }
     if comparison is not None:
         result["study"] = {
-            "n_scenarios": config["validation"]["n_scenarios"],
-            "seed": config["seed"],
+            "n_scenarios": run.n_check,
+            "seed": run.seed,
             "criteria": problem.settings.criteria._asdict(),
             "book": comparison["a"],
             "tuned": comparison["b"],
@@ -153,6 +153,7 @@ def rejections(comparison, rows):
     paired study (success no lower than the book's means its point estimate; a hard goal the
     book's gains miss as well rejects only tuned gains that miss it by more), or a
     significant regression in success, late error or divergence."""
+
     def refused(row):
         book_misses = row["book_normalised"] > 1.0 + goals.SLACK
         no_worse = row["tuned_normalised"] <= row["book_normalised"] + goals.SLACK

@@ -7,16 +7,20 @@ The results directory receives ``config.json`` (the resolved config), ``checkpoi
 gains: the candidates that meet the goals better than the book's on the validation scenarios
 are checked, best first, on a paired study of held-out scenarios (``[validation]``), and the
 first with every hard goal met and no significant regression is returned; when none passes,
-the book's gains are (``result["selected"] = "book"``). A run resumed from its checkpoint ends bit for
-bit where the uninterrupted run ends, even after a SIGKILL (:mod:`tuning.loop`). A checkpoint
-that cannot be read, or one of another config or precision, is refused (ValueError), never
-silently restarted.
+the book's gains are (``result["selected"] = "book"``). The run is its config's
+:class:`~tuning.problem.Settings` (one :func:`prepare` a run) and their list of phases
+(``KINDS``), each run by :func:`tuning.loop.run_phase`. A run resumed from its checkpoint
+ends bit for bit where the uninterrupted run ends, even after a SIGKILL (:mod:`tuning.loop`).
+A checkpoint that cannot be read, or one of another config or precision, is refused
+(ValueError), never silently restarted.
 """
 
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -28,8 +32,6 @@ from . import checkpoint, loop
 from .config import PRESETS, SCHEMA, config_hash, load_config, resolve
 from .problem import Problem, build, cached, cached_problem, prepare
 from .report import PairedCheck, format_table, plots, rejections, report
-
-PHASES = {"pso": ["pso"], "gradient": ["gradient"], "hybrid": ["pso", "gradient"]}
 
 __all__ = [
     "PRESETS",
@@ -66,11 +68,48 @@ class _Bar:
             self.bar.close()
 
 
+class PhaseKind(NamedTuple):
+    """How a run makes one kind of :class:`tuning.loop.Phase` and chains it to the previous
+    phase's result (``make(problem, run, key) -> (phase, starter)``; ``start(starter, best,
+    space) -> state``; ``result(starter, state) -> point``, a point of ``space``;
+    ``trees(best) -> state -> {label: pytree}``, what its checkpoints save)."""
+
+    make: Callable
+    start: Callable
+    result: Callable
+    space: str
+    trees: Callable
+
+
+def _gradient_start(problem, digest):
+    convert = cached(digest, "theta_of_box", lambda: jax.jit(problem.param.theta_of_box))
+    return lambda tuner, best, space: tuner.init(convert(best) if space == "box" else best)
+
+
+KINDS = {
+    "pso": lambda problem, digest: PhaseKind(
+        make=lambda run, key: loop.swarm_phase(problem, run.swarm, key),
+        start=lambda init, best, space: init(),
+        result=lambda init, state: state.global_position,
+        space="box",
+        trees=lambda best: lambda s: {"pso": s},
+    ),
+    "gradient": lambda problem, digest: PhaseKind(
+        make=lambda run, key: loop.gradient_phase(problem, run.gradient),
+        start=_gradient_start(problem, digest),
+        result=lambda tuner, state: tuner.result(state)[0],
+        space="theta",
+        trees=lambda best: lambda s: {"result": best, "gradient": s},
+    ),
+}
+
+
 def tune(config, out, resume=False, progress=True, callback=None, figures=True, settings=None):
     """Run the tuning described by a resolved ``config`` and write the results to ``out``.
 
     Args:
-        config: a resolved config (:func:`load_config` / :func:`resolve`).
+        config: a resolved config (:func:`load_config` / :func:`resolve`); it is read once,
+            by :func:`prepare`, and the run reads only the settings after that.
         out: results directory (created).
         resume: continue from ``out/checkpoint.npz``; refuses a corrupt or foreign checkpoint.
         progress: show progress bars (tuning, then the validation study).
@@ -86,14 +125,14 @@ def tune(config, out, resume=False, progress=True, callback=None, figures=True, 
         KeyboardInterrupt: when interrupted (Ctrl-C), after saving a checkpoint if the run had
             got as far as its first one.
     """
-    out = Path(out)
-    ckpt = out / "checkpoint.npz"
-    digest = config_hash(config)
     if settings is None:  # everything checkable is checked before anything is written or traced
         settings = prepare(config)
+    del config  # from here on, only the settings
+    run = settings.run
+    out = Path(out)
+    ckpt = out / "checkpoint.npz"
+    digest = run.digest
     arrays = {}
-    tuner = config["tuner"]
-    phases = PHASES[tuner["method"]]
     if resume:
         if not ckpt.exists():
             raise FileNotFoundError(f"no checkpoint {ckpt} to resume; run without --resume")
@@ -102,19 +141,18 @@ def tune(config, out, resume=False, progress=True, callback=None, figures=True, 
         meta = {
             "format": checkpoint.FORMAT,
             "config_hash": digest,
-            "phase": phases[0],
+            "phase": run.phases[0],
             "result": None,
             "history": [],
         }
-    problem = cached_problem(config, settings)
+    problem = cached_problem(settings)
+    param = problem.param
     if not resume:
         out.mkdir(parents=True, exist_ok=True)
-        write_atomic(out / "config.json", dumps(config))
-    total = sum(
-        tuner["pso"]["generations"] if p == "pso" else tuner["gradient"]["steps"] for p in phases
-    )
+        write_atomic(out / "config.json", dumps(run.config))
+    total = sum(run.swarm.generations if p == "pso" else run.gradient.steps for p in run.phases)
     bar = _Bar(total, len(meta["history"]), progress)
-    key = jax.random.fold_in(jax.random.key(config["seed"]), 7)
+    key = jax.random.fold_in(jax.random.key(run.seed), 7)
     start = time.perf_counter()
 
     def saver(phase_meta, trees_of):
@@ -133,56 +171,45 @@ def tune(config, out, resume=False, progress=True, callback=None, figures=True, 
             checkpoint.save(ckpt, {**meta, "phase": label}, phase.trees(state))
         progress_ = loop.Progress(state, meta["history"])
         save = saver({"phase": label}, phase.trees)
-        return loop.run_phase(phase, progress_, save, tuner["checkpoint_every"], bar, callback)
+        return loop.run_phase(phase, progress_, save, run.checkpoint_every, bar, callback)
 
+    # the previous phase's result: restored, else the book's gains as a gradient start
+    space = meta["result"] or "theta"
+    if meta["result"] is not None:
+        template = np.zeros(param.size, jnp.result_type(float))
+        best = checkpoint.restore(ckpt, arrays, "result", template)
+    else:
+        best = cached(digest, "theta", lambda: jax.jit(param.theta))(param.template)
+    todo = run.phases[run.phases.index(meta["phase"]) :] if meta["phase"] != "done" else ()
     try:
-        best = None
-        if meta["phase"] == "pso":
-            phase, init = cached(
-                digest, "pso", lambda: loop.swarm_phase(problem, tuner["pso"], key)
-            )
-            done = run_from(phase, "pso", init())
-            best = done.state.global_position
+        for name in todo:
+            kind = KINDS[name](problem, digest)
+            phase, starter = cached(digest, name, lambda: kind.make(run, key))
+            phase = phase._replace(trees=kind.trees(best))
+            done = run_from(phase, name, kind.start(starter, best, space))
+            best, space = kind.result(starter, done.state), kind.space
+            following = run.phases.index(name) + 1
             meta.update(
-                result="box",
-                phase="gradient" if "gradient" in phases else "done",
+                result=space,
+                phase=run.phases[following] if following < len(run.phases) else "done",
                 history=done.history,
             )
             checkpoint.save(ckpt, meta, {"result": best})
             arrays = {}
-        elif meta["result"] is not None:
-            template = np.zeros(problem.param.size, jnp.result_type(float))
-            best = checkpoint.restore(ckpt, arrays, "result", template)
-        else:
-            best = cached(digest, "theta", lambda: jax.jit(problem.param.theta))(
-                problem.param.template
-            )
-        if meta["phase"] == "gradient":
-            convert = cached(digest, "theta_of_box", lambda: jax.jit(problem.param.theta_of_box))
-            theta0 = convert(best) if meta["result"] == "box" else best
-            phase, grad_tuner = cached(
-                digest, "gradient", lambda: loop.gradient_phase(problem, tuner["gradient"])
-            )
-            phase = phase._replace(trees=lambda s: {"result": best, "gradient": s})
-            done = run_from(phase, "gradient", grad_tuner.init(theta0))
-            best = grad_tuner.result(done.state)[0]
-            meta.update(result="theta", phase="done", history=done.history)
-            checkpoint.save(ckpt, meta, {"result": best})
     finally:
         bar.close()
-    param = problem.param
     book_gains = param.gains_of(param.template)
     ranked, reasons = candidates(digest, problem, meta["history"], best, meta["result"])
-    check = PairedCheck(config, problem, progress)
+    check = PairedCheck(settings, problem, progress)
     checked, passed = first_passing(
-        ranked[: config["validation"]["candidates"]], lambda c: check(param.gains_of(c)), reasons
+        ranked[: run.candidates], lambda c: check(param.gains_of(c)), reasons
     )
     # the report shows the candidate returned, else the best one refused (or the book's)
     shown, iteration, comparison, goal_rows = (
         checked[-1 if passed else 0] if checked else (param.template, None, *check(book_gains))
     )
     result = report(
-        config, problem, shown, meta["history"], time.perf_counter() - start, comparison
+        settings, problem, shown, meta["history"], time.perf_counter() - start, comparison
     )
     tuned = param.gains_of(shown if passed else param.template)
     if checked and not passed:
