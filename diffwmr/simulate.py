@@ -188,6 +188,7 @@ def _tie_to_inputs(carry, inputs):
         "checkpoint_every",
         "accumulate",
         "adjoint",
+        "truncate",
     ),
 )
 def _rollout(
@@ -210,6 +211,7 @@ def _rollout(
     checkpoint_every,
     accumulate,
     adjoint,
+    truncate,
 ):
     integrate = INTEGRATORS[integrator]
     q0 = jnp.asarray(q0, dtype=jnp.result_type(float))
@@ -235,6 +237,9 @@ def _rollout(
     def body(params, carry, k):
         model, controller_model, gains, reference, actuator, noise, key, dt = params
         pose, ctrl_state, act_state = carry[:3]
+        if truncate is not None:  # truncated back-propagation: a window starts every truncate
+            cut = lambda x: jnp.where(k % truncate == 0, jax.lax.stop_gradient(x), x)
+            pose, ctrl_state, act_state = jax.tree_util.tree_map(cut, (pose, ctrl_state, act_state))
         if accumulate is not None:
             acc, u_prev = carry[3:]
             updated = accumulated(acc, reference, dt, k - 1, pose, u_prev)
@@ -298,6 +303,7 @@ def simulate(
     checkpoint_every=None,
     accumulate=None,
     adjoint="autodiff",
+    truncate=None,
 ):
     """Simulate one robot under one controller (book: Euler at ``Ts``, heading wrapped).
 
@@ -340,6 +346,8 @@ def simulate(
             With ``checkpoint_every`` it stores the carry once a block.
             (``"autodiff"`` with ``checkpoint_every=1`` stores the same carries and keeps
             forward mode.)
+        truncate: every ``truncate`` steps the plant, law and actuator states are cut from
+            the gradient (truncated back-propagation through time); values unchanged.
 
     Returns:
         :class:`Rollout` with ``t`` (steps+1,), ``q`` (steps+1, 3), ``u`` (steps, 2); batched
@@ -355,6 +363,7 @@ def simulate(
         check_delay_within("actuator", actuator.delay, steps)
     check_option_int("checkpoint_every", checkpoint_every, none_ok=True)
     check_option_choice("adjoint", adjoint, _adjoint.ADJOINTS)
+    check_option_int("truncate", truncate, none_ok=True)
     if accumulate is not None:
         if not all(callable(getattr(accumulate, m, None)) for m in ("init", "update", "result")):
             raise TypeError(
@@ -385,6 +394,7 @@ def simulate(
         checkpoint_every=None if checkpoint_every is None else int(checkpoint_every),
         accumulate=accumulate,
         adjoint=adjoint,
+        truncate=None if truncate is None else int(truncate),
     )
     q0 = jnp.asarray(q0)
     batch_dims = q0.ndim - 1

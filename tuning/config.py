@@ -24,7 +24,8 @@ Config (every key optional; the defaults are the ``default`` preset)::
     checkpoint_every = 10               # iterations (generations or steps); 0: phase ends only
     [tuner.pso]                         # particles, generations, chunk, inertia, cognitive,
     particles = 24                      # social, max_speed, boundary ("reflect" or "clip")
-    [tuner.gradient]                    # steps, learning_rate, clip_norm, chunk, patience
+    [tuner.gradient]                    # steps, learning_rate, clip_norm, chunk, patience,
+    window = 0                          # truncated back-propagation (steps; 0: none)
 
 Every count has an upper bound (:data:`LIMITS`) and the memory a run needs is estimated
 before anything is allocated (:func:`tuning.problem.prepare`).
@@ -130,6 +131,7 @@ SCHEMA = {
             "clip_norm": cfg.number(gradient.GradientSettings().clip_norm, 0, strict=True),
             "chunk": _count(gradient.GradientSettings().chunk, LIMITS["iterations"]),
             "patience": _count(gradient.GradientSettings().patience, LIMITS["iterations"], 0),
+            "window": _count(0, LIMITS["iterations"], 0),  # truncated BPTT, steps (0: none)
         },
     },
 }

@@ -29,6 +29,9 @@ class GradientSettings(NamedTuple):
         clip_norm: the global gradient norm is clipped to this before Adam.
         chunk: steps per ``lax.scan`` chunk (validation, checkpoints and progress between).
         patience: stop after this many chunks without a better validation loss (0: never).
+        window: truncated back-propagation through time for a tuning run's rollouts (steps;
+            ``simulate(truncate=)``; 0: through the whole horizon). The tuner does not read
+            it: the loss it is given is built with it.
     """
 
     steps: int = 100
@@ -36,6 +39,7 @@ class GradientSettings(NamedTuple):
     clip_norm: float = 1.0
     chunk: int = 10
     patience: int = 3
+    window: int = 0
 
 
 class GradientState(NamedTuple):

@@ -210,10 +210,15 @@ def build(settings):
     counts = {"n_train": run.n_train, "n_validation": run.n_validation}
     sets = objectives.split(settings.spec, setup, run.seed, run.n_train, run.n_validation)
     q = goals.quantities(setup, objective, criteria, criteria.u_max)
+    # the gradient phase's rollouts: truncated back-propagation when [tuner.gradient] window
+    window = {"truncate": run.gradient.window} if run.gradient.window else {}
+    q_grad = goals.quantities(
+        setup._replace(options={**setup.options, **window}), objective, criteria, criteria.u_max
+    )
     sharding = scenarios.scenario_sharding()
     batches = {"train": sets.train, "validation": sets.validation}
 
-    def per_scenario(gains, batch):  # each device simulates its share (inside a trace)
+    def per_scenario(gains, batch, q=q):  # each device simulates its share (inside a trace)
         return q(gains, scenarios.shard(batch, sharding))
 
     def raw(gains, batch, temperature=None):
@@ -243,7 +248,7 @@ def build(settings):
 
     def surrogate(gains, step):
         tau = goals.temperature(criteria.tolerance, step, steps)
-        values, diverged = per_scenario(gains, batches["train"])
+        values, diverged = per_scenario(gains, batches["train"], q_grad)
         smooth = goals.raw_values(goal_set, objective, criteria, values, diverged, tau)
         reference = goals.raw_values(goal_set, objective, criteria, *book_q, tau)
         hard, soft = goals.normalised(goal_set, smooth, reference, counts["n_train"])
@@ -279,11 +284,15 @@ def _settings(settings):
 
 def _free_gains(free, controller, gains):
     """The parametrization of the ``[gains]`` table, or of the law's tunable gains (its
-    ``bounds``, else a decade either side of the book's value, on a log scale)."""
+    ``bounds`` — ``None``: unbounded — else a decade either side of the book's value, on a
+    log scale)."""
     if free is None:
         bounds = dict(controller.bounds)
         free = {}
         for name in controller.tunable:
+            if name in bounds and bounds[name] is None:  # unbounded (a learned law's weights)
+                free[name] = {}
+                continue
             if name in bounds:
                 lo, hi = bounds[name]
             else:

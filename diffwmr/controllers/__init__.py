@@ -10,6 +10,7 @@ from diffwmr.controllers import orientation as _orientation  # noqa: F401  (regi
 from diffwmr.controllers import path as _path  # noqa: F401  (registers)
 from diffwmr.controllers import pose as _pose  # noqa: F401  (registers)
 from diffwmr.controllers import pso_control as _pso_control  # noqa: F401  (registers)
+from diffwmr.controllers import residual as _residual  # noqa: F401  (registers)
 from diffwmr.controllers import tracking as _tracking  # noqa: F401  (registers)
 from diffwmr.controllers import visual as _visual  # noqa: F401  (registers)
 from diffwmr.controllers.base import (

@@ -42,7 +42,7 @@ class Controller(NamedTuple):
             or ``None``.
         name: the registry name (set by :func:`register`; ``None`` for a hand-built law).
         tunable: the gain fields a tuning run frees when its config names none.
-        bounds: ``((field, (lo, hi)), …)`` search bounds of tunable fields that are not
+        bounds: ``((field, (lo, hi) or None), …)`` search bounds of tunable fields that are not
             searched over a decade either side of the book's value.
         options: the factory's arguments as text (set by :func:`register`): what tells
             two builds of one law apart, e.g. in a checkpoint's fingerprint.
