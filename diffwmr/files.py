@@ -16,6 +16,7 @@ import io
 import json
 import math
 import os
+import re
 import socket
 import stat
 import tempfile
@@ -75,12 +76,63 @@ def save_figure(fig, path, dpi=110):
     write_atomic(path, buffer.getvalue())
 
 
-def write_npz(path, **arrays):
+def write_npz(path, meta=None, **arrays):
     """Write small NumPy arrays of any shape to ``path`` atomically, as ``np.savez`` does
-    (built in memory: for large 1-D columns, :func:`save_npz`)."""
+    (built in memory: for large 1-D columns, :func:`save_npz`); ``meta``: JSON data, stored
+    as the UTF-8 entry ``meta`` that :func:`read_npz` returns."""
+    if meta is not None:
+        arrays = {"meta": np.frombuffer(json.dumps(meta).encode(), np.uint8), **arrays}
     buffer = io.BytesIO()
     np.savez(buffer, **arrays)
     write_atomic(path, buffer.getvalue())
+
+
+class Corrupt(ValueError):
+    """A file that does not read back as written: ``path`` and ``why``, for a caller that
+    words its own refusal."""
+
+    def __init__(self, path, why):
+        super().__init__(f"{path} is corrupt ({why})")
+        self.path, self.why = path, why
+
+
+def read_npz(path, allowed, required=(), limit=256 * 2**20):
+    """``(meta, arrays)`` of the ``.npz`` that :func:`write_npz` wrote to ``path`` with
+    ``meta``: that JSON data and ``{name: array}`` of the other entries, read defensively. A
+    FIFO or device is refused unopened (:func:`open_regular`); before anything is
+    decompressed, every entry must be ``NAME.npy`` with ``NAME`` matching the regular
+    expression ``allowed`` (or ``meta``), ``meta`` and the ``required`` names be there, and
+    the entries unpack to at most ``limit`` bytes; no pickle is ever loaded.
+
+    Raises:
+        Corrupt: a ValueError naming ``path`` and why (not a regular file, not a zip, cut
+            short, a foreign or missing entry, too large, metadata that is not JSON …).
+    """
+    allowed = re.compile(allowed)
+    try:
+        with open_regular(path) as f:
+            with zipfile.ZipFile(f) as archive:
+                infos = archive.infolist()
+            names = {info.filename.removesuffix(".npy") for info in infos}
+            for info in infos:
+                name = info.filename.removesuffix(".npy")
+                if name == info.filename or not (name == "meta" or allowed.fullmatch(name)):
+                    raise Corrupt(path, f"unexpected entry {info.filename[:60]!r}")
+            missing = sorted({"meta", *required} - names)
+            if missing:
+                raise Corrupt(path, f"no entry {missing[0]!r}")
+            if sum(info.file_size for info in infos) > limit:
+                raise Corrupt(path, f"it would unpack to more than {limit} bytes")
+            f.seek(0)
+            with np.load(f, allow_pickle=False) as data:
+                meta = json.loads(bytes(data["meta"]).decode())
+                arrays = {name: data[name] for name in data.files if name != "meta"}
+    except Corrupt:
+        raise
+    # whatever a torn or garbled file makes the readers raise (zip, npy header, JSON, UTF-8)
+    except Exception as err:  # noqa: BLE001
+        raise Corrupt(path, f"{type(err).__name__}: {err}") from None
+    return meta, arrays
 
 
 def save_npz(path, **arrays):

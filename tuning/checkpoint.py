@@ -1,42 +1,38 @@
 """Checkpoints of a tuning run: one ``.npz`` holding the metadata (JSON) and the leaves of the
-state's pytrees, written atomically (:func:`diffwmr.files.write_atomic`).
+state's pytrees, written atomically (:func:`diffwmr.files.write_npz`).
 
-A checkpoint is read defensively: a file that is not a small zip of the expected entries is
-refused as corrupt before anything is decompressed; metadata of another format or config, or
-of unknown phases or history, is refused before anything is written; every restored leaf must
-have the template's shape and dtype and be finite.
+A checkpoint is read defensively (:func:`diffwmr.files.read_npz`): a file that is not a small
+zip of the expected entries is refused as corrupt before anything is decompressed; metadata
+of another format or config, or of unknown phases or history, is refused before anything is
+written; every restored leaf must have the template's shape and dtype and be finite.
 """
 
 from __future__ import annotations
 
-import io
-import json
 import math
 import re
-import zipfile
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from diffwmr.files import open_regular, write_atomic
+from diffwmr.files import Corrupt, read_npz, write_npz
 
 FORMAT = 3  # the checkpoint format version (3: goal scores and validated candidates)
 PHASES = ("pso", "gradient", "done")
 RESULTS = (None, "box", "theta")
 MAX_BYTES = 256 * 2**20  # the largest uncompressed checkpoint read
-_ENTRY = re.compile(r"(meta|(pso|gradient|result)/[0-9]{1,4})\.npy")
+_ENTRY = re.compile(r"(pso|gradient|result)/[0-9]{1,4}")
 
 
 def save(path, meta, trees):
     """Write ``meta`` (JSON) and the pytrees' leaves (``{label: tree}``) to ``path``."""
-    arrays = {"meta": np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)}
-    for label, tree in trees.items():
-        for i, leaf in enumerate(jax.tree_util.tree_leaves(tree)):
-            arrays[f"{label}/{i}"] = np.asarray(leaf)
-    buffer = io.BytesIO()
-    np.savez(buffer, **arrays)
-    write_atomic(path, buffer.getvalue())
+    arrays = {
+        f"{label}/{i}": np.asarray(leaf)
+        for label, tree in trees.items()
+        for i, leaf in enumerate(jax.tree_util.tree_leaves(tree))
+    }
+    write_npz(path, meta, **arrays)
 
 
 def _corrupt(path, why):
@@ -50,26 +46,10 @@ def load(path, digest):
         ValueError: corrupt or unreadable (naming why), of another format or config, or with
             metadata this version cannot continue from.
     """
-    try:  # (a FIFO or device planted as the checkpoint is refused, never waited on)
-        with open_regular(path) as f:
-            with zipfile.ZipFile(f) as archive:
-                infos = archive.infolist()
-                for info in infos:
-                    if not _ENTRY.fullmatch(info.filename):
-                        raise _corrupt(path, f"unexpected entry {info.filename[:60]!r}")
-                if sum(info.file_size for info in infos) > MAX_BYTES:
-                    raise _corrupt(path, f"it would unpack to more than {MAX_BYTES >> 20} MiB")
-            f.seek(0)
-            with np.load(f, allow_pickle=False) as data:
-                meta = json.loads(bytes(data["meta"]).decode())
-                arrays = {k: data[k] for k in data.files if k != "meta"}
-    except ValueError as err:
-        if str(err).startswith("checkpoint "):
-            raise
-        raise _corrupt(path, f"{type(err).__name__}: {err}") from None
-    # whatever a torn or garbled file makes the readers raise (zip, npy header, JSON, UTF-8)
-    except Exception as err:  # noqa: BLE001
-        raise _corrupt(path, f"{type(err).__name__}: {err}") from None
+    try:
+        meta, arrays = read_npz(path, _ENTRY, limit=MAX_BYTES)
+    except Corrupt as err:
+        raise _corrupt(path, err.why) from None
     if not isinstance(meta, dict):
         raise _corrupt(path, "its metadata is not a JSON object")
     if meta.get("format") != FORMAT:

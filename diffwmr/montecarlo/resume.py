@@ -4,9 +4,10 @@ A checkpoint is a directory: ``study.json`` (the format, the study's fingerprint
 was computed from) and one ``chunk_NNNNNNNN.npz`` per finished chunk (its
 :class:`~diffwmr.metrics.ScenarioMetrics` arrays and a JSON ``meta`` entry naming the
 fingerprint, the chunk's index and its size), each written atomically
-(:func:`diffwmr.files.write_atomic`). A study resumed from it reads the saved chunks back as
-they were computed and simulates only the others, so it returns bit for bit the
-:class:`~diffwmr.montecarlo.Result` of an uninterrupted one.
+(:func:`diffwmr.files.write_npz`) and read back defensively (:func:`diffwmr.files.read_npz`).
+A study resumed from it reads the saved chunks back as they were computed and simulates only
+the others, so it returns bit for bit the :class:`~diffwmr.montecarlo.Result` of an
+uninterrupted one.
 
 The fingerprint (:func:`fingerprint`) is a SHA-256 of everything the numbers depend on:
 diffwmr's version, the caller's ``identity`` (the CLI passes the resolved config), the whole
@@ -28,24 +29,22 @@ from __future__ import annotations
 import dataclasses
 import functools
 import hashlib
-import io
 import json
 import re
-import zipfile
 from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from diffwmr.files import dumps, open_regular, plain, read_regular, write_atomic
+from diffwmr.files import Corrupt, dumps, plain, read_npz, read_regular, write_atomic, write_npz
 from diffwmr.mapped import put, read
 from diffwmr.metrics import ScenarioMetrics, column_dtype
 
 FORMAT = 2  # the checkpoint format version (2: the fingerprint describes values by content)
 STUDY = "study.json"
 _CHUNK = re.compile(r"chunk_([0-9]{8})\.npz")
-_ENTRIES = {"meta.npy", *(f"{f}.npy" for f in ScenarioMetrics._fields)}
+_ENTRIES = "|".join(ScenarioMetrics._fields)
 
 
 def fingerprint(study, gains, identity=None):
@@ -162,19 +161,10 @@ class Checkpoint:
         )
 
     def _read(self, path, index, count):
-        try:  # (a FIFO or device planted as a chunk is refused, never waited on)
-            with open_regular(path) as f:
-                with zipfile.ZipFile(f) as archive:
-                    names = {info.filename for info in archive.infolist()}
-                    size = sum(info.file_size for info in archive.infolist())
-                if names != _ENTRIES or size > 64 * count + 2**16:
-                    raise ValueError(f"unexpected entries {sorted(names)[:10]} or size {size}")
-                f.seek(0)
-                with np.load(f, allow_pickle=False) as data:
-                    meta = json.loads(bytes(data["meta"]).decode())
-                    arrays = {f: data[f] for f in ScenarioMetrics._fields}
-        except Exception as err:  # noqa: BLE001  (whatever a garbled zip, npy or JSON raises)
-            raise self._corrupt(path, f"{type(err).__name__}: {err}") from None
+        try:
+            meta, arrays = read_npz(path, _ENTRIES, ScenarioMetrics._fields, 64 * count + 2**16)
+        except Corrupt as err:
+            raise self._corrupt(path, err.why) from None
         if meta != {"fingerprint": self.digest, "index": index, "count": count}:
             raise self._corrupt(
                 path, f"its metadata {str(meta)[:200]} is not chunk {index} of this study"
@@ -192,14 +182,11 @@ class Checkpoint:
     def save(self, index, values):
         """Save chunk ``index``: ``{field: (count,) array}``."""
         count = min(self.chunk, self.n - index * self.chunk)
-        meta = json.dumps({"fingerprint": self.digest, "index": index, "count": count})
-        buffer = io.BytesIO()
-        np.savez(
-            buffer,
-            meta=np.frombuffer(meta.encode(), np.uint8),
+        write_npz(
+            self.directory / f"chunk_{index:08d}.npz",
+            {"fingerprint": self.digest, "index": index, "count": count},
             **{f: np.asarray(values[f]) for f in ScenarioMetrics._fields},
         )
-        write_atomic(self.directory / f"chunk_{index:08d}.npz", buffer.getvalue())
 
 
 def _get(meta, key):
