@@ -204,33 +204,89 @@ def _diverged(rollout, position, bound):
 
 
 def tail_count(n, alpha):
-    """How many of ``n`` values the CVaR at level ``alpha`` averages: ``⌈(1 − alpha) n⌉``
-    (at least one)."""
-    return max(1, math.ceil((1.0 - alpha) * n - 1e-9))
+    """How many of ``n`` values the CVaR at level ``alpha`` averages: ``⌈(1 − alpha) n⌉``,
+    at least one and at most ``n`` (≥ 1) — the one convention. A traced count gives a JAX
+    float."""
+    if isinstance(n, (int, np.integer)):
+        return max(1, min(int(n), math.ceil((1.0 - alpha) * n - 1e-9)))
+    return jnp.maximum(1.0, jnp.minimum(n, jnp.ceil((1.0 - alpha) * n - 1e-9)))
+
+
+def tail_mean(source, k, threshold):
+    """The mean of the ``k`` largest values of ``source`` (a function returning an iterator
+    of float64 blocks; called once, twice when their sum overflows), ``threshold`` being the
+    ``k``-th largest: the values above it and as many copies of it as complete ``k``, summed
+    exactly (``math.fsum``) and divided by ``k`` once — the same, bit for bit, however the
+    values are cut into blocks. As the mean of ``np.sort(values)[-k:]`` (NaN sorts last):
+    NaN when one of them is NaN or they hold both infinities, ``±inf`` when they hold one."""
+    if math.isnan(threshold):
+        return math.nan
+    seen = {"above": 0, "nan": False, "inf": False}
+
+    def terms(scale):
+        seen["above"] = 0
+        for block in source():
+            above = block[~(block <= threshold)]  # (NaN included)
+            seen["above"] += above.size
+            regular = np.isfinite(above)
+            seen["nan"] |= bool(np.isnan(above).any())
+            seen["inf"] |= bool((above == math.inf).any())
+            yield from (above[regular] * scale).tolist()
+        copies = k - seen["above"]  # ≥ 1; their sum exactly, as powers of two times threshold
+        if math.isfinite(threshold):
+            yield from (
+                threshold * scale * 2.0**i for i in range(copies.bit_length()) if copies >> i & 1
+            )
+
+    def exact(scale):
+        try:
+            return math.fsum(terms(scale))
+        except OverflowError:
+            return math.inf
+
+    total, scale = exact(1.0), 1.0
+    if math.isinf(total):  # finite values whose sum is not: summed scaled down (exactly)
+        total, scale = exact(2.0**-64), 2.0**-64
+    if seen["nan"] or (seen["inf"] and threshold == -math.inf):
+        return math.nan
+    if seen["inf"] or math.isinf(threshold):
+        return math.inf if seen["inf"] else threshold
+    return total / k / scale
 
 
 def cvar(values, alpha=0.95, where=None):
-    """Conditional value at risk ``CVaR_α``: the mean of the worst (largest) ``⌈(1−α) n⌉``
-    of the ``n`` values along the last axis — the one definition every module uses.
+    """Conditional value at risk ``CVaR_α``: the mean of the worst (largest)
+    ``⌈(1−α) n⌉`` (:func:`tail_count`) of the ``n`` values along the last axis — the one
+    definition every module uses.
 
     ``where`` (JAX, may be traced): only the values where it is True count, ``n`` being
-    their number (0 when there is none). A NumPy array in gives a float, computed in
-    float64 on the host; a JAX array in gives a JAX array (differentiable).
+    their number (0 when there is none). A NumPy array in gives a float (an array of them
+    for several rows), computed exactly in float64 on the host by :func:`tail_mean`, as the
+    block-wise summaries of :mod:`diffwmr.montecarlo` are (NaN when a value is NaN or none
+    is there); a JAX array in gives a JAX array (differentiable).
     """
     if where is None and not isinstance(values, jax.Array):
-        values = np.sort(np.asarray(values, float), axis=-1)
-        return float(np.mean(values[..., -tail_count(values.shape[-1], alpha) :], axis=-1))
+        out = np.apply_along_axis(_host_cvar, -1, np.asarray(values, float), alpha)
+        return float(out) if out.ndim == 0 else out
     values = jnp.asarray(values)
     if where is None:
         k = tail_count(values.shape[-1], alpha)
         return jnp.mean(jax.lax.top_k(values, k)[0], axis=-1)
     count = jnp.sum(where, axis=-1)
-    k = jnp.maximum(1.0, jnp.ceil((1.0 - alpha) * count - 1e-9))
-    lowest = jnp.finfo(values.dtype).min
-    worst_first = -jnp.sort(-jnp.where(where, values, lowest), axis=-1)
+    k = tail_count(count, alpha)
+    # those left out sort below every value, -inf too; NaN sorts first, as in top_k
+    worst_first = jnp.flip(jnp.sort(jnp.where(where, values, -jnp.inf), axis=-1), axis=-1)
     taken = jnp.arange(values.shape[-1]) < k[..., None]
     total = jnp.sum(jnp.where(taken, worst_first, 0.0), axis=-1)
     return jnp.where(count > 0, total / k, 0.0)
+
+
+def _host_cvar(values, alpha):
+    n = values.size
+    if n == 0:
+        return math.nan
+    k = tail_count(n, alpha)
+    return tail_mean(lambda: iter([values]), k, float(np.partition(values, n - k)[n - k]))
 
 
 def scenario_metrics(rollout, reference, criteria=None):

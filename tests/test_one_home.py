@@ -3,12 +3,13 @@ which the tuning and Monte Carlo checkpoints read through) and the one CVaR
 (:func:`diffwmr.metrics.tail_mean`, which the NumPy and the block path share)."""
 
 import io
+import math
 import zipfile
 
 import numpy as np
 import pytest
 
-from diffwmr import files
+from diffwmr import files, metrics
 
 # --- the guarded npz reader -------------------------------------------------------------------
 
@@ -65,3 +66,94 @@ def test_read_npz_never_loads_a_pickle(tmp_path):
     with zipfile.ZipFile(path, "w") as archive:  # an entry that is no .npy
         archive.writestr("a/0", b"x")
     _refused(path, r"unexpected entry 'a/0'")
+
+
+# --- one CVaR ---------------------------------------------------------------------------------
+
+ALPHAS = (0.0, 0.5, 0.9, 0.95, 0.99)
+
+
+def _samples(seed, n):
+    """Random values with ties (rounded to a grid), sometimes ±inf."""
+    rng = np.random.default_rng(seed)
+    x = np.round(rng.normal(size=n) * 4) / 4
+    if seed % 3 == 1:
+        x[rng.integers(0, n, 2)] = np.inf
+    if seed % 3 == 2:
+        x[rng.integers(0, n, 3)] = -np.inf
+    return x
+
+
+def _exact(x, alpha):
+    """The closed form: the exactly rounded sum of the ⌈(1−α)n⌉ largest, divided by their number."""
+    k = max(1, math.ceil((1 - alpha) * x.size - 1e-9))
+    worst = np.sort(x)[-k:]
+    if np.isinf(worst).any():
+        return float(np.mean(worst))
+    return math.fsum(worst) / k
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_the_numpy_cvar_is_the_exact_tail_mean(seed):
+    for n in (1, 2, 7, 40, 333):
+        x = _samples(seed, n)
+        for alpha in ALPHAS:
+            assert metrics.cvar(x, alpha) == pytest.approx(
+                _exact(x, alpha), rel=0, abs=0, nan_ok=True
+            )
+    # NaN sorts last, as in np.sort: one NaN makes the tail NaN; both infinities too
+    assert math.isnan(metrics.cvar(np.array([0.0, np.nan, 1.0]), 0.9))
+    assert math.isnan(metrics.cvar(np.array([np.inf, -np.inf]), 0.0))
+    assert metrics.cvar(np.array([-np.inf, -np.inf, 1.0]), 0.5) == -math.inf
+    assert math.isnan(metrics.cvar(np.zeros(0), 0.9))
+    # a sum that overflows float64 while the mean does not
+    assert metrics.cvar(np.full(5, 1e308), 0.0) == 1e308
+    # several rows: one CVaR each, along the last axis
+    rows = np.arange(12.0).reshape(3, 4)
+    np.testing.assert_array_equal(metrics.cvar(rows, 0.5), [2.5, 6.5, 10.5])
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_the_block_path_is_the_numpy_path_bit_for_bit(seed, monkeypatch):
+    from diffwmr import mapped
+    from diffwmr.montecarlo import stats
+
+    x = _samples(seed, 1000)
+    x[::97] = np.nan  # non-finite values are left out of a summary (n_nonfinite)
+    finite = x[np.isfinite(x)]
+    for alpha in ALPHAS:
+        expected = metrics.cvar(finite, alpha)
+        assert expected == _exact(finite, alpha)
+        assert stats.describe(x, alpha)["cvar"] == expected
+        monkeypatch.setattr(mapped, "BLOCK", 37)  # the values cut into 28 blocks
+        assert stats.describe(x, alpha)["cvar"] == expected
+        monkeypatch.undo()
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_the_jax_cvars_are_the_numpy_one(seed):
+    import jax.numpy as jnp
+
+    from tuning import objectives
+
+    x = _samples(seed, 64)
+    rng = np.random.default_rng(seed)
+    if seed == 3:
+        x[5] = np.nan  # a NaN makes the tail NaN here too, not the lowest value
+    mask = rng.random(64) < 0.6
+    masked = np.where(mask, x, np.nan)  # what the mask leaves out may be anything, NaN too
+    for alpha in ALPHAS:
+        np.testing.assert_allclose(
+            float(metrics.cvar(jnp.asarray(x), alpha)), metrics.cvar(x, alpha), rtol=1e-14
+        )
+        expected = metrics.cvar(x[mask], alpha)
+        for got in (
+            metrics.cvar(jnp.asarray(masked), alpha, jnp.asarray(mask)),
+            objectives.aggregate(jnp.asarray(masked), "cvar", alpha, where=jnp.asarray(mask)),
+        ):
+            np.testing.assert_allclose(float(got), expected, rtol=1e-14)
+        np.testing.assert_allclose(
+            float(objectives.aggregate(jnp.asarray(x), "cvar", alpha)),
+            metrics.cvar(x, alpha),
+            rtol=1e-14,
+        )

@@ -19,7 +19,7 @@ import statistics
 import numpy as np
 
 from diffwmr.mapped import blocks
-from diffwmr.metrics import METRICS, REVERSED_HEADING, tail_count
+from diffwmr.metrics import METRICS, REVERSED_HEADING, tail_count, tail_mean
 
 DIGIT = 16  # bits of the values' keys that one pass of the selection resolves
 COLLECT = 1 << 16  # a bucket of at most this many values is read whole and sorted
@@ -205,7 +205,8 @@ def quantile_ci(values, q, confidence=0.95):
 
 def describe(values, alpha=0.95):
     """mean, std, p50/p95/p99 (as ``np.percentile``), CVaR_α (the mean of the largest
-    :func:`~diffwmr.metrics.tail_count` values), min, max of the finite ``values``;
+    :func:`~diffwmr.metrics.tail_count` values, :func:`~diffwmr.metrics.tail_mean`: as
+    :func:`~diffwmr.metrics.cvar` of them, bit for bit), min, max of the finite ``values``;
     non-finite ones (diverged runs, never-settled settling times) are counted in
     ``n_nonfinite``."""
     values = np.asarray(values)
@@ -215,23 +216,17 @@ def describe(values, alpha=0.95):
     if count == 0:
         return {k: None for k in ("mean", "std", "p50", "p95", "p99", "cvar", "min", "max")} | stats
     interpolations = [_linear(count, q) for q in (0.5, 0.95, 0.99)]
-    k = min(tail_count(count, alpha), count)
+    k = tail_count(count, alpha)
     ranks = [r for j, j1, _ in interpolations for r in (j, j1)]
     order = order_statistics(finite, count, [*ranks, count - k])
     p50, p95, p99 = (_lerp(order[j], order[j1], g) for j, j1, g in interpolations)
-    # the tail: the values above the (count − k)-th, and as many copies of it as complete k
-    threshold = order[count - k]
-    above = [
-        (float(np.sum(b[b > threshold])), int(np.count_nonzero(b > threshold))) for b in finite()
-    ]
-    tail = math.fsum([s for s, _ in above] + [(k - sum(c for _, c in above)) * threshold])
     return {
         "mean": mean,
         "std": _std(finite, count, mean),
         "p50": p50,
         "p95": p95,
         "p99": p99,
-        "cvar": tail / k,
+        "cvar": tail_mean(finite, k, order[count - k]),
         "min": lo,
         "max": hi,
     } | stats
