@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import jax
 
+from diffwmr.validation import check_option_choice
+
 
 def _axpy(a, x, y):
     """``y + a x`` leaf by leaf."""
@@ -34,7 +36,4 @@ INTEGRATORS = {"euler": euler, "rk4": rk4}
 
 def get_integrator(name):
     """The integrator called ``name``; a ValueError lists the valid names otherwise."""
-    try:
-        return INTEGRATORS[name]
-    except (KeyError, TypeError):
-        raise ValueError(f"integrator must be one of {sorted(INTEGRATORS)}, got {name!r}") from None
+    return INTEGRATORS[check_option_choice("integrator", name, sorted(INTEGRATORS))]

@@ -17,7 +17,7 @@ import numpy as np
 
 from diffwmr.running import Running, Totals, is_late  # noqa: F401 (metrics.Running as before)
 from diffwmr.running import sample_errors as _sample_errors
-from diffwmr.validation import check_option_nonnegative, check_option_positive
+from diffwmr.validation import check_at_most, check_option_nonnegative, check_option_positive
 
 
 class Errors(NamedTuple):
@@ -143,11 +143,8 @@ class Criteria(NamedTuple):
                 "criteria.heading_tolerance", self.heading_tolerance, "rad", infinite_ok=True
             )
         check_option_nonnegative("criteria.settle_time", self.settle_time, "s")
-        if self.settle_time > duration + 1e-9:
-            raise ValueError(
-                f"criteria.settle_time must be at most the run's duration {duration:.6g} s (a "
-                f"run cannot be judged after it ends), got {self.settle_time!r}"
-            )
+        text = f"the run's duration {duration:.6g} s (a run cannot be judged after it ends)"
+        check_at_most("criteria.settle_time", self.settle_time, duration + 1e-9, text)
 
 
 REVERSED_HEADING = math.pi / 2

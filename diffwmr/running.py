@@ -14,6 +14,7 @@ import jax
 import jax.numpy as jnp
 
 from diffwmr._math import safe_sqrt, wrap_angle
+from diffwmr.validation import check_needs, check_subset
 
 
 def is_late(t, settle_time, dt):
@@ -118,12 +119,11 @@ class Running(NamedTuple):
     # The accumulator: a dict of scalars, each command channel apart (diffwmr._xla's rule).
 
     def init(self, reference, t0, q0):
-        unknown = set(self.fields or ()) - set(Totals._fields)
-        if unknown:
-            raise ValueError(f"fields must be among {Totals._fields}, got {sorted(unknown)}")
+        check_subset("fields", self.fields or (), Totals._fields)
         for name, setting in _NEEDS.items():
-            if name in self and getattr(self, setting) is None:
-                raise ValueError(f"the {name} total needs {setting}")
+            check_needs(
+                f"the {name} total", setting, name not in self or getattr(self, setting) is not None
+            )
         d2, heading = sample_squared_errors(reference, t0, q0)
         zero = jnp.zeros_like(d2)
         acc = {n: f(t0, d2, heading) for n, (_, f) in _POSE_TERMS.items() if n in self}

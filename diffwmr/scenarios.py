@@ -14,7 +14,6 @@ Example:
 
 from __future__ import annotations
 
-import math
 import numbers
 from typing import Any, NamedTuple
 
@@ -28,7 +27,16 @@ from diffwmr._memo import memoised, value_key
 from diffwmr.actuators import Actuator, Delay
 from diffwmr.models import DiffDrive, WheelMismatch
 from diffwmr.simulate import Noise
-from diffwmr.validation import check_delay_within
+from diffwmr.validation import (
+    check_at_most,
+    check_delay_within,
+    check_instance,
+    check_known,
+    check_needs,
+    check_option_int,
+    check_range,
+    check_vector,
+)
 
 
 class ScenarioSpec(NamedTuple):
@@ -82,18 +90,9 @@ class Scenario(NamedTuple):
     actuator: Any = None
 
 
-def _vector(name, value, n):
-    value = np.asarray(value, dtype=float)
-    if value.shape != (n,) or not np.all(np.isfinite(value)) or np.any(value < 0):
-        raise ValueError(f"{name} must be {n} finite numbers ≥ 0, got {value.tolist()!r}")
-    return value
-
-
 def _fields_of(tree, what):
-    fields = getattr(tree, "_fields", None)
-    if fields is None:
-        raise ValueError(f"{what} must be a NamedTuple to perturb its fields by name")
-    return fields
+    check_needs(what, "NamedTuple fields to perturb them by name", hasattr(tree, "_fields"))
+    return tree._fields
 
 
 def _perturbed_fields(model):
@@ -106,20 +105,17 @@ def _perturbed_fields(model):
 def _mismatch(spec, model):
     """``{field: h}`` of the plant parameters to perturb (validated)."""
     fields = _perturbed_fields(model)
+    check_instance("mismatch", spec.mismatch, (numbers.Real, dict), "a number or a dict")
     if isinstance(spec.mismatch, numbers.Real):
         # (a plant with both wheels' radii set: ``r`` is their common factor, not perturbed
         # once more by a spread meant for every parameter)
         own = {"r_right", "r_left"} <= set(fields)
         spreads = dict.fromkeys([f for f in fields if not (own and f == "r")], float(spec.mismatch))
-    elif isinstance(spec.mismatch, dict):
-        spreads = dict(spec.mismatch)
     else:
-        raise ValueError(f"mismatch must be a number or a dict, got {spec.mismatch!r}")
+        spreads = dict(spec.mismatch)
     for name, h in spreads.items():
-        if name not in fields:
-            raise ValueError(f"mismatch parameter {name!r} is not one of {list(fields)}")
-        if not isinstance(h, numbers.Real) or not 0 <= h < 1:
-            raise ValueError(f"mismatch[{name!r}] must be in [0, 1), got {h!r}")
+        check_known("mismatch parameter", name, fields)
+        check_range(f"mismatch[{name!r}]", h, 0.0, 1.0, open_high=True)
     return {name: h for name, h in spreads.items() if h > 0}
 
 
@@ -128,11 +124,9 @@ def _reference_offsets(spec, reference):
         return {}
     fields = _fields_of(reference, "the reference")
     for name, h in spec.reference.items():
-        if name not in fields or isinstance(getattr(reference, name), bool):
-            numeric = [f for f in fields if not isinstance(getattr(reference, f), bool)]
-            raise ValueError(f"reference field {name!r} is not one of {numeric}")
-        if not isinstance(h, numbers.Real) or not 0 <= h < math.inf:
-            raise ValueError(f"reference[{name!r}] must be a finite number ≥ 0, got {h!r}")
+        numeric = [f for f in fields if not isinstance(getattr(reference, f), bool)]
+        check_known("reference field", name, numeric)
+        check_range(f"reference[{name!r}]", h, 0.0, text="a finite number >= 0")
     return dict(spec.reference)
 
 
@@ -140,28 +134,24 @@ def _delay_range(spec):
     if spec.delay is None:
         return None
     lo, hi = spec.delay
-    if not all(isinstance(x, numbers.Integral) for x in (lo, hi)) or not 0 <= lo <= hi:
-        raise ValueError(f"delay must be (lo, hi) integers with 0 ≤ lo ≤ hi, got {spec.delay!r}")
-    return int(lo), int(hi)
+    return check_option_int("delay", lo, 0), check_option_int("delay", hi, lo)
 
 
 def check(spec, setup):
     """Raise ValueError naming the first entry of ``spec`` that ``setup`` cannot take."""
-    _vector("q0_box", spec.q0_box, 3)
-    _vector("q0_std", spec.q0_std, 3)
+    check_vector("q0_box", spec.q0_box, 3, noun="finite numbers", batched=False)
+    check_vector("q0_std", spec.q0_std, 3, noun="finite numbers", batched=False)
     for name, n in (("measurement_std", 3), ("slip_std", 2), ("process_std", 3)):
         if getattr(spec, name) is not None:
-            _vector(name, getattr(spec, name), n)
+            check_vector(name, getattr(spec, name), n, noun="finite numbers", batched=False)
     _mismatch(spec, setup.model)
     _reference_offsets(spec, setup.reference)
     delays = _delay_range(spec)
-    if delays is not None and delays[1] > setup.steps:
+    if delays is not None:
         # a longer delay never acts within the run, and its command buffer is sized by it
-        raise ValueError(
-            f"delay must be at most the {setup.steps} steps of the run, got {spec.delay!r}"
-        )
-    if spec.actuator is not None and not isinstance(spec.actuator, Actuator):
-        raise ValueError(f"actuator must be a diffwmr.Actuator, got {spec.actuator!r}")
+        check_at_most("delay", delays[1], setup.steps, f"the {setup.steps} steps of the run")
+    if spec.actuator is not None:
+        check_instance("actuator", spec.actuator, Actuator, "a diffwmr.Actuator")
     for where, actuator in (
         ("actuator", spec.actuator),
         ("the set-up's actuator", setup.options.get("actuator")),

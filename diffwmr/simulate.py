@@ -3,7 +3,6 @@
 
 from __future__ import annotations
 
-import math
 import numbers
 import warnings
 from functools import partial
@@ -18,9 +17,12 @@ from diffwmr._math import wrap_angle
 from diffwmr.controllers.base import Controller
 from diffwmr.integrators import INTEGRATORS, get_integrator
 from diffwmr.validation import (
+    check_close,
+    check_commands,
     check_delay_within,
     check_gains_like,
     check_model,
+    check_needs,
     check_option_choice,
     check_option_int,
     check_pose,
@@ -81,11 +83,9 @@ def _check_args(
     get_integrator(integrator)
     check_option_int("steps", steps)
     check_scalar_positive("dt", dt, "s")
-    if is_concrete(dt) and controller.dt is not None and not math.isclose(float(dt), controller.dt):
-        raise ValueError(
-            f"dt={float(dt)} differs from the sampling time dt={controller.dt} "
-            "the controller was built for"
-        )
+    if controller.dt is not None:
+        what = f"the sampling time dt={controller.dt} the controller was built for"
+        check_close("dt", dt, controller.dt, what)
     check_pose("q0", q0)
     check_gains_like(gains, controller.default_gains)
     if not callable(getattr(reference, "sample", None)):
@@ -100,11 +100,7 @@ def _check_args(
             raise TypeError(
                 f"{name} must be a diffwmr model (DiffDrive, Ackermann), got {type(m).__name__}"
             )
-    if controller_model is not None and controller_model.command != model.command:
-        raise ValueError(
-            f"controller_model must be a model of the plant's kind (it takes "
-            f"{model.command!r} commands), got a {type(controller_model).__name__}"
-        )
+    check_commands(controller, model, controller_model)
     if is_concrete(gains) and controller.check is not None:
         controller.check(gains)
     for name, tree in {**plants, "reference": reference}.items():
@@ -112,12 +108,9 @@ def _check_args(
     for name, m in plants.items():
         check_model(name, m)
     needs_key = noise is not None and any(x is not None for x in noise)
-    if needs_key and key is None:
-        raise ValueError("noise needs a PRNG key: pass key=jax.random.key(seed)")
-    if controller.command == "ackermann" and model.command != "ackermann":
-        raise ValueError(
-            "this controller commands a steering angle (v, α): the plant must be an Ackermann model"
-        )
+    check_needs(
+        "noise", "a PRNG key: pass key=jax.random.key(seed)", not needs_key or key is not None
+    )
 
 
 def _plant_command(command, controller_model, u):

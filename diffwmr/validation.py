@@ -1,5 +1,7 @@
 """Every input check of the library, in one place: concrete values, configuration numbers,
-gains, and the conversion of gains given as a mapping (e.g. a tuning ``result.json``).
+gains, and the conversion of gains given as a mapping (e.g. a tuning ``result.json``). The
+generic ones (a number in a range, a vector of weights, a shape, a name among known ones, an
+option that needs another) are written in ``diffwmr._checks`` and exported here.
 
 Checks run on concrete values only (:func:`is_concrete`): under ``jit``, ``grad`` or ``vmap``
 a value is a tracer and is checked where it is concrete, before tracing. Each raises
@@ -20,24 +22,23 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-ECHO_LIMIT = 200  # characters of a refused value an error message repeats
-
-
-def is_concrete(tree):
-    """Whether no leaf of ``tree`` is a tracer (its values can be checked now)."""
-    return not any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree_util.tree_leaves(tree))
-
-
-def echo(value, limit=ECHO_LIMIT):
-    """``repr(value)`` for an error message, cut to ``limit`` characters (a huge array or
-    table in a config must not produce a huge message)."""
-    text = repr(value)
-    return text if len(text) <= limit else f"{text[: limit - 25]}… ({len(text)} characters)"
-
-
-def _is_real(value):
-    return isinstance(value, numbers.Real) and not isinstance(value, bool)
-
+from diffwmr._checks import (  # noqa: F401 (the generic checks live there; they are these)
+    ECHO_LIMIT,
+    _is_real,
+    check_at_most,
+    check_bounds,
+    check_close,
+    check_instance,
+    check_known,
+    check_needs,
+    check_range,
+    check_shape,
+    check_solved,
+    check_subset,
+    check_vector,
+    echo,
+    is_concrete,
+)
 
 # --- static configuration numbers ----------------------------------------------------------
 
@@ -85,7 +86,8 @@ def check_option_int(name, value, minimum=1, maximum=None, none_ok=False):
 def check_option_choice(name, value, choices):
     """A static configuration option that must be one of ``choices`` (e.g. ``drive``)."""
     if not any(isinstance(value, type(c)) and value == c for c in choices):
-        raise ValueError(f"{name} must be one of {tuple(choices)}, got {echo(value)}")
+        shown = choices if isinstance(choices, list) else tuple(choices)
+        raise ValueError(f"{name} must be one of {shown}, got {echo(value)}")
     return value
 
 
@@ -127,15 +129,16 @@ def check_scalar_positive(name, value, unit=""):
         raise ValueError(f"{name} must be a positive, finite scalar{unit}, got {echo(value)}")
 
 
-def check_integers(name, value, low, high, unit=""):
+def check_integers(name, value, low, high, unit="", text=None):
     """Raise ValueError unless every entry of the concrete ``value`` is a whole number in
-    ``[low, high]`` (a tracer passes)."""
+    ``[low, high]`` (a tracer passes); ``text`` words the range when the bounds do not."""
     if not is_concrete(value):
         return
     x = np.asarray(value, dtype=float)
     if not np.all((x >= low) & (x <= high) & (x == np.round(x))):
         unit = f" {unit}" if unit else ""
-        raise ValueError(f"{name} must be an integer in [{low}, {high}]{unit}, got {echo(value)}")
+        allowed = text or f"an integer in [{low}, {high}]"
+        raise ValueError(f"{name} must be {allowed}{unit}, got {echo(value)}")
 
 
 # --- physical ranges of the plant's parameters ------------------------------------------------
@@ -216,6 +219,20 @@ def check_model(name, model):
             check_model(f"{name}.{field}", value)
         elif value is not None:
             check_parameter(f"{name}.{field}", field, value)
+
+
+def check_commands(controller, model, controller_model=None):
+    """Raise ValueError unless the plant ``model`` takes the commands of ``controller`` (a
+    steering law needs an Ackermann plant) and ``controller_model`` is of the plant's kind."""
+    if controller_model is not None and controller_model.command != model.command:
+        raise ValueError(
+            f"controller_model must be a model of the plant's kind (it takes "
+            f"{model.command!r} commands), got a {type(controller_model).__name__}"
+        )
+    if controller.command == "ackermann" and model.command != "ackermann":
+        raise ValueError(
+            "this controller commands a steering angle (v, α): the plant must be an Ackermann model"
+        )
 
 
 def check_pose(name, q):

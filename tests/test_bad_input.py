@@ -5,11 +5,8 @@ factory, bad gains by ``Controller.check`` / :func:`diffwmr.simulate` — each e
 argument or gain and what is allowed, and is raised before the law's functions run.
 """
 
-import ast
 import inspect
 import math
-import re
-from pathlib import Path
 from typing import NamedTuple
 
 import jax
@@ -317,70 +314,3 @@ def test_make_without_dt_takes_the_book_set_ups_and_says_so(name, num):
 def test_make_without_dt_of_a_law_with_no_book_set_up_says_what_is_missing():
     with pytest.raises(TypeError, match=r"orientation_pi needs dt="):
         make("orientation_pi")
-
-
-# --- number checks live in validation.py (issue 29, item 6) ----------------------------------
-
-ROOT = Path(dw.__file__).resolve().parent
-HOT = ["simulate.py", "models.py", "actuators.py", "integrators.py", "controllers/*.py"]
-# A hand-written number check: "must be" a positive/finite/integer/real number, in a range,
-# or compared with a number.
-NUMBER_CHECK = re.compile(
-    r"must be (None or )?(a |an )?(positive|finite|non-negative|integer|real|number|whole)"
-    r"|must be in [\[(]|[<>]=? ?-?\d"
-)
-# The laws' own gain and option checks, still hand-written in their modules (outside this
-# branch's files; reported): convert each to diffwmr.validation and drop it here.
-KNOWN = {
-    ("controllers/fuzzy.py", "heading_error_max must be in (0, π] rad, got {}"),
-    ("controllers/fuzzy.py", "decay_rate must be > 0 (1/s), got {}"),
-    ("controllers/mpc.py", "gain Q must be 3 weights >= 0, got {}"),
-    ("controllers/mpc.py", "gain R must be 2 weights > 0, got {}"),
-    ("controllers/mpc.py", "gain a_r must be in [0, 1), got {}"),
-    ("controllers/path.py", "reference.points must be (n, 2) waypoints with n >= 2, got shape {}"),
-    (
-        "controllers/pose.py",
-        "gain curve_zone must be > 2 R (the arc lies inside the zone), got curve_zone={}, R={}",
-    ),
-    ("controllers/pso_control.py", "gain {} must be {} weights >= 0, got {}"),
-    ("controllers/tracking.py", "gain a must be > 2, got {}"),
-    ("controllers/tracking.py", "gain n must be a positive integer (1, 2, …), got {}"),
-}
-
-
-def _text(node):
-    """The message of ``raise ValueError(<message>)``, formatted values as ``{}``."""
-    if isinstance(node, ast.Constant) and isinstance(node.value, str):
-        return node.value
-    if isinstance(node, ast.JoinedStr):
-        return "".join(v.value if isinstance(v, ast.Constant) else "{}" for v in node.values)
-    return ""
-
-
-def _number_checks(source):
-    """The messages of the ``raise ValueError`` statements of ``source`` that check numbers."""
-    found = []
-    for node in ast.walk(ast.parse(source)):
-        call = node.exc if isinstance(node, ast.Raise) else None
-        if isinstance(call, ast.Call) and getattr(call.func, "id", None) == "ValueError":
-            message = _text(call.args[0]) if call.args else ""
-            if NUMBER_CHECK.search(message):
-                found.append(message)
-    return found
-
-
-def test_the_scan_sees_a_hand_written_number_check():
-    planted = 'if n < 1:\n    raise ValueError(f"n must be a positive integer, got {n}")\n'
-    assert _number_checks(planted) == ["n must be a positive integer, got {}"]
-    assert _number_checks('raise ValueError("noise needs a PRNG key")') == []
-
-
-def test_hot_modules_check_numbers_through_validation():
-    found = {
-        (str(path.relative_to(ROOT)), message)
-        for pattern in HOT
-        for path in sorted(ROOT.glob(pattern))
-        for message in _number_checks(path.read_text())
-    }
-    assert found - KNOWN == set(), "check these through diffwmr.validation"
-    assert KNOWN - found == set(), "converted: drop them from KNOWN"

@@ -3,6 +3,7 @@ never the reverse), modules small enough to read in one sitting, and docstrings 
 what is in the repository."""
 
 import ast
+import re
 from pathlib import Path
 
 import pytest
@@ -51,6 +52,50 @@ def test_modules_are_small_enough_to_read_in_one_sitting(package):
         if (n := len(p.read_text().splitlines())) > 460
     }
     assert not long, long
+
+
+# Input checks go through diffwmr.validation: the modules that a rollout, a law, a metric or a
+# scenario draw runs through raise no ValueError of their own.
+HOT = (
+    "simulate.py",
+    "integrators.py",
+    "models.py",
+    "actuators.py",
+    "controllers/*.py",
+    "running.py",
+    "metrics.py",
+    "scenarios.py",
+)
+_RAISE = re.compile(r"\braise\s*\(?\s*ValueError\b")
+
+
+def _own_value_errors(path):
+    """The line numbers of ``path`` that raise a ValueError themselves."""
+    lines = path.read_text().splitlines()
+    return [i for i, line in enumerate(lines, 1) if _RAISE.search(line)]
+
+
+def test_hot_modules_leave_their_input_checks_to_validation():
+    found = {}
+    for pattern in HOT:
+        paths = sorted((ROOT / "diffwmr").glob(pattern))
+        assert paths, pattern  # the list names modules that exist
+        for path in paths:
+            if lines := _own_value_errors(path):
+                found[str(path.relative_to(ROOT))] = lines
+    assert not found, f"check these through diffwmr.validation: {found}"
+
+
+def test_the_check_scan_sees_a_hand_written_value_error(tmp_path):
+    module = tmp_path / "m.py"
+    module.write_text(
+        "def f(n):\n"
+        "    if n < 1:\n"
+        '        raise ValueError(f"n must be a positive integer, got {n}")\n'
+        "    raise (ValueError if n else TypeError)('no')\n"
+        "    check_option_int('n', n)  # the way: no ValueError of its own\n"
+    )
+    assert _own_value_errors(module) == [3, 4]
 
 
 def test_code_cites_no_file_outside_the_repository():

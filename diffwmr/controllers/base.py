@@ -125,8 +125,7 @@ def make(name, **config):
     time (e.g. ``Ts = 0.033`` s of Example 3.8 for ``feedback_linearization``) and says so
     in a ``UserWarning``; a law with no book set-up raises a TypeError asking for ``dt``.
     """
-    if name not in REGISTRY:
-        raise ValueError(f"controller must be one of {sorted(REGISTRY)}, got {name!r}")
+    check_option_choice("controller", name, sorted(REGISTRY))
     dt = inspect.signature(REGISTRY[name]).parameters.get("dt")
     if "dt" not in config and dt is not None and dt.default is inspect.Parameter.empty:
         if name not in BOOK_EXAMPLES:

@@ -44,7 +44,13 @@ from diffwmr.controllers.base import (
 )
 from diffwmr.controllers.tracking import gain_schedule
 from diffwmr.references import FigureEight, sampled
-from diffwmr.validation import is_concrete
+from diffwmr.validation import (
+    check_bounds,
+    check_option_positive,
+    check_range,
+    check_shape,
+    check_solved,
+)
 
 #: Vertex order: ``(z_1, z_2)`` = (min, min), (min, max), (max, min), (max, max).
 VERTICES = ((0, 0), (0, 1), (1, 0), (1, 1))
@@ -157,8 +163,7 @@ def premise_bounds(reference, T, samples=2001, heading_error_max=np.pi):
     Returns:
         ``(omega_bounds, z2_bounds)``, two (2,) NumPy arrays.
     """
-    if not 0 < heading_error_max <= np.pi:
-        raise ValueError(f"heading_error_max must be in (0, π] rad, got {heading_error_max!r}")
+    check_range("heading_error_max", heading_error_max, 0.0, np.pi, open_low=True, unit="rad")
     ts = np.linspace(0.0, T, samples)
     ref = sampled(reference, ts)
     series = np.stack([np.asarray(ref.omega), np.asarray(ref.v)])
@@ -244,11 +249,6 @@ def _solve(cp, constraints, objective=None):
     return problem.status == "optimal"
 
 
-def _check_decay(decay_rate):
-    if not decay_rate > 0:
-        raise ValueError(f"decay_rate must be > 0 (1/s), got {decay_rate!r}")
-
-
 def common_lyapunov(omega_bounds, z2_bounds, K, decay_rate=1e-3):
     """A common ``P ≥ I`` for given vertex gains, with ``G_ij ≤ −2α P`` (the conditions of
     :func:`pdc_conditions` as an LMI in ``P``), or ``None`` when the SDP solver finds none.
@@ -257,7 +257,7 @@ def common_lyapunov(omega_bounds, z2_bounds, K, decay_rate=1e-3):
     Args:
         decay_rate: ``α`` (1/s), > 0: the certified decay ``V̇ ≤ −2αV``.
     """
-    _check_decay(decay_rate)
+    check_option_positive("decay_rate", decay_rate, "1/s")
     cp = _cvxpy()
     A, B = _vertex_models(omega_bounds, z2_bounds)
     K = np.asarray(K, float)
@@ -292,7 +292,7 @@ def pdc_design(omega_bounds, z2_bounds, decay_rate=0.2):
         ValueError: no such gains for this ``decay_rate`` (e.g. with ``z_2,min = 0`` none
             exist: at ``ω_ref = z_2 = 0`` nothing drives ``e_y``).
     """
-    _check_decay(decay_rate)
+    check_option_positive("decay_rate", decay_rate, "1/s")
     cp = _cvxpy()
     A, B = _vertex_models(omega_bounds, z2_bounds)
     X = cp.Variable((3, 3), symmetric=True)
@@ -308,22 +308,17 @@ def pdc_design(omega_bounds, z2_bounds, decay_rate=0.2):
         for i, j in _pairs()
     ]
     cons += [cp.bmat([[X, Mi.T], [Mi, mu * np.eye(2)]]) >> 0 for Mi in M]
-    if not _solve(cp, cons, mu):
-        raise ValueError(f"no PDC gains with a common P for decay_rate = {decay_rate!r} 1/s")
+    check_solved(
+        f"PDC gains with a common P for decay_rate = {decay_rate!r} 1/s", _solve(cp, cons, mu)
+    )
     P = np.linalg.inv(X.value)
     return np.stack([Mi.value @ P for Mi in M]), 0.5 * (P + P.T)
 
 
 def _check_fuzzy(gains):
     for name in ("omega_bounds", "z2_bounds"):
-        if not is_concrete(getattr(gains, name)):  # checked where it is concrete
-            continue
-        b = np.asarray(getattr(gains, name), dtype=float)
-        if b.shape[-1:] != (2,) or np.any(b[..., 1] <= b[..., 0]):
-            raise ValueError(f"gain {name} must be [min, max] with min < max, got {b!r}")
-    shape = np.shape(gains.K)
-    if tuple(shape[-3:]) != (4, 2, 3):
-        raise ValueError(f"gain K must have shape (4, 2, 3), got {shape}")
+        check_bounds(f"gain {name}", getattr(gains, name))
+    check_shape("gain K", gains.K, (..., 4, 2, 3))
 
 
 @register("fuzzy_tracking")

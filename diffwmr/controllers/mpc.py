@@ -31,7 +31,6 @@ from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from diffwmr._math import cos
 from diffwmr.controllers.base import (
@@ -43,7 +42,7 @@ from diffwmr.controllers.base import (
     robot_frame_error,
     stateless_init,
 )
-from diffwmr.validation import is_concrete
+from diffwmr.validation import check_range, check_vector
 
 
 class MPCGains(NamedTuple):
@@ -60,19 +59,10 @@ class MPCGains(NamedTuple):
     a_r: Any = 0.65
 
 
-def _concrete(x):
-    """``x`` as a float array, or ``None`` for a tracer (checked where it is concrete)."""
-    return np.asarray(x, dtype=float) if is_concrete(x) else None
-
-
 def _check_mpc(gains):
-    Q, R, a_r = (_concrete(g) for g in gains)
-    if Q is not None and (Q.shape[-1:] != (3,) or np.any(Q < 0)):
-        raise ValueError(f"gain Q must be 3 weights >= 0, got {gains.Q!r}")
-    if R is not None and (R.shape[-1:] != (2,) or np.any(R <= 0)):
-        raise ValueError(f"gain R must be 2 weights > 0, got {gains.R!r}")
-    if a_r is not None and np.any((a_r < 0) | (a_r >= 1)):
-        raise ValueError(f"gain a_r must be in [0, 1), got {gains.a_r!r}")
+    check_vector("gain Q", gains.Q, 3)
+    check_vector("gain R", gains.R, 2, positive=True)
+    check_range("gain a_r", gains.a_r, 0.0, 1.0, open_high=True)
 
 
 class Prediction(NamedTuple):

@@ -15,7 +15,7 @@ from diffwmr.controllers.base import (
     check_option_temperature,
     register,
 )
-from diffwmr.validation import gain_check
+from diffwmr.validation import check_needs, check_shape, gain_check
 
 _POINT = 1e-6  # a segment shorter than this (m) is a repeated waypoint
 
@@ -100,8 +100,7 @@ def line_segments(temperature=None, pid=False, dt=None):
     """
     check_option_temperature(temperature)
     check_option_flag("pid", pid)
-    if pid and dt is None:
-        raise ValueError("pid=True needs the sampling time dt")
+    check_needs("pid=True", "the sampling time dt", not pid or dt is not None)
     if dt is not None:
         check_option_positive("dt", dt, "s")
 
@@ -127,10 +126,9 @@ def line_segments(temperature=None, pid=False, dt=None):
     def init(gains, q0, reference):
         q0 = jnp.asarray(q0, dtype=float)
         points = jnp.asarray(reference.points, dtype=q0.dtype)
-        if points.ndim != 2 or points.shape[0] < 2 or points.shape[1] != 2:
-            raise ValueError(
-                f"reference.points must be (n, 2) waypoints with n >= 2, got shape {points.shape}"
-            )
+        check_shape(
+            "reference.points", points, (range(2, 2**62), 2), "be (n, 2) waypoints with n >= 2"
+        )
         if temperature is None:
             segment = jnp.zeros((), jnp.int32)
         else:

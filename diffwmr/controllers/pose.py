@@ -36,7 +36,7 @@ from diffwmr.controllers.base import (
     stateless_init,
 )
 from diffwmr.controllers.orientation import _check_drive, heading_error
-from diffwmr.validation import gain_check, is_concrete
+from diffwmr.validation import check_range, echo, gain_check, is_concrete
 
 
 def _blend(w, on, off):
@@ -359,11 +359,9 @@ def _check_curve_zone(gains):
     if not is_concrete((gains.curve_zone, gains.R)):  # checked where it is concrete
         return
     # NumPy, not jnp: inside a trace even operations on constants are staged
-    if bool(np.any(np.asarray(gains.curve_zone) <= 2 * np.asarray(gains.R))):
-        raise ValueError(
-            f"gain curve_zone must be > 2 R (the arc lies inside the zone), got "
-            f"curve_zone={gains.curve_zone!r}, R={gains.R!r}"
-        )
+    twice_r = 2 * np.asarray(gains.R, dtype=float)
+    text = f"> 2 R (the arc lies inside the zone; R = {echo(gains.R)})"
+    check_range("gain curve_zone", gains.curve_zone, twice_r, open_low=True, text=text)
 
 
 _check_line_circle = gain_check(

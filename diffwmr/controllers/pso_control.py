@@ -29,7 +29,6 @@ from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from diffwmr._math import cos, sin
 from diffwmr.controllers.base import (
@@ -40,7 +39,7 @@ from diffwmr.controllers.base import (
     register,
     robot_frame_error,
 )
-from diffwmr.validation import is_concrete
+from diffwmr.validation import check_vector
 
 
 class PSOGains(NamedTuple):
@@ -60,11 +59,7 @@ class PSOState(NamedTuple):
 
 def _check_pso(gains):
     for name, size in (("Q", 3), ("R", 2)):
-        if not is_concrete(getattr(gains, name)):  # checked where it is concrete
-            continue
-        value = np.asarray(getattr(gains, name), dtype=float)
-        if value.shape[-1:] != (size,) or np.any(value < 0):
-            raise ValueError(f"gain {name} must be {size} weights >= 0, got {value!r}")
+        check_vector(f"gain {name}", getattr(gains, name), size)
 
 
 def scale_onto_limits(u, limits):

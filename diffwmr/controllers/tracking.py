@@ -41,7 +41,7 @@ from diffwmr.controllers.base import (
     robot_frame_error,
     stateless_init,
 )
-from diffwmr.validation import gain_check, is_concrete
+from diffwmr.validation import check_integers, check_range, gain_check
 
 SCHEDULES = ("scheduled", "constant")
 
@@ -222,14 +222,8 @@ class FourStateConstantGains(NamedTuple):
 
 
 def _check_a_n(gains):
-    a, n = gains.a, gains.n
-    if is_concrete(a) and bool(np.any(np.asarray(a) <= 2)):
-        raise ValueError(f"gain a must be > 2, got {a!r}")
-    if not is_concrete(n):  # checked where it is concrete
-        return
-    n_value = np.asarray(n, dtype=float)
-    if np.any(n_value < 1) or np.any(n_value != np.round(n_value)):
-        raise ValueError(f"gain n must be a positive integer (1, 2, …), got {n!r}")
+    check_range("gain a", gains.a, 2.0, open_low=True)
+    check_integers("gain n", gains.n, 1, np.inf, text="a positive integer (1, 2, …)")
 
 
 _check_four_state_scheduled = gain_check(positive=("zeta", "g"), extra=_check_a_n)
