@@ -44,14 +44,16 @@ def _floats(name, value, allowed):
 
 
 def _interval(low, high, open_low, open_high):
-    """``low … high`` in words: ``in [0, 1)``, or ``> 2`` for a half-line."""
+    """``low … high`` in words: ``in [0, 1)``; ``> 2`` for a half-line, ``a finite number
+    > 2`` when it excludes its infinite end."""
     if np.ndim(low) or np.ndim(high) or not (math.isinf(low) or math.isinf(high)):
         return f"in {'(' if open_low else '['}{low:g}, {high:g}{')' if open_high else ']'}"
+    finite = "a finite number" if (open_high if math.isinf(high) else open_low) else ""
     if math.isinf(low) and math.isinf(high):
-        return "a finite number"
+        return "a finite number" if open_low and open_high else "a number"
     if math.isinf(high):
-        return f"{'>' if open_low else '>='} {low:g}"
-    return f"{'<' if open_high else '<='} {high:g}"
+        return f"{finite} {'>' if open_low else '>='} {low:g}".lstrip()
+    return f"{finite} {'<' if open_high else '<='} {high:g}".lstrip()
 
 
 def check_range(
@@ -66,9 +68,10 @@ def check_range(
     text=None,
 ):
     """Raise unless every entry of the concrete ``value`` (a number or an array; ``low`` and
-    ``high`` may be arrays too) is a finite real number from ``low`` to ``high``, each end
-    included unless ``open_low``/``open_high``; ``text`` words the range when the bounds
-    alone do not (e.g. ``"> 2 R"``). A tracer passes; ``value`` is returned."""
+    ``high`` may be arrays too) is a real number from ``low`` to ``high``, each end included
+    unless ``open_low``/``open_high`` (so ``inf`` passes only an included infinite end; NaN
+    never passes); ``text`` words the range when the bounds alone do not (e.g. ``"> 2 R"``).
+    A tracer passes; ``value`` is returned."""
     if not is_concrete((value, low, high)):
         return value
     if text is None:
@@ -77,7 +80,7 @@ def check_range(
     x = _floats(name, value, text)
     above = x > low if open_low else x >= low
     below = x < high if open_high else x <= high
-    if not np.all(np.isfinite(x) & above & below):
+    if not np.all(above & below):
         raise ValueError(f"{name} must be {text}, got {echo(value)}")
     return value
 

@@ -72,10 +72,10 @@ def settings(args, environ=None):
     if not host or not port.isdigit() or not 0 < int(port) < 65536:
         raise ValueError(f"--coordinator must be HOST:PORT, got {found['coordinator']!r}")
     n, rank = found["num_processes"], found["process_id"]
-    if not 1 <= n <= 65536:
-        raise ValueError(f"--num-processes must be in [1, 65536], got {n}")
-    if not 0 <= rank < n:
-        raise ValueError(f"--process-id must be in [0, {n - 1}], got {rank}")
+    from diffwmr.validation import check_range  # (jax is imported, not started)
+
+    check_range("--num-processes", n, 1, 65536)
+    check_range("--process-id", rank, 0, n - 1)
     return found["coordinator"], n, rank
 
 

@@ -40,7 +40,7 @@ import numpy as np
 
 from diffwmr.actuators import Actuator
 from diffwmr.models import MODELS, WheelMismatch
-from diffwmr.validation import check_parameter
+from diffwmr.validation import check_parameter, check_range
 
 PARAMETERS = {
     "diff_drive": ("r_right", "r_left", "L", "tau", "delay"),
@@ -283,8 +283,7 @@ def mismatch_from_std(identified, k):
     ``σ`` is model.json's ``std``: the sandwich σ where the fit's residual tests failed (its
     ``std_laplace`` is not used).
     """
-    if not (_finite(k) and k >= 0):
-        raise ValueError(f"k must be a finite number ≥ 0 (standard deviations), got {k!r}")
+    check_range("k", k, 0.0, open_high=True, unit="standard deviations")
     fields = {
         "diff_drive": ("r_right", "r_left", "L"),
         "ackermann": ("d", "speed_scale", "steer_gain"),

@@ -126,7 +126,7 @@ def _reference_offsets(spec, reference):
     for name, h in spec.reference.items():
         numeric = [f for f in fields if not isinstance(getattr(reference, f), bool)]
         check_known("reference field", name, numeric)
-        check_range(f"reference[{name!r}]", h, 0.0, text="a finite number >= 0")
+        check_range(f"reference[{name!r}]", h, 0.0, open_high=True)
     return dict(spec.reference)
 
 

@@ -47,6 +47,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from diffwmr.references import flat_sample, sampled
+from diffwmr.validation import check_range
 
 
 @jax.tree_util.register_pytree_node_class
@@ -243,20 +244,18 @@ def optimal_velocity_profile(
             ``step`` too coarse for the parametrisation.
     """
     for name, value in (("a_r_max", a_r_max), ("a_t_max", a_t_max), ("step", step)):
-        if not value > 0:
-            raise ValueError(f"{name} must be > 0, got {value!r}")
-    if not u_end > u_start:
-        raise ValueError(f"u_end must exceed u_start, got {u_start!r}, {u_end!r}")
+        check_range(name, value, 0.0, open_low=True)
+    check_range("u_end", u_end, u_start, open_low=True, text=f"> u_start = {u_start!r}")
     for name, value in (("v_max", v_max), ("wheel_speed_max", wheel_speed_max)):
-        if value is not None and not value > 0:
-            raise ValueError(f"{name} must be > 0 (m/s), got {value!r}")
+        if value is not None:
+            check_range(name, value, 0.0, open_low=True, unit="m/s")
     for name, value in (("v_start", v_start), ("v_end", v_end)):
-        if value is not None and not value >= 0:
-            raise ValueError(f"{name} must be >= 0 (m/s), got {value!r}")
+        if value is not None:
+            check_range(name, value, 0.0, unit="m/s")
     if (wheel_speed_max is None) != (track_width is None):
         raise ValueError("wheel_speed_max and track_width (L, m) must be given together")
-    if track_width is not None and not track_width > 0:
-        raise ValueError(f"track_width must be > 0 (m), got {track_width!r}")
+    if track_width is not None:
+        check_range("track_width", track_width, 0.0, open_low=True, unit="m")
 
     n = max(int(round((u_end - u_start) / step)) + 1, 2)
     u = np.linspace(u_start, u_end, n)

@@ -314,3 +314,40 @@ def test_make_without_dt_takes_the_book_set_ups_and_says_so(name, num):
 def test_make_without_dt_of_a_law_with_no_book_set_up_says_what_is_missing():
     with pytest.raises(TypeError, match=r"orientation_pi needs dt="):
         make("orientation_pi")
+
+
+def test_the_generic_checks_name_the_argument_and_the_range():
+    from diffwmr import validation as v
+
+    inf = math.inf
+    assert v.check_range("a", inf, 2.0, open_low=True) == inf  # an included infinite end
+    for value, bounds, message in [
+        (np.nan, (2.0,), "a must be a finite number > 2, got nan"),  # NaN never passes
+        (inf, (0.0, inf), "a must be a finite number >= 0, got inf"),
+        (1.0, (0.0, 1.0), "a must be in [0, 1), got 1.0"),
+        (np.array([0.5, 2.0]), (0.0, 1.0), "a must be in [0, 1), got array([0.5, 2. ])"),
+    ]:
+        with pytest.raises(ValueError) as err:
+            v.check_range("a", value, *bounds, open_low=bounds == (2.0,), open_high=True)
+        assert str(err.value) == message
+    with pytest.raises(TypeError, match="a must be > 2, got 'x'"):
+        v.check_range("a", "x", 2.0, open_low=True)
+    assert jax.jit(lambda x: v.check_range("a", x, 2.0) * 0)(1.0) == 0  # a tracer passes
+    with pytest.raises(ValueError, match=r"R must be 2 weights > 0, got \[1.0, 0.0\]"):
+        v.check_vector("R", [1.0, 0.0], 2, positive=True)
+    v.check_vector("Q", np.ones((5, 3)), 3)  # a batch of weights
+    with pytest.raises(ValueError, match=r"q0 must be 3 finite numbers >= 0"):
+        v.check_vector("q0", np.ones((5, 3)), 3, noun="finite numbers", batched=False)
+    v.check_shape("K", jnp.zeros((7, 4, 2, 3)), (..., 4, 2, 3))
+    with pytest.raises(
+        ValueError, match=r"K must have shape \(\.\.\., 4, 2, 3\), got shape \(4, 2\)"
+    ):
+        v.check_shape("K", np.zeros((4, 2)), (..., 4, 2, 3))
+    with pytest.raises(ValueError, match=r"p must be \(n, 2\) points, got shape \(1, 2\)"):
+        v.check_shape("p", np.zeros((1, 2)), (range(2, 99), 2), "be (n, 2) points")
+    with pytest.raises(ValueError, match=r"mode 'x' is not one of \['a', 'b'\]"):
+        v.check_known("mode", "x", ("a", "b"))
+    with pytest.raises(ValueError, match=r"fields must be among \('a',\), got \['b'\]"):
+        v.check_subset("fields", ["a", "b"], ("a",))
+    with pytest.raises(ValueError, match="^pid=True needs dt$"):
+        v.check_needs("pid=True", "dt", False)

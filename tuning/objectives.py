@@ -30,6 +30,7 @@ import numpy as np
 from jax.flatten_util import ravel_pytree
 
 from diffwmr import metrics, scenarios
+from diffwmr.validation import check_option_choice, check_option_int, check_range, check_vector
 
 AGGREGATES = ("mean", "cvar", "worst")
 
@@ -75,24 +76,17 @@ class Objective(NamedTuple):
 
 def check_objective(objective):
     """Raise ValueError for an inconsistent :class:`Objective`, naming the field."""
-    if objective.aggregate not in AGGREGATES:
-        raise ValueError(f"aggregate must be one of {AGGREGATES}, got {objective.aggregate!r}")
+    check_option_choice("aggregate", objective.aggregate, AGGREGATES)
     if not 0.0 <= objective.alpha < 1.0:
         raise ValueError(f"alpha must lie in [0, 1), got {objective.alpha}")
-    if not objective.bound > 0:
-        raise ValueError(f"bound must be > 0 (m), got {objective.bound}")
-    if not (math.isfinite(objective.settle_time) and objective.settle_time >= 0):
-        raise ValueError(f"settle_time must be finite and >= 0 (s), got {objective.settle_time}")
+    check_range("bound", objective.bound, 0.0, open_low=True, unit="m")
+    check_range("settle_time", objective.settle_time, 0.0, open_high=True, unit="s")
     for name in WEIGHTS:
-        value = getattr(objective, name)
-        if not (math.isfinite(value) and value >= 0):
-            raise ValueError(f"weight {name} must be finite and >= 0, got {value}")
+        check_range(f"weight {name}", getattr(objective, name), 0.0, open_high=True)
     if objective.limit > 0 and objective.u_max is None:
         raise ValueError("the limit penalty needs u_max (2,), the allowed command magnitudes")
-    if objective.u_max is not None and (
-        np.shape(objective.u_max) != (2,) or not np.all(np.asarray(objective.u_max) > 0)
-    ):
-        raise ValueError(f"u_max must be 2 numbers > 0, got {objective.u_max!r}")
+    if objective.u_max is not None:
+        check_vector("u_max", objective.u_max, 2, positive=True, noun="numbers", batched=False)
 
 
 # the weight of the cost → the total it multiplies (WEIGHTS: their names)
@@ -313,8 +307,8 @@ def split(spec, setup, seed, n_train, n_validation):
     """Scenario sets of the study ``(spec, setup, seed)``: scenarios ``2**30 …`` train, the
     next ``n_validation`` validate — disjoint, fixed by ``seed``, and disjoint from the
     scenarios ``0 … 2**30 − 1`` that a Monte Carlo study of the same seed draws."""
-    if n_train < 1 or n_validation < 1:
-        raise ValueError(f"need n_train >= 1 and n_validation >= 1, got {n_train}, {n_validation}")
+    check_option_int("n_train", n_train)
+    check_option_int("n_validation", n_validation)
     # scenario i depends on (spec, setup, seed, i) alone: one batch, sliced
     both = scenarios.sample(spec, setup, seed, n_train + n_validation, start=TUNING_INDICES)
     return ScenarioSets(

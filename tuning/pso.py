@@ -23,6 +23,8 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
+from diffwmr.validation import check_option_choice, check_range
+
 BOUNDARIES = ("reflect", "clip")
 
 
@@ -72,10 +74,8 @@ class PSO(NamedTuple):
 
 def pso(num_particles, lower, upper, boundary="reflect"):
     """Build a particle swarm of ``num_particles`` in the box ``[lower, upper]`` (d,)."""
-    if int(num_particles) < 2:
-        raise ValueError(f"num_particles must be >= 2, got {num_particles}")
-    if boundary not in BOUNDARIES:
-        raise ValueError(f"boundary must be one of {BOUNDARIES}, got {boundary!r}")
+    check_range("num_particles", num_particles, 2)
+    check_option_choice("boundary", boundary, BOUNDARIES)
     lower = jnp.asarray(lower, dtype=jnp.result_type(float))
     upper = jnp.asarray(upper, dtype=lower.dtype)
     if lower.ndim != 1 or lower.shape != upper.shape or not bool(jnp.all(lower < upper)):

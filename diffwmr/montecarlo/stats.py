@@ -20,6 +20,7 @@ import numpy as np
 
 from diffwmr.mapped import blocks
 from diffwmr.metrics import METRICS, REVERSED_HEADING, tail_count, tail_mean
+from diffwmr.validation import check_range
 
 DIGIT = 16  # bits of the values' keys that one pass of the selection resolves
 COLLECT = 1 << 16  # a bucket of at most this many values is read whole and sorted
@@ -28,8 +29,7 @@ _NAN_KEY = np.uint64(2**64 - 1)
 
 
 def _z(confidence):
-    if not 0 < confidence < 1:
-        raise ValueError(f"confidence must be in (0, 1), got {confidence!r}")
+    check_range("confidence", confidence, 0.0, 1.0, open_low=True, open_high=True)
     return statistics.NormalDist().inv_cdf(0.5 + confidence / 2)
 
 
@@ -38,8 +38,7 @@ def wilson(successes, n, confidence=0.95):
 
     ``(p̂ + z²/2n ± z √(p̂(1−p̂)/n + z²/4n²)) / (1 + z²/n)`` with ``z`` the normal quantile.
     """
-    if n <= 0:
-        raise ValueError(f"n must be > 0, got {n!r}")
+    check_range("n", n, 0, open_low=True)
     z = _z(confidence)
     p = successes / n
     centre = (p + z * z / (2 * n)) / (1 + z * z / n)
