@@ -4,6 +4,10 @@ from pathlib import Path
 import jax
 import pytest
 
+from tests import tuning_alias
+
+tuning_alias.install()  # tuning.X is diffwmr_tuning.X (tests/tuning_alias.py)
+
 jax.config.update("jax_enable_x64", True)
 # Compiled programs are shared across tests (and runs) through JAX's persistent cache: many
 # tests build the same rollouts as fresh closures, which the in-memory cache cannot match.

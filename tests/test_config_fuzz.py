@@ -11,6 +11,7 @@ import math
 import tempfile
 from pathlib import Path
 
+import diffwmr_cli as cli
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
@@ -18,8 +19,8 @@ from hypothesis import strategies as st
 from diffwmr import book
 from diffwmr import montecarlo as mc
 from diffwmr.controllers import REGISTRY
-from tuning import cli, run
 from tuning import config as tuning_config
+from tuning import run
 
 FUZZ = settings(
     max_examples=120, deadline=None, suppress_health_check=[HealthCheck.too_slow], database=None

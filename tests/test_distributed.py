@@ -177,7 +177,7 @@ CLI_WORKER = textwrap.dedent(
         if mode == "kill" and k == 1:
             os.kill(os.getpid(), signal.SIGKILL)
     resume.Checkpoint.save = saving
-    from diffwmr.cli import main
+    from diffwmr_cli import main
     flags = [] if nproc == "1" else [
         "--coordinator", f"127.0.0.1:{port}", "--num-processes", nproc, "--process-id", rank,
         "--distributed-timeout", "5"]
@@ -259,7 +259,7 @@ def test_tune_on_two_processes_gives_the_tune_of_two_devices_in_one(tmp_path):
         flags = [] if nproc == 1 else ["--coordinator", f"127.0.0.1:{port}", "--num-processes",
                                        str(nproc), "--distributed-timeout", "30"]
         return [subprocess.Popen(
-            [sys.executable, "-m", "tuning.cli", "tune", "--config", str(config), "--out",
+            [sys.executable, "-m", "diffwmr_cli", "tune", "--config", str(config), "--out",
              str(out), "--no-progress", *flags, *(["--process-id", str(r)] if flags else [])],
             cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
             for r in range(nproc)]

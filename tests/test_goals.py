@@ -317,9 +317,10 @@ def test_each_law_names_the_book_example_it_runs_in():
 
 
 def test_tune_controller_picks_its_book_set_up_or_refuses_in_one_line(capsys):
-    from diffwmr_tuning import cli
+    import diffwmr_cli as cli
+    from diffwmr_cli.commands import tune
 
-    assert cli._book_example("nonlinear_tracking") == "3.10"
+    assert tune._book_example("nonlinear_tracking") == "3.10"
     code = cli.main(["tune", "--controller", "orientation_pi", "--out", "unused"])
     assert code == 2
     assert "no book set-up of its own; give --example" in capsys.readouterr().err

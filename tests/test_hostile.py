@@ -10,6 +10,7 @@ import json
 import os
 import zipfile
 
+import diffwmr_cli as cli
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -20,7 +21,7 @@ from diffwmr import config as cfg
 from diffwmr import montecarlo as mc
 from diffwmr.metrics import Criteria
 from diffwmr.references import FigureEight
-from tuning import checkpoint, cli
+from tuning import checkpoint
 from tuning import config as tuning_config
 from tuning import problem as tuning_problem
 

@@ -16,6 +16,7 @@ import time
 import types
 import zipfile
 
+import diffwmr_cli as cli
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -25,7 +26,7 @@ from diffwmr import montecarlo as mc
 from diffwmr.metrics import Criteria
 from diffwmr.montecarlo import resume
 from diffwmr.scenarios import ScenarioSpec
-from tuning import cli, identify_cli, logs
+from tuning import identify_cli, logs
 from tuning.parametrize import parametrize
 
 SETUP = book.example("3.9")._replace(steps=40)
@@ -149,7 +150,7 @@ def test_a_result_is_studied_with_the_law_and_set_up_it_was_tuned_for(tmp_path, 
 
 
 def test_a_comparison_whose_interval_spans_zero_says_not_significant():
-    from diffwmr.cli import describe_comparison
+    from diffwmr_cli.commands.montecarlo import describe_comparison
 
     side = {
         "p95_max_error": 0.1,

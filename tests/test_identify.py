@@ -10,6 +10,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from diffwmr_cli.commands import identify as identify_command
 
 import diffwmr as dw
 from diffwmr import actuators, book, identified, scenarios
@@ -292,13 +293,13 @@ def test_ackermann_parameters_from_noiseless_logs():
 
 def test_cli_demo_flags_and_errors(tmp_path):
     parser = argparse.ArgumentParser()
-    identify_cli.configure(parser)
+    identify_command.configure(parser)
     args = parser.parse_args(["--out", str(tmp_path), "--free", "r_right,L"])
     with pytest.raises(ValueError, match="at least one --log"):
-        identify_cli.main(args)
+        identify_command.run(args)
     args = parser.parse_args(["--out", str(tmp_path), "--log", "x.csv", "--nominal", "L"])
     with pytest.raises(ValueError, match="name=value"):
-        identify_cli.main(args)
+        identify_command.run(args)
     args = parser.parse_args(["--out", str(tmp_path)])
     assert args.lag == "continuous" and not args.accept_poor_fit
     assert parser.parse_args(["--out", "o", "--lag", "discrete"]).lag == "discrete"
@@ -354,8 +355,9 @@ def test_identified_plant_without_mismatch_is_the_nominal_one():
 def test_model_json_reaches_tune_and_montecarlo_through_the_command(noiseless_fit, tmp_path):
     """log → identify → tune → study: the identified plant is the nominal plant of both, and
     its σ sets the study's mismatch (--mismatch-from-std)."""
+    import diffwmr_cli as cli
+
     from diffwmr import montecarlo as mc
-    from tuning import cli
     from tuning import config as tuning_config
     from tuning import problem as tuning_problem
 
@@ -584,7 +586,7 @@ def test_assess_names_poor_fits_and_a_delay_at_its_bound():
 
 
 def _identify(args):
-    from tuning import cli
+    import diffwmr_cli as cli
 
     out, err = io.StringIO(), io.StringIO()
     with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):

@@ -1,14 +1,26 @@
-"""The house rules that a reader relies on: the layering (experiments → tuning → diffwmr,
-never the reverse), modules small enough to read in one sitting, and docstrings that cite
-what is in the repository."""
+"""The house rules that a reader relies on: the layering (experiments → cli → tuning →
+diffwmr, never the reverse; a deprecated alias names the module above it moved to, and only
+imports it when the old name is used), modules small enough to read in one sitting, and
+docstrings that cite what is in the repository."""
 
 import ast
+import os
+import re
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-LAYERS = {"diffwmr": 0, "tuning": 1, "diffwmr_tuning": 1, "experiments": 2}
+LAYERS = {
+    "diffwmr": 0,
+    "tuning": 1,
+    "diffwmr_tuning": 1,
+    "cli": 2,
+    "diffwmr_cli": 2,
+    "experiments": 3,
+}
 
 
 def _imports(path):
@@ -25,7 +37,7 @@ def _sources(package):
     return sorted((ROOT / package).rglob("*.py"))
 
 
-@pytest.mark.parametrize("package", ["diffwmr", "tuning", "experiments"])
+@pytest.mark.parametrize("package", ["diffwmr", "tuning", "cli", "experiments"])
 def test_no_module_imports_a_layer_above_its_own(package):
     own = LAYERS[package]
     upward = [
@@ -43,7 +55,59 @@ def test_the_layering_check_sees_an_upward_import(tmp_path):
     assert "tuning" in set(_imports(module))
 
 
+def _named_modules(path):
+    """Module paths (``"pkg.mod"`` or ``"pkg.mod:name"``) written as strings in ``path``."""
+    tree = ast.parse(path.read_text(), str(path))
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Constant) and isinstance(node.value, str):
+            if re.fullmatch(r"[A-Za-z_][\w.]*(:\w+)?", node.value):
+                yield node.value.split(".")[0].split(":")[0]
+
+
+def _is_alias_module(path):
+    """A deprecated alias: its ``__getattr__`` is ``diffwmr._deprecated.moved(...)``."""
+    return "__getattr__ = moved(" in path.read_text()
+
+
 @pytest.mark.parametrize("package", ["diffwmr", "tuning"])
+def test_only_a_deprecated_alias_names_a_module_above_its_own(package):
+    own = LAYERS[package]
+    named = [
+        f"{path.relative_to(ROOT)} names {name}"
+        for path in _sources(package)
+        if not _is_alias_module(path)
+        for name in _named_modules(path)
+        if LAYERS.get(name, -1) > own
+    ]
+    assert not named, named
+    aliases = [p.name for p in _sources(package) if _is_alias_module(p)]
+    assert "cli.py" in aliases  # (the check sees the alias tables)
+
+
+def test_importing_an_old_cli_module_loads_nothing_above_it():
+    """The deprecated aliases ``diffwmr.cli`` and ``diffwmr_tuning.cli`` import no package
+    above their own until an old name is used."""
+    code = """
+import sys
+def above():
+    print(",".join(sorted({m.split(".")[0] for m in sys.modules} & UPPER)) or "-")
+UPPER = {"diffwmr_tuning", "diffwmr_cli"}
+import diffwmr.cli
+above()
+import diffwmr_tuning.cli
+above()
+diffwmr_tuning.cli.main
+above()
+"""
+    env = {**os.environ, "JAX_PLATFORMS": "cpu"}
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, env=env, cwd=ROOT
+    )
+    # (the last line: an old name used, its new home is loaded)
+    assert out.stdout.split() == ["-", "diffwmr_tuning", "diffwmr_cli,diffwmr_tuning"], out.stderr
+
+
+@pytest.mark.parametrize("package", ["diffwmr", "tuning", "cli"])
 def test_modules_are_small_enough_to_read_in_one_sitting(package):
     long = {
         str(p.relative_to(ROOT)): n
@@ -56,7 +120,7 @@ def test_modules_are_small_enough_to_read_in_one_sitting(package):
 def test_code_cites_no_file_outside_the_repository():
     cited = [
         str(p.relative_to(ROOT))
-        for package in ("diffwmr", "tuning", "experiments")
+        for package in ("diffwmr", "tuning", "cli", "experiments")
         for p in _sources(package)
         if "DESIGN.md" in p.read_text() or "EQUATIONS.md" in p.read_text()
     ]

@@ -5,13 +5,14 @@ import math
 import textwrap
 from typing import NamedTuple
 
+import diffwmr_cli as cli
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 import diffwmr as dw
-from diffwmr import book, cli
+from diffwmr import book
 from diffwmr import montecarlo as mc
 from diffwmr.controllers.base import Controller
 from diffwmr.metrics import Criteria

@@ -14,10 +14,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from diffwmr_cli import main
 
 from diffwmr import files
 from diffwmr import montecarlo as mc
-from diffwmr.cli import main
 from diffwmr.montecarlo import resume
 from tests.test_montecarlo import CRIT, SETUP, SPEC, _same
 
@@ -310,7 +310,7 @@ DRIVER = textwrap.dedent(
             kill()
         replace(src, dst)
     resume.Checkpoint.save, files.os.replace = saving, replacing
-    from diffwmr.cli import main
+    from diffwmr_cli import main
     sys.exit(main(["montecarlo", "--config", config, "--out", out, "--no-plots",
                    "--no-progress", *(["--resume"] if moment == "resume" else [])]))
     """
@@ -361,7 +361,7 @@ def test_sigkill_at_every_moment_and_sigint_then_resume_bit_for_bit(driver, tmp_
 
 
 def test_tune_refuses_a_directory_in_use(tmp_path, capsys):
-    from tuning.cli import main as tune_main
+    from diffwmr_cli import main as tune_main
 
     with files.lock(tmp_path):
         assert (

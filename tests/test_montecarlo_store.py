@@ -145,7 +145,7 @@ MEMORY = textwrap.dedent(
     """
     import resource, sys
     from diffwmr import montecarlo as mc
-    from diffwmr.cli import main
+    from diffwmr_cli import main
     from tests.test_montecarlo import CRIT, SETUP, SPEC
     make = mc.study_from_config
     tiny = dict(setup=SETUP._replace(steps=2), spec=SPEC,

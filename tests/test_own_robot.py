@@ -10,10 +10,10 @@ import json
 
 import numpy as np
 import pytest
+from diffwmr_cli import main
 
 from experiments.identify import robot
 from tests import tiny_tuning
-from tuning.cli import main
 
 
 def _cli(argv):

@@ -1,5 +1,5 @@
 """ROS bags as identification logs (tuning.bags) and gains exported as ROS 2 parameters
-(tuning.export_cli). The bags are written by rosbags' own writers: ROS 2 sqlite3 and MCAP,
+(tuning.export). The bags are written by rosbags' own writers: ROS 2 sqlite3 and MCAP,
 ROS 1."""
 
 import argparse
@@ -10,13 +10,15 @@ import io
 import json
 import sys
 
+import diffwmr_cli as cli
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from diffwmr_cli.commands import identify as identify_command
 
 import diffwmr as dw
 from diffwmr import actuators, files, identified
-from tuning import bags, cli, export_cli, identify, identify_cli
+from tuning import bags, export, identify
 
 needs_rosbags = pytest.mark.skipif(
     importlib.util.find_spec("rosbags") is None,
@@ -277,7 +279,7 @@ def test_a_command_gap_splits_the_bag_into_logs(tmp_path, csv_log):
 
 def _identify_args(*argv):
     parser = argparse.ArgumentParser()
-    identify_cli.configure(parser)
+    identify_command.configure(parser)
     return parser.parse_args([*argv, "--out", "unused"])
 
 
@@ -513,12 +515,12 @@ def test_export_writes_gains_that_load_back_as_ros_parameters(tmp_path):
 def test_export_refuses_what_ros_cannot_load(tmp_path, gains, node, message):
     files.write_json(tmp_path / "result.json", {"controller": "x", "all_gains": gains})
     with pytest.raises(ValueError, match=message):
-        gains_, _ = export_cli.read_gains(tmp_path / "result.json")
-        export_cli.ros_params(gains_, node)
+        gains_, _ = export.read_gains(tmp_path / "result.json")
+        export.ros_params(gains_, node)
 
 
 def test_floats_are_written_as_yaml_doubles():
-    assert [export_cli._scalar(x) for x in (5.0, 1e-05, 1e16, -2.5e-300, 0.1, 3)] == [
+    assert [export._scalar(x) for x in (5.0, 1e-05, 1e16, -2.5e-300, 0.1, 3)] == [
         "5.0",
         "1.0e-05",
         "1.0e+16",
@@ -526,7 +528,7 @@ def test_floats_are_written_as_yaml_doubles():
         "0.1",
         "3",
     ]
-    text = export_cli.ros_params({"y": 1.0, "on": [2.0]}, "/**")
+    text = export.ros_params({"y": 1.0, "on": [2.0]}, "/**")
     assert text == '/**:\n  ros__parameters:\n    "y": 1.0\n    "on": [2.0]\n'
     yaml = pytest.importorskip("yaml", reason="PyYAML (the test extra) loads the file")
     assert yaml.safe_load(text) == {"/**": {"ros__parameters": {"y": 1.0, "on": [2.0]}}}

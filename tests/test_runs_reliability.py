@@ -16,6 +16,7 @@ import threading
 import time
 from pathlib import Path
 
+import diffwmr_cli as cli
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -24,7 +25,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from tests import tiny_tuning
-from tuning import checkpoint, cli, gradient, pso, run
+from tuning import checkpoint, gradient, pso, run
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -79,7 +80,7 @@ def whole(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def killed_and_whole(tmp_path_factory):
-    """A ``python -m tuning.cli tune`` subprocess SIGKILLed at a random delay after its first
+    """A ``python -m diffwmr_cli tune`` subprocess SIGKILLed at a random delay after its first
     checkpoint, while this process runs the same config uninterrupted."""
     base = tmp_path_factory.mktemp("kill")
     config = base / "small.toml"
@@ -96,7 +97,7 @@ def killed_and_whole(tmp_path_factory):
         XLA_FLAGS=os.environ["DIFFWMR_TEST_XLA_FLAGS"]
         + " --xla_force_host_platform_device_count=1",
     )
-    argv = [sys.executable, "-m", "tuning.cli", "tune", "--config", str(config)]
+    argv = [sys.executable, "-m", "diffwmr_cli", "tune", "--config", str(config)]
     proc = subprocess.Popen(
         [*argv, "--out", str(killed), "--no-progress"],
         cwd=ROOT,

@@ -4,13 +4,14 @@ import contextlib
 import json
 import logging
 
+import diffwmr_cli as cli
 import jax
 import numpy as np
 import pytest
 
 from diffwmr import _memo, scenarios
 from tests import tiny_tuning
-from tuning import checkpoint, cli, run
+from tuning import checkpoint, run
 
 
 def _tune_cli(argv):

@@ -5,6 +5,7 @@ import contextlib
 import io
 import json
 
+import diffwmr_cli as cli
 import numpy as np
 import pytest
 
@@ -13,7 +14,6 @@ from diffwmr import config as cfg
 from diffwmr import montecarlo as mc
 from diffwmr.files import write_json
 from diffwmr.montecarlo.study import criteria_for
-from tuning import cli
 from tuning import config as tuning_config
 from tuning import problem as tuning_problem
 

@@ -1,131 +1,15 @@
-"""``diffwmr export``: a tuning run's gains (``result.json``) as a ROS 2 parameters file,
-``NODE: {ros__parameters: {gain: value}}``, which a controller node loads at start
-(``ros2 run PKG NODE --ros-args --params-file FILE.yaml``, or ``parameters=[FILE.yaml]`` in
-a launch file).
+"""Deprecated: the ROS 2 parameters file moved to :mod:`diffwmr_tuning.export`, the
+``export`` subcommand to ``diffwmr_cli.commands.export``. These names still work, with a
+DeprecationWarning, for one release."""
 
-Every field of the gains (``all_gains``; a hand-written result's ``gains``) becomes one
-parameter: a number a ``double`` (always written with a decimal point, so YAML 1.1 and 1.2
-loaders and ROS type it as one), a vector a ``double_array``; a matrix or higher array is
-flattened in row-major order, with its shape as the integer array ``NAME_shape``.
-"""
+from diffwmr._deprecated import moved
 
-from __future__ import annotations
-
-import math
-import os
-import re
-
-import numpy as np
-
-from diffwmr.files import write_atomic
-from diffwmr.montecarlo.config import read_json
-
-NODE = re.compile(r"/\*\*|/?[A-Za-z_][A-Za-z0-9_]*(/[A-Za-z_][A-Za-z0-9_]*)*")
-"""A ROS 2 node name, optionally in a namespace (``/robot/controller``), or ``/**`` (every
-node)."""
-PARAMETER = re.compile(r"[A-Za-z_][A-Za-z0-9_]*")
-YAML11_WORDS = set(
-    "y Y yes Yes YES n N no No NO true True TRUE false False FALSE on On ON off Off OFF "
-    "null Null NULL".split()
-)
-"""Names that YAML 1.1 reads as booleans or null unless quoted."""
-
-
-def read_gains(path):
-    """``(gains, result)`` of a tuning ``result.json`` (or of the run directory holding it):
-    ``{name: number or nested list}``; ValueError naming the file and gain for anything that
-    is not a finite number."""
-    if os.path.isdir(path):
-        path = os.path.join(path, "result.json")
-    result = read_json(path, "tuning result")
-    gains = result.get("all_gains", result.get("gains"))
-    if not isinstance(gains, dict) or not gains:
-        raise ValueError(f'{path}: expected a tuning result with "all_gains" {{name: value}}')
-    for name, value in gains.items():
-        if not PARAMETER.fullmatch(name):
-            raise ValueError(f"{path}: gain {name!r} is not a valid ROS 2 parameter name")
-        try:
-            array = np.asarray(value, float)
-        except (TypeError, ValueError):
-            array = None
-        if array is None or array.size == 0 or not np.all(np.isfinite(array)):
-            raise ValueError(
-                f"{path}: gain {name} must be a finite number or array, got {value!r:.80}"
-            )
-    return gains, result
-
-
-def parameters(gains):
-    """``{parameter: number or flat list}`` of the gains (module docstring)."""
-    out = {}
-    for name, value in gains.items():
-        array = np.asarray(value)
-        if array.ndim > 1:
-            out[name] = [float(x) for x in array.ravel()]
-            out[f"{name}_shape"] = list(array.shape)
-        elif array.ndim == 1:
-            out[name] = [float(x) for x in array]
-        else:
-            out[name] = float(value)
-    return out
-
-
-def ros_params(gains, node, comment=""):
-    """The YAML text of the parameters file for ``node`` (written by hand: a mapping of
-    numbers and flow sequences needs no YAML library)."""
-    if not NODE.fullmatch(node):
-        raise ValueError(
-            f"--node must be a ROS 2 node name (letters, digits, _; a /namespace/ prefix; or "
-            f"/**), got {node!r}"
-        )
-    lines = [f"# {line}" for line in comment.splitlines()]
-    lines += [f"{_key(node)}:", "  ros__parameters:"]
-    for name, value in parameters(gains).items():
-        text = f"[{', '.join(map(_scalar, value))}]" if isinstance(value, list) else _scalar(value)
-        lines.append(f"    {_key(name)}: {text}")
-    return "\n".join(lines) + "\n"
-
-
-def _key(name):
-    return f'"{name}"' if name in YAML11_WORDS else name
-
-
-def _scalar(x):
-    """A float as its shortest round-tripping decimal with a point (``1.0e-05``, never
-    ``1e-05``, which YAML 1.1 reads as a string); an int as itself."""
-    if isinstance(x, int):
-        return str(x)
-    if not math.isfinite(x):
-        raise ValueError(f"a parameter value must be finite, got {x}")
-    text = repr(float(x))
-    mantissa, e, exponent = text.partition("e")
-    return (mantissa if "." in mantissa else mantissa + ".0") + e + exponent
-
-
-def configure(parser):
-    """Add the ``export`` flags to an argparse ``parser``."""
-    parser.add_argument(
-        "--gains", required=True, metavar="result.json", help="a tuning result (or its run dir)"
-    )
-    parser.add_argument(
-        "--ros-params", required=True, metavar="FILE.yaml", help="the ROS 2 parameters file"
-    )
-    parser.add_argument(
-        "--node", help="the controller node's name (default: the result's controller)"
-    )
-    parser.add_argument("--force", action="store_true", help="overwrite an existing FILE.yaml")
-
-
-def main(args):
-    """Run ``export`` (argparse namespace of :func:`configure`)."""
-    gains, result = read_gains(args.gains)
-    node = args.node or str(result.get("controller", ""))
-    comment = (
-        f"diffwmr export of {args.gains}: {result.get('controller', '?')} gains "
-        f"({result.get('selected', 'tuned')}) for example {result.get('example', '?')}"
-    )
-    text = ros_params(gains, node, comment)
-    if os.path.exists(args.ros_params) and not args.force:
-        raise ValueError(f"--ros-params {args.ros_params} exists; pass --force to overwrite it")
-    write_atomic(args.ros_params, text)
-    print(f"wrote {len(parameters(gains))} parameters of node {node} to {args.ros_params}")
+MOVED = {
+    **dict.fromkeys(
+        ("NODE", "PARAMETER", "YAML11_WORDS", "read_gains", "parameters", "ros_params"),
+        "diffwmr_tuning.export",
+    ),
+    "configure": "diffwmr_cli.commands.export",
+    "main": "diffwmr_cli.commands.export:run",
+}
+__getattr__ = moved(__name__, MOVED)

@@ -1,14 +1,13 @@
-"""``diffwmr identify``: fit the plant to logged runs, write ``model.json`` and ``fit.png``;
-``--demo`` simulates its own logs (a UMBmark square both ways and a figure eight) from a
-known truth and compares the fit with UMBmark's closed-form correction (Borenstein & Feng
-1996)."""
+"""What ``diffwmr identify`` writes and prints of a fit (``model.json``, ``fit.png``, the
+table), and its demo: :func:`demo` simulates its own logs (a UMBmark square both ways and a
+figure eight) from a known truth and compares the fit with UMBmark's closed-form correction
+(Borenstein & Feng 1996)."""
 
 from __future__ import annotations
 
 import io
 import math
 import os
-import sys
 import time
 
 import jax
@@ -17,25 +16,20 @@ import numpy as np
 
 import diffwmr as dw
 from diffwmr import actuators, identified, references
+from diffwmr._deprecated import moved
 from diffwmr._math import wrap_angle
 from diffwmr.book import example
-from diffwmr.cli import check_out
 from diffwmr.controllers import make
 from diffwmr.controllers.path import LineSegmentsGains
-from diffwmr.files import lock, save_figure, write_atomic, write_npz
+from diffwmr.files import save_figure, write_atomic, write_npz
 from diffwmr.models import DiffDrive
 
-from . import bags, identify
+from . import identify
 
-POOR_FIT_EXIT = 3  # the exit status of a failed fit (bad input: 2)
 SQUARE = 4.0  # UMBmark's square side (m)
 DT = 0.05  # demo sample time (s)
 TRUTH_SUBSTEPS = 10
 NOISE = (1e-3, 1e-3, 2e-3)  # demo pose noise σ (m, m, rad)
-FILES = ("model.json", "fit.png", "logs")  # what identify writes into --out
-MAX_DELAY = 20
-"""The longest ``--max-delay`` (steps: a second at 20 Hz). Every delay searched is a fit: the
-demo's three logs take 21 s with the default 5 and 94 s with 20 on two shared cores."""
 DEMO_TRUTH = {"r_right": 0.0303, "r_left": 0.03015, "L": 0.206, "tau": 0.08, "delay": 2}
 """The demo's robot: right wheel +1 %, left +0.5 %, track +3 % of ``DiffDrive()``, 80 ms
 lag, two steps (0.1 s) of delay."""
@@ -269,92 +263,12 @@ def demo(out, seed=0):
     return fit
 
 
-def configure(parser):
-    """Add the ``identify`` flags to an argparse ``parser``."""
-    parser.add_argument(
-        "--log",
-        action="append",
-        default=[],
-        metavar="FILE",
-        help="a logged run (CSV, NPZ or a ROS bag); repeat for several",
-    )
-    bags.add_flags(parser)
-    parser.add_argument("--model", default="diff_drive", choices=sorted(identified.PARAMETERS))
-    parser.add_argument(
-        "--free", default=None, help="comma list of parameters to fit (default: all, and pose)"
-    )
-    parser.add_argument(
-        "--nominal",
-        default="",
-        help="nominal model fields, e.g. L=0.2,r=0.03 (default: the model's)",
-    )
-    parser.add_argument("--max-delay", type=int, default=5, help="delays searched (steps)")
-    parser.add_argument(
-        "--lag",
-        default="continuous",
-        choices=identified.LAGS,
-        help="the lag's model: 'continuous' (the physical time constant, default) or "
-        "'discrete' (the simulator's filter, updated once per sample)",
-    )
-    parser.add_argument(
-        "--accept-poor-fit",
-        action="store_true",
-        help="write model.json even when the fit failed (it says why); otherwise exit 3",
-    )
-    parser.add_argument("--demo", action="store_true", help="simulate logs and fit them")
-    parser.add_argument("--out", required=True, metavar="DIR")
-    parser.add_argument(
-        "--force", action="store_true", help="write into an --out that holds another run's files"
-    )
-    parser.add_argument("--seed", type=int, default=0)
-
-
-def _pairs(text, what):
-    out = {}
-    for item in filter(None, (s.strip() for s in text.split(","))):
-        key, sep, value = item.partition("=")
-        try:
-            out[key.strip()] = float(value)
-        except ValueError:
-            sep = ""
-        if not sep:
-            raise ValueError(f"{what} must be name=value pairs separated by commas, got {item!r}")
-    return out
-
-
-def main(args):
-    """Run ``identify`` (argparse namespace of :func:`configure`); prints the table. Its
-    ``--out`` and bounds are checked, and ``--out`` locked, before any work."""
-    if not 0 <= args.max_delay <= MAX_DELAY:
-        raise ValueError(f"--max-delay must be in [0, {MAX_DELAY}] steps, got {args.max_delay}")
-    check_out(args.out, FILES, args.force)
-    with lock(args.out):
-        return _main(args)
-
-
-def _main(args):
-    jax.config.update("jax_enable_x64", True)
-    if args.demo:
-        if args.log:
-            raise ValueError("--demo simulates its own logs: give no --log")
-        demo(args.out, args.seed)
-        return 0
-    if not args.log:
-        raise ValueError("give at least one --log FILE (or --demo)")
-    nominal = identified.nominal_model(args.model, _pairs(args.nominal, "--nominal"))
-    free = None if args.free is None else tuple(s.strip() for s in args.free.split(",") if s)
-    logs = bags.read_logs(args.log, args.model, nominal, args)
-    fit = identify.fit(logs, args.model, nominal, free, max_delay=args.max_delay, lag=args.lag)
-    print(format_table(fit))
-    for warning in fit.warnings:
-        print(f"warning: {warning}")
-    for failure in fit.failures:
-        print(f"diffwmr identify: poor fit: {failure}", file=sys.stderr)
-    if fit.failures and not args.accept_poor_fit:
-        print(
-            "diffwmr identify: no model.json written (--accept-poor-fit writes it anyway)",
-            file=sys.stderr,
-        )
-        return POOR_FIT_EXIT
-    write(fit, logs, args.out)
-    return 0
+# deprecated: the ``identify`` subcommand moved to diffwmr_cli.commands.identify
+__getattr__ = moved(
+    __name__,
+    {
+        "configure": "diffwmr_cli.commands.identify",
+        "main": "diffwmr_cli.commands.identify:run",
+        **dict.fromkeys(("POOR_FIT_EXIT", "FILES", "MAX_DELAY"), "diffwmr_cli.commands.identify"),
+    },
+)

@@ -1,0 +1,63 @@
+"""The ``diffwmr`` parser: every module of :mod:`diffwmr_cli.commands` is a subcommand of its
+name (``HELP``, ``configure(parser)``, ``run(args)``), found on disk, so adding one is adding
+its file. Usage errors and bad input give one line on stderr and exit code 2."""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import pkgutil
+import sys
+
+from . import commands as _commands
+
+DESCRIPTION = (
+    "Differentiable wheeled-mobile-robot simulation, control and gain tuning "
+    "(Wheeled Mobile Robotics, chapter 3)."
+)
+
+
+def subcommands():
+    """``{name: module}`` of every subcommand, by name."""
+    names = sorted(m.name for m in pkgutil.iter_modules(_commands.__path__))
+    return {n: importlib.import_module(f"{_commands.__name__}.{n}") for n in names}
+
+
+class _Parser(argparse.ArgumentParser):
+    """Usage errors as one line (and exit code 2), like every other bad input."""
+
+    def error(self, message):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+def build_parser():
+    parser = _Parser(prog="diffwmr", description=DESCRIPTION)
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    for name, module in subcommands().items():
+        p = sub.add_parser(name, help=module.HELP, description=module.HELP)
+        module.configure(p)
+        p.set_defaults(func=module.run)
+    return parser
+
+
+def main(argv=None):
+    """Run the command line ``argv`` (default: ``sys.argv[1:]``); returns the exit status:
+    0, 2 for bad input (one line on stderr), or the command's own (identify's poor fit: 3)."""
+    args = build_parser().parse_args(argv)
+    try:
+        code = args.func(args)
+    except (ValueError, TypeError, OSError) as err:
+        message = " ".join(str(err).splitlines())  # one line, whatever the message holds
+        print(f"diffwmr {args.command}: error: {message}", file=sys.stderr)
+        return 2
+    return code or 0
+
+
+def entry():
+    """The ``diffwmr`` console script: every CPU core in use and the persistent compilation
+    cache on (:mod:`diffwmr._xla`), then the command line."""
+    from diffwmr import _xla
+
+    _xla.use_every_core()
+    _xla.use_compilation_cache()
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""The subcommands of ``diffwmr``, one module each (:mod:`diffwmr_cli.app`)."""

@@ -1,0 +1,285 @@
+"""``diffwmr montecarlo``: a Monte Carlo robustness study of one or two gain sets
+(:mod:`diffwmr.montecarlo`): summary.json, metrics.npz, comparison.json and plots."""
+
+from __future__ import annotations
+
+import contextlib
+import sys
+import tempfile
+from pathlib import Path
+
+from ..common import check_out, describe_conditions, remove
+
+HELP = "Monte Carlo robustness study: summary.json, metrics.npz, plots"
+
+
+def configure(p):
+    from diffwmr.montecarlo import PRESETS
+
+    source = p.add_mutually_exclusive_group()
+    source.add_argument("--config", help="TOML study config (tables study, scenarios, criteria)")
+    source.add_argument(
+        "--preset",
+        choices=sorted(PRESETS),
+        help="a built-in study of Example 3.9 under the standard conditions (default: "
+        "'default', 100 000 scenarios; 'quick': 2000)",
+    )
+    p.add_argument(
+        "--scenarios",
+        metavar="FILE",
+        help="TOML file whose [scenarios] and [criteria] replace the config's (the same "
+        "file diffwmr tune --scenarios reads)",
+    )
+    p.add_argument(
+        "--gains",
+        action="append",
+        metavar="RESULT.json",
+        help="gains from a tuning result.json; give it twice to compare two gain sets on the "
+        "same scenarios",
+    )
+    p.add_argument(
+        "--compare",
+        action="store_true",
+        help="compare the book gains with the one --gains on the same scenarios",
+    )
+    p.add_argument(
+        "--model",
+        metavar="MODEL.json",
+        help="an identified plant (diffwmr identify) as the nominal plant",
+    )
+    p.add_argument(
+        "--controller",
+        metavar="NAME",
+        help="the law to study (default: the config's, else the one the --gains result was "
+        "tuned for, else the example's)",
+    )
+    p.add_argument(
+        "--example",
+        metavar="N",
+        help="the book's set-up to study (default: the config's, else the --gains result's, "
+        "else 3.9)",
+    )
+    p.add_argument(
+        "--mismatch-from-std",
+        type=float,
+        metavar="K",
+        help="with --model: the plant mismatch is ±K σ of the identified parameters",
+    )
+    p.add_argument("--n", type=int, help="number of scenarios (overrides the config)")
+    p.add_argument("--seed", type=int, help="seed (overrides the config)")
+    p.add_argument("--out", default="out/montecarlo", help="output directory")
+    p.add_argument(
+        "--force", action="store_true", help="write into an --out that holds another run's files"
+    )
+    p.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue the study from --out's checkpoint (the same config, seed and gains)",
+    )
+    p.add_argument("--no-plots", action="store_true", help="skip fan.png and metrics.png")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    from diffwmr import distributed
+
+    distributed.add_flags(p)
+
+
+FILES = (
+    "summary.json",
+    "summary_2.json",
+    "comparison.json",
+    "metrics.npz",
+    "metrics_2.npz",
+    "fan.png",
+    "metrics.png",
+    "checkpoint",
+)
+"""A study's files, the summaries first: ``--force`` removes them in this order, so that a
+summary never outlives its metrics; a new study writes them in the reverse order."""
+
+
+def run(args):
+    from diffwmr import distributed
+
+    distributed.initialize(args)  # before any JAX computation
+    import jax
+
+    from diffwmr import config as cfg
+    from diffwmr import montecarlo as mc
+    from diffwmr.files import lock
+
+    raw = cfg.load_toml(args.config) if args.config else mc.PRESETS[args.preset or "default"]
+    from diffwmr import identified
+    from diffwmr.files import read_json
+
+    given = args.gains or []
+    if len(given) > 2 or (args.compare and len(given) != 1):
+        raise ValueError("give --gains once (with --compare: book vs those) or twice (A vs B)")
+    tuned = {g: read_json(g, "tuning result") for g in given}
+    config = _law_to_study(mc.config.resolve(raw), raw, args, tuned)
+    tables = cfg.scenarios_file(args.scenarios) if args.scenarios else None
+    model = identified.load_model(args.model) if args.model else None
+    study = mc.study_from_config(config, tables, model, args.mismatch_from_std)
+    for flag in ("n", "seed"):
+        if getattr(args, flag) is not None:
+            study = study._replace(**{flag: getattr(args, flag)})
+    # labels say what each set is, and tell two results apart (even of one path)
+    marks = [""] if len(given) == 1 else [" A", " B"]
+    names = [f"tuned gains{mark} ({g})" for mark, g in zip(marks, given)]
+    runs = {name: mc.load_gains(g, study) for name, g in zip(names, given)}
+    if args.compare or not runs:
+        runs = {"book gains": study.setup.gains, **runs}
+    out = Path(args.out)
+    first = jax.process_index() == 0
+    # the per-scenario results stay on disk (process 0: in --out; the others: their temp
+    # directory), so that host memory does not grow with --n
+    engine = mc.Study(
+        study.setup,
+        study.spec,
+        study.n,
+        study.seed,
+        study.criteria,
+        study.chunk_size,
+        None,
+        store=out if first else tempfile.gettempdir(),
+    )
+    gains = {label: engine.gains(g) for label, g in runs.items()}
+    identity = {"config": mc.config.resolve(config), "scenarios": tables}
+    if first:
+        from diffwmr.validation import check_disk
+
+        check_out(out, FILES, args.force, args.resume)
+        need = len(gains) * mc.study.disk_need(engine.n, -(-engine.n // engine.chunk))
+        check_disk(f"the files of a study of {engine.n} scenarios", need, out)
+    with lock(out) if first else contextlib.nullcontext():
+        if first and args.force and not args.resume:
+            remove(out, FILES)
+        results = {}
+        try:
+            for k, (label, g) in enumerate(gains.items()):
+                results[label] = engine(
+                    g,
+                    progress=not args.no_progress,
+                    checkpoint=out / "checkpoint" / str(k + 1),
+                    identity=identity,
+                )
+        except KeyboardInterrupt:
+            print(
+                f"interrupted: every finished chunk is saved in {out / 'checkpoint'}; "
+                "continue with --resume",
+                file=sys.stderr,
+            )
+            raise SystemExit(130) from None
+        if first:
+            _write_study(args, study, engine, identity, gains, results, out)
+
+
+def _law_to_study(config, raw, args, tuned):
+    """The resolved study ``config`` with the law and set-up to study: ``--controller`` and
+    ``--example`` where given, else the config's own (``raw``: as written), else those the
+    ``tuned`` results (``{path: result.json}``) were tuned for, with their law's options."""
+    from diffwmr import montecarlo as mc
+
+    study = dict(config["study"])
+    written = raw.get("study") if isinstance(raw.get("study"), dict) else {}
+    for key in ("controller", "example"):
+        if getattr(args, key) is not None:
+            study[key] = getattr(args, key)
+        elif key not in written and any(key in r for r in tuned.values()):
+            for path, result in tuned.items():
+                if not isinstance(result.get(key), str):
+                    raise ValueError(f"{path}: {key} must be a string, got {result.get(key)!r}")
+            values = {r[key] for r in tuned.values()}
+            if len(values) > 1:
+                raise ValueError(
+                    f"the --gains results were tuned for different {key}s "
+                    f"({', '.join(sorted(values))}); choose one with --{key}"
+                )
+            path, result = next(iter(tuned.items()))
+            study[key] = result[key]
+            if key == "controller" and "controller_options" not in written:
+                tuning = result.get("config")
+                options = tuning.get("controller_options") if isinstance(tuning, dict) else None
+                study["controller_options"] = options if isinstance(options, dict) else None
+    return mc.config.resolve({**config, "study": study})
+
+
+def _write_study(args, study, engine, identity, gains, results, out):
+    """Write a study's files: metrics, comparison and plots first, the summaries last — a
+    summary is never next to missing or partial metrics."""
+    import jax
+
+    from diffwmr import montecarlo as mc
+    from diffwmr.files import save_npz, write_json
+    from diffwmr.montecarlo.resume import fingerprint
+
+    name = f"{study.setup.name} ({study.controller_name})"
+    summaries = {}
+    for k, (label, result) in enumerate(results.items()):
+        suffix = "" if k == 0 else f"_{k + 1}"
+        save_npz(
+            out / f"metrics{suffix}.npz",
+            index=range(result.n_scenarios),
+            success=result.success,
+            diverged=result.diverged,
+            **result.metrics,
+        )
+        summaries[out / f"summary{suffix}.json"] = {
+            "setup": study.setup.name,
+            "controller": study.controller_name,
+            "gains_from": label,
+            "gains": gains[label]._asdict(),
+            "devices": jax.device_count(),
+            "processes": jax.process_count(),
+            "fingerprint": fingerprint(engine, gains[label], identity),
+            "seconds": result.seconds,
+            "conditions": study.conditions,
+        } | result.summary()
+    comparison = None
+    if len(results) == 2:
+        (label_a, a), (label_b, b) = results.items()
+        comparison = mc.paired_comparison(a, b)
+        write_json(out / "comparison.json", {"label_a": label_a, "label_b": label_b} | comparison)
+    if not args.no_plots:
+        mc.plot_studies(
+            {label: (results[label], gains[label]) for label in results},
+            study.setup,
+            study.spec,
+            out,
+            study=f"{study.n} scenarios of {name}",
+        )
+    if study.conditions is not None:
+        print("conditions: " + describe_conditions(study.conditions))
+    for (path, summary), (label, result) in zip(summaries.items(), results.items()):
+        write_json(path, summary)
+        lo, hi = summary["success_ci"]
+        print(
+            f"{label}: {result.n_scenarios} scenarios of {name} in {result.seconds:.1f} s on "
+            f"{jax.device_count()} device(s): success {summary['success_rate']:.2%} "
+            f"[{lo:.2%}, {hi:.2%}], {summary['n_failures']} failures "
+            f"({summary['n_diverged']} diverged)"
+        )
+    if comparison is not None:
+        print(describe_comparison(comparison, label_a, label_b))
+    print(f"wrote {out}")
+
+
+def describe_comparison(comparison, label_a, label_b):
+    """The printed lines of a paired comparison: the success difference with its interval,
+    each side's 95th-percentile late error, diverged and reversed runs, and a warning for
+    every headline metric that got worse."""
+    from diffwmr import montecarlo as mc
+
+    diff = comparison["success"]
+    lo, hi = diff["ci"]
+    ha, hb = comparison["a"], comparison["b"]
+    lines = [
+        f"paired comparison ({diff['n_pairs']} scenarios): success {label_b} − {label_a} = "
+        f"{diff['mean']:+.2%} [{lo:+.2%}, {hi:+.2%}] ({mc.significance(lo, hi)}); "
+        f"p95 late error "
+        f"{ha['p95_late_error']:.4g} m vs {hb['p95_late_error']:.4g} m; diverged "
+        f"{ha['n_diverged']} vs {hb['n_diverged']}; ending reversed "
+        f"{ha['n_reversed']} vs {hb['n_reversed']}"
+    ]
+    for sentence in mc.regressions(comparison, label_a, label_b):
+        lines.append(f"warning: {sentence}")
+    return "\n".join(lines)

@@ -1,0 +1,94 @@
+"""The command-line package: every subcommand is one module of ``diffwmr_cli.commands``,
+found on disk; the names that moved out of diffwmr.cli, tuning.cli, tuning.export_cli and
+tuning.identify_cli still import, with a DeprecationWarning, for one release."""
+
+import importlib
+import sys
+
+import diffwmr_cli
+import pytest
+from diffwmr_cli import app, commands, common
+from diffwmr_cli.commands import example, export, identify, montecarlo, tune
+
+OLD = {
+    "diffwmr.cli": {
+        "main": app.main,
+        "build_parser": app.build_parser,
+        "check_out": common.check_out,
+        "describe_conditions": common.describe_conditions,
+        "describe_comparison": montecarlo.describe_comparison,
+        "MONTECARLO_FILES": montecarlo.FILES,
+        "run_example": example.run,
+        "run_montecarlo": montecarlo.run,
+    },
+    "diffwmr_tuning.cli": {
+        "main": app.main,
+        "entry": app.entry,
+        "TUNE_FILES": tune.FILES,
+        "run_tune": tune.run,
+        "run_identify": identify.run,
+        "run_export": export.run,
+    },
+    "diffwmr_tuning.export_cli": {
+        "configure": export.configure,
+        "main": export.run,
+        "read_gains": importlib.import_module("diffwmr_tuning.export").read_gains,
+        "ros_params": importlib.import_module("diffwmr_tuning.export").ros_params,
+    },
+    "diffwmr_tuning.identify_cli": {
+        "configure": identify.configure,
+        "main": identify.run,
+        "POOR_FIT_EXIT": 3,
+        "MAX_DELAY": identify.MAX_DELAY,
+    },
+}
+
+
+@pytest.mark.parametrize(
+    "module, name", [(m, n) for m, names in OLD.items() for n in names], ids=str
+)
+def test_an_old_name_warns_and_is_the_new_object(module, name):
+    old = importlib.import_module(module)
+    with pytest.warns(DeprecationWarning, match=rf"{module}\.{name} is deprecated: it moved to"):
+        value = getattr(old, name)
+    assert value is OLD[module][name] or value == OLD[module][name]
+    with pytest.warns(DeprecationWarning):
+        exec(f"from {module} import {name}", {})
+    with pytest.raises(AttributeError, match="has no attribute 'mian'"):
+        old.mian  # noqa: B018
+
+
+def test_the_subcommands_are_the_modules_of_the_commands_package():
+    assert list(app.subcommands()) == ["example", "export", "identify", "montecarlo", "tune"]
+    for module in app.subcommands().values():
+        assert isinstance(module.HELP, str) and callable(module.configure)
+        assert callable(module.run)
+    assert diffwmr_cli.main is app.main
+
+
+def test_a_new_subcommand_is_one_file(tmp_path, monkeypatch, capsys):
+    (tmp_path / "hello.py").write_text(
+        'HELP = "say hello"\n'
+        "def configure(p):\n    p.add_argument('--name', default='world')\n"
+        "def run(args):\n"
+        "    if args.name == '': raise ValueError('--name must not be empty')\n"
+        "    print(f'hello {args.name}')\n"
+    )
+    monkeypatch.setattr(commands, "__path__", [*commands.__path__, str(tmp_path)])
+    try:
+        assert diffwmr_cli.main(["hello", "--name", "robot"]) == 0
+        assert capsys.readouterr().out == "hello robot\n"
+        assert diffwmr_cli.main(["hello", "--name", ""]) == 2  # bad input: one line, exit 2
+        assert capsys.readouterr().err == "diffwmr hello: error: --name must not be empty\n"
+    finally:
+        sys.modules.pop("diffwmr_cli.commands.hello", None)
+        monkeypatch.undo()
+    assert "hello" not in app.subcommands()  # (gone with its file)
+
+
+def test_a_usage_error_is_one_line_and_exit_2(capsys):
+    with pytest.raises(SystemExit) as exit_:
+        diffwmr_cli.main(["bogus"])
+    assert exit_.value.code == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "invalid choice: 'bogus'" in err
