@@ -41,11 +41,13 @@ __version__ = "0.1.0"
 SUBMODULES = (
     "actuators",
     "book",
+    "bounded",
     "config",
     "controllers",
     "distributed",
     "files",
     "identified",
+    "identify",
     "integrators",
     "mapped",
     "metrics",

@@ -7,14 +7,19 @@ import importlib
 import warnings
 
 
-def moved(old, names):
+def moved(old, names, rest=None):
     """The module-level ``__getattr__`` (PEP 562) of module ``old`` whose ``names`` moved:
-    ``{name: "new.module"}`` or ``{name: "new.module:new_name"}``. Each access warns and
-    returns the object from its new home; any other name is an AttributeError."""
+    ``{name: "new.module"}`` or ``{name: "new.module:new_name"}``; every other name that
+    module ``rest`` has moved there (a whole module moved). Each access warns and returns
+    the object from its new home; any other name is an AttributeError."""
 
     def __getattr__(name):
         if name not in names:
-            raise AttributeError(f"module {old!r} has no attribute {name!r}")
+            if rest is None or name.startswith("__") or not hasattr(
+                importlib.import_module(rest), name
+            ):
+                raise AttributeError(f"module {old!r} has no attribute {name!r}")
+            names[name] = rest
         module, _, new = names[name].partition(":")
         new = new or name
         warnings.warn(

@@ -1,6 +1,7 @@
 """The command-line package: every subcommand is one module of ``diffwmr_cli.commands``,
-found on disk; the names that moved out of diffwmr.cli, tuning.cli, tuning.export_cli and
-tuning.identify_cli still import, with a DeprecationWarning, for one release."""
+found on disk. The names that moved — out of diffwmr.cli, tuning.cli, tuning.export_cli, and
+the identification out of tuning into diffwmr.identify — still import from their old
+modules, with a DeprecationWarning, for one release."""
 
 import importlib
 import sys
@@ -9,6 +10,9 @@ import diffwmr_cli
 import pytest
 from diffwmr_cli import app, commands, common
 from diffwmr_cli.commands import example, export, identify, montecarlo, tune
+
+from diffwmr import bounded
+from diffwmr.identify import bags, demo, fitting, logs, report, residuals
 
 OLD = {
     "diffwmr.cli": {
@@ -40,7 +44,23 @@ OLD = {
         "main": identify.run,
         "POOR_FIT_EXIT": 3,
         "MAX_DELAY": identify.MAX_DELAY,
+        "write": report.write,
+        "format_table": report.format_table,
+        "umbmark": demo.umbmark,
+        "demo": demo.demo,
+        "DEMO_TRUTH": demo.DEMO_TRUTH,
     },
+    "diffwmr_tuning.identify": {
+        "fit": fitting.fit,
+        "Fit": fitting.Fit,
+        "replay": fitting.replay,
+        "BOUNDS": fitting.BOUNDS,
+        "read_log": logs.read_log,
+        "Log": logs.Log,
+    },
+    "diffwmr_tuning.logs": {"read_log": logs.read_log, "MAX_SAMPLES": logs.MAX_SAMPLES},
+    "diffwmr_tuning.bags": {"read_bag": bags.read_bag, "read_logs": bags.read_logs},
+    "diffwmr_tuning.residuals": {"ljung_box": residuals.ljung_box, "assess": residuals.assess},
 }
 
 
@@ -56,6 +76,15 @@ def test_an_old_name_warns_and_is_the_new_object(module, name):
         exec(f"from {module} import {name}", {})
     with pytest.raises(AttributeError, match="has no attribute 'mian'"):
         old.mian  # noqa: B018
+
+
+def test_the_bounded_parameter_transform_has_one_home():
+    """diffwmr.identify fits through diffwmr.bounded; the tuner's names are the same objects."""
+    from diffwmr_tuning import parametrize
+
+    for name in ("Free", "Field", "Parametrization", "parametrize", "SCALES"):
+        assert getattr(parametrize, name) is getattr(bounded, name)
+    assert fitting.parametrize is bounded.parametrize
 
 
 def test_the_subcommands_are_the_modules_of_the_commands_package():

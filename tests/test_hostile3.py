@@ -23,10 +23,10 @@ import pytest
 
 from diffwmr import book, distributed, files, identified, mapped, scenarios
 from diffwmr import montecarlo as mc
+from diffwmr.identify import demo, logs, report
 from diffwmr.metrics import Criteria
 from diffwmr.montecarlo import resume
 from diffwmr.scenarios import ScenarioSpec
-from tuning import identify_cli, logs
 from tuning.parametrize import parametrize
 
 SETUP = book.example("3.9")._replace(steps=40)
@@ -417,7 +417,7 @@ def test_identify_writes_through_no_link(tmp_path):
     for name in ("model.json", "fit.png"):
         (out / name).symlink_to(victim)
     log = logs.read_log(_log(tmp_path, CSV))
-    identify_cli.write(_fake_fit(), [log], str(out))
+    report.write(_fake_fit(), [log], str(out))
     assert victim.read_text() == "precious"
     assert json.loads((out / "model.json").read_text())["model"] == "diff_drive"
     assert (out / "fit.png").read_bytes().startswith(b"\x89PNG")
@@ -428,16 +428,16 @@ def test_identify_demo_logs_write_through_no_link(tmp_path):
     (tmp_path / "logs").mkdir()
     for name in ("square_cw.csv", "figure_eight.npz"):
         (tmp_path / "logs" / name).symlink_to(victim)
-    paths, _ = identify_cli.demo_logs(str(tmp_path))
+    paths, _ = demo.demo_logs(str(tmp_path))
     assert victim.read_text() == "precious"
     assert not any(os.path.islink(p) for p in paths)
 
 
 def test_identify_checks_its_out_before_any_work(tmp_path, monkeypatch):
-    from tuning import identify
+    from diffwmr.identify import fitting as identify
 
     monkeypatch.setattr(identify, "read_log", lambda *a, **k: pytest.fail("read a log"))
-    monkeypatch.setattr(identify_cli, "demo_logs", lambda *a, **k: pytest.fail("simulated"))
+    monkeypatch.setattr(demo, "demo_logs", lambda *a, **k: pytest.fail("simulated"))
     log = str(_log(tmp_path, CSV))
     out = tmp_path / "out"
     out.mkdir()

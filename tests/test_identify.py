@@ -1,4 +1,4 @@
-"""System identification (tuning.identify) and identified plants (diffwmr.identified)."""
+"""System identification (diffwmr.identify) and identified plants (diffwmr.identified)."""
 
 import argparse
 import contextlib
@@ -15,9 +15,10 @@ from diffwmr_cli.commands import identify as identify_command
 import diffwmr as dw
 from diffwmr import actuators, book, identified, scenarios
 from diffwmr.controllers import make
+from diffwmr.identify import demo, report, residuals
+from diffwmr.identify import fitting as identify
 from diffwmr.references import Pose
 from experiments.identify import robot
-from tuning import identify, identify_cli, residuals
 
 NOMINAL = dw.DiffDrive()
 TRUTH = {"r_right": 0.0306, "r_left": 0.0297, "L": 0.21, "tau": 0.12, "delay": 2}
@@ -174,7 +175,7 @@ def test_unreadable_and_unknown_inputs_are_refused(tmp_path):
 
 
 def test_model_json_round_trips_into_a_setup_that_simulates(noiseless_fit, tmp_path):
-    identify_cli.write(noiseless_fit, logs(), tmp_path)
+    report.write(noiseless_fit, logs(), tmp_path)
     assert (tmp_path / "fit.png").stat().st_size > 10_000
     data = json.loads((tmp_path / "model.json").read_text())
     assert set(data) >= {"model", "params", "std", "nominal", "rms_position", "rms_heading", "logs"}
@@ -236,7 +237,7 @@ def test_model_json_round_trips_into_a_setup_that_simulates(noiseless_fit, tmp_p
 
 
 def test_load_model_refuses_bad_files(tmp_path, noiseless_fit):
-    identify_cli.write(noiseless_fit, logs(), tmp_path)
+    report.write(noiseless_fit, logs(), tmp_path)
     good = json.loads((tmp_path / "model.json").read_text())
     for change, message in [
         (lambda d: d.update(model="tank"), "model must be one of"),
@@ -323,14 +324,14 @@ def test_umbmark_closed_form_recovers_small_systematic_errors(truth, e_d, e_b):
     gains = ctrl.default_gains._replace(K1=5.0, K2=3.0, V0=0.3)
     ends = []
     for clockwise in (True, False):
-        ref = dw.references.Waypoints(identify_cli._square(clockwise))
+        ref = dw.references.Waypoints(demo._square(clockwise))
         run = dw.simulate(
             nominal, ctrl, gains, jnp.zeros(3), ref, dt=0.05, steps=1300, integrator="rk4"
         )
         k = 650 + int(np.argmin(np.hypot(*np.asarray(run.q[650:, :2]).T)))
         q = identify.replay(plant, None, jnp.zeros(3), run.u[:k], jnp.full(k, 0.05), 10)
         ends.append(np.asarray(q[-1, :2] - run.q[k, :2]))
-    c = identify_cli.umbmark(ends[0], ends[1], nominal)
+    c = demo.umbmark(ends[0], ends[1], nominal)
     # first order: each error alone is recovered; the other picks up a little cross-talk
     # (the law turns its corners while moving)
     for got, want in ((c["E_d"], e_d), (c["E_b"], e_b)):
@@ -361,7 +362,7 @@ def test_model_json_reaches_tune_and_montecarlo_through_the_command(noiseless_fi
     from tuning import config as tuning_config
     from tuning import problem as tuning_problem
 
-    identify_cli.write(noiseless_fit, logs(), tmp_path)
+    report.write(noiseless_fit, logs(), tmp_path)
     path = tmp_path / "model.json"
     plant = identified.load_model(path)
     # tune: the model's contents become part of the config (a resume needs no file)

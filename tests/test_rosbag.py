@@ -1,4 +1,4 @@
-"""ROS bags as identification logs (tuning.bags) and gains exported as ROS 2 parameters
+"""ROS bags as identification logs (diffwmr.identify.bags) and gains exported as ROS 2 parameters
 (tuning.export). The bags are written by rosbags' own writers: ROS 2 sqlite3 and MCAP,
 ROS 1."""
 
@@ -18,7 +18,9 @@ from diffwmr_cli.commands import identify as identify_command
 
 import diffwmr as dw
 from diffwmr import actuators, files, identified
-from tuning import bags, export, identify
+from diffwmr.identify import bags
+from diffwmr.identify import fitting as identify
+from tuning import export
 
 needs_rosbags = pytest.mark.skipif(
     importlib.util.find_spec("rosbags") is None,

@@ -1,4 +1,4 @@
-"""``diffwmr identify``: fit the plant to logged runs (:func:`diffwmr_tuning.identify.fit`),
+"""``diffwmr identify``: fit the plant to logged runs (:func:`diffwmr.identify.fit`),
 write ``model.json`` and ``fit.png``; ``--demo`` simulates its own logs and fits them."""
 
 from __future__ import annotations
@@ -6,11 +6,10 @@ from __future__ import annotations
 import sys
 
 import jax
-from diffwmr_tuning import bags, identify
-from diffwmr_tuning import identify_cli as report
 
 from diffwmr import identified
 from diffwmr.files import lock
+from diffwmr.identify import bags, demo, fitting, report
 
 from ..common import check_out
 
@@ -89,14 +88,14 @@ def _main(args):
     if args.demo:
         if args.log:
             raise ValueError("--demo simulates its own logs: give no --log")
-        report.demo(args.out, args.seed)
+        demo.demo(args.out, args.seed)
         return 0
     if not args.log:
         raise ValueError("give at least one --log FILE (or --demo)")
     nominal = identified.nominal_model(args.model, _pairs(args.nominal, "--nominal"))
     free = None if args.free is None else tuple(s.strip() for s in args.free.split(",") if s)
     logs = bags.read_logs(args.log, args.model, nominal, args)
-    fit = identify.fit(logs, args.model, nominal, free, max_delay=args.max_delay, lag=args.lag)
+    fit = fitting.fit(logs, args.model, nominal, free, max_delay=args.max_delay, lag=args.lag)
     print(report.format_table(fit))
     for warning in fit.warnings:
         print(f"warning: {warning}")

@@ -12,7 +12,7 @@ import time
 import jax
 
 from diffwmr import identified
-from tuning import identify
+from diffwmr.identify import fitting as identify
 
 from . import robot
 
