@@ -7,7 +7,8 @@ score), :mod:`~diffwmr_tuning.pso` (particle swarm, init/ask/tell),
 :mod:`~diffwmr_tuning.gradient` (optax), and a run's pieces: :mod:`~diffwmr_tuning.config`,
 :mod:`~diffwmr_tuning.problem`, :mod:`~diffwmr_tuning.loop`,
 :mod:`~diffwmr_tuning.checkpoint`, :mod:`~diffwmr_tuning.report`, :mod:`~diffwmr_tuning.run`
-(``diffwmr tune``) and :mod:`~diffwmr_tuning.cli`.
+(``diffwmr tune``, whose command line is ``diffwmr_cli.commands.tune``), and
+:mod:`~diffwmr_tuning.export` (a result's gains as ROS 2 parameters).
 
 Example:
     >>> import diffwmr_tuning as tuning
