@@ -14,13 +14,12 @@ def moved(old, names, rest=None):
     the object from its new home; any other name is an AttributeError."""
 
     def __getattr__(name):
-        if name not in names:
-            if rest is None or name.startswith("__") or not hasattr(
-                importlib.import_module(rest), name
-            ):
-                raise AttributeError(f"module {old!r} has no attribute {name!r}")
-            names[name] = rest
-        module, _, new = names[name].partition(":")
+        where = names.get(name)
+        if where is None and rest is not None and not name.startswith("__"):
+            where = rest if hasattr(importlib.import_module(rest), name) else None
+        if where is None:
+            raise AttributeError(f"module {old!r} has no attribute {name!r}")
+        module, _, new = where.partition(":")
         new = new or name
         warnings.warn(
             f"{old}.{name} is deprecated: it moved to {module}.{new} (the old name goes in "

@@ -78,6 +78,22 @@ def test_an_old_name_warns_and_is_the_new_object(module, name):
         old.mian  # noqa: B018
 
 
+ALIAS_MODULES = ("diffwmr.cli", "diffwmr_tuning.cli", "diffwmr_tuning.export_cli")
+ALIAS_MODULES += ("diffwmr_tuning.identify_cli",)
+
+
+@pytest.mark.parametrize(
+    "module, name",
+    [(m, n) for m in ALIAS_MODULES for n in importlib.import_module(m).MOVED],
+    ids=str,
+)
+def test_every_name_of_an_alias_table_warns_and_resolves(module, name):
+    target, _, new = importlib.import_module(module).MOVED[name].partition(":")
+    with pytest.warns(DeprecationWarning, match=rf"moved to {target}\.{new or name} "):
+        value = getattr(importlib.import_module(module), name)
+    assert value is getattr(importlib.import_module(target), new or name)
+
+
 def test_the_bounded_parameter_transform_has_one_home():
     """diffwmr.identify fits through diffwmr.bounded; the tuner's names are the same objects."""
     from diffwmr_tuning import parametrize

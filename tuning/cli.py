@@ -13,7 +13,7 @@ MOVED = {
     "run_identify": "diffwmr_cli.commands.identify:run",
     "run_export": "diffwmr_cli.commands.export:run",
 }
-__getattr__ = moved(__name__, MOVED)
+__getattr__ = moved("diffwmr_tuning.cli", MOVED)  # (its name, under python -m too)
 
 if __name__ == "__main__":
     __getattr__("entry")()
