@@ -17,9 +17,16 @@ DESCRIPTION = (
 )
 
 
+LISTED_FIRST = ("example", "montecarlo", "tune", "identify", "export")
+"""The order ``diffwmr --help`` has always listed these in; any other subcommand follows,
+by name."""
+
+
 def subcommands():
-    """``{name: module}`` of every subcommand, by name."""
+    """``{name: module}`` of every subcommand, in :data:`LISTED_FIRST` order, then by name."""
     names = sorted(m.name for m in pkgutil.iter_modules(_commands.__path__))
+    first = [n for n in LISTED_FIRST if n in names]
+    names = first + [n for n in names if n not in first]
     return {n: importlib.import_module(f"{_commands.__name__}.{n}") for n in names}
 
 

@@ -104,7 +104,8 @@ def test_the_bounded_parameter_transform_has_one_home():
 
 
 def test_the_subcommands_are_the_modules_of_the_commands_package():
-    assert list(app.subcommands()) == ["example", "export", "identify", "montecarlo", "tune"]
+    # (the order diffwmr --help has always listed them in)
+    assert list(app.subcommands()) == ["example", "montecarlo", "tune", "identify", "export"]
     for module in app.subcommands().values():
         assert isinstance(module.HELP, str) and callable(module.configure)
         assert callable(module.run)
@@ -121,6 +122,7 @@ def test_a_new_subcommand_is_one_file(tmp_path, monkeypatch, capsys):
     )
     monkeypatch.setattr(commands, "__path__", [*commands.__path__, str(tmp_path)])
     try:
+        assert list(app.subcommands())[-1] == "hello"  # (listed after the others)
         assert diffwmr_cli.main(["hello", "--name", "robot"]) == 0
         assert capsys.readouterr().out == "hello robot\n"
         assert diffwmr_cli.main(["hello", "--name", ""]) == 2  # bad input: one line, exit 2
