@@ -15,6 +15,7 @@ def configure(p):
 
 
 def run(args):
+    """Run example ``N`` and write its NPZ and PNG into ``--out`` (locked)."""
     from diffwmr import book
     from diffwmr.files import lock
 

@@ -26,6 +26,7 @@ def configure(parser):
 
 
 def run(args):
+    """Write ``--ros-params`` from the ``--gains`` result (``--force``: over an old one)."""
     gains, result = read_gains(args.gains)
     node = args.node or str(result.get("controller", ""))
     comment = (

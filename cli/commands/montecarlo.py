@@ -98,6 +98,8 @@ summary never outlives its metrics; a new study writes them in the reverse order
 
 
 def run(args):
+    """Build the study from the config or preset and the flags, run each gain set on the
+    same scenarios, write and print the summaries; Ctrl-C: exit 130, the chunks kept."""
     from diffwmr import distributed
 
     distributed.initialize(args)  # before any JAX computation

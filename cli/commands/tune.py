@@ -63,6 +63,8 @@ def configure(p):
 
 
 def run(args):
+    """Resolve the config (``--resume``: the saved one), check it and ``--out``, then tune
+    and print the table; Ctrl-C: exit 130, the checkpoint kept."""
     distributed.initialize(args)  # before any JAX computation
     from diffwmr_tuning import config as tuning_config
     from diffwmr_tuning.run import format_table, tune
