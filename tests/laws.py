@@ -64,6 +64,7 @@ SCENES = [
     _track("moving_point", drive="diff"),
     _track("feedback_linearization", dt=TS),
     _track("fuzzy_tracking"),
+    _track("residual", hidden=(8,)),
     _track("mpc_tracking", dt=TS),
     _track("mpc_tracking", dt=TS, constrained=True, iterations=20),
     _track("pso_tracking", dt=TS, particles=8, iterations=4),

@@ -188,7 +188,12 @@ def _bad_values(name, param):
 
 
 # Arguments that take any value of their type (a PRNG seed) or sequences (checked by shape).
-FREE = {("pso_tracking", "seed"), ("pso_tracking", "spread"), ("pso_tracking", "step_max")}
+FREE = {
+    ("pso_tracking", "seed"),
+    ("pso_tracking", "spread"),
+    ("pso_tracking", "step_max"),
+    ("residual", "seed"),
+}
 # (law, argument, bad value) not yet refused by their module (owned elsewhere; reported).
 
 CONFIG_CASES = [

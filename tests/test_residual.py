@@ -52,10 +52,11 @@ def test_the_correction_is_bounded_and_the_layers_unflatten_the_weights():
     "options, message",
     [
         ({"base": "residual"}, "base must be one of"),
-        ({"base": "moving_point"}, "base must command"),
-        ({"hidden": ()}, "hidden must list"),
+        ({"base": "moving_point"}, "the command of base moving_point must be one of"),
+        ({"hidden": ()}, "hidden must"),
         ({"hidden": (0,)}, "hidden width must be"),
         ({"bound": (0.2, -1.0)}, "bound must be"),
+        ({"bound": (0.2,)}, "bound must"),
     ],
 )
 def test_bad_residual_options_are_refused(options, message):

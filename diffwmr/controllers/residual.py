@@ -26,12 +26,14 @@ import jax.numpy as jnp
 from diffwmr.controllers.base import (
     REGISTRY,
     Controller,
+    check_option_choice,
     check_option_int,
     check_option_positive,
     make,
     register,
     robot_frame_error,
 )
+from diffwmr.validation import check_shape
 
 N_FEATURES = 6
 POSITION_SCALE = 0.1  # m: the tracking errors the features see are of this order
@@ -114,23 +116,16 @@ def residual(base="linear_tracking", hidden=(32, 32), bound=(0.2, 2.0), seed=0):
         bound: the correction's limits ``(b_v, b_ω)``, m/s and rad/s, each > 0.
         seed: the key of :func:`init_weights` (the default gains' hidden layers).
     """
-    if base == "residual" or base not in REGISTRY:
-        names = sorted(set(REGISTRY) - {"residual"})
-        raise ValueError(f"base must be one of {names}, got {base!r}")
+    check_option_choice("base", base, sorted(set(REGISTRY) - {"residual"}))
     hidden = tuple(hidden)
-    if not 1 <= len(hidden) <= 4:
-        raise ValueError(f"hidden must list 1 to 4 layer widths, got {list(hidden)}")
+    check_shape("hidden", hidden, (range(1, 5),), "1 to 4 layer widths")
     for width in hidden:
         check_option_int("hidden width", width, 1)
-    bound = tuple(float(b) for b in bound)
-    if len(bound) != 2:
-        raise ValueError(f"bound must be (b_v, b_omega), two numbers, got {list(bound)}")
-    for b in bound:
-        check_option_positive("bound", b)
+    check_shape("bound", bound, (2,), "(b_v, b_omega)")
+    bound = tuple(check_option_positive("bound", b) for b in bound)
     check_option_int("seed", seed, 0)
     law = make(base)
-    if law.command != "unicycle":
-        raise ValueError(f"base must command (v, omega); {base} commands {law.command}")
+    check_option_choice(f"the command of base {base}", law.command, ["unicycle"])
 
     def init(gains, q0, reference):
         return law.init(gains.base, q0, reference)
