@@ -157,3 +157,11 @@ def test_a_resumed_training_equals_an_uninterrupted_one(trained):
     resumed = run.tune(config, out / "cut", resume=True, progress=False, figures=False)
     np.testing.assert_array_equal(resumed["all_gains"]["weights"], whole["all_gains"]["weights"])
     assert [r["loss"] for r in resumed["history"]] == [r["loss"] for r in whole["history"]]
+
+
+def test_the_printed_table_summarises_the_weights(trained):
+    from tuning.report import format_table
+
+    text = format_table(trained[2])
+    assert max(len(line) for line in text.splitlines()) < 200
+    assert f"{residual.n_weights((8, 8))} entries" in text

@@ -267,11 +267,17 @@ def _pct(x):
     return "?" if x is None else f"{x:+.2%}"
 
 
+SHOWN_ENTRIES = 8  # the table shows a gain array up to this size entry by entry
+
+
 def _fmt(value, digits=6):
     if value is None:
         return "–"
     if isinstance(value, (list, tuple, np.ndarray)):
-        return "[" + ", ".join(_fmt(v, digits) for v in np.ravel(value)) + "]"
+        flat = np.ravel(np.asarray(value, float))
+        if flat.size > SHOWN_ENTRIES:  # a learned law's weights: their size and norm
+            return f"{flat.size} entries, |w| = {np.linalg.norm(flat):.{digits}g}"
+        return "[" + ", ".join(_fmt(v, digits) for v in flat) + "]"
     return f"{float(value):.{digits}g}"
 
 
