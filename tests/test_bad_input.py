@@ -137,6 +137,7 @@ RANGE_CHECKS = [
     ("line_circle", {"dt": TS}, "a_max", 0.0, "a_max must be > 0"),
     ("visual_servoing", {}, "k_omega", 0.0, "k_omega must be > 0"),
     ("visual_servoing", {}, "camera.alpha_f", -300.0, "alpha_f must be > 0"),
+    ("residual", {"hidden": (8,)}, "base.zeta", -0.9, "zeta must be > 0"),
 ]
 
 
