@@ -1,4 +1,4 @@
-"""How the gradient of a learned law grows with the horizon: ``python -m experiments.residual_gradients``.
+"""How a learned law's gradient grows with the horizon (``python -m experiments.residual_gradients``).
 
 The residual law (:mod:`diffwmr.controllers.residual`) on Example 3.9's linear law and figure
 eight, its output layer drawn small (so every layer has a gradient), ``--starts`` starts in the
@@ -18,7 +18,6 @@ from pathlib import Path
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from diffwmr import book
 from diffwmr.controllers import make
@@ -34,7 +33,8 @@ def gradient_norms(horizons, windows, n_starts, seed=0):
     w = w.at[-n_out:].set(0.1 * jax.random.normal(k_out, (n_out,)))
     setup = base._replace(controller=law, gains=law.default_gains._replace(weights=w))
     box = jnp.asarray([0.3, 0.3, 2.0])
-    q0 = jnp.asarray(base.q0) + box * jax.random.uniform(k_q, (n_starts, 3), minval=-1.0, maxval=1.0)
+    offsets = jax.random.uniform(k_q, (n_starts, 3), minval=-1.0, maxval=1.0)
+    q0 = jnp.asarray(base.q0) + box * offsets
     out = {}
     for window in windows:
         norms = []
@@ -72,8 +72,13 @@ def main(argv=None):
     from diffwmr.files import save_figure, write_atomic
     from diffwmr.plot import _pyplot
 
-    record = {"horizons_s": horizons, "dt": book.example("3.9").dt, "norms": norms,
-              "starts": args.starts, "wall_s": wall}
+    record = {
+        "horizons_s": horizons,
+        "dt": book.example("3.9").dt,
+        "norms": norms,
+        "starts": args.starts,
+        "wall_s": wall,
+    }
     write_atomic(out / "gradient_norm.json", json.dumps(record, indent=1))
     head = "| back-propagation | " + " | ".join(f"T = {h:g} s" for h in horizons) + " |"
     lines = [head, "|---" * (len(horizons) + 1) + "|"]
@@ -86,8 +91,12 @@ def main(argv=None):
     for name, row in norms.items():
         label = "whole horizon" if name == "whole" else f"truncated, {name} steps"
         ax.plot(horizons, row, "o-", label=label)
-    ax.set(xlabel="horizon T [s]", ylabel="‖∂L/∂w‖ (1346 weights)", yscale="log",
-           title="residual on Example 3.9: gradient norm over the horizon")
+    ax.set(
+        xlabel="horizon T [s]",
+        ylabel="‖∂L/∂w‖ (1346 weights)",
+        yscale="log",
+        title="residual on Example 3.9: gradient norm over the horizon",
+    )
     ax.legend()
     fig.tight_layout()
     save_figure(fig, out / "gradient_norm.png")
