@@ -1,4 +1,4 @@
-"""How a learned law's gradient grows with the horizon (``python -m experiments.residual_gradients``).
+"""A learned law's gradient over the horizon: ``python -m experiments.residual_gradients``.
 
 The residual law (:mod:`diffwmr.controllers.residual`) on Example 3.9's linear law and figure
 eight, its output layer drawn small (so every layer has a gradient), ``--starts`` starts in the
