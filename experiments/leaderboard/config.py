@@ -50,7 +50,10 @@ FULL = {
     "tuning": {
         "n_train": 400,
         "n_validation": 400,
-        "validation_study": 1000,
+        # the paired check of the best candidates (tuning.run.first_passing): large enough to
+        # see a 0.1-point loss of success or a divergence rate of 3e-4 (3.9 and 3.8 passed
+        # a 1000-scenario check with both, and lost on the 100 000-scenario stress study)
+        "validation_study": 20_000,
         "tuner": {
             "method": "hybrid",
             "checkpoint_every": 0,
