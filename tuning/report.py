@@ -4,10 +4,10 @@ of book vs tuned gains, and the figures ``convergence.png`` and ``trajectories.p
 ``result.json``::
 
     controller, example, method, free      the law, its set-up, the tuner, the free gains
-    selected, selection                    "tuned", or "book"; why each candidate checked was
-                                            refused (no candidate met the
-                                            goals better on validation, a hard goal unmet on
-                                            the paired study, or a significant regression)
+    selected, selection                    "tuned" or "book"; why each candidate checked was
+                                            refused (a hard goal unmet on the paired study,
+                                            a significant regression), or that none met the
+                                            goals better than the book's on validation
     goals                                  per goal: {goal, kind, threshold, book, tuned,
                                             book_ci, tuned_ci, book_normalised,
                                             tuned_normalised, met}, on the paired study's
