@@ -121,6 +121,8 @@ def run_case(example, condition, args, out):
         "judge_scenarios": args.judge,
         "success": {w: float(np.mean(r.success)) for w, r in judged.items()},
         "tuned_minus_grid_best": {"mean": diff["mean"], "ci": diff["ci"]},
+        "landscape": landscape.tolist(),  # success [i, j] at the box axes below (redraws)
+        "box_axes": [a.tolist() for a in axes],
     }
     _figure(out / f"landscape_{example}_{condition}.png", axes, landscape, param, case)
     return case
@@ -146,6 +148,8 @@ def _figure(path, axes, landscape, param, case):
         ("grid best", "grid_best_gains", "c^"),
     ):
         ax.plot(case[key][names[1]], case[key][names[0]], style, ms=10, mec="k", label=label)
+    from matplotlib.ticker import NullFormatter
+
     ax.set(
         xscale="log",
         yscale="log",
@@ -153,6 +157,8 @@ def _figure(path, axes, landscape, param, case):
         ylabel=names[0],
         title=f"{case['law']} ({case['example']}), {case['condition']} conditions",
     )
+    for axis in (ax.xaxis, ax.yaxis):  # minor labels overlap on a box under a decade wide
+        axis.set_minor_formatter(NullFormatter())
     ax.legend(fontsize=8)
     fig.tight_layout()
     save_figure(fig, path)
