@@ -12,6 +12,11 @@ not flattered by its own selection (the winner's curse of ``grid²`` noisy estim
 
 Writes ``DIR/regret.json``, ``DIR/regret.md`` (the table) and ``DIR/landscape_<case>.png``
 (the success landscape with the book, tuned and grid-best points marked).
+
+``--grid-from FILE`` takes each case's grid-best point from an earlier run's ``regret.json``
+instead of searching the grid again, so a larger tuner budget (``--particles``,
+``--generations``, ``--n-train``, ``--n-validation``) can be judged against the same grid
+on the same fresh scenarios at a fraction of the cost (no landscape is drawn then).
 """
 
 from __future__ import annotations
@@ -44,7 +49,7 @@ def tuner_config(example, condition, args):
         "example": example,
         "scenarios": {
             "n_train": args.n_train,
-            "n_validation": args.n_train,
+            "n_validation": args.n_validation or args.n_train,
             **CONDITIONS[condition],
         },
         "goals": {"soft": ["success"]},
@@ -66,18 +71,25 @@ def run_case(example, condition, args, out):
     settings, param = problem.settings, problem.param
     lower, upper = (np.asarray(b, float) for b in param.box_bounds)
     axes = [np.linspace(lo, hi, args.grid) for lo, hi in zip(lower, upper)]  # log-spaced
-    study = montecarlo.Study(
-        settings.setup, settings.spec, args.scenarios, GRID_SEED, settings.criteria, 8192, None
-    )
     design_at = lambda a, b: param.design_from_box(np.asarray([a, b]))
-    landscape = np.zeros((args.grid, args.grid))
-    start = time.perf_counter()
-    for i, a in enumerate(axes[0]):
-        for j, b in enumerate(axes[1]):
-            landscape[i, j] = float(np.mean(study(param.gains_of(design_at(a, b))).success))
-    grid_s = time.perf_counter() - start
-    i, j = np.unravel_index(np.argmax(landscape), landscape.shape)
-    grid_best = design_at(axes[0][i], axes[1][j])
+    if args.grid_from:
+        grid = _earlier_case(args.grid_from, example, condition)
+        landscape, grid_s = None, grid["grid_s"]
+        grid_best = param.template._replace(**grid["grid_best_gains"])
+        grid_best_on_grid = grid["grid_best_on_grid"]
+    else:
+        study = montecarlo.Study(
+            settings.setup, settings.spec, args.scenarios, GRID_SEED, settings.criteria, 8192, None
+        )
+        landscape = np.zeros((args.grid, args.grid))
+        start = time.perf_counter()
+        for i, a in enumerate(axes[0]):
+            for j, b in enumerate(axes[1]):
+                landscape[i, j] = float(np.mean(study(param.gains_of(design_at(a, b))).success))
+        grid_s = time.perf_counter() - start
+        i, j = np.unravel_index(np.argmax(landscape), landscape.shape)
+        grid_best = design_at(axes[0][i], axes[1][j])
+        grid_best_on_grid = float(landscape[i, j])
     start = time.perf_counter()
     result = run.tune(config, out / f"tune_{example}_{condition}", progress=False, figures=False)
     tune_s = time.perf_counter() - start
@@ -113,7 +125,7 @@ def run_case(example, condition, args, out):
         "tuner_rollouts": int(tuner_rollouts),
         "grid_s": grid_s,
         "tune_s": tune_s,
-        "grid_best_on_grid": float(landscape[i, j]),
+        "grid_best_on_grid": grid_best_on_grid,
         "book_gains": {k: float(v) for k, v in result["book_gains"].items()},
         "tuned_gains": result["gains"],
         "selected": result["selected"],
@@ -121,11 +133,23 @@ def run_case(example, condition, args, out):
         "judge_scenarios": args.judge,
         "success": {w: float(np.mean(r.success)) for w, r in judged.items()},
         "tuned_minus_grid_best": {"mean": diff["mean"], "ci": diff["ci"]},
-        "landscape": landscape.tolist(),  # success [i, j] at the box axes below (redraws)
-        "box_axes": [a.tolist() for a in axes],
+        "n_validation": config["scenarios"]["n_validation"],
+        "swarm": [pso["particles"], pso["generations"]],
     }
-    _figure(out / f"landscape_{example}_{condition}.png", axes, landscape, param, case)
+    if landscape is not None:
+        case["landscape"] = landscape.tolist()  # success [i, j] at the box axes (redraws)
+        case["box_axes"] = [a.tolist() for a in axes]
+        _figure(out / f"landscape_{example}_{condition}.png", axes, landscape, param, case)
     return case
+
+
+def _earlier_case(path, example, condition):
+    """The case ``(example, condition)`` of an earlier run's ``regret.json``."""
+    cases = json.loads(Path(path).read_text())["cases"]
+    for case in cases:
+        if (case["example"], case["condition"]) == (example, condition):
+            return case
+    raise SystemExit(f"{path} has no case {example} {condition}")
 
 
 def _figure(path, axes, landscape, param, case):
@@ -197,6 +221,8 @@ def main(argv=None):
     p.add_argument("--particles", type=int, default=12)
     p.add_argument("--generations", type=int, default=8)
     p.add_argument("--steps", type=int, default=10)
+    p.add_argument("--n-validation", type=int, default=0, help="0: as --n-train")
+    p.add_argument("--grid-from", default=None, help="an earlier regret.json: its grid bests")
     args = p.parse_args(argv)
     _xla.use_every_core()
     out = Path(args.out)

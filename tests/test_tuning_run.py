@@ -153,8 +153,8 @@ def _assert_no_worse_on_fresh_scenarios(result, config):
     n = config["scenarios"]["n_validation"]  # the compiled costs of that batch size are reused
     fresh = scenarios.sample(problem.settings.spec, problem.setup, config["seed"] + 1000, n)
     tuned = problem.setup.gains._replace(**result["gains"])
-    book = {k: float(v) for k, v in problem.values(problem.setup.gains, fresh).items()}
-    new = {k: float(v) for k, v in problem.values(tuned, fresh).items()}
+    book = {k: float(v) for k, v in problem.values(problem.setup.gains, fresh)[0].items()}
+    new = {k: float(v) for k, v in problem.values(tuned, fresh)[0].items()}
     # the selection is made on the validation set: fresh scenarios allow sampling noise
     assert new["late_p95"] <= 1.05 * book["late_p95"] and new["diverged"] <= book["diverged"]
 

@@ -228,6 +228,12 @@ def raw_values(goals, objective, criteria, q, diverged, temperature=None):
     }
 
 
+exact_values = jax.jit(raw_values, static_argnums=(0, 1, 2))
+""":func:`raw_values` (exact) as one program per ``(goals, objective, criteria)`` and batch
+shape, for host arrays: outside a trace each of its operations would be a program of its
+own (about 30, each traced, lowered and loaded from the compilation cache)."""
+
+
 def normalised(goals, values, book, n):
     """``(hard {name: g}, soft {name: g})`` of a batch's raw values, ``book``: the book
     gains' raw values on the same batch (the success threshold ``"book"`` and every soft

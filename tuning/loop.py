@@ -8,12 +8,17 @@ as a whole after each chunk, so an interrupt saves a state and the history that 
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.sharding import NamedSharding
+from jax.sharding import PartitionSpec as P
+
+from diffwmr import scenarios
 
 from . import goals, gradient, pso
 
@@ -127,7 +132,11 @@ def swarm_phase(problem, cfg, key):
     params = pso.PSOParams(cfg.inertia, cfg.cognitive, cfg.social, cfg.max_speed)
     k_init, k_run = jax.random.split(key)
 
-    @jax.jit
+    # the state is replicated over the scenario mesh from the start, as every chunk returns
+    # it: a chunk given another sharding than the last would be traced and compiled again
+    replicated = NamedSharding(scenarios.scenario_sharding().mesh, P())
+
+    @functools.partial(jax.jit, out_shardings=replicated)
     def init():
         start = jnp.clip(param.box(param.template), swarm.lower, swarm.upper)
         return pso.place(swarm.init(k_init, params), start[None])

@@ -21,6 +21,7 @@ diverged scenarios ever scores better, whatever the weights (:func:`score`,
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import Any, NamedTuple
 
@@ -311,10 +312,15 @@ def split(spec, setup, seed, n_train, n_validation):
     check_option_int("n_validation", n_validation)
     # scenario i depends on (spec, setup, seed, i) alone: one batch, sliced
     both = scenarios.sample(spec, setup, seed, n_train + n_validation, start=TUNING_INDICES)
-    return ScenarioSets(
-        train=jax.tree_util.tree_map(lambda x: x[:n_train], both),
-        validation=jax.tree_util.tree_map(lambda x: x[n_train:], both),
-    )
+    return ScenarioSets(*_split_at(both, n_train))
+
+
+@functools.partial(jax.jit, static_argnums=1)
+def _split_at(batch, n):
+    """``batch``'s first ``n`` scenarios and the rest, in one program (sliced leaf by leaf
+    outside a trace, each slice of each leaf was a program of its own)."""
+    head = jax.tree_util.tree_map(lambda x: x[:n], batch)
+    return head, jax.tree_util.tree_map(lambda x: x[n:], batch)
 
 
 def summary(costs, diverged, objective):

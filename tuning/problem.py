@@ -87,8 +87,10 @@ class Problem(NamedTuple):
     """A built config: its :class:`Settings`, the scenario ``sets``, the exact goal scores
     ``train(gains)`` and ``validation(gains)`` (:func:`tuning.goals.score`), the gradient
     phase's ``surrogate(gains, step)``, the jitted ``costs(gains, batch) -> (costs,
-    diverged)`` of the objective in every scenario, and ``values(gains, batch) -> {goal:
-    raw value}`` (exact)."""
+    diverged)`` of the objective in every scenario, and ``values(gains, batch) -> ({goal:
+    raw value} (exact), (q, diverged))``, ``q`` (n, len(QUANTITIES)) every scenario's
+    :func:`tuning.goals.quantities` (one program for the scores' constants, the report's
+    statistics and the paired check)."""
 
     settings: Settings
     sets: Any
@@ -97,7 +99,6 @@ class Problem(NamedTuple):
     costs: Any
     surrogate: Any = None
     values: Any = None
-    quantities: Any = None
 
     setup = property(lambda self: self.settings.setup)
     param = property(lambda self: self.settings.param)
@@ -225,10 +226,19 @@ def build(settings):
         values, diverged = per_scenario(gains, batch)
         return goals.raw_values(goal_set, objective, criteria, values, diverged, temperature)
 
-    values = jax.jit(raw)
+    def raw_and_quantities(gains, batch):
+        values, diverged = per_scenario(gains, batch)
+        raw_ = goals.raw_values(goal_set, objective, criteria, values, diverged)
+        return raw_, (values, diverged)
+
     # the book's values are constants of the scores (on the host: across processes the batch
-    # is sharded over devices a process cannot address, and a program cannot close over them)
-    book = {name: _on_host(values(setup.gains, batch)) for name, batch in batches.items()}
+    # is sharded over devices a process cannot address, and a program cannot close over them);
+    # one program gives them and the per-scenario values the surrogate scales by
+    book_of = jax.jit(raw_and_quantities)
+    book, book_q = {}, None
+    for name, batch in batches.items():
+        book[name], quantities = on_host(book_of(setup.gains, batch))
+        book_q = quantities if name == "train" else book_q
 
     def exact(name):
         n = counts[f"n_{name}"]
@@ -242,9 +252,8 @@ def build(settings):
         return score
 
     steps = max(run.gradient.steps, 1)
-    # the book's per-scenario values on the training set: the surrogate's scales are the
-    # book's smooth values at the same τ (the book scores 1 there, as in the exact score)
-    book_q = _on_host(jax.jit(per_scenario)(setup.gains, batches["train"]))
+    # (book_q: the book's per-scenario values on the training set: the surrogate's scales are
+    # the book's smooth values at the same τ; the book scores 1 there, as in the exact score)
 
     def surrogate(gains, step):
         tau = goals.temperature(criteria.tolerance, step, steps)
@@ -256,11 +265,17 @@ def build(settings):
 
     costs = jax.jit(objectives.batch_costs(setup, objective))
     return Problem(
-        settings, sets, exact("train"), exact("validation"), costs, surrogate, values, jax.jit(q)
+        settings,
+        sets,
+        exact("train"),
+        exact("validation"),
+        costs,
+        surrogate,
+        book_of,
     )
 
 
-def _on_host(tree):
+def on_host(tree):
     """``tree``'s arrays as NumPy arrays, gathered from every process."""
     if jax.process_count() == 1:
         return jax.device_get(tree)

@@ -22,6 +22,7 @@ from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from diffwmr.validation import check_option_choice, check_range
 
@@ -76,9 +77,9 @@ def pso(num_particles, lower, upper, boundary="reflect"):
     """Build a particle swarm of ``num_particles`` in the box ``[lower, upper]`` (d,)."""
     check_range("num_particles", num_particles, 2)
     check_option_choice("boundary", boundary, BOUNDARIES)
-    lower = jnp.asarray(lower, dtype=jnp.result_type(float))
-    upper = jnp.asarray(upper, dtype=lower.dtype)
-    if lower.ndim != 1 or lower.shape != upper.shape or not bool(jnp.all(lower < upper)):
+    lower = np.asarray(lower, dtype=jnp.result_type(float))  # checked on the host
+    upper = np.asarray(upper, dtype=lower.dtype)
+    if lower.ndim != 1 or lower.shape != upper.shape or not bool(np.all(lower < upper)):
         raise ValueError(f"need 1-D bounds with lower < upper, got {lower} and {upper}")
     n, d = int(num_particles), lower.shape[0]
     width = upper - lower

@@ -37,6 +37,7 @@ from diffwmr.files import save_figure
 from diffwmr.montecarlo.stats import quantile_ci, wilson
 
 from . import goals, objectives
+from .problem import on_host
 
 
 class PairedCheck:
@@ -66,7 +67,7 @@ class PairedCheck:
         self.book_quantities = self._quantities(settings.setup.gains)
 
     def _quantities(self, gains):
-        return [np.asarray(x) for x in self.problem.quantities(gains, self.batch)]
+        return list(on_host(self.problem.values(gains, self.batch)[1]))
 
     def __call__(self, tuned):
         settings = self.problem.settings
@@ -75,7 +76,7 @@ class PairedCheck:
             comparison = montecarlo.paired_comparison(self.book, self.study(tuned, self.progress))
         per = {"book": self.book_quantities, "tuned": self._quantities(tuned)}
         values = {
-            who: goals.raw_values(settings.goals, settings.objective, settings.criteria, q, d)
+            who: goals.exact_values(settings.goals, settings.objective, settings.criteria, q, d)
             for who, (q, d) in per.items()
         }
         rows = goals.table(settings.goals, values["book"], values["tuned"], self.n_rows)
@@ -90,11 +91,12 @@ def report(settings, problem, design, history, wall, comparison):
     param, setup, objective, sets = problem.param, problem.setup, problem.objective, problem.sets
     tuned = param.gains_of(design)
     stats = {}
+    cost = goals.QUANTITIES.index("cost")
     for name, batch in (("train", sets.train), ("validation", sets.validation)):
-        stats[name] = {
-            who: objectives.summary(*problem.costs(gains, batch), objective)
-            for who, gains in (("book", setup.gains), ("tuned", tuned))
-        }
+        stats[name] = {}
+        for who, gains in (("book", setup.gains), ("tuned", tuned)):
+            q, diverged = on_host(problem.values(gains, batch)[1])
+            stats[name][who] = objectives.summary(q[:, cost], diverged, objective)
     run = settings.run
     result = {
         "controller": run.controller,
@@ -281,11 +283,11 @@ def _fmt(value, digits=6):
     return f"{float(value):.{digits}g}"
 
 
-def plots(out, problem, tuned, result):
+def plots(out, problem, tuned, result, check):
     """``convergence.png`` (the training loss per iteration; the validated candidates' largest
     soft goal relative to the book's, the returned one starred; linear axes) and
-    ``trajectories.png`` (book vs tuned on the book gains' three worst validation
-    scenarios by late error: paths and position error over time)."""
+    ``trajectories.png`` (book vs tuned on the book gains' three worst scenarios by late error
+    of the paired ``check``'s: paths and position error over time)."""
     from diffwmr.plot import _pyplot
 
     plt = _pyplot()
@@ -343,11 +345,11 @@ def plots(out, problem, tuned, result):
     fig.tight_layout()
     save_figure(fig, out / "convergence.png")
 
-    setup, batch = problem.setup, problem.sets.validation
-    q, diverged = (np.asarray(x) for x in problem.quantities(setup.gains, batch))
+    setup = problem.setup
+    q, diverged = check.book_quantities
     late = q[:, goals.QUANTITIES.index("late_error")]  # what success judges
     picks = np.argsort(np.where(diverged, np.inf, late))[-3:][::-1]  # the book gains' worst
-    chosen = jax.tree_util.tree_map(lambda x: x[picks], batch)
+    chosen = _take(check.batch, picks)
     runs = {
         who: scenarios.replay(setup, gains, chosen)
         for who, gains in (("book", setup.gains), ("tuned", tuned))
@@ -395,3 +397,9 @@ def plots(out, problem, tuned, result):
     )
     fig.tight_layout()
     save_figure(fig, out / "trajectories.png")
+
+
+@jax.jit
+def _take(batch, indices):
+    """The scenarios ``indices`` of a batch, in one program (not one a leaf)."""
+    return jax.tree_util.tree_map(lambda x: x[indices], batch)

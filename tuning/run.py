@@ -224,7 +224,7 @@ def tune(config, out, resume=False, progress=True, callback=None, figures=True, 
     }
     write_json(out / "result.json", result)
     if figures:
-        plots(out, problem, tuned, result)
+        plots(out, problem, tuned, result, check)
     return result
 
 
