@@ -57,6 +57,7 @@ SUBMODULES = (
     "poles",
     "references",
     "running",
+    "scenario_fields",
     "scenarios",
     "validation",
     "velocity_profile",

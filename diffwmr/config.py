@@ -315,18 +315,6 @@ def build_controller(name, options, setup, where):
 
 # --- the shared tables ----------------------------------------------------------------------
 
-STANDARD_SCENARIOS = {
-    "q0_box": [0.3, 0.3, 2.0],
-    "measurement_std": [0.01, 0.01, 0.02],
-    "slip_std": [0.05, 0.05],
-    "delay": [0, 6],
-    "actuator": {"u_max": [0.6, 6.0]},
-}
-"""The conditions ``diffwmr tune`` trains on and ``diffwmr montecarlo`` tests when a
-``[scenarios]`` key is not given: starts ±0.3 m, ±2 rad off the reference, 1 cm / 0.02 rad
-measurement noise, 5 % wheel slip, an actuator delay of 0–6 steps, the saturation
-|v| ≤ 0.6 m/s, |ω| ≤ 6 rad/s, and the model's standard mismatch (:data:`STANDARD_MISMATCH`)."""
-
 STANDARD_MISMATCH = {
     "DiffDrive": {"L": 0.1, "r": 0.05},
     "WheelMismatch": {"L": 0.1, "r_right": 0.05, "r_left": 0.05},  # an identified plant
@@ -340,35 +328,10 @@ STANDARD_CRITERIA = {"tolerance": 0.02, "settle_time": 5.0, "heading_tolerance":
 """Success: within 2 cm and 0.5 rad of the reference from 5 s on (so tracking the path in
 reverse fails); diverged: ever 2 m off (or non-finite)."""
 
-ACTUATOR = {
-    "u_max": vector(
-        2,
-        STANDARD_SCENARIOS["actuator"]["u_max"],
-        0,
-        True,
-        infinite_ok=True,
-        unit="m/s, rad/s; inf: no limit",
-    ),
+ACTUATOR = {  # (u_max: the standard saturation, STANDARD_SCENARIOS)
+    "u_max": vector(2, [0.6, 6.0], 0, True, infinite_ok=True, unit="m/s, rad/s; inf: no limit"),
     "rate_max": vector(2, low=0, strict=True, infinite_ok=True, unit="per s; inf: no limit"),
     "tau": vector(2, low=0, unit="s"),
-}
-
-SCENARIOS = {
-    "q0_box": vector(3, STANDARD_SCENARIOS["q0_box"], 0, unit="m, m, rad"),
-    "q0_std": vector(3, low=0, unit="m, m, rad"),
-    "measurement_std": vector(3, STANDARD_SCENARIOS["measurement_std"], 0, unit="m, m, rad"),
-    "slip_std": vector(2, STANDARD_SCENARIOS["slip_std"], 0),
-    "process_std": vector(3, low=0, unit="m/√s, m/√s, rad/√s"),
-    "mismatch": Leaf("number_or_table", None, "a number or a table {parameter = half-width}"),
-    "delay": vector(
-        2,
-        STANDARD_SCENARIOS["delay"],
-        0,
-        integral=True,
-        allowed="[lo, hi] integers with 0 <= lo <= hi (steps)",
-    ),
-    "reference": table(),
-    "actuator": ACTUATOR,
 }
 
 CRITERIA = {
@@ -385,30 +348,54 @@ CRITERIA = {
 }
 
 
-def scenario_spec(table_, setup):
-    """The :class:`~diffwmr.scenarios.ScenarioSpec` of a resolved ``[scenarios]`` table for
-    ``setup`` (its model's :data:`STANDARD_MISMATCH` when the table gives none; the
-    actuator fields the table does not give are the set-up's, its delay too, which a
-    ``delay`` range replaces)."""
-    from diffwmr.actuators import Actuator
+def scenario_schema(spec_type=None):
+    """The ``[scenarios]`` schema of :class:`~diffwmr.scenarios.ScenarioSpec` (or of another
+    ``spec_type`` of :func:`~diffwmr.scenario_fields.spec_type`): each field's declared entry
+    (:mod:`diffwmr.scenario_fields`)."""
     from diffwmr.scenarios import ScenarioSpec
 
+    return {f.name: f.schema for f in (spec_type or ScenarioSpec)._declared}
+
+
+def _defaults(schema):
+    """The values a schema gives when the config does not (sub-tables nested)."""
+    out = {}
+    for key, entry in schema.items():
+        value = _defaults(entry) if isinstance(entry, dict) else copy.deepcopy(entry.default)
+        if value not in (None, {}):
+            out[key] = value
+    return out
+
+
+def __getattr__(name):
+    """``SCENARIOS`` (:func:`scenario_schema`), ``STANDARD_SCENARIOS`` (its defaults: the
+    conditions ``diffwmr tune`` trains on and ``diffwmr montecarlo`` tests when a
+    ``[scenarios]`` key is not given: starts ±0.3 m, ±2 rad off the reference, 1 cm / 0.02 rad
+    measurement noise, 5 % wheel slip, an actuator delay of 0–6 steps, the saturation
+    |v| ≤ 0.6 m/s, |ω| ≤ 6 rad/s, and the model's standard mismatch, :data:`STANDARD_MISMATCH`).
+    Built from the field declarations on first use: they are built with this module's
+    :class:`Leaf` constructors."""
+    if name == "SCENARIOS":
+        return scenario_schema()
+    if name == "STANDARD_SCENARIOS":
+        return _defaults(scenario_schema())
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def scenario_spec(table_, setup, spec_type=None):
+    """The :class:`~diffwmr.scenarios.ScenarioSpec` (or ``spec_type``) of a resolved
+    ``[scenarios]`` table for ``setup``: each field's declared reading (the model's
+    ``STANDARD_MISMATCH`` when the table gives no mismatch; the actuator fields the table
+    does not give are the set-up's, its delay too, which a ``delay`` range replaces)."""
+    from diffwmr.scenarios import ScenarioSpec
+
+    spec_type = spec_type or ScenarioSpec
     fields = {}
-    for name in ScenarioSpec._fields:
-        value = table_.get(name)
-        if name == "mismatch" and value is None:
-            value = STANDARD_MISMATCH.get(type(setup.model).__name__, 0.0)
-        if value is None:
-            continue
-        if name == "actuator":
-            # what the table does not say, the set-up's actuator keeps (an identified lag)
-            own = setup.options.get("actuator") or Actuator()
-            given = {k: tuple(v) for k, v in value.items() if v is not None}
-            value = own._replace(**given)
-        elif isinstance(value, list):
-            value = tuple(value)
-        fields[name] = value
-    return ScenarioSpec(**fields)
+    for field in spec_type._declared:
+        value = field.from_config(table_.get(field.name), setup)
+        if value is not None:
+            fields[field.name] = value
+    return spec_type(**fields)
 
 
 def criteria(table_):
@@ -432,7 +419,7 @@ def scenarios_file(path):
         )
     out = {}
     if "scenarios" in raw:
-        out["scenarios"] = resolve(raw["scenarios"], SCENARIOS, "scenarios.")
+        out["scenarios"] = resolve(raw["scenarios"], scenario_schema(), "scenarios.")
     if "criteria" in raw:
         out["criteria"] = resolve(raw["criteria"], CRITERIA, "criteria.")
     return out

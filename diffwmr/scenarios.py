@@ -14,7 +14,6 @@ Example:
 
 from __future__ import annotations
 
-import numbers
 from typing import Any, NamedTuple
 
 import jax
@@ -24,58 +23,17 @@ from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from diffwmr._memo import memoised, value_key
-from diffwmr.actuators import Actuator, Delay
-from diffwmr.models import DiffDrive, WheelMismatch
+from diffwmr.models import WheelMismatch  # noqa: F401 (re-exported: a scenario's plant)
+from diffwmr.scenario_fields import FIELDS, field_keys, spec_type
 from diffwmr.simulate import Noise
-from diffwmr.validation import (
-    check_at_most,
-    check_delay_within,
-    check_instance,
-    check_known,
-    check_needs,
-    check_option_int,
-    check_range,
-    check_vector,
+
+ScenarioSpec = spec_type(
+    FIELDS,
+    "ScenarioSpec",
+    "How scenarios vary about the nominal set-up (every spread defaults to none); its fields "
+    "are the declarations :data:`diffwmr.scenario_fields.FIELDS`.",
+    __name__,
 )
-
-
-class ScenarioSpec(NamedTuple):
-    """How scenarios vary about the nominal set-up (every spread defaults to none).
-
-    Attributes:
-        q0_box: (3,) half-widths of a uniform box about the nominal start (m, m, rad).
-        q0_std: (3,) standard deviations of a Gaussian about the nominal start (m, m, rad).
-        measurement_std: (3,) measurement noise σ per pose component, or ``None``.
-        slip_std: (2,) relative wheel-slip σ on the applied ``(v, ω)``, or ``None``.
-        mismatch: plant parameters off the controller's nominal model, each by a uniform
-            relative factor ``1 ± h``: a float ``h`` for every parameter, or a dict
-            ``{parameter: h}`` such as ``{"L": 0.1, "r": 0.05}`` (±10 % track width, ±5 %
-            wheel radius of a :class:`~diffwmr.DiffDrive`) or ``{"d": 0.1}`` (wheelbase of an
-            :class:`~diffwmr.Ackermann`); on a plant with each wheel's radius set (an
-            identified one) ``r`` is their common factor and scales both. The controller
-            keeps the nominal model; a
-            differential drive's commands reach the plant through its wheels
-            (:class:`WheelMismatch`).
-        process_std: (3,) intensity of the Brownian pose disturbance (m/√s, m/√s, rad/√s;
-            :class:`~diffwmr.Noise` ``process``), or ``None``.
-        delay: ``(lo, hi)`` actuator delay in control steps, uniform over the integers
-            ``lo … hi``, or ``None``.
-        actuator: an :class:`~diffwmr.Actuator` (saturation, rate limit, command filter,
-            delay) for every scenario, replacing the set-up's (a ``delay`` range replaces its
-            delay); ``None`` keeps the set-up's.
-        reference: ``{field: h}`` uniform absolute offsets ``± h`` of the reference's fields,
-            e.g. ``{"x0": 0.05, "ax": 0.1}`` for a :class:`~diffwmr.references.FigureEight`.
-    """
-
-    q0_box: Any = (0.0, 0.0, 0.0)
-    q0_std: Any = (0.0, 0.0, 0.0)
-    measurement_std: Any = None
-    slip_std: Any = None
-    mismatch: Any = 0.0
-    process_std: Any = None
-    delay: Any = None
-    actuator: Any = None
-    reference: Any = None
 
 
 class Scenario(NamedTuple):
@@ -90,96 +48,22 @@ class Scenario(NamedTuple):
     actuator: Any = None
 
 
-def _fields_of(tree, what):
-    check_needs(what, "NamedTuple fields to perturb them by name", hasattr(tree, "_fields"))
-    return tree._fields
-
-
-def _perturbed_fields(model):
-    """The plant's parameters a mismatch may perturb: its fields that are set (an identified
-    :class:`WheelMismatch` plant: those of its ``plant``)."""
-    model = model.plant if isinstance(model, WheelMismatch) else model
-    return [f for f in _fields_of(model, "the model") if getattr(model, f) is not None]
-
-
-def _mismatch(spec, model):
-    """``{field: h}`` of the plant parameters to perturb (validated)."""
-    fields = _perturbed_fields(model)
-    check_instance("mismatch", spec.mismatch, (numbers.Real, dict), "a number or a dict")
-    if isinstance(spec.mismatch, numbers.Real):
-        # (a plant with both wheels' radii set: ``r`` is their common factor, not perturbed
-        # once more by a spread meant for every parameter)
-        own = {"r_right", "r_left"} <= set(fields)
-        spreads = dict.fromkeys([f for f in fields if not (own and f == "r")], float(spec.mismatch))
-    else:
-        spreads = dict(spec.mismatch)
-    for name, h in spreads.items():
-        check_known("mismatch parameter", name, fields)
-        check_range(f"mismatch[{name!r}]", h, 0.0, 1.0, open_high=True)
-    return {name: h for name, h in spreads.items() if h > 0}
-
-
-def _reference_offsets(spec, reference):
-    if not spec.reference:
-        return {}
-    fields = _fields_of(reference, "the reference")
-    for name, h in spec.reference.items():
-        numeric = [f for f in fields if not isinstance(getattr(reference, f), bool)]
-        check_known("reference field", name, numeric)
-        check_range(f"reference[{name!r}]", h, 0.0, open_high=True)
-    return dict(spec.reference)
-
-
-def _delay_range(spec):
-    if spec.delay is None:
-        return None
-    lo, hi = spec.delay
-    return check_option_int("delay", lo, 0), check_option_int("delay", hi, lo)
-
-
 def check(spec, setup):
-    """Raise ValueError naming the first entry of ``spec`` that ``setup`` cannot take."""
-    check_vector("q0_box", spec.q0_box, 3, noun="finite numbers", batched=False)
-    check_vector("q0_std", spec.q0_std, 3, noun="finite numbers", batched=False)
-    for name, n in (("measurement_std", 3), ("slip_std", 2), ("process_std", 3)):
-        if getattr(spec, name) is not None:
-            check_vector(name, getattr(spec, name), n, noun="finite numbers", batched=False)
-    _mismatch(spec, setup.model)
-    _reference_offsets(spec, setup.reference)
-    delays = _delay_range(spec)
-    if delays is not None:
-        # a longer delay never acts within the run, and its command buffer is sized by it
-        check_at_most("delay", delays[1], setup.steps, f"the {setup.steps} steps of the run")
-    if spec.actuator is not None:
-        check_instance("actuator", spec.actuator, Actuator, "a diffwmr.Actuator")
-    for where, actuator in (
-        ("actuator", spec.actuator),
-        ("the set-up's actuator", setup.options.get("actuator")),
-    ):
-        if actuator is not None:
-            check_delay_within(where, actuator.delay, setup.steps)
+    """Raise ValueError naming the first entry of ``spec`` that ``setup`` cannot take (each
+    field's declared check, in order)."""
+    for field in spec._declared:
+        field.check(getattr(spec, field.name), setup)
 
 
 def resolve(spec, setup):
     """``spec`` checked against ``setup`` (:func:`check`), in the form :func:`draw` takes:
     every spread a float array, ``mismatch`` and ``reference`` as ``{field: h}`` of the
-    fields they perturb. Its float arrays may be traced: compiled studies take them as
-    inputs (:func:`spreads`), so that studies that differ only in their spreads share one
-    program."""
+    fields they perturb (each field's declared resolve). Its float arrays may be traced:
+    compiled studies take them as inputs (:func:`spreads`), so that studies that differ only
+    in their spreads share one program."""
     check(spec, setup)
-    floats = lambda x: None if x is None else np.asarray(x, float)
-    actuator = spec.actuator
-    if actuator is not None:  # its delay (an int or a Delay) shapes the program: kept as is
-        actuator = Actuator(*(floats(x) for x in actuator[:3]), actuator.delay)
     return spec._replace(
-        q0_box=floats(spec.q0_box),
-        q0_std=floats(spec.q0_std),
-        measurement_std=floats(spec.measurement_std),
-        slip_std=floats(spec.slip_std),
-        process_std=floats(spec.process_std),
-        mismatch={f: floats(h) for f, h in _mismatch(spec, setup.model).items()},
-        reference={f: floats(h) for f, h in _reference_offsets(spec, setup.reference).items()},
-        actuator=actuator,
+        **{f.name: f.resolve(getattr(spec, f.name), setup) for f in spec._declared}
     )
 
 
@@ -219,68 +103,22 @@ def sample_one(spec, setup, seed, index):
 
 
 def draw(spec, setup, seed, index):
-    """:func:`sample_one` of a spec already :func:`resolve`-d (whose spreads may be traced).
+    """:func:`sample_one` of a spec already :func:`resolve`-d (whose spreads may be traced):
+    the nominal scenario (the set-up's start and plant, no noise) as each field's declared
+    draw changes it in turn, each from its own key of ``fold_in(key(seed), index)``
+    (:func:`~diffwmr.scenario_fields.field_keys`).
 
     A spec's ``actuator`` replaces the set-up's, its delay included; a spec's ``delay``
     range replaces that delay."""
     key = jax.random.fold_in(jax.random.key(seed), index)
-    k_box, k_gauss, k_model, k_noise, k_delay, k_ref = jax.random.split(key, 6)
-    dtype = jnp.result_type(float)
-    q0 = jnp.asarray(setup.q0, dtype)
-    q0 = q0 + jnp.asarray(spec.q0_box, dtype) * jax.random.uniform(k_box, (3,), dtype, -1.0, 1.0)
-    q0 = q0 + jnp.asarray(spec.q0_std, dtype) * jax.random.normal(k_gauss, (3,), dtype)
-
-    nominal = setup.model
-    spreads = spec.mismatch
-    model = nominal
-    if spreads:
-        identified = isinstance(nominal, WheelMismatch)
-        base = nominal.plant if identified else nominal
-        fields = _perturbed_fields(base)
-        draws = jax.random.uniform(k_model, (len(fields),), dtype, -1.0, 1.0)
-        factors = {f: 1.0 + spreads.get(f, 0.0) * draw for f, draw in zip(fields, draws)}
-        if "r" in spreads:  # the common radius: it scales each wheel's own radius too
-            for f in ("r_right", "r_left"):
-                if f in factors:
-                    factors[f] = factors[f] * factors["r"]
-        model = base._replace(
-            **{f: jnp.asarray(getattr(base, f), dtype) * factors[f] for f in fields}
-        )
-        if identified:
-            model = WheelMismatch(nominal.nominal, model)
-        elif isinstance(nominal, DiffDrive):
-            model = WheelMismatch(nominal, model)
-
-    reference = None
-    offsets = spec.reference
-    if offsets:
-        fields = setup.reference._fields
-        draws = jax.random.uniform(k_ref, (len(fields),), dtype, -1.0, 1.0)
-        reference = setup.reference._replace(
-            **{
-                f: getattr(setup.reference, f) + h * draws[fields.index(f)]
-                for f, h in offsets.items()
-            }
-        )
-
-    actuator = spec.actuator
-    if actuator is not None:
-        actuator = Actuator(
-            *(None if x is None else jnp.asarray(x, dtype) for x in actuator[:3]), actuator.delay
-        )
-    delays = _delay_range(spec)
-    if delays is not None:
-        base = actuator or setup.options.get("actuator") or Actuator()
-        steps = jax.random.randint(k_delay, (), delays[0], delays[1] + 1)
-        actuator = base._replace(delay=Delay(steps, delays[1]))
-
-    as_array = lambda x: None if x is None else jnp.asarray(x, dtype)
-    noise = Noise(
-        measurement=as_array(spec.measurement_std),
-        slip=as_array(spec.slip_std),
-        process=as_array(spec.process_std),
-    )
-    return Scenario(q0, model, noise, k_noise, reference, actuator)
+    noise_key, keys = field_keys(key, spec._fields)
+    q0 = jnp.asarray(setup.q0, jnp.result_type(float))
+    scenario = Scenario(q0, setup.model, Noise(), noise_key)
+    for field in spec._declared:
+        value = getattr(spec, field.name)
+        if value is not None:
+            scenario = field.draw(value, setup, keys[field.name], scenario)
+    return scenario
 
 
 def sample(spec, setup, seed, n, start=0):

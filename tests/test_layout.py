@@ -128,6 +128,7 @@ HOT = (
     "running.py",
     "metrics.py",
     "scenarios.py",
+    "scenario_fields.py",
 )
 _RAISE = re.compile(r"\braise\s*\(?\s*ValueError\b")
 

@@ -1,6 +1,10 @@
 """Each scenario field is declared once (:mod:`diffwmr.scenario_fields`): the draws of the
 fields that predate the declarations are those of the old ``split(key, 6)`` code, bit for bit."""
 
+import pickle
+import zlib
+from pathlib import Path
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -8,8 +12,12 @@ import pytest
 
 from diffwmr import book
 from diffwmr import config as cfg
+from diffwmr import scenario_fields as fields
 from diffwmr.models import WheelMismatch
-from diffwmr.scenarios import sample
+from diffwmr.scenarios import ScenarioSpec, sample
+from diffwmr.validation import check_range
+
+ROOT = Path(__file__).resolve().parents[1]
 
 SETUP = book.example("3.9")
 STANDARD = cfg.scenario_spec(cfg.resolve({}, cfg.SCENARIOS), SETUP)
@@ -17,6 +25,12 @@ STANDARD = cfg.scenario_spec(cfg.resolve({}, cfg.SCENARIOS), SETUP)
 FULL = STANDARD._replace(
     q0_std=(0.01, 0.02, 0.03), process_std=(0.01, 0.01, 0.01), reference={"x0": 0.05, "ay": 0.1}
 )
+
+
+def _leaves(tree):
+    tree = tree._replace(key=jax.random.key_data(tree.key))
+    return [np.asarray(x) for x in jax.tree_util.tree_leaves(tree)]
+
 
 # --- the draws before the declarations ---------------------------------------------------------
 
@@ -118,3 +132,153 @@ def test_the_draws_are_the_old_split_draws_bit_for_bit(spec):
     np.testing.assert_array_equal(s.actuator.delay.steps, steps)
     for f, x in offsets.items():
         np.testing.assert_array_equal(getattr(s.reference, f), x)
+
+
+# --- one declaration, everywhere -----------------------------------------------------------------
+
+
+def _check_bias(value, setup):
+    if value is not None:
+        check_range("heading_bias", value, 0.0)
+
+
+def _draw_bias(h, setup, key, scenario):
+    bias = h * jax.random.uniform(key, (), jnp.result_type(float), -1.0, 1.0)
+    return scenario._replace(q0=scenario.q0.at[2].add(bias))
+
+
+BIAS = fields.Field(
+    "heading_bias",
+    (),
+    "rad",
+    "half-width of a uniform bias of the start's heading",
+    None,
+    cfg.number(None, 0, unit="rad"),
+    _check_bias,
+    lambda value, setup: None if value is None else np.asarray(value, float),
+    _draw_bias,
+)
+EXTENDED = fields.spec_type(fields.FIELDS + (BIAS,), "Extended", "A spec with one field more.")
+
+
+def test_the_spec_is_the_namedtuple_it_was():
+    assert ScenarioSpec._fields == (
+        "q0_box",
+        "q0_std",
+        "measurement_std",
+        "slip_std",
+        "mismatch",
+        "process_std",
+        "delay",
+        "actuator",
+        "reference",
+    )
+    assert tuple(ScenarioSpec()) == (
+        (0.0,) * 3,
+        (0.0,) * 3,
+        None,
+        None,
+        0.0,
+        None,
+        None,
+        None,
+        None,
+    )
+    assert (
+        pickle.loads(pickle.dumps(FULL)) == FULL
+        and type(pickle.loads(pickle.dumps(FULL))) is ScenarioSpec
+    )
+    assert type(FULL._replace(delay=(1, 2))) is ScenarioSpec
+    assert "    mismatch: the plant's parameters off" in ScenarioSpec.__doc__
+    assert (
+        "q0_box: (3,) half-widths of a uniform box about the nominal start (m, m, rad)."
+        in ScenarioSpec.__doc__
+    )
+    assert cfg.STANDARD_SCENARIOS == {
+        "q0_box": [0.3, 0.3, 2.0],
+        "measurement_std": [0.01, 0.01, 0.02],
+        "slip_std": [0.05, 0.05],
+        "delay": [0, 6],
+        "actuator": {"u_max": [0.6, 6.0]},
+    }
+    assert list(cfg.SCENARIOS) == list(ScenarioSpec._fields)
+    assert cfg.SCENARIOS["actuator"] is cfg.ACTUATOR
+
+
+def test_a_field_declared_once_is_in_the_spec_the_config_the_draw_and_the_docs():
+    assert EXTENDED._fields == ScenarioSpec._fields + ("heading_bias",)
+    assert EXTENDED().heading_bias is None
+    assert (
+        "heading_bias: half-width of a uniform bias of the start's heading (rad)."
+        in EXTENDED.__doc__
+    )
+
+    schema = cfg.scenario_schema(EXTENDED)
+    assert schema["heading_bias"] is BIAS.schema and list(schema)[:-1] == list(cfg.SCENARIOS)
+    table = cfg.resolve({"heading_bias": 0.5}, schema, "scenarios.")
+    spec = cfg.scenario_spec(table, SETUP, EXTENDED)
+    assert spec == EXTENDED(*STANDARD, heading_bias=0.5)
+    with pytest.raises(
+        ValueError, match=r"scenarios.heading_bias must be a finite number >= 0 \(rad\)"
+    ):
+        cfg.resolve({"heading_bias": -1}, schema, "scenarios.")
+    with pytest.raises(ValueError, match="heading_bias"):
+        sample(spec._replace(heading_bias=-1.0), SETUP, seed=0, n=4)
+
+    s, base = sample(spec, SETUP, seed=0, n=4), sample(STANDARD, SETUP, seed=0, n=4)
+    # the bias drawn from the field's own key, fold_in(scenario key, crc32(name))
+    keys = [
+        jax.random.fold_in(jax.random.fold_in(jax.random.key(0), i), zlib.crc32(b"heading_bias"))
+        for i in range(4)
+    ]
+    u = np.array([jax.random.uniform(k, (), float, -1.0, 1.0) for k in keys])
+    assert np.all(np.abs(u) > 0) and np.all(np.abs(u) < 1)
+    np.testing.assert_allclose(s.q0[:, 2], base.q0[:, 2] + 0.5 * u, rtol=0, atol=1e-15)
+    # every other draw is the standard spec's, bit for bit
+    np.testing.assert_array_equal(s.q0[:, :2], base.q0[:, :2])
+    for a, b in zip(_leaves(s._replace(q0=None)), _leaves(base._replace(q0=None))):
+        np.testing.assert_array_equal(a, b)
+    # and with the field absent the scenarios are the standard ones
+    for a, b in zip(_leaves(sample(EXTENDED(*STANDARD), SETUP, 0, 4)), _leaves(base)):
+        np.testing.assert_array_equal(a, b)
+
+    rows = fields.docs_rows(EXTENDED._declared)
+    assert rows[:-1] == fields.docs_rows()
+    meaning = "half-width of a uniform bias of the start's heading (rad)"
+    assert rows[-1] == f"| `[scenarios] heading_bias` | – | {meaning} |"
+
+
+def test_removing_a_field_changes_no_other_draw():
+    without = fields.spec_type([f for f in fields.FIELDS if f.name != "mismatch"], "Without", "")
+    spec = without(**{f: v for f, v in STANDARD._asdict().items() if f != "mismatch"})
+    s, base = sample(spec, SETUP, seed=0, n=4), sample(STANDARD, SETUP, seed=0, n=4)
+    assert type(s.model) is type(SETUP.model)  # the nominal plant
+    np.testing.assert_array_equal(s.model.L, [SETUP.model.L] * 4)
+    for a, b in zip(_leaves(s._replace(model=None)), _leaves(base._replace(model=None))):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_a_field_key_is_its_legacy_stream_or_a_fold_in_of_its_name():
+    key = jax.random.fold_in(jax.random.key(7), 3)
+    noise, keys = fields.field_keys(
+        key, ["q0_box", "q0_std", "mismatch", "delay", "reference", "new"]
+    )
+    split = jax.random.key_data(jax.random.split(key, 6))
+    data = {name: jax.random.key_data(k) for name, k in keys.items()}
+    for i, name in enumerate(["q0_box", "q0_std", "mismatch", None, "delay", "reference"]):
+        np.testing.assert_array_equal(
+            split[i], jax.random.key_data(noise) if name is None else data[name]
+        )
+    own = jax.random.fold_in(key, zlib.crc32(b"new"))
+    np.testing.assert_array_equal(data["new"], jax.random.key_data(own))
+
+
+def test_the_committed_docs_table_is_the_rendered_one():
+    lines = (ROOT / "docs" / "REFERENCE.md").read_text().splitlines()
+    rows = fields.docs_rows()
+    start = lines.index(rows[0])
+    assert lines[start : start + len(rows)] == rows, "paste `python -m diffwmr.scenario_fields`"
+    declared = [
+        line for line in lines if line.startswith("| `[scenarios") and "n_train" not in line
+    ]
+    assert declared == rows  # no stale row of a field elsewhere
