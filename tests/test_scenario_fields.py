@@ -1,7 +1,10 @@
 """Each scenario field is declared once (:mod:`diffwmr.scenario_fields`): the draws of the
 fields that predate the declarations are those of the old ``split(key, 6)`` code, bit for bit."""
 
+import os
 import pickle
+import subprocess
+import sys
 import zlib
 from pathlib import Path
 
@@ -282,3 +285,15 @@ def test_the_committed_docs_table_is_the_rendered_one():
         line for line in lines if line.startswith("| `[scenarios") and "n_train" not in line
     ]
     assert declared == rows  # no stale row of a field elsewhere
+
+
+def test_the_declarations_import_first_too():
+    """config builds its [scenarios] tables from the declarations, built with its constructors:
+    on first use, so that neither import order meets a half-built module."""
+    code = (
+        "import diffwmr.scenario_fields as f, diffwmr.config as c\n"
+        "print(list(c.SCENARIOS) == [x.name for x in f.FIELDS])"
+    )
+    env = {**os.environ, "JAX_PLATFORMS": "cpu"}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env)
+    assert out.stdout.split() == ["True"], out.stderr
