@@ -382,6 +382,10 @@ def __getattr__(name):
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
+def __dir__():
+    return sorted(set(globals()) | {"SCENARIOS", "STANDARD_SCENARIOS"})
+
+
 def scenario_spec(table_, setup, spec_type=None):
     """The :class:`~diffwmr.scenarios.ScenarioSpec` (or ``spec_type``) of a resolved
     ``[scenarios]`` table for ``setup``: each field's declared reading (the model's

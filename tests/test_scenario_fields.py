@@ -176,21 +176,10 @@ def test_the_spec_is_the_namedtuple_it_was():
         "actuator",
         "reference",
     )
-    assert tuple(ScenarioSpec()) == (
-        (0.0,) * 3,
-        (0.0,) * 3,
-        None,
-        None,
-        0.0,
-        None,
-        None,
-        None,
-        None,
-    )
-    assert (
-        pickle.loads(pickle.dumps(FULL)) == FULL
-        and type(pickle.loads(pickle.dumps(FULL))) is ScenarioSpec
-    )
+    defaults = ((0.0,) * 3, (0.0,) * 3, None, None, 0.0, None, None, None, None)
+    assert tuple(ScenarioSpec()) == defaults
+    copy = pickle.loads(pickle.dumps(FULL))
+    assert copy == FULL and type(copy) is ScenarioSpec
     assert type(FULL._replace(delay=(1, 2))) is ScenarioSpec
     assert "    mismatch: the plant's parameters off" in ScenarioSpec.__doc__
     assert (
