@@ -122,6 +122,13 @@ def run_phase(phase, progress, save, every, bar=None, callback=None):
     return progress
 
 
+def replicated():
+    """The sharding of the tuners' states and points: replicated over the scenario mesh, as
+    every chunk returns them (a program given another sharding than at its last call is
+    traced and compiled again)."""
+    return NamedSharding(scenarios.scenario_sharding().mesh, P())
+
+
 def swarm_phase(problem, cfg, key):
     """The swarm :class:`Phase` of a problem (``cfg``: its
     :class:`~tuning.problem.SwarmSettings`), and its ``init() -> PSOState`` (the book's
@@ -132,18 +139,16 @@ def swarm_phase(problem, cfg, key):
     params = pso.PSOParams(cfg.inertia, cfg.cognitive, cfg.social, cfg.max_speed)
     k_init, k_run = jax.random.split(key)
 
-    # the state is replicated over the scenario mesh from the start, as every chunk returns
-    # it: a chunk given another sharding than the last would be traced and compiled again
-    replicated = NamedSharding(scenarios.scenario_sharding().mesh, P())
-
-    @functools.partial(jax.jit, out_shardings=replicated)
+    @functools.partial(jax.jit, out_shardings=replicated())
     def init():
         start = jnp.clip(param.box(param.template), swarm.lower, swarm.upper)
         return pso.place(swarm.init(k_init, params), start[None])
 
     fitness = jax.vmap(lambda b: problem.train(param.gains_from_box(b)))
     advance = jax.jit(lambda s, n: pso.run(swarm, params, fitness, k_run, s, n), static_argnums=1)
-    validate = jax.jit(lambda b: problem.validation(param.gains_from_box(b)))
+    # the validation score's one program, the candidates' too (their gains replicated)
+    to_gains = jax.jit(param.gains_from_box)
+    validate = lambda b: problem.validation(to_gains(b))
 
     def launch(state, n):
         state, (best, _) = advance(state, n)

@@ -268,7 +268,7 @@ def build(settings):
         settings,
         sets,
         exact("train"),
-        exact("validation"),
+        jax.jit(exact("validation")),  # one program: the swarm's checks and the candidates
         costs,
         surrogate,
         book_of,

@@ -255,7 +255,9 @@ def candidates(digest, problem, history, best, space):
         "box": cached(digest, "design_box", lambda: jax.jit(param.design_from_box)),
         "theta": cached(digest, "design_theta", lambda: jax.jit(param.design)),
     }
-    score = cached(digest, "validation_score", lambda: jax.jit(problem.validation))
+    # gains replicated over the scenario mesh, as the swarm's validated points are: one
+    # compiled validation score for both
+    score = lambda gains: problem.validation(jax.device_put(gains, loop.replicated()))
     spaces = {"pso": "box", "gradient": "theta"}
     found = [
         (
