@@ -121,11 +121,21 @@ TINY = {
     "objective": {"aggregate": "mean"},
     "validation": {"n_scenarios": 0},
     "tuner": {
-        "method": "gradient",
+        "method": "adam",  # the gradient phase, by its optimiser's name
         "checkpoint_every": 2,
         "gradient": {"steps": 6, "chunk": 2, "learning_rate": 0.002, "window": 100, "patience": 0},
     },
 }
+
+
+def test_adam_is_the_gradient_phase_by_its_optimisers_name():
+    from tuning import problem
+
+    settings = {
+        m: problem.prepare(run.resolve(TINY | {"tuner": TINY["tuner"] | {"method": m}})).run
+        for m in ("adam", "gradient")
+    }
+    assert settings["adam"].phases == settings["gradient"].phases == ("gradient",)
 
 
 @pytest.fixture(scope="module")

@@ -90,11 +90,17 @@ def test_a_run_prints_the_table_and_writes_the_results(tiny):
 
 
 def test_book_and_tuned_gains_share_every_compiled_program(tiny):
-    """The tuned gains leave the tuner on its device mesh; the validation score, the report's
-    costs and the validation study each run the book's and the tuned gains by one program."""
+    """The tuned gains leave the tuner on its device mesh; the validation score (the swarm's
+    checks and the candidates'), the validation study, the split of the scenario sets and
+    the plots' picks each run by one program; the book's scores, the report's statistics
+    and the paired check's quantities by one program per batch size (the sets', the
+    check's)."""
     traced = tiny[4]
-    for name in ("validation_goal_score", "cost", "chunk_fn"):
+    for name in ("validation_goal_score", "chunk_fn", "_split_at", "_take", "raw_values"):
         assert traced.count(name) == 1, (name, traced)
+    assert traced.count("raw_and_quantities") == 2, traced
+    # outside a trace, each operation on a device array is a program of its own
+    assert not {"gather", "dynamic_slice", "squeeze", "sort"} & set(traced), traced
 
 
 @pytest.mark.slow

@@ -20,7 +20,7 @@ Config (every key optional; the defaults are the ``default`` preset)::
     [validation]                        # the paired study after tuning: n_scenarios, and
     candidates = 3                      # how many of the best candidates it may check
     [tuner]
-    method = "hybrid"                   # "pso", "gradient" or "hybrid" (swarm, then gradient)
+    method = "hybrid"                   # "pso", "gradient" ("adam"), "hybrid" (swarm, gradient)
     checkpoint_every = 10               # iterations (generations or steps); 0: phase ends only
     [tuner.pso]                         # particles, generations, chunk, inertia, cognitive,
     particles = 24                      # social, max_speed, boundary ("reflect" or "clip")
@@ -43,7 +43,9 @@ from diffwmr import config as cfg
 
 from . import goals, gradient, objectives, parametrize, pso
 
-METHODS = ("pso", "gradient", "hybrid")
+METHODS = ("pso", "gradient", "adam", "hybrid")
+"""``adam`` names the gradient phase by its optimiser (optax Adam after gradient-norm
+clipping): the same run as ``gradient``."""
 
 LIMITS = {"scenarios": 10**6, "particles": 4096, "iterations": 10**6}
 """Upper bounds of the counts: scenarios per set, swarm particles, generations or steps."""

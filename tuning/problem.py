@@ -64,7 +64,12 @@ class RunSettings(NamedTuple):
     digest: str
 
 
-PHASES = {"pso": ("pso",), "gradient": ("gradient",), "hybrid": ("pso", "gradient")}
+PHASES = {
+    "pso": ("pso",),
+    "gradient": ("gradient",),
+    "adam": ("gradient",),
+    "hybrid": ("pso", "gradient"),
+}
 
 
 class Settings(NamedTuple):
@@ -129,7 +134,7 @@ def prepare(config):
         param = parametrize.poles(type(setup.gains), config["pole_design"], config["gains"])
     else:
         param = _free_gains(config["gains"], setup.controller, setup.gains)
-    if config["tuner"]["method"] != "gradient":
+    if "pso" in PHASES[config["tuner"]["method"]]:
         param.box_bounds  # noqa: B018 - the swarm needs finite bounds: refuse others now
     spec = cfg.scenario_spec(config["scenarios"], setup)
     scenarios.check(spec, setup)

@@ -350,8 +350,8 @@ def plots(out, problem, tuned, result, check):
     late = q[:, goals.QUANTITIES.index("late_error")]  # what success judges
     picks = np.argsort(np.where(diverged, np.inf, late))[-3:][::-1]  # the book gains' worst
     chosen = _take(check.batch, picks)
-    runs = {
-        who: scenarios.replay(setup, gains, chosen)
+    runs = {  # on the host: indexing device arrays is a program an index
+        who: jax.device_get(scenarios.replay(setup, gains, chosen))
         for who, gains in (("book", setup.gains), ("tuned", tuned))
     }
     fig, (ax_path, ax_err) = plt.subplots(1, 2, figsize=(13, 5.2))
