@@ -30,6 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from diffwmr import _xla
+from diffwmr.validation import gains_from
 
 LAWS = {  # example → the law and, for 3.8, its two-parameter pole design
     "3.8": {"controller": "feedback_linearization", "pole_design": "wn_zeta_tied"},
@@ -93,7 +94,7 @@ def run_case(example, condition, args, out):
     start = time.perf_counter()
     result = run.tune(config, out / f"tune_{example}_{condition}", progress=False, figures=False)
     tune_s = time.perf_counter() - start
-    tuned = type(settings.setup.gains)(**result["all_gains"])
+    tuned = gains_from(result["all_gains"], settings.setup.gains)
     judge = montecarlo.Study(
         settings.setup, settings.spec, args.judge, JUDGE_SEED, settings.criteria, 8192, None
     )

@@ -3,6 +3,8 @@ back-propagation through time (simulate(truncate=)): a fresh residual is its bas
 exactly, its gradients are right, and training through the simulator lowers the cost on
 held-out scenarios and resumes bit for bit."""
 
+import json
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -152,6 +154,24 @@ def test_training_through_the_simulator_lowers_the_held_out_cost(trained):
     assert result["selected"] == "tuned", result["selection"]
     assert tuned_cost < book_cost
     assert len(result["all_gains"]["weights"]) == residual.n_weights((8, 8))
+
+
+def test_a_result_keeps_the_nested_base_gains_and_reads_back_as_the_tuned_law(trained):
+    """``all_gains`` of a residual law: ``base`` a table of the book law's gains (it was
+    written as one array, unreadable as the law's gains), read back whole by the studies
+    (validation.gains_from) and exported as ``base.zeta``."""
+    from diffwmr.validation import gains_from
+    from tuning import export
+
+    _, out, result = trained
+    on_disk = json.loads((out / "whole" / "result.json").read_text())["all_gains"]
+    assert set(on_disk["base"]) == {"zeta", "g"}
+    default = run.prepare(run.resolve(TINY)).setup.gains
+    back = gains_from(on_disk, default)
+    np.testing.assert_array_equal(back.weights, np.asarray(result["all_gains"]["weights"]))
+    assert float(back.base.zeta) == float(default.base.zeta)  # the base law is not tuned
+    gains, _ = export.read_gains(out / "whole" / "result.json")
+    assert set(export.parameters(gains)) == {"base.zeta", "base.g", "weights"}
 
 
 @pytest.mark.slow  # (resume of a gradient phase: test_tuning_run's twin in the default suite)

@@ -4,9 +4,10 @@
 a launch file); ``diffwmr export`` writes it.
 
 Every field of the gains (``all_gains``; a hand-written result's ``gains``) becomes one
-parameter: a number a ``double`` (always written with a decimal point, so YAML 1.1 and 1.2
-loaders and ROS type it as one), a vector a ``double_array``; a matrix or higher array is
-flattened in row-major order, with its shape as the integer array ``NAME_shape``.
+parameter (a nested one, as a residual law's ``base``, is named ``base.zeta``): a number a
+``double`` (always written with a decimal point, so YAML 1.1 and 1.2 loaders and ROS type it
+as one), a vector a ``double_array``; a matrix or higher array is flattened in row-major
+order, with its shape as the integer array ``NAME_shape``.
 """
 
 from __future__ import annotations
@@ -22,7 +23,8 @@ from diffwmr.montecarlo.config import read_json
 NODE = re.compile(r"/\*\*|/?[A-Za-z_][A-Za-z0-9_]*(/[A-Za-z_][A-Za-z0-9_]*)*")
 """A ROS 2 node name, optionally in a namespace (``/robot/controller``), or ``/**`` (every
 node)."""
-PARAMETER = re.compile(r"[A-Za-z_][A-Za-z0-9_]*")
+PARAMETER = re.compile(r"[A-Za-z_][A-Za-z0-9_]*(\.[A-Za-z_][A-Za-z0-9_]*)*")
+"""A ROS 2 parameter name; a nested gain (a residual law's ``base``) is ``base.zeta``."""
 YAML11_WORDS = set(
     "y Y yes Yes YES n N no No NO true True TRUE false False FALSE on On ON off Off OFF "
     "null Null NULL".split()
@@ -40,6 +42,7 @@ def read_gains(path):
     gains = result.get("all_gains", result.get("gains"))
     if not isinstance(gains, dict) or not gains:
         raise ValueError(f'{path}: expected a tuning result with "all_gains" {{name: value}}')
+    gains = _flat(gains)
     for name, value in gains.items():
         if not PARAMETER.fullmatch(name):
             raise ValueError(f"{path}: gain {name!r} is not a valid ROS 2 parameter name")
@@ -52,6 +55,17 @@ def read_gains(path):
                 f"{path}: gain {name} must be a finite number or array, got {value!r:.80}"
             )
     return gains, result
+
+
+def _flat(gains, prefix=""):
+    """``{name: value}`` with a nested table's entries named ``table.name``."""
+    out = {}
+    for name, value in gains.items():
+        if isinstance(value, dict):
+            out |= _flat(value, f"{prefix}{name}.")
+        else:
+            out[f"{prefix}{name}"] = value
+    return out
 
 
 def parameters(gains):

@@ -86,6 +86,16 @@ class PairedCheck:
         return comparison, rows
 
 
+def gains_record(gains):
+    """``{field: array}`` of a gains NamedTuple, a nested one (a residual law's ``base``) as a
+    nested dict: ``result.json``'s ``all_gains``, read back by
+    :func:`diffwmr.validation.gains_from`."""
+    return {
+        k: gains_record(v) if hasattr(v, "_fields") else np.asarray(v)
+        for k, v in gains._asdict().items()
+    }
+
+
 def report(settings, problem, design, history, wall, comparison):
     """The ``result.json`` dict (see the module docstring)."""
     param, setup, objective, sets = problem.param, problem.setup, problem.objective, problem.sets
@@ -105,7 +115,7 @@ def report(settings, problem, design, history, wall, comparison):
         "free": list(param.names),
         "gains": param.free_values(design),
         "book_gains": param.free_values(param.template),
-        "all_gains": {k: np.asarray(v) for k, v in tuned._asdict().items()},
+        "all_gains": gains_record(tuned),
         **stats,
         "conditions": run.conditions,
         "study": None,

@@ -31,7 +31,7 @@ from diffwmr.files import dumps, write_atomic, write_json
 from . import checkpoint, loop
 from .config import PRESETS, SCHEMA, config_hash, load_config, resolve
 from .problem import Problem, build, cached, cached_problem, prepare
-from .report import PairedCheck, format_table, plots, rejections, report
+from .report import PairedCheck, format_table, gains_record, plots, rejections, report
 
 __all__ = [
     "PRESETS",
@@ -215,7 +215,7 @@ def tune(config, out, resume=False, progress=True, callback=None, figures=True, 
     if checked and not passed:
         result["candidate_gains"] = result["gains"]
         result["gains"] = dict(result["book_gains"])
-        result["all_gains"] = {k: np.asarray(v) for k, v in tuned._asdict().items()}
+        result["all_gains"] = gains_record(tuned)
     result |= {
         "selected": "tuned" if passed else "book",
         "selection": reasons,

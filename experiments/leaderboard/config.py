@@ -25,6 +25,24 @@ LAWS = [
     },
     # Takagi–Sugeno: the 24 vertex gains K (u_fb = −Σ h_i K_i e), about the book-style design
     {"example": "3.9", "controller": "fuzzy_tracking", "gains": {"K": {"lo": -60.0, "hi": 10.0}}},
+    # a learned residual on the linear law (3.9): an MLP 5-32-32-2 (1346 weights, zero output
+    # layer: it starts as the book law), trained by Adam in reverse mode through the simulator
+    # with 100-step truncated back-propagation; unbounded weights: no swarm. 2000 training
+    # scenarios (with 200 its weights overfit: the held-out p95 late error rose)
+    {
+        "example": "3.9",
+        "controller": "residual",
+        "controller_options": {"base": "linear_tracking", "hidden": [32, 32]},
+        "tuning": {
+            "n_train": 2000,
+            "n_validation": 1000,
+            "tuner": {
+                "method": "adam",
+                "checkpoint_every": 0,
+                "gradient": {"steps": 40, "chunk": 5, "learning_rate": 0.002, "window": 100},
+            },
+        },
+    },
 ]
 
 TRAINING = {

@@ -14,6 +14,7 @@ import numpy as np
 from diffwmr import config as cfg
 from diffwmr import montecarlo
 from diffwmr.files import dumps, write_atomic, write_json
+from diffwmr.validation import gains_from
 from tuning import run as tuning_run
 
 from . import config as lb_config
@@ -23,10 +24,11 @@ Z95 = 1.959963984540054
 
 def tuning_config(exp, law):
     """The resolved :mod:`tuning.config` of one ``law`` of the experiment ``exp``: the same
-    scenarios, goals and budget for all."""
+    scenarios, goals and budget for all (a law's own ``tuning`` entries replace the budget's:
+    a learned law trains by gradient alone, on more scenarios)."""
     from diffwmr import book
 
-    tuning = exp["tuning"]
+    tuning = exp["tuning"] | law.get("tuning", {})
     raw = {
         "seed": exp["seed"],
         "controller": law.get("controller", book.example(law["example"]).controller.name),
@@ -128,7 +130,7 @@ def replay_inputs(exp, law, row):
     """``(setup, spec, gains)`` of a law and its row: what :func:`figures.paths` replays."""
     settings = tuning_run.prepare(tuning_config(exp, law))
     setup = settings.setup
-    tuned = type(setup.gains)(**{k: np.asarray(v) for k, v in row["tuned_all_gains"].items()})
+    tuned = gains_from(row["tuned_all_gains"], setup.gains)
     return setup, settings.spec, {"book": setup.gains, "tuned": tuned}
 
 
@@ -139,11 +141,12 @@ def law_row(exp, law, out, log):
     setup, spec = settings.setup, settings.spec
     name = law_name(law, setup)
     tic = time.perf_counter()
-    result = tuning_run.tune(
-        config, out / "tuning" / name.split()[0], progress=False, figures=False
-    )
+    where = out / "tuning" / name.split()[0]
+    # a law tuned before the row was lost (killed in its stress study) resumes where it was
+    resume = (where / "checkpoint.npz").exists()
+    result = tuning_run.tune(config, where, resume=resume, progress=False, figures=False)
     log(f"{name}: tuned in {time.perf_counter() - tic:.0f} s, selected {result['selected']}")
-    gains = {"book": setup.gains, "tuned": type(setup.gains)(**result["all_gains"])}
+    gains = {"book": setup.gains, "tuned": gains_from(result["all_gains"], setup.gains)}
     slow = law.get("slow", False)
     stress = exp["stress"]
     n = stress["n_scenarios_slow" if slow else "n_scenarios"]
