@@ -258,7 +258,7 @@ def test_checkpoints_are_written_atomically(tmp_path):
         ("[tuner.pso]\nparticles = 'many'", "tuner.pso.particles must be an integer"),
         (
             "[tuner]\nmethod = 'annealing'",
-            r"tuner.method must be one of \['pso', 'gradient', 'hybrid'\]",
+            r"tuner.method must be one of \['pso', 'gradient', 'adam', 'hybrid'\]",
         ),
         ("[objective]\naggregate = 'median'", "objective.aggregate must be one of"),
         ("[tuner.gradient]\nlearning_rate = 0.0", "tuner.gradient.learning_rate must be"),
