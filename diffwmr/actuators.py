@@ -18,6 +18,7 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
+from diffwmr.layout import command_like
 from diffwmr.validation import check_integers, check_option_int
 
 
@@ -109,15 +110,15 @@ def init(actuator, u0):
 def apply(actuator, state, u, dt):
     """Pass the command ``u`` (2,) through the actuator over one step of ``dt`` seconds.
 
-    Works channel by channel on scalars and stacks once at the end, so XLA:CPU never has to
-    materialise a concatenated (2,) command inside the rollout loop.
+    Works channel by channel on scalars; ``u`` a :class:`~diffwmr.layout.Command` (the
+    rollout's) gives one back, a (2,) array is stacked once at the end.
 
     Returns:
         ``(u_applied, new_state)``.
     """
     if actuator is None:
         return u, state
-    u = _pair(u)
+    like, u = u, _pair(u)
     queue = state.queue
     if actuator.delay is not None:
         delay = _as_delay(actuator.delay)
@@ -139,7 +140,7 @@ def apply(actuator, state, u, dt):
         u = tuple(jnp.clip(c, -m, m) for c, m in zip(u, u_max))
     if applied is not None:
         applied = u
-    return jnp.stack(u), ActuatorState(filtered=filtered, applied=applied, queue=queue)
+    return command_like(like, *u), ActuatorState(filtered=filtered, applied=applied, queue=queue)
 
 
 def _lag(command, memory, tau, dt):

@@ -338,6 +338,7 @@ class RunningMetrics(NamedTuple):
     """
 
     criteria: Criteria = Criteria()
+    pose = "soa"  # update takes q and u in either layout of diffwmr.layout
 
     @property
     def _totals(self):

@@ -3,7 +3,10 @@
 A model is a NamedTuple of physical parameters with pure methods, so its parameters can be
 differentiated and vmapped (a batch of robots with different wheelbases in one call). The
 class attribute ``command`` names the input the plant takes: ``"unicycle"`` for ``(v, ω)``,
-``"ackermann"`` for ``(v, α)``.
+``"ackermann"`` for ``(v, α)``. ``pose = "soa"`` says its methods take a pose and a command
+in either layout of :mod:`diffwmr.layout` and answer in the layout given: (3,) and (2,)
+arrays, or a :class:`~diffwmr.layout.Posture` and a :class:`~diffwmr.layout.Command` of
+scalars (the rollout's hot path).
 
 A robot built differently from its nominal model (unequal wheels, another track width,
 a steering offset) is one of these models with its optional fields set: a
@@ -22,6 +25,7 @@ from typing import NamedTuple
 import jax.numpy as jnp
 
 from diffwmr._math import arctan, safe_div, sincos, tan
+from diffwmr.layout import command_like, posture_like
 
 _STILL = 1e-6  # |v| below which a car cannot turn: the steering for a yaw rate is set to 0
 
@@ -46,6 +50,7 @@ class DiffDrive(NamedTuple):
     r_left: float | None = None
 
     command = "unicycle"
+    pose = "soa"
 
     @property
     def radii(self):
@@ -58,7 +63,7 @@ class DiffDrive(NamedTuple):
     def derivative(self, q, u):
         """Pose derivative. ``q``: (3,) pose (m, m, rad); ``u``: (2,) ``(v, ω)`` (m/s, rad/s)."""
         s, c = sincos(q[2])
-        return jnp.stack([u[0] * c, u[0] * s, u[1]])
+        return posture_like(q, u[0] * c, u[0] * s, u[1])
 
     def wheel_speeds(self, v, omega):
         """Rim speeds ``(v_R, v_L) = v ± ωL/2`` (m/s); divide by ``r`` for wheel rates."""
@@ -101,11 +106,12 @@ class WheelMismatch(NamedTuple):
     plant: DiffDrive
 
     command = "unicycle"
+    pose = "soa"
 
     def derivative(self, q, u):
         """Pose derivative of the plant for the commanded ``u`` (2,) ``(v, ω)``."""
         v, omega = self.plant.from_wheel_rates(*self.nominal.wheel_rates(u[0], u[1]))
-        return self.plant.derivative(q, jnp.stack([v, omega]))
+        return self.plant.derivative(q, command_like(u, v, omega))
 
     def from_unicycle(self, u):
         return u
@@ -151,6 +157,7 @@ class Ackermann(NamedTuple):
     steer_offset: float | None = None
 
     command = "ackermann"
+    pose = "soa"
 
     def derivative(self, q, u):
         """Pose derivative. ``q``: (3,) pose; ``u``: (2,) ``(v, α)`` (m/s, rad)."""
@@ -162,7 +169,7 @@ class Ackermann(NamedTuple):
         if self.steer_offset is not None:
             alpha = alpha + self.steer_offset
         s, c = sincos(q[2])
-        return jnp.stack([v * c, v * s, v / self.d * tan(alpha)])
+        return posture_like(q, v * c, v * s, v / self.d * tan(alpha))
 
     def steering(self, v, omega):
         """Structural equivalence: the steering ``α = arctan(d ω / v)`` that gives yaw rate ω.
@@ -178,11 +185,11 @@ class Ackermann(NamedTuple):
 
     def from_unicycle(self, u):
         """``(v, ω) → (v, α)`` by structural equivalence."""
-        return jnp.stack([u[0], self.steering(u[0], u[1])])
+        return command_like(u, u[0], self.steering(u[0], u[1]))
 
     def limit(self, u):
         """Clip the steering angle to ``±alpha_max``."""
-        return jnp.stack([u[0], jnp.clip(u[1], -self.alpha_max, self.alpha_max)])
+        return command_like(u, u[0], jnp.clip(u[1], -self.alpha_max, self.alpha_max))
 
 
 MODELS = {"diff_drive": DiffDrive, "ackermann": Ackermann}

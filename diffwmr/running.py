@@ -117,6 +117,7 @@ class Running(NamedTuple):
     settle_time: float | None = None
 
     # The accumulator: a dict of scalars, each command channel apart (diffwmr._xla's rule).
+    pose = "soa"  # update takes q and u in either layout of diffwmr.layout
 
     def init(self, reference, t0, q0):
         check_subset("fields", self.fields or (), Totals._fields)
@@ -168,7 +169,8 @@ class Running(NamedTuple):
             )
             new["saturation_time"] = acc["saturation_time"] + hit
         if "finite" in self:
-            finite = jnp.all(jnp.isfinite(q)) & jnp.isfinite(u[0]) & jnp.isfinite(u[1])
+            finite = jnp.isfinite(q[0]) & jnp.isfinite(q[1]) & jnp.isfinite(q[2])
+            finite = finite & jnp.isfinite(u[0]) & jnp.isfinite(u[1])
             new["finite"] = acc["finite"] & finite
         if "late_count" in acc:
             late = is_late(t, self.settle_time, t / (k + 1).astype(t.dtype))  # t = (k + 1) dt

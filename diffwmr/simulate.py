@@ -14,8 +14,9 @@ import numpy as np
 
 from diffwmr import _adjoint, actuators, models
 from diffwmr._math import wrap_angle
-from diffwmr.controllers.base import Controller
+from diffwmr.controllers.base import POSES, Controller, soa_step
 from diffwmr.integrators import INTEGRATORS, get_integrator
+from diffwmr.layout import Command, Posture, model_rates
 from diffwmr.validation import (
     check_close,
     check_commands,
@@ -81,6 +82,7 @@ def _check_args(
     if not isinstance(controller, Controller):
         raise TypeError(f"controller must be a diffwmr Controller, got {type(controller).__name__}")
     get_integrator(integrator)
+    check_option_choice("Controller.pose", controller.pose, POSES)
     check_option_int("steps", steps)
     check_scalar_positive("dt", dt, "s")
     if controller.dt is not None:
@@ -118,16 +120,6 @@ def _plant_command(command, controller_model, u):
     if command == "unicycle":
         return controller_model.from_unicycle(u)
     return u
-
-
-def _components(derivative):
-    """``derivative(q, u)`` on a pose given as the tuple ``(x, y, φ)``."""
-
-    def f(pose, u):
-        dq = derivative(jnp.stack(pose), u)
-        return dq[0], dq[1], dq[2]
-
-    return f
 
 
 @jax.custom_jvp
@@ -174,6 +166,7 @@ def _tie_to_inputs(carry, inputs):
     static_argnames=(
         "init",
         "step",
+        "pose",
         "command",
         "steps",
         "integrator",
@@ -197,6 +190,7 @@ def _rollout(
     *,
     init,
     step,
+    pose,
     command,
     steps,
     integrator,
@@ -212,20 +206,23 @@ def _rollout(
     zeros2 = jnp.zeros(2, dtype)
     # The pose travels through the scan and the integrator as three scalars (the layout rule
     # of diffwmr._xla): a step stays one multi-output loop.
-    carry0 = (tuple(q0), init(gains, q0, reference), actuators.init(actuator, zeros2))
+    carry0 = (Posture(*q0), init(gains, q0, reference), actuators.init(actuator, zeros2))
     if accumulate is not None:
         # The update of step k runs at the start of step k+1, on the carried q[k+1] and u[k]:
         # fed from the loop's own outputs, XLA:CPU (no multi-output fusion) would re-evaluate
         # the whole control law inside every accumulated quantity.
         acc0 = accumulate.init(reference, jnp.zeros((), dtype), q0)
-        carry0 += (acc0, (zeros2[0], zeros2[1]))
+        carry0 += (acc0, Command(zeros2[0], zeros2[1]))
     params = (model, controller_model, gains, reference, actuator, noise, key, dt)
     carry0 = _tie_to_inputs(carry0, (q0, params))
+    step = soa_step(step, pose)
 
     def accumulated(acc, reference, dt, k, pose, u):
         """The accumulator after step ``k`` (``pose = q[k+1]``, ``u = u[k]`` as scalars)."""
         t_next = (k + 1).astype(dtype) * dt
-        return accumulate.update(acc, reference, k, t_next, jnp.stack(pose), jnp.stack(u))
+        if getattr(accumulate, "pose", "array") != "soa":  # the old contract: arrays
+            pose, u = jnp.stack(pose), jnp.stack(u)
+        return accumulate.update(acc, reference, k, t_next, pose, u)
 
     def body(params, carry, k):
         model, controller_model, gains, reference, actuator, noise, key, dt = params
@@ -237,34 +234,34 @@ def _rollout(
             acc, u_prev = carry[3:]
             updated = accumulated(acc, reference, dt, k - 1, pose, u_prev)
             acc = jax.tree_util.tree_map(lambda a, b: jnp.where(k > 0, a, b), updated, acc)
-        q = jnp.stack(pose)
         t = k.astype(dtype) * dt
-        q_meas = q
+        q_meas = pose
         slip = None
         if noise is not None:
             step_key = jax.random.fold_in(key, k)
             meas_key, slip_key = jax.random.split(step_key)
             if noise.measurement is not None:
-                q_meas = q + jnp.asarray(noise.measurement) * jax.random.normal(
-                    meas_key, (3,), dtype
-                )
+                error = jnp.asarray(noise.measurement) * jax.random.normal(meas_key, (3,), dtype)
+                q_meas = Posture(*(c + error[i] for i, c in enumerate(pose)))
             if noise.slip is not None:
                 slip = 1.0 + jnp.asarray(noise.slip) * jax.random.normal(slip_key, (2,), dtype)
         u, ctrl_state = step(gains, ctrl_state, q_meas, reference, t)
-        u = _plant_command(command, controller_model, jnp.asarray(u, dtype))
+        u = Command(*(jnp.asarray(c, dtype) for c in u))
+        u = _plant_command(command, controller_model, u)
         u, act_state = actuators.apply(actuator, act_state, u, dt)
         u = model.limit(u)
-        f = _components(model.derivative)
-        x, y, phi = integrate(f, pose, u if slip is None else u * slip, dt)
+        u = Command(u[0], u[1])  # (a model of the old contract limits to a (2,) array)
+        moved = u if slip is None else Command(u[0] * slip[0], u[1] * slip[1])
+        x, y, phi = integrate(model_rates(model), pose, moved, dt)
         if noise is not None and noise.process is not None:
             process_key = jax.random.fold_in(step_key, 2)  # keeps the other draws unchanged
             kick = jnp.asarray(noise.process) * jnp.sqrt(dt)
             kick = kick * jax.random.normal(process_key, (3,), dtype)
             x, y, phi = x + kick[0], y + kick[1], phi + kick[2]
-        pose = (x, y, wrap_angle(phi) if wrap_heading else phi)
+        pose = Posture(x, y, wrap_angle(phi) if wrap_heading else phi)
         if accumulate is None:
-            return (pose, ctrl_state, act_state), (pose, u)
-        return (pose, ctrl_state, act_state, acc, (u[0], u[1])), None
+            return (pose, ctrl_state, act_state), (pose, jnp.stack(u))
+        return (pose, ctrl_state, act_state, acc, u), None
 
     carry, outputs = _adjoint.scan(
         body, params, carry0, steps, adjoint=adjoint, block=checkpoint_every
@@ -380,6 +377,7 @@ def simulate(
         dt=dt,
         init=controller.init,
         step=controller.step,
+        pose=controller.pose,
         command=controller.command,
         steps=int(steps),
         integrator=integrator,

@@ -13,6 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from diffwmr._math import sincos, wrap_angle
+from diffwmr.layout import Command, posture_like
 from diffwmr.validation import (  # noqa: F401 - the laws' checks, re-exported for them
     check_gains_like,
     check_nonnegative,
@@ -46,6 +47,12 @@ class Controller(NamedTuple):
             searched over a decade either side of the book's value.
         options: the factory's arguments as text (set by :func:`register`): what tells
             two builds of one law apart, e.g. in a checkpoint's fingerprint.
+        pose: the layout ``step`` takes (:mod:`diffwmr.layout`). ``"array"`` (the default,
+            any hand-written law): a (3,) pose array, a (2,) command back; the rollout stacks
+            its pose for it (:func:`soa_step`). ``"soa"``: ``step`` also takes a
+            :class:`~diffwmr.layout.Posture` of scalars and answers it with a
+            :class:`~diffwmr.layout.Command` (a (3,) array still gives a (2,) one), so the
+            rollout's reverse mode stays on ``[B]`` vectors.
     """
 
     init: Callable
@@ -58,6 +65,26 @@ class Controller(NamedTuple):
     tunable: tuple = ()
     bounds: tuple = ()
     options: str = ""
+    pose: str = "array"
+
+
+POSES = ("array", "soa")
+
+
+def soa_step(step, pose):
+    """``step`` of a law whose ``Controller.pose`` is ``pose``, on the structure-of-arrays
+    contract ``(gains, state, Posture, reference, t) -> (Command, state)``: an ``"array"``
+    law gets the pose stacked to (3,) and its (2,) command split (the old contract's exact
+    operations, so the same trajectories bit for bit)."""
+    if pose == "soa":
+        return step
+
+    def adapted(gains, state, q, reference, t):
+        u, state = step(gains, state, jnp.stack(q), reference, t)
+        u = jnp.asarray(u)
+        return Command(u[0], u[1]), state
+
+    return adapted
 
 
 class NoState(NamedTuple):
@@ -148,13 +175,13 @@ def robot_frame_error(q, q_ref):
     ``e = [[cos φ, sin φ, 0], [−sin φ, cos φ, 0], [0, 0, 1]] (q_ref − q)`` with ``e_φ`` wrapped.
 
     Args:
-        q: (3,) robot pose; q_ref: (3,) reference pose.
+        q: (3,) robot pose or a :class:`~diffwmr.layout.Posture`; q_ref: (3,) reference pose.
     Returns:
-        (3,) ``(e_x, e_y, e_φ)``.
+        ``(e_x, e_y, e_φ)`` in the layout of ``q``.
     """
     dx, dy = q_ref[0] - q[0], q_ref[1] - q[1]
     s, c = sincos(q[2])
-    return jnp.stack([c * dx + s * dy, -s * dx + c * dy, wrap_angle(q_ref[2] - q[2])])
+    return posture_like(q, c * dx + s * dy, -s * dx + c * dy, wrap_angle(q_ref[2] - q[2]))
 
 
 def heading_error_cos(q, q_ref):

@@ -4,9 +4,8 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
-import jax.numpy as jnp
-
 from diffwmr.controllers.base import Controller, register, stateless_init
+from diffwmr.layout import command_like
 
 
 class FeedforwardGains(NamedTuple):
@@ -22,11 +21,11 @@ def feedforward():
     """
 
     def step(gains, state, q, reference, t):
-        del gains, q
+        del gains
         ref = reference.sample(t)
-        return jnp.stack([ref.v, ref.omega]), state
+        return command_like(q, ref.v, ref.omega), state
 
-    return Controller(stateless_init, step, FeedforwardGains())
+    return Controller(stateless_init, step, FeedforwardGains(), pose="soa")
 
 
 class ConstantGains(NamedTuple):
@@ -41,7 +40,7 @@ def constant():
     """A constant open-loop command ``u = (v, ω)``: the robot drives a circle of radius ``v/ω``."""
 
     def step(gains, state, q, reference, t):
-        del q, reference, t
-        return jnp.stack([gains.v, gains.omega]), state
+        del reference, t
+        return command_like(q, gains.v, gains.omega), state
 
-    return Controller(stateless_init, step, ConstantGains())
+    return Controller(stateless_init, step, ConstantGains(), pose="soa")

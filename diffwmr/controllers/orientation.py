@@ -16,6 +16,7 @@ from diffwmr.controllers.base import (
     register,
     stateless_init,
 )
+from diffwmr.layout import command_like
 from diffwmr.validation import gain_check
 
 DRIVES = ("diff", "ackermann")
@@ -71,10 +72,10 @@ def orientation(drive="diff", wrap_error=True):
 
     def step(gains, state, q, reference, t):
         e = heading_error(reference.sample(t).phi, q[2], wrap_error)
-        return jnp.stack([gains.V, gains.K * e]), state
+        return command_like(q, gains.V, gains.K * e), state
 
     defaults = OrientationGains(V=0.0 if drive == "diff" else 0.5)
-    return Controller(stateless_init, step, defaults, command, check=_check_k)
+    return Controller(stateless_init, step, defaults, command, check=_check_k, pose="soa")
 
 
 _check_k = gain_check(positive=("K",))
@@ -102,10 +103,10 @@ def orientation_pi(dt, drive="diff", wrap_error=True):
     def step(gains, state, q, reference, t):
         e = heading_error(reference.sample(t).phi, q[2], wrap_error)
         turn = gains.K1 * e + gains.K2 * state.integral
-        return jnp.stack([gains.V, turn]), IntegralState(state.integral + dt * e)
+        return command_like(q, gains.V, turn), IntegralState(state.integral + dt * e)
 
     defaults = OrientationPIGains(V=0.0 if drive == "diff" else 0.5)
-    return Controller(init, step, defaults, command, dt=dt, check=_check_k1k2)
+    return Controller(init, step, defaults, command, dt=dt, check=_check_k1k2, pose="soa")
 
 
 class ForwardGains(NamedTuple):
@@ -126,6 +127,7 @@ def forward_motion(v_max=math.inf):
     def step(gains, state, q, reference, t):
         ref = reference.sample(t)
         D = safe_norm(ref.x - q[0], ref.y - q[1])
-        return jnp.stack([forward_speed(gains.K, D, v_max), 0.0]), state
+        speed = forward_speed(gains.K, D, v_max)
+        return command_like(q, speed, jnp.zeros_like(speed)), state
 
-    return Controller(stateless_init, step, ForwardGains(), check=_check_k)
+    return Controller(stateless_init, step, ForwardGains(), check=_check_k, pose="soa")

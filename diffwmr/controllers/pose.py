@@ -36,6 +36,7 @@ from diffwmr.controllers.base import (
     stateless_init,
 )
 from diffwmr.controllers.orientation import _check_drive, heading_error
+from diffwmr.layout import command_like
 from diffwmr.validation import check_range, echo, gain_check, is_concrete
 
 
@@ -132,10 +133,12 @@ def reference_position(
             turn = turn * direction
         turn = jnp.clip(turn, -turn_max, turn_max)
         moving = switch(D - gains.D_stop, temperature)
-        return moving * jnp.stack([v, turn]), state
+        return command_like(q, moving * v, moving * turn), state
 
     defaults = ReferencePositionGains() if drive == "diff" else ReferencePositionGains(0.2, 0.3)
-    return Controller(stateless_init, step, defaults, command, check=_check_reference_position)
+    return Controller(
+        stateless_init, step, defaults, command, check=_check_reference_position, pose="soa"
+    )
 
 
 # --- via an intermediate point (Example 3.3) ------------------------------------------------
@@ -203,9 +206,12 @@ def intermediate_point(temperature=None):
         e_goal = wrap_angle(ref.phi - q[2])
         e = _blend(state.phase, e_goal, e_point)  # the phase set by the earlier steps
         moving = switch(D - gains.d_tol, temperature)
-        return moving * jnp.stack([gains.Kv * D, gains.Kw * e]), PhaseState(phase)
+        u = command_like(q, moving * (gains.Kv * D), moving * (gains.Kw * e))
+        return u, PhaseState(phase)
 
-    return Controller(init, step, IntermediatePointGains(), check=_check_intermediate_point)
+    return Controller(
+        init, step, IntermediatePointGains(), check=_check_intermediate_point, pose="soa"
+    )
 
 
 # --- via an intermediate direction (Example 3.4) --------------------------------------------
@@ -254,10 +260,14 @@ def intermediate_direction(temperature=None):
         w = switch(jnp.abs(beta) - jnp.abs(alpha), temperature)
         target = phi_r + _blend(w, alpha, beta)
         e = wrap_angle(target - q[2])
-        return jnp.stack([gains.Kv * D, gains.Kw * e]), state
+        return command_like(q, gains.Kv * D, gains.Kw * e), state
 
     return Controller(
-        stateless_init, step, IntermediateDirectionGains(), check=_check_intermediate_direction
+        stateless_init,
+        step,
+        IntermediateDirectionGains(),
+        check=_check_intermediate_direction,
+        pose="soa",
     )
 
 
@@ -424,6 +434,6 @@ def line_circle(dt, temperature=None):
         omega_line = gains.K * wrap_angle(geo.phi_t - q[2])
         omega_arc = v * geo.curvature + gains.K * wrap_angle(geo.phi_tang - q[2])
         omega = (1.0 - braking) * _blend(on_arc, omega_arc, omega_line)
-        return jnp.stack([v, omega]), LineCircleState(v, braking)
+        return command_like(q, v, omega), LineCircleState(v, braking)
 
-    return Controller(init, step, LineCircleGains(), dt=dt, check=_check_line_circle)
+    return Controller(init, step, LineCircleGains(), dt=dt, check=_check_line_circle, pose="soa")

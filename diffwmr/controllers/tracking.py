@@ -41,6 +41,7 @@ from diffwmr.controllers.base import (
     robot_frame_error,
     stateless_init,
 )
+from diffwmr.layout import command_like
 from diffwmr.validation import check_integers, check_range, gain_check
 
 SCHEDULES = ("scheduled", "constant")
@@ -108,9 +109,11 @@ def _lyapunov_law(feedback, schedule, defaults, checks, constant=_constant):
         K = gains_at(gains, ref)
         v = ref.v * heading_error_cos(q, ref.pose) + K.Kx * e[0]
         omega = ref.omega + feedback(gains, e, K)
-        return jnp.stack([v, omega]), state
+        return command_like(q, v, omega), state
 
-    return Controller(stateless_init, step, defaults[schedule], check=checks[schedule])
+    return Controller(
+        stateless_init, step, defaults[schedule], check=checks[schedule], pose="soa"
+    )
 
 
 _check_scheduled = gain_check(positive=("zeta", "g"))
@@ -319,10 +322,12 @@ def moving_point(drive="ackermann", v_max=0.8):
         direction = jnp.where(abeam | (cos_e > 0), 1.0, -1.0)
         v = gains.K_v * safe_norm(dx, dy) * direction
         turn = gains.K_phi * jnp.where(abeam, e, fold_half(e))
-        return jnp.stack([jnp.clip(v, -v_max, v_max), turn]), state
+        return command_like(q, jnp.clip(v, -v_max, v_max), turn), state
 
     command = "ackermann" if drive == "ackermann" else "unicycle"
-    return Controller(stateless_init, step, MovingPointGains(), command, check=_check_moving_point)
+    return Controller(
+        stateless_init, step, MovingPointGains(), command, check=_check_moving_point, pose="soa"
+    )
 
 
 # --- Feedback linearisation (3.24–3.34, Example 3.8) --------------------------------------
@@ -423,7 +428,7 @@ def feedback_linearization(dt, v_min=1e-3, start="reference"):
         v_div = jnp.where(slow, jnp.where(v < 0, -v_min, v_min), v)
         omega = (c * u2 - s * u1) / v_div
         v = v + dt * v_dot
-        return jnp.stack([v, omega]), SpeedState(v, state.velocity, jnp.zeros_like(w))
+        return command_like(q, v, omega), SpeedState(v, state.velocity, jnp.zeros_like(w))
 
     return Controller(
         init,
@@ -431,4 +436,5 @@ def feedback_linearization(dt, v_min=1e-3, start="reference"):
         FeedbackLinearizationGains(),
         dt=dt,
         check=_check_feedback_linearization,
+        pose="soa",
     )

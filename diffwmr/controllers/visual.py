@@ -30,6 +30,7 @@ from diffwmr.controllers.base import (
     register,
     stateless_init,
 )
+from diffwmr.layout import command_like
 from diffwmr.validation import gain_check
 
 
@@ -155,7 +156,7 @@ def visual_servoing(tolerance=1.0):
         error = goal_image(camera, q) - feature.p
         far = jnp.sum(error**2) >= tolerance**2
         act = far & in_image(camera, feature)
-        u = jnp.stack([gains.k_v * error[1], gains.k_omega * error[0]])
-        return jnp.where(act, u, jnp.zeros_like(u)), state
+        u = (gains.k_v * error[1], gains.k_omega * error[0])
+        return command_like(q, *(jnp.where(act, c, jnp.zeros_like(c)) for c in u)), state
 
-    return Controller(stateless_init, step, VisualGains(), check=_check_visual)
+    return Controller(stateless_init, step, VisualGains(), check=_check_visual, pose="soa")
