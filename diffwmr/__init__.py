@@ -49,6 +49,7 @@ SUBMODULES = (
     "identified",
     "identify",
     "integrators",
+    "layout",
     "mapped",
     "metrics",
     "models",

@@ -14,6 +14,7 @@ from diffwmr import book, metrics
 from diffwmr.actuators import Actuator
 from diffwmr.controllers import make
 from diffwmr.references import FigureEight
+from tests.laws import NOT_DIFFERENTIABLE, SCENES, TS
 
 HORIZON = 40  # steps: enough to leave the start, short enough to compile and run fast
 H = 1e-6  # central finite-difference step along a unit direction
@@ -222,3 +223,41 @@ def test_noise_delay_and_saturation_through_the_custom_adjoint():
     )
     np.testing.assert_allclose(np.array(grads[0]), np.array(grads[1]), rtol=1e-10)
     assert np.all(np.array(grads[0]) != 0)
+
+
+# Laws of the structure-of-arrays contract (``Controller.pose == "soa"``, issue 28): every
+# scene of tests/laws.py whose law declares it, each law's derivative through the Posture and
+# Command it is now given. The default suite runs one scene of each kind of law (a tracking
+# law with feedforward and a car, a pose law with a latch, a discrete law with a state); the
+# others with ``-m slow``.
+FAST_SOA = ("moving_point", "intermediate_point", "feedback_linearization")
+
+
+def soa_scenes():
+    seen, out = set(), []
+    for scene in SCENES:
+        if scene.controller().pose != "soa" or scene.name in NOT_DIFFERENTIABLE:
+            continue
+        fast = scene.name in FAST_SOA and scene.name not in seen
+        seen.add(scene.name)
+        marks = () if fast else (pytest.mark.slow,)
+        out.append(pytest.param(scene, id=scene.label, marks=marks))
+    return out
+
+
+@pytest.mark.parametrize("scene", soa_scenes())
+def test_reverse_equals_forward_mode_and_finite_differences_for_every_soa_law(scene):
+    ctrl = scene.controller()
+    start = jnp.asarray(scene.q0, float) + jnp.array([0.013, -0.021, 0.037])
+    x, rebuild = flat(dict(gains=ctrl.default_gains, q0=start))
+
+    def loss(adjoint):
+        def f(x):
+            a = rebuild(x)
+            r = dw.simulate(scene.model, ctrl, a["gains"], a["q0"], scene.reference, dt=TS,
+                            steps=HORIZON, adjoint=adjoint)  # fmt: skip
+            return jnp.sum(r.q[:, :2] ** 2) + jnp.sum(jnp.sin(r.q[:, 2])) + jnp.sum(r.u**2)
+
+        return f
+
+    assert_gradients(checks(loss("recompute"), loss("autodiff")), x, scene.label)

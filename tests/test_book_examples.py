@@ -66,3 +66,22 @@ def test_example_is_equivariant_to_moving_the_whole_scene(num):
     assert np.allclose(moved.q[:, :2], expected_xy, atol=atol), num
     assert np.allclose(np.cos(moved.q[:, 2] - base.q[:, 2] - theta), 1.0, atol=atol), num
     assert np.allclose(moved.u, base.u, atol=100 * atol), num
+
+
+def old_contract(setup):
+    """The example with its law run on the old contract: the rollout stacks the pose to a
+    (3,) array for the law, and the law answers with a (2,) command array."""
+    return setup._replace(controller=setup.controller._replace(pose="array"))
+
+
+@pytest.mark.parametrize("num", rollout_examples())
+def test_structure_of_arrays_contract_gives_the_old_contracts_trajectory_bit_for_bit(num):
+    """Issue 28: a law of the new contract (``Controller.pose == "soa"``) sees its pose as a
+    Posture of scalars; same operations in the same order, so the same bits, float64."""
+    setup = book.example(num)
+    if setup.controller.pose != "soa":
+        pytest.skip(f"{setup.controller.name} keeps the old contract")
+    new, old = setup.run(), old_contract(setup).run()
+    np.testing.assert_array_equal(new.q, old.q)
+    np.testing.assert_array_equal(new.u, old.u)
+

@@ -111,9 +111,7 @@ def _lyapunov_law(feedback, schedule, defaults, checks, constant=_constant):
         omega = ref.omega + feedback(gains, e, K)
         return command_like(q, v, omega), state
 
-    return Controller(
-        stateless_init, step, defaults[schedule], check=checks[schedule], pose="soa"
-    )
+    return Controller(stateless_init, step, defaults[schedule], check=checks[schedule], pose="soa")
 
 
 _check_scheduled = gain_check(positive=("zeta", "g"))
