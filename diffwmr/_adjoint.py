@@ -3,9 +3,12 @@
 ``scan(body, params, carry, steps, adjoint=..., block=...)`` runs ``body(params, carry, k)
 -> (carry, y)`` for ``k = 0 … steps−1`` and returns the final carry and the stacked ``y``.
 
-- ``"autodiff"``: a plain ``lax.scan``; JAX differentiates it in either mode. Its reverse
-  mode stores every intermediate of every step (the scan's residuals) and its backward loop
-  reads them back, one leaf at a time.
+- ``"autodiff"``: a ``lax.scan`` of the step under ``jax.checkpoint``; JAX differentiates
+  it in either mode. Its reverse mode stores each step's carry and recomputes the step in the
+  backward loop: storing every intermediate of every step (the plain scan's residuals, ≈ 20
+  ``[steps, B]`` arrays for the Example 3.9 law) made its value_and_grad ≈ 20× the forward
+  pass at 1024 starts, written and read back one leaf at a time; rematerialised ≈ 3.5×
+  (experiments/bench/NOTES.md, issue 28). Forward mode is unaffected.
 - ``"recompute"``: a ``jax.custom_vjp`` whose forward pass stores only the carry of each
   step and whose backward pass is its own reverse ``lax.scan``: step ``k`` is recomputed from
   its stored carry and its ``jax.vjp`` applied to the carry's cotangent (the discrete adjoint
@@ -41,10 +44,11 @@ def scan(body, params, carry, steps, *, adjoint, block):
 
 
 def _blocked_scan(body, carry, steps, block):
-    """``lax.scan`` of ``body(carry, k)``; with ``block``, an outer scan over blocks of
-    ``block`` steps whose inner scans are rematerialised (``jax.checkpoint``)."""
+    """``lax.scan`` of ``body(carry, k)``, each step rematerialised (``jax.checkpoint``); with
+    ``block``, an outer scan over blocks of ``block`` steps whose inner scans are
+    rematerialised as a whole."""
     if block is None or block >= steps:
-        return jax.lax.scan(body, carry, jnp.arange(steps))
+        return jax.lax.scan(jax.checkpoint(body, prevent_cse=False), carry, jnp.arange(steps))
     n_blocks, tail = divmod(steps, block)
 
     @jax.checkpoint

@@ -326,16 +326,15 @@ def simulate(
         checkpoint_every: if set, rematerialise the rollout in blocks of this many steps
             for reverse-mode gradients of long horizons (memory O(steps/block + block)).
         adjoint: how reverse mode (``jax.grad``, ``jax.vjp``) differentiates the rollout;
-            both give the same gradient (to rounding). ``"autodiff"`` (default): JAX's own
-            adjoint of the scan, which stores every intermediate of every step; forward mode
-            (``jax.jvp``, ``jacfwd``, the tuner's ``gradient="auto"``) works too.
-            ``"recompute"``: a custom adjoint (``jax.custom_vjp``) that stores only each
-            step's carry and runs its own reverse scan, recomputing each step and applying
-            its vjp: ≈ 6× less memory, faster on accumulated costs of large batches
-            (experiments/bench/rollout.md); forward mode through it raises a ``TypeError``.
-            With ``checkpoint_every`` it stores the carry once a block.
-            (``"autodiff"`` with ``checkpoint_every=1`` stores the same carries and keeps
-            forward mode.)
+            both give the same gradient (to rounding) at about the same cost
+            (experiments/bench/rollout.md). ``"autodiff"`` (default): JAX's own adjoint of
+            the scan with every step rematerialised (``jax.checkpoint``): it stores each
+            step's carry and recomputes the step backwards; forward mode (``jax.jvp``,
+            ``jacfwd``, the tuner's ``gradient="auto"``) works too. ``"recompute"``: a
+            custom adjoint (``jax.custom_vjp``) that stores the same carries and runs its
+            own reverse scan, applying each recomputed step's vjp; forward mode through it
+            raises a ``TypeError``. With ``checkpoint_every`` either stores the carry once
+            a block.
         truncate: every ``truncate`` steps the plant, law and actuator states are cut from
             the gradient (truncated back-propagation through time); values unchanged.
 
