@@ -325,6 +325,10 @@ def simulate(
         wrap_heading: wrap the robot's heading to ``[-π, π)`` after every step.
         checkpoint_every: if set, rematerialise the rollout in blocks of this many steps
             for reverse-mode gradients of long horizons (memory O(steps/block + block)).
+        accumulate: an accumulator (``init``, ``update``, ``result``, hashable; e.g.
+            :class:`diffwmr.running.Running`) reduced inside the scan, no trajectory kept;
+            ``update`` gets the pose and command as (3,) and (2,) arrays, or as a
+            :class:`~diffwmr.layout.Posture` and a ``Command`` if its class sets ``pose = "soa"``.
         adjoint: how reverse mode (``jax.grad``, ``jax.vjp``) differentiates the rollout;
             both give the same gradient (to rounding) at about the same cost
             (experiments/bench/rollout.md). ``"autodiff"`` (default): JAX's own adjoint of
