@@ -18,7 +18,9 @@ if JAX's backend was started before diffwmr was imported.
 apart — not as (2,) or (3,) vectors. A small vector carried by a batched loop is rebuilt by a
 concatenation every step, which XLA:CPU neither fuses nor vectorises, and the shared work
 (``sin φ``, ``cos φ``, the tracking error …) is re-evaluated once per component: measured 8x
-slower rollouts with a saturation stage, and a step no longer one multi-output loop.
+slower rollouts with a saturation stage, and a step no longer one multi-output loop. The laws,
+models and actuator keep it too (:mod:`diffwmr.layout`): indexing a (3,) pose compiles to
+``[B, 3]`` pads in reverse mode.
 
 A loop compiled as one kernel runs on one thread. :func:`use_every_core` asks XLA:CPU for one
 device per usable core, so that scenario batches sharded over ``jax.devices()`` (tuning
