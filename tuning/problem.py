@@ -238,7 +238,9 @@ def build(settings):
 
     # the book's values are constants of the scores (on the host: across processes the batch
     # is sharded over devices a process cannot address, and a program cannot close over them);
-    # one program gives them and the per-scenario values the surrogate scales by
+    # one program gives them and, on the training set, the book's per-scenario values: the
+    # surrogate's scales are the book's smooth values at the same τ (the book scores 1 there,
+    # as in the exact score)
     book_of = jax.jit(raw_and_quantities)
     book, book_q = {}, None
     for name, batch in batches.items():
@@ -257,8 +259,6 @@ def build(settings):
         return score
 
     steps = max(run.gradient.steps, 1)
-    # (book_q: the book's per-scenario values on the training set: the surrogate's scales are
-    # the book's smooth values at the same τ; the book scores 1 there, as in the exact score)
 
     def surrogate(gains, step):
         tau = goals.temperature(criteria.tolerance, step, steps)
