@@ -77,3 +77,17 @@ def test_saturation_sweep_changes_the_conditions():
     assert config.sweep_table(config.TRAINING, "delay", 4)["delay"] == [4, 4]
     with pytest.raises(ValueError, match="stress axis"):
         config.sweep_table(config.TRAINING, "wind", 1.0)
+
+
+def test_a_laws_own_budget_replaces_the_shared_one():
+    """The learned residual trains by gradient alone on more scenarios (its ``tuning``
+    entries); every other law keeps the shared budget."""
+    from experiments.leaderboard.run import tuning_config
+
+    residual = next(law for law in config.FULL["laws"] if law.get("controller") == "residual")
+    own = tuning_config(config.FULL, residual)
+    shared = tuning_config(config.FULL, config.FULL["laws"][2])
+    assert own["tuner"]["method"] == "adam" and own["scenarios"]["n_train"] == 2000
+    assert own["tuner"]["gradient"]["window"] == 100
+    assert shared["tuner"]["method"] == "hybrid" and shared["scenarios"]["n_train"] == 400
+    assert own["validation"] == shared["validation"]  # the same paired check
