@@ -19,6 +19,9 @@ BENCHMARKS = {
     "montecarlo": ("montecarlo", (), "montecarlo.md"),
     "tuning": ("tuning", (), "tuning.md"),
     "tuning_float32": ("tuning", ("--dtype", "float32"), "tuning_float32.md"),
+    # the forward pass against a C kernel (a line saying so where there is no C compiler)
+    "anchor_c": ("anchor_c", (), "anchor_c.md"),
+    "anchor_c_float64": ("anchor_c", ("--dtype", "float64"), "anchor_c_float64.md"),
 }
 
 
