@@ -60,6 +60,7 @@ SUBMODULES = (
     "running",
     "scenario_fields",
     "scenarios",
+    "schema",
     "validation",
     "velocity_profile",
 )

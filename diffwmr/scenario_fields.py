@@ -30,7 +30,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from diffwmr import config as cfg
+from diffwmr import schema as cfg
 from diffwmr.actuators import Actuator, Delay
 from diffwmr.models import DiffDrive, WheelMismatch
 from diffwmr.validation import (
@@ -43,6 +43,20 @@ from diffwmr.validation import (
     check_range,
     check_vector,
 )
+
+STANDARD_MISMATCH = {
+    "DiffDrive": {"L": 0.1, "r": 0.05},
+    "WheelMismatch": {"L": 0.1, "r_right": 0.05, "r_left": 0.05},  # an identified plant
+    "Ackermann": {"d": 0.1},
+}
+"""Relative half-widths of the plant's parameters when ``scenarios.mismatch`` is not given:
+±10 % track width and ±5 % wheel radius (each wheel's), or ±10 % wheelbase (0: none)."""
+
+ACTUATOR_SCHEMA = {  # the [scenarios.actuator] table (u_max: the standard saturation)
+    "u_max": cfg.vector(2, [0.6, 6.0], 0, True, infinite_ok=True, unit="m/s, rad/s; inf: no limit"),
+    "rate_max": cfg.vector(2, low=0, strict=True, infinite_ok=True, unit="per s; inf: no limit"),
+    "tau": cfg.vector(2, low=0, unit="s"),
+}
 
 
 def _as_given(value, setup):  # a config's value as a spec's: a list becomes a tuple
@@ -247,7 +261,7 @@ MISMATCH = Field(
     lambda value, setup: {f: _floats(h) for f, h in _mismatch(value, setup.model).items()},
     _draw_mismatch,
     lambda value, setup: (
-        cfg.STANDARD_MISMATCH.get(type(setup.model).__name__, 0.0) if value is None else value
+        STANDARD_MISMATCH.get(type(setup.model).__name__, 0.0) if value is None else value
     ),
     detail='E.g. ``{"L": 0.1, "r": 0.05}`` (±10 % track width, ±5 % wheel radius of a '
     ':class:`~diffwmr.DiffDrive`) or ``{"d": 0.1}`` (wheelbase of an '
@@ -336,7 +350,7 @@ ACTUATOR = Field(
     "none), rate limits ``rate_max`` (per s), filter constants ``tau`` (s) and delay, which "
     "a ``delay`` range replaces",
     None,
-    cfg.ACTUATOR,
+    ACTUATOR_SCHEMA,
     _check_actuator,
     _resolve_actuator,
     _draw_actuator,
@@ -386,17 +400,10 @@ REFERENCE = Field(
 )
 
 
-FIELDS = (
-    Q0_BOX,
-    Q0_STD,
-    MEASUREMENT_STD,
-    SLIP_STD,
-    MISMATCH,
-    PROCESS_STD,
-    DELAY,
-    ACTUATOR,
-    REFERENCE,
-)
+# fmt: off
+FIELDS = (Q0_BOX, Q0_STD, MEASUREMENT_STD, SLIP_STD, MISMATCH, PROCESS_STD, DELAY, ACTUATOR,
+          REFERENCE)
+# fmt: on
 """The fields of :class:`~diffwmr.scenarios.ScenarioSpec`, in its order (append, never insert:
 a spec may be built from positional arguments)."""
 
