@@ -25,7 +25,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from tests import tiny_tuning
-from tuning import checkpoint, gradient, pso, run
+from tuning import checkpoint, goals, gradient, pso, run
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -352,9 +352,10 @@ def test_a_gradient_step_and_a_swarm_generation_run_under_debug_nans():
         s0 = pso.place(swarm.init(key, pso.PSOParams()), param.box(param.template)[None])
         s1, (best, mean) = pso.run(swarm, pso.PSOParams(), fitness, key, s0, 1)
         assert np.isfinite(float(best[0])) and np.isfinite(float(mean[0]))
-    costs, diverged = (
-        np.asarray(x) for x in problem.costs(problem.setup.gains, problem.sets.train)
+    q, diverged = (
+        np.asarray(x) for x in problem.values(problem.setup.gains, problem.sets.train)[1]
     )
+    costs = q[:, goals.QUANTITIES.index("cost")]
     assert np.any(diverged) and np.any(~diverged), (costs, diverged)
 
 

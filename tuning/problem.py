@@ -91,17 +91,15 @@ class Settings(NamedTuple):
 class Problem(NamedTuple):
     """A built config: its :class:`Settings`, the scenario ``sets``, the exact goal scores
     ``train(gains)`` and ``validation(gains)`` (:func:`tuning.goals.score`), the gradient
-    phase's ``surrogate(gains, step)``, the jitted ``costs(gains, batch) -> (costs,
-    diverged)`` of the objective in every scenario, and ``values(gains, batch) -> ({goal:
-    raw value} (exact), (q, diverged))``, ``q`` (n, len(QUANTITIES)) every scenario's
-    :func:`tuning.goals.quantities` (one program for the scores' constants, the report's
-    statistics and the paired check)."""
+    phase's ``surrogate(gains, step)``, and ``values(gains, batch) -> ({goal: raw value}
+    (exact), (q, diverged))``, ``q`` (n, len(QUANTITIES)) every scenario's
+    :func:`tuning.goals.quantities`, its objective ``cost`` among them (one program for the
+    scores' constants, the report's statistics and the paired check)."""
 
     settings: Settings
     sets: Any
     train: Any
     validation: Any
-    costs: Any
     surrogate: Any = None
     values: Any = None
 
@@ -268,13 +266,11 @@ def build(settings):
         hard, soft = goals.normalised(goal_set, smooth, reference, counts["n_train"])
         return goals.surrogate_loss(hard, soft)
 
-    costs = jax.jit(objectives.batch_costs(setup, objective))
     return Problem(
         settings,
         sets,
         exact("train"),
         jax.jit(exact("validation")),  # one program: the swarm's checks and the candidates
-        costs,
         surrogate,
         book_of,
     )
