@@ -18,6 +18,7 @@ from diffwmr.controllers import Controller, make
 from diffwmr.layout import Command, Posture
 from diffwmr.models import Ackermann, DiffDrive, WheelMismatch
 from diffwmr.references import FigureEight
+from tests.laws import FIRST
 
 Q = jnp.array([0.3, -1.2, 2.9])
 U = jnp.array([0.7, -1.9])
@@ -64,6 +65,27 @@ def test_a_law_of_the_new_contract_still_takes_and_gives_arrays():
     assert u.shape == (2,)
     soa, _ = law.step(law.default_gains, None, POSTURE, FigureEight(), 1.3)
     same(soa, u, Command)
+
+
+#: The laws ported last (issue 28, item 1): each law's own step, given the pose both ways.
+PORTED_LAST = ("line_segments",)
+
+
+@pytest.mark.parametrize("name", PORTED_LAST)
+def test_a_ported_law_answers_a_posture_with_the_bits_of_its_array_answer(name):
+    scene = FIRST[name]
+    law = scene.controller()
+    assert law.pose == "soa"
+    gains = law.default_gains
+    state = law.init(gains, Q, scene.reference)
+    u, state_a = law.step(gains, state, Q, scene.reference, 1.3)
+    assert jnp.shape(u) == (2,)
+    soa, state_s = law.step(gains, state, POSTURE, scene.reference, 1.3)
+    same(soa, u, Command)
+    for a, b in zip(jax.tree_util.tree_leaves(state_a), jax.tree_util.tree_leaves(state_s)):
+        if jnp.issubdtype(a.dtype, jax.dtypes.prng_key):  # the swarm's key
+            a, b = jax.random.key_data(a), jax.random.key_data(b)
+        np.testing.assert_array_equal(a, b)
 
 
 def run(controller, **options):

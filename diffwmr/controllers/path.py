@@ -15,6 +15,7 @@ from diffwmr.controllers.base import (
     check_option_temperature,
     register,
 )
+from diffwmr.layout import command_like
 from diffwmr.validation import check_needs, check_shape, gain_check
 
 _POINT = 1e-6  # a segment shorter than this (m) is a repeated waypoint
@@ -138,7 +139,7 @@ def line_segments(temperature=None, pid=False, dt=None):
 
     def step(gains, state, q, reference, t):
         del t
-        points = jnp.asarray(reference.points, dtype=jnp.result_type(q))
+        points = jnp.asarray(reference.points, dtype=jnp.result_type(q[0]))
         advance = hard_switch if temperature is None else soft_switch
         segment, e = advance(gains, state, points, q)
         v, omega = gains.V0 * cos(e), gains.K2 * e
@@ -146,6 +147,8 @@ def line_segments(temperature=None, pid=False, dt=None):
         if pid:
             omega = omega + gains.Ki * integral + gains.Kd * wrap_angle(e - state.error) / dt
             integral = integral + dt * e
-        return jnp.stack([v, omega]), SegmentState(segment, integral, e)
+        return command_like(q, v, omega), SegmentState(segment, integral, e)
 
-    return Controller(init, step, LineSegmentsGains(), dt=dt if pid else None, check=_check_gains)
+    return Controller(
+        init, step, LineSegmentsGains(), dt=dt if pid else None, check=_check_gains, pose="soa"
+    )
