@@ -68,7 +68,7 @@ def test_a_law_of_the_new_contract_still_takes_and_gives_arrays():
 
 
 #: The laws ported last (issue 28, item 1): each law's own step, given the pose both ways.
-PORTED_LAST = ("line_segments",)
+PORTED_LAST = ("line_segments", "fuzzy_tracking")
 
 
 @pytest.mark.parametrize("name", PORTED_LAST)
@@ -86,6 +86,17 @@ def test_a_ported_law_answers_a_posture_with_the_bits_of_its_array_answer(name):
         if jnp.issubdtype(a.dtype, jax.dtypes.prng_key):  # the swarm's key
             a, b = jax.random.key_data(a), jax.random.key_data(b)
         np.testing.assert_array_equal(a, b)
+
+
+@pytest.mark.parametrize("name", ["fuzzy_tracking"])
+def test_a_law_without_a_book_example_gives_the_old_contracts_trajectory_bit_for_bit(name):
+    """What tests/test_book_examples.py checks of the book examples' laws, for the ported
+    laws no book example runs."""
+    law = FIRST[name].controller()
+    assert law.pose == "soa"
+    new, old = run(law), run(law._replace(pose="array"))
+    np.testing.assert_array_equal(new.q, old.q)
+    np.testing.assert_array_equal(new.u, old.u)
 
 
 def run(controller, **options):

@@ -43,6 +43,7 @@ from diffwmr.controllers.base import (
     stateless_init,
 )
 from diffwmr.controllers.tracking import gain_schedule
+from diffwmr.layout import command_like
 from diffwmr.references import FigureEight, sampled
 from diffwmr.validation import (
     check_bounds,
@@ -334,7 +335,10 @@ def fuzzy_tracking():
         ref = reference.sample(t)
         e = robot_frame_error(q, ref.pose)
         h = memberships(gains.omega_bounds, gains.z2_bounds, ref.omega, ref.v * sinc(e[2]))
-        u_fb = -jnp.einsum("i,ijk,k->j", h, jnp.asarray(gains.K), e)
-        return jnp.stack([ref.v * heading_error_cos(q, ref.pose), ref.omega]) + u_fb, state
+        # the old contract's operations on (3,) and (2,) vectors inside, for its bits (the
+        # contraction and the sum done on scalars round differently)
+        u_fb = -jnp.einsum("i,ijk,k->j", h, jnp.asarray(gains.K), jnp.stack(e))
+        u = jnp.stack([ref.v * heading_error_cos(q, ref.pose), ref.omega]) + u_fb
+        return command_like(q, u[0], u[1]), state
 
-    return Controller(stateless_init, step, fuzzy_gains(), check=_check_fuzzy)
+    return Controller(stateless_init, step, fuzzy_gains(), check=_check_fuzzy, pose="soa")
