@@ -68,7 +68,7 @@ def test_a_law_of_the_new_contract_still_takes_and_gives_arrays():
 
 
 #: The laws ported last (issue 28, item 1): each law's own step, given the pose both ways.
-PORTED_LAST = ("line_segments", "fuzzy_tracking")
+PORTED_LAST = ("line_segments", "fuzzy_tracking", "residual")
 
 
 @pytest.mark.parametrize("name", PORTED_LAST)
@@ -88,19 +88,24 @@ def test_a_ported_law_answers_a_posture_with_the_bits_of_its_array_answer(name):
         np.testing.assert_array_equal(a, b)
 
 
-@pytest.mark.parametrize("name", ["fuzzy_tracking"])
+@pytest.mark.parametrize("name", ["fuzzy_tracking", "residual"])
 def test_a_law_without_a_book_example_gives_the_old_contracts_trajectory_bit_for_bit(name):
     """What tests/test_book_examples.py checks of the book examples' laws, for the ported
     laws no book example runs."""
     law = FIRST[name].controller()
     assert law.pose == "soa"
-    new, old = run(law), run(law._replace(pose="array"))
+    gains = law.default_gains
+    if name == "residual":  # an MLP that moves the command (a fresh one adds exactly 0)
+        weights = gains.weights + 0.05 * jnp.sin(jnp.arange(gains.weights.size))
+        gains = gains._replace(weights=weights)
+    new, old = run(law, gains), run(law._replace(pose="array"), gains)
     np.testing.assert_array_equal(new.q, old.q)
     np.testing.assert_array_equal(new.u, old.u)
 
 
-def run(controller, **options):
-    return dw.simulate(DiffDrive(), controller, controller.default_gains, (1.1, 0.8, 0.1),
+def run(controller, gains=None, **options):
+    gains = controller.default_gains if gains is None else gains
+    return dw.simulate(DiffDrive(), controller, gains, (1.1, 0.8, 0.1),
                        FigureEight(), dt=0.033, steps=30, **options)  # fmt: skip
 
 

@@ -33,6 +33,7 @@ from diffwmr.controllers.base import (
     register,
     robot_frame_error,
 )
+from diffwmr.layout import command_like
 from diffwmr.validation import check_shape
 
 N_FEATURES = 6
@@ -133,11 +134,13 @@ def residual(base="linear_tracking", hidden=(32, 32), bound=(0.2, 2.0), seed=0):
     def step(gains, state, q, reference, t):
         u, state = law.step(gains.base, state, q, reference, t)
         du = correction(gains.weights, hidden, bound, features(q, reference.sample(t)))
-        return u + du, state
+        u = jnp.stack(u) + du  # a (2,) sum as before, for its bits (on scalars it rounds apart)
+        return command_like(q, u[0], u[1]), state
 
     def check(gains):  # (the weights' shape is checked against the defaults by simulate)
         if law.check is not None:
             law.check(gains.base)
 
     defaults = ResidualGains(law.default_gains, init_weights(jax.random.key(seed), hidden))
-    return Controller(init, step, defaults, dt=law.dt, check=check)
+    # the base law's layout: its step is given the pose the rollout gives this one
+    return Controller(init, step, defaults, dt=law.dt, check=check, pose=law.pose)
