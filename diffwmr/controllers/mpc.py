@@ -42,6 +42,7 @@ from diffwmr.controllers.base import (
     robot_frame_error,
     stateless_init,
 )
+from diffwmr.layout import command_like
 from diffwmr.validation import check_range, check_vector
 
 
@@ -180,13 +181,13 @@ def mpc_tracking(dt, horizon=4, v_max=1.0, omega_max=15.0, constrained=False, it
         refs = jax.vmap(reference.sample)(times)
         e = robot_frame_error(q, jnp.stack([refs.x[0], refs.y[0], refs.phi[0]]))
         A, B = error_model(refs.v, refs.omega, dt)
-        P, c = quadratic_program(gains, predict(A, B), e)
+        P, c = quadratic_program(gains, predict(A, B), jnp.stack(e))  # the prediction's (3,)
         U = jnp.linalg.solve(P, c)
         u_ff = jnp.stack([refs.v * cos(e[2]), refs.omega], -1).reshape(-1)
         limit = jnp.tile(jnp.array([v_max, omega_max], u_ff.dtype), horizon)
         if constrained:
             U = box_qp(P, c, -limit - u_ff, limit - u_ff, U, iterations)
         u = jnp.clip(u_ff[:2] + U[:2], -limit[:2], limit[:2])
-        return u, state
+        return command_like(q, u[0], u[1]), state
 
-    return Controller(stateless_init, step, MPCGains(), dt=dt, check=_check_mpc)
+    return Controller(stateless_init, step, MPCGains(), dt=dt, check=_check_mpc, pose="soa")
