@@ -68,7 +68,7 @@ def test_a_law_of_the_new_contract_still_takes_and_gives_arrays():
 
 
 #: The laws ported last (issue 28, item 1): each law's own step, given the pose both ways.
-PORTED_LAST = ("line_segments", "fuzzy_tracking", "residual", "mpc_tracking")
+PORTED_LAST = ("line_segments", "fuzzy_tracking", "residual", "mpc_tracking", "pso_tracking")
 
 
 @pytest.mark.parametrize("name", PORTED_LAST)

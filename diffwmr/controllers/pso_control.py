@@ -39,6 +39,7 @@ from diffwmr.controllers.base import (
     register,
     robot_frame_error,
 )
+from diffwmr.layout import command_like
 from diffwmr.validation import check_vector
 
 
@@ -111,7 +112,7 @@ def pso_tracking(
         return PSOState(jax.random.key(seed), jnp.zeros(2, jnp.asarray(q0).dtype))
 
     def step(gains, state, q, reference, t):
-        dtype = q.dtype
+        dtype = jnp.result_type(q[0])
         refs = jax.vmap(reference.sample)(t + dt * jnp.arange(horizon + 1, dtype=dtype))
         u_ref = jnp.stack([refs.v[0], refs.omega[0]])
         targets = jnp.stack([refs.x, refs.y, refs.phi], -1)[1:]
@@ -130,7 +131,7 @@ def pso_tracking(
                 e = robot_frame_error(pose, target)
                 return pose, e @ (Q * e)
 
-            _, errors = jax.lax.scan(predict, q, targets)
+            _, errors = jax.lax.scan(predict, jnp.stack(q), targets)  # the pose as (3,)
             return jnp.sum(errors) + p @ (R * p)
 
         costs_of = jax.vmap(cost)
@@ -164,6 +165,7 @@ def pso_tracking(
 
         swarm = (x, jnp.zeros_like(x), x, costs, x[best], costs[best])
         g_best = jax.lax.fori_loop(0, iterations, iterate, swarm)[4]
-        return u_ref + g_best, PSOState(key, g_best)
+        u = u_ref + g_best
+        return command_like(q, u[0], u[1]), PSOState(key, g_best)
 
-    return Controller(init, step, PSOGains(), dt=dt, check=_check_pso)
+    return Controller(init, step, PSOGains(), dt=dt, check=_check_pso, pose="soa")
