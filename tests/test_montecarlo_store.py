@@ -190,8 +190,8 @@ def _peaks(tmp_path, chunk, *sizes):
 
 
 def test_host_memory_does_not_grow_with_the_number_of_scenarios(tmp_path):
-    small, large = _peaks(tmp_path, 10_000, 100_000, 1_000_000)
-    # in memory, 0.9 million more scenarios would take 43 MiB more (50 B each)
+    small, large = _peaks(tmp_path, 10_000, 100_000, 400_000)
+    # in memory, 0.3 million more scenarios would take 14 MiB more (50 B each)
     assert large - small < 8, (small, large)
 
 

@@ -1,6 +1,9 @@
 """Singular points stay finite in value AND gradient (issue 9), under ``jax.debug_nans``,
 with both reverse-mode adjoints of ``simulate`` (issue 14: the plain scan's and the
-recomputing custom one, which must agree).
+recomputing custom one, which must agree). Each law's scene runs one adjoint in the default
+suite, the two taking turns over the laws (each one's gradient program compiles in ≈ 1 s),
+and both, compared, under ``-m slow``; that the adjoints agree on every law is also checked
+away from singular points (``tests/test_adjoint.py``).
 
 The robot exactly on its goal (``D = 0``), at standstill (``v = 0``: feedback linearisation,
 the Ackermann conversion), zero heading error (``sin e/e``), the error exactly abeam
@@ -26,6 +29,19 @@ STEPS = 25
 ADJOINTS = ("autodiff", "recompute")
 
 
+def by_turns(scenes):
+    """``(scene, adjoints)`` cases: each scene with one adjoint, alternating, and (marked slow)
+    with both."""
+    cases = []
+    for i, scene in enumerate(scenes):
+        one = ADJOINTS[i % 2]
+        cases.append(pytest.param(scene, (one,), id=f"{scene.label}-{one}"))
+        cases.append(
+            pytest.param(scene, ADJOINTS, id=f"{scene.label}-both", marks=pytest.mark.slow)
+        )
+    return cases
+
+
 def _assert_same(grads, name):
     """The adjoints' gradients agree (to rounding)."""
     first, *others = [jax.tree_util.tree_leaves(g) for g in grads]
@@ -42,8 +58,11 @@ def _float_leaves(gains):
     ]
 
 
-def assert_finite(name, model, ctrl, gains, q0, reference, steps=STEPS, grad=True):
-    """The rollout and the gradient of a cost in the gains and the start are finite."""
+def assert_finite(
+    name, model, ctrl, gains, q0, reference, steps=STEPS, grad=True, adjoints=ADJOINTS
+):
+    """The rollout and the gradient of a cost in the gains and the start are finite, and the
+    same by each of ``adjoints``."""
     q0 = jnp.asarray(q0, float)
     gains = jax.tree_util.tree_map(lambda x: jnp.asarray(x, float), gains)
 
@@ -54,7 +73,7 @@ def assert_finite(name, model, ctrl, gains, q0, reference, steps=STEPS, grad=Tru
     def gradients(gains, q0):
         return [
             jax.value_and_grad(cost, (0, 1), has_aux=True)(gains, q0, adjoint)
-            for adjoint in ADJOINTS
+            for adjoint in adjoints
         ]
 
     with jax.debug_nans(True):
@@ -90,8 +109,8 @@ def _own_singular_point(name, goal, gains):
     return None
 
 
-@pytest.mark.parametrize("scene", POSE_LAWS, ids=lambda s: s.label)
-def test_pose_law_started_exactly_on_its_goal_is_finite(scene):
+@pytest.mark.parametrize("scene, adjoints", by_turns(POSE_LAWS))
+def test_pose_law_started_exactly_on_its_goal_is_finite(scene, adjoints):
     """On the goal with its heading, and on the goal point with a heading the law would not
     choose (``atan2(0, 0)``); line segments on the last and on an inner waypoint; the
     intermediate point and the line + circle centre at their own singular points."""
@@ -103,7 +122,9 @@ def test_pose_law_started_exactly_on_its_goal_is_finite(scene):
         starts = [(ref.x, ref.y, ref.phi), (ref.x, ref.y, ref.phi + 2.5)]
         own = _own_singular_point(scene.name, ref, ctrl.default_gains)
         starts += [] if own is None else [own]
-    r = assert_finite(scene.name, scene.model, ctrl, ctrl.default_gains, starts, ref)
+    r = assert_finite(
+        scene.name, scene.model, ctrl, ctrl.default_gains, starts, ref, adjoints=adjoints
+    )
     if scene.name not in ("line_segments", "visual_servoing"):
         assert np.allclose(r.q[0, :, :2], np.asarray(starts[0])[:2], atol=1e-2), scene.label
 
@@ -284,8 +305,8 @@ TRACKING = [s for s in FIRST.values() if s.tracking]
 STEPS_TRACK = 45
 
 
-@pytest.mark.parametrize("scene", TRACKING, ids=lambda s: s.label)
-def test_tracking_law_across_pi_on_the_reference_and_when_the_reference_stops(scene):
+@pytest.mark.parametrize("scene, adjoints", by_turns(TRACKING))
+def test_tracking_law_across_pi_on_the_reference_and_when_the_reference_stops(scene, adjoints):
     """One batched rollout per law: heading across ``±π``, started exactly on the reference
     (``e = 0``: ``sin e_φ/e_φ``), a reference that stops (``v_ref = 0`` at ``T_STOP``) and one
     that stands still (``v_ref ≡ ω_ref ≡ 0``: the scheduled gains ``√(ω² + g v²)`` vanish)."""
@@ -311,7 +332,7 @@ def test_tracking_law_across_pi_on_the_reference_and_when_the_reference_stops(sc
     def gradients(gains, starts):
         return [
             jax.value_and_grad(cost, (0, 1), has_aux=True)(gains, starts, adjoint)
-            for adjoint in ADJOINTS
+            for adjoint in adjoints
         ]
 
     with jax.debug_nans(True):
