@@ -1,3 +1,5 @@
+import re
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -5,6 +7,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from diffwmr import simulate
 from diffwmr._math import (
     arctan,
     arctan2,
@@ -18,6 +21,8 @@ from diffwmr._math import (
     tan,
     wrap_angle,
 )
+from diffwmr.controllers import make
+from diffwmr.models import DiffDrive
 
 angles = st.floats(-1e4, 1e4, allow_nan=False)
 
@@ -85,6 +90,34 @@ def test_vectorisable_trigonometry_is_accurate_to_a_few_ulp(dtype):
         assert float(arctan2(jnp.asarray(y0, dtype), jnp.asarray(x0, dtype))) == pytest.approx(
             np.arctan2(y0, x0), abs=4 * eps
         )
+
+
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+def test_sincos_hands_on_its_bits_materialised(dtype):
+    """``_kernels._materialised`` gives the same bits for every value (±0, ±inf, NaN; XLA:CPU
+    flushes subnormals in any arithmetic)."""
+    from diffwmr import _kernels
+
+    info = np.finfo(dtype)
+    x = np.array([0.0, -0.0, np.inf, -np.inf, np.nan, info.tiny, -info.max, info.max, 1.3], dtype)
+    got = np.asarray(jax.jit(_kernels._materialised)(jnp.asarray(x)))
+    np.testing.assert_array_equal(got.view(f"u{x.itemsize}"), x.view(f"u{x.itemsize}"))
+
+
+def test_xla_keeps_the_materialising_division_in_a_compiled_rollout():
+    """The division survives XLA's simplifier: it is what stops the ``sincos φ`` polynomial
+    from being copied into each pose component's loop (``diffwmr._kernels``)."""
+    from diffwmr.references import FigureEight
+
+    ctrl = make("linear_tracking")
+
+    def final(q0):
+        return simulate(DiffDrive(), ctrl, ctrl.default_gains, q0, FigureEight(), dt=0.033,
+                        steps=5).q[-1]  # fmt: skip
+
+    q0 = jnp.zeros((8, 3)) + jnp.arange(8.0)[:, None] / 100
+    hlo = jax.jit(jax.vmap(final)).lower(q0).compile().as_text()
+    assert re.search(r"= f64\[8\]\{0\} divide", hlo)
 
 
 def test_vectorisable_trigonometry_has_exact_derivatives():
