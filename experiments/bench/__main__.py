@@ -2,7 +2,8 @@
 
 Each benchmark runs in its own process (rollouts and Monte Carlo in float32, tuning once in
 float64 and once, its swarms only, in float32) and writes its table next to itself; this
-runner concatenates them into ``experiments/bench/RESULTS.md`` — the tables the README quotes.
+runner concatenates them into ``experiments/bench/RESULTS.md`` — the tables the README quotes
+(``--only`` reruns some; the others enter as they were last written).
 """
 
 from __future__ import annotations
@@ -29,14 +30,18 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--only", choices=BENCHMARKS, nargs="*", default=list(BENCHMARKS))
     args = parser.parse_args(argv)
-    sections = []
     for name in args.only:
         print(f"== {name}", flush=True)
-        module, module_args, table = BENCHMARKS[name]
+        module, module_args, _ = BENCHMARKS[name]
         subprocess.run(
             [sys.executable, "-m", f"experiments.bench.{module}", *module_args], check=True
         )
-        sections.append(f"## {name}\n\n" + (HERE / table).read_text().strip())
+    # every table, the ones not rerun (--only) as they were last written
+    sections = [
+        f"## {name}\n\n" + (HERE / table).read_text().strip()
+        for name, (_, _, table) in BENCHMARKS.items()
+        if (HERE / table).exists()
+    ]
     text = "# Benchmarks\n\n" + "\n\n".join(sections) + "\n"
     (HERE / "RESULTS.md").write_text(text)
     print(f"wrote {HERE / 'RESULTS.md'}")

@@ -38,7 +38,6 @@ import numpy as np  # noqa: E402
 from diffwmr import book, scenarios  # noqa: E402
 from experiments.bench import host as bench_host  # noqa: E402
 from tuning import gradient, objectives, parametrize, pso  # noqa: E402
-from tuning.config import _objective_schema  # noqa: E402
 
 OUT = {
     "float64": Path(__file__).with_suffix(".md"),
@@ -52,8 +51,9 @@ def problem(n):
     setup = setup._replace(gains=jax.tree_util.tree_map(jnp.asarray, setup.gains))
     spec = scenarios.ScenarioSpec(q0_box=(0.3, 0.3, 0.6))
     batch = scenarios.sample(spec, setup, 0, n)
-    weights = {k: v.default for k, v in _objective_schema().items()}
-    objective = objectives.Objective(**weights)
+    # the objective of the docstring, which NumpyObjective computes too (the tuning config's
+    # defaults have since moved to success-first goals, which it does not)
+    objective = objectives.Objective(ise_position=1.0, ise_heading=0.01, smoothness=1e-6)
     param = parametrize.parametrize(
         setup.gains, {"zeta": (0.1, 10.0, "log"), "g": (1.0, 1000.0, "log")}
     )
