@@ -198,6 +198,8 @@ def _write(path, text):
     return str(path)
 
 
+# a run's legend label holds its gains file's path: a long one must not squeeze the panels
+@pytest.mark.filterwarnings("error:Tight layout not applied")
 def test_cli_writes_summary_and_plots_and_reads_tuned_gains(tmp_path, capsys):
     config = _write(
         tmp_path / "mc.toml",
@@ -217,7 +219,8 @@ def test_cli_writes_summary_and_plots_and_reads_tuned_gains(tmp_path, capsys):
         settle_time = 5.0
     """,
     )
-    gains = tmp_path / "tuned.json"
+    gains = tmp_path / ("a_long_directory_name_" * 3) / "tuned.json"
+    gains.parent.mkdir()
     gains.write_text(json.dumps({"controller": "linear_tracking", "gains": {"g": 60.0}}))
     out = tmp_path / "out"
     args = ["montecarlo", "--config", config, "--gains", str(gains), "--out", str(out)]

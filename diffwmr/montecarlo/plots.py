@@ -17,6 +17,8 @@ LABELS = {
     "max_error": "largest position error [m]",
     "final_position_error": "final position error [m]",
     "final_heading_error": "final heading error [rad]",
+    "late_max_error": "largest late position error [m]",
+    "late_rms_error": "late RMS position error [m]",
     "settling_time": "settling time [s]",
     "saturation_time": "time in saturation [s]",
 }
@@ -40,6 +42,8 @@ def plot_studies(runs, setup, spec, out_dir, study="study", n_paths=200, n_envel
     from diffwmr.plot import _pyplot, reference_path
 
     plt = _pyplot()
+    from matplotlib.ticker import MaxNLocator
+
     out_dir = Path(out_dir)
     n_rows = len(runs)
     fig, axes = plt.subplots(n_rows, 2, figsize=(13, 4.6 * n_rows), squeeze=False)
@@ -102,9 +106,15 @@ def plot_studies(runs, setup, spec, out_dir, study="study", n_paths=200, n_envel
         axes[0, j].set_title(LABELS.get(name, name), fontsize=9)
         axes[1, j].set(xlabel=LABELS.get(name, name), ylim=(0, 1))
         axes[1, j].xaxis.label.set_size(8)
+        for ax in axes[:, j]:
+            ax.xaxis.set_major_locator(MaxNLocator(nbins=4))  # long tick labels do not overlap
     axes[0, 0].set_ylabel("scenarios")
     axes[1, 0].set_ylabel("fraction of scenarios ≤ x")
-    axes[0, -1].legend(fontsize=8)
+    # one legend under the panels: a run's label (a gains file's path) does not squeeze them
+    legend = {}
+    for ax in axes[0]:
+        legend.update(zip(*reversed(ax.get_legend_handles_labels())))
+    fig.legend(legend.values(), legend.keys(), loc="lower center", ncol=len(legend), fontsize=8)
     fig.suptitle(f"{study}: per-scenario metrics (finite values)")
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0.06, 1, 1))
     save_figure(fig, out_dir / "metrics.png")
