@@ -402,7 +402,7 @@ def plots(out, problem, tuned, result, check):
     tuned_text = ", ".join(f"{k} = {_fmt(v, 4)}" for k, v in result["gains"].items())
     fig.suptitle(
         f"{result['controller']}, tuned {tuned_text}: "
-        "the book gains' 3 worst validation scenarios (by late error)",
+        "the book gains' 3 worst scenarios of the paired check (by late error)",
         fontsize=10,
     )
     fig.tight_layout()
