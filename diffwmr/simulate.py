@@ -12,7 +12,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from diffwmr import _adjoint, actuators, models
+from diffwmr import _adjoint, _tiles, actuators, models
 from diffwmr._math import wrap_angle
 from diffwmr.controllers.base import POSES, Controller, soa_step
 from diffwmr.integrators import INTEGRATORS, get_integrator
@@ -345,7 +345,8 @@ def simulate(
     Returns:
         :class:`Rollout` with ``t`` (steps+1,), ``q`` (steps+1, 3), ``u`` (steps, 2); batched
         ``q0`` adds its leading axes to ``q`` and ``u``. With ``accumulate``: a
-        :class:`Summary` ``(q, value)`` of the final pose and the accumulated result.
+        :class:`Summary` ``(q, value)`` of the final pose and the accumulated result (a batch of
+        8192 or more runs tile by tile, for the cache: :mod:`diffwmr._tiles`).
         Poses computed outside a trace that hold NaN or inf come with a ``RuntimeWarning``.
         Concrete model parameters are checked (:data:`~diffwmr.validation.PARAMETER_RANGES`).
     """
@@ -390,12 +391,10 @@ def simulate(
         adjoint=adjoint,
         truncate=None if truncate is None else int(truncate),
     )
-    q0 = jnp.asarray(q0)
-    batch_dims = q0.ndim - 1
-    out_axes = Rollout(None, 0, 0) if accumulate is None else 0
-    for _ in range(batch_dims):
-        run = jax.vmap(run, out_axes=out_axes)
-    out = run(q0)
+    if accumulate is None:
+        out = _tiles.batched(run, jnp.asarray(q0), out_axes=Rollout(None, 0, 0))
+    else:
+        out = _tiles.batched(run, jnp.asarray(q0), reduced=True, forward_mode=adjoint == "autodiff")
     _report_non_finite(out, dt)
     return out
 

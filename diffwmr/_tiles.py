@@ -1,0 +1,115 @@
+"""A batch of rollouts, ``vmap``-ed, and run tile by tile when it is large and reduced — the
+one performance trick of the batching, kept apart.
+
+A batched reduced rollout (``simulate(..., accumulate=...)``) is one loop over time whose body
+reads and writes each of the step's batch-wide arrays (the pose, ``sin φ``, ``cos φ``, the
+accumulators) once per fusion. At 65536 float64 scenarios each array is 512 KiB, more than a
+core's L2 cache, and the loop waits on the L3 cache: ≈ 10 % slower a scenario-step than at
+1024 (experiments/bench/NOTES.md). Run as tiles of at most :data:`TILE` scenarios one after
+the other (``lax.map``), each tile's loop keeps its state in L2.
+
+That needs the loop over tiles to stay a loop of kernels. XLA:CPU compiles a ``while`` loop
+whose body touches few bytes into one kernel (``diffwmr._xla``), and by that measure the loop
+over tiles is as small as one tile's loop; compiled into one kernel with its inner loop, the
+pair ran ≈ 10 % *slower* than one untiled loop. XLA:CPU does not put a ``sort`` into such a
+kernel, so the loop over tiles sorts the pair ``(start, start)`` of its tile's first index
+(the same number). Measured on the 3.9 rollout at 65536 starts against the C kernel
+(experiments/bench/anchor_c.md): float64 0.90 → 0.97 ×, float32 0.92 → 0.99 ×.
+
+The values are each scenario's same arithmetic; XLA fuses a loop of another width apart, so
+they may round an ulp away from one untiled ``vmap``'s (the 3.9 rollout: bit for bit).
+"""
+
+from __future__ import annotations
+
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+TILE = 4096
+"""Most scenarios a tile: 128 KiB of float64 pose, the working set of a step within L2."""
+
+LANES = 16
+"""A tile's size is a multiple of this (AVX-512's float32 lanes), so no tile has a remainder
+loop that would round differently."""
+
+
+def batched(run, q0, *, reduced=False, out_axes=0, forward_mode=True):
+    """``run`` (one scenario: a (3,) start → a pytree) over the leading axes of ``q0``
+    (..., 3), ``vmap``-ed with ``out_axes``; tile by tile when ``reduced`` (no per-step
+    output, every output batched) and the batch has at least two tiles' worth of scenarios.
+
+    Derivatives are the untiled ``vmap``'s (its backward pass is the faster: tiles would
+    store and re-read their residuals tile by tile): ``jvp`` and reverse mode where
+    ``forward_mode``, reverse mode alone otherwise (for a ``run`` that has no ``jvp``, a
+    ``custom_vjp``: under ``jvp`` it would lose its own forward pass)."""
+    shape = q0.shape[:-1]
+    n = 1
+    for d in shape:
+        n *= d
+    if not reduced or len(shape) == 0 or n < 2 * TILE:
+        for _ in shape:
+            run = jax.vmap(run, out_axes=out_axes)
+        return run(q0)
+    flat_q0 = q0.reshape(n, q0.shape[-1])
+    run, consts = jax.closure_convert(run, flat_q0[0])
+    flat = (_tiled if forward_mode else _tiled_reverse)(run, tuple(consts), flat_q0)
+    return jax.tree_util.tree_map(lambda x: x.reshape(shape + x.shape[1:]), flat)
+
+
+def tile_size(n):
+    """``(tiles, size)``: the fewest tiles of at most :data:`TILE` (rounded up to
+    :data:`LANES`) that hold ``n`` scenarios."""
+    tiles = -(-n // TILE)
+    size = -(-n // tiles)
+    return tiles, -(-size // LANES) * LANES
+
+
+def _vmapped(run, consts, q0):
+    return jax.vmap(lambda q: run(q, *consts))(q0)
+
+
+def _tiled_values(run, consts, q0):
+    n = q0.shape[0]
+    tiles, size = tile_size(n)
+    padded = jnp.concatenate([q0, jnp.broadcast_to(q0[:1], (tiles * size - n, q0.shape[1]))])
+
+    def tile(i):
+        start = jnp.sort(jnp.stack([i * size, i * size]))[0]  # the kept loop (module docstring)
+        return _vmapped(run, consts, lax.dynamic_slice_in_dim(padded, start, size))
+
+    out = lax.map(tile, jnp.arange(tiles))
+    return jax.tree_util.tree_map(lambda x: x.reshape((tiles * size,) + x.shape[2:])[:n], out)
+
+
+_tiled = jax.custom_jvp(_tiled_values, nondiff_argnums=(0,))
+_tiled_reverse = jax.custom_vjp(_tiled_values, nondiff_argnums=(0,))
+
+
+def _tiled_jvp(run, primals, tangents):
+    """The untiled ``vmap``'s ``jvp`` in the inputs that have a tangent (the others held, so
+    that the program is the one ``jvp`` of the untiled ``vmap`` would be)."""
+    leaves, tree = jax.tree_util.tree_flatten(primals)
+    dleaves = jax.tree_util.tree_leaves(tangents, is_leaf=_is_zero)
+    moving = [i for i, d in enumerate(dleaves) if not _is_zero(d)]
+
+    def of_moving(*xs):
+        full = list(leaves)
+        for i, x in zip(moving, xs):
+            full[i] = x
+        return _vmapped(run, *jax.tree_util.tree_unflatten(tree, full))
+
+    return jax.jvp(of_moving, [leaves[i] for i in moving], [dleaves[i] for i in moving])
+
+
+_tiled.defjvp(_tiled_jvp, symbolic_zeros=True)
+_tiled_reverse.defvjp(
+    lambda run, consts, q0: jax.vjp(partial(_vmapped, run), consts, q0),
+    lambda run, pullback, cotangent: pullback(cotangent),
+)
+
+
+def _is_zero(t):
+    return isinstance(t, jax.custom_derivatives.SymbolicZero)
