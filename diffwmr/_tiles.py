@@ -11,10 +11,10 @@ the other (``lax.map``), each tile's loop keeps its state in L2.
 That needs the loop over tiles to stay a loop of kernels. XLA:CPU compiles a ``while`` loop
 whose body touches few bytes into one kernel (``diffwmr._xla``), and by that measure the loop
 over tiles is as small as one tile's loop; compiled into one kernel with its inner loop, the
-pair ran ≈ 10 % *slower* than one untiled loop. XLA:CPU does not put a ``sort`` into such a
+pair ran 8–15 % *slower* than one untiled loop. XLA:CPU does not put a ``sort`` into such a
 kernel, so the loop over tiles sorts the pair ``(start, start)`` of its tile's first index
 (the same number). Measured on the 3.9 rollout at 65536 starts against the C kernel
-(experiments/bench/anchor_c.md): float64 0.90 → 0.97 ×, float32 0.92 → 0.99 ×.
+(experiments/bench/anchor_c.md): float64 0.86–0.90 → 0.92–0.96 ×, float32 0.92 → 1.00 ×.
 
 The values are each scenario's same arithmetic; XLA fuses a loop of another width apart, so
 they may round an ulp away from one untiled ``vmap``'s (the 3.9 rollout: bit for bit).
@@ -29,11 +29,11 @@ import jax.numpy as jnp
 from jax import lax
 
 TILE = 4096
-"""Most scenarios a tile: 128 KiB of float64 pose, the working set of a step within L2."""
+"""Most scenarios a tile: a step's arrays are then 32 KiB each in float64, and the ≈ 10 a
+step reads and writes fit a core's 512 KiB L2 (tiles of 4096 and 8192 ran alike)."""
 
 LANES = 16
-"""A tile's size is a multiple of this (AVX-512's float32 lanes), so no tile has a remainder
-loop that would round differently."""
+"""A tile's size is a multiple of this (AVX-512's float32 lanes): whole vectors."""
 
 
 def batched(run, q0, *, reduced=False, out_axes=0, forward_mode=True):
@@ -41,10 +41,11 @@ def batched(run, q0, *, reduced=False, out_axes=0, forward_mode=True):
     (..., 3), ``vmap``-ed with ``out_axes``; tile by tile when ``reduced`` (no per-step
     output, every output batched) and the batch has at least two tiles' worth of scenarios.
 
-    Derivatives are the untiled ``vmap``'s (its backward pass is the faster: tiles would
-    store and re-read their residuals tile by tile): ``jvp`` and reverse mode where
-    ``forward_mode``, reverse mode alone otherwise (for a ``run`` that has no ``jvp``, a
-    ``custom_vjp``: under ``jvp`` it would lose its own forward pass)."""
+    Derivatives are the untiled ``vmap``'s, whose backward pass is the faster (tiled, each tile
+    stores and re-reads its residuals): by a ``custom_jvp`` rule where ``forward_mode``
+    (forward and reverse mode), else by a ``custom_vjp`` rule (for a ``run`` whose adjoint is
+    its own ``custom_vjp``: under a ``jvp`` rule its forward pass would be differentiated, not
+    run as it is written)."""
     shape = q0.shape[:-1]
     n = 1
     for d in shape:

@@ -1,6 +1,6 @@
-"""Large reduced batches run tile by tile (diffwmr._tiles, issue 28): the values bit for bit
-those of one untiled vmap, the derivatives that vmap's, and the program the one the module
-describes (the loop over tiles kept a loop of kernels, each tile's loop one kernel)."""
+"""Large reduced batches run tile by tile (diffwmr._tiles, issue 28): the values those of one
+untiled vmap to rounding, the derivatives that vmap's bit for bit, and the program the one the
+module describes (the loop over tiles kept a loop of kernels, each tile's loop one kernel)."""
 
 import re
 
@@ -94,3 +94,14 @@ def test_forward_mode_through_a_tiled_batch_is_the_untiled_vmaps():
     np.testing.assert_array_equal(value, value0)
     np.testing.assert_array_equal(slope, slope0)
     assert float(jnp.abs(slope).max()) > 0
+
+
+def test_a_vmap_over_gains_of_a_tiled_batch_is_a_loop_over_them():
+    gains = CTRL.default_gains
+    stacked = jax.tree_util.tree_map(lambda x: jnp.stack([x, 1.3 * x]), gains)
+    q0 = starts(N)
+    both = jax.jit(jax.vmap(lambda g: reduced(g, q0)))(stacked)
+    for i in range(2):
+        one = jax.jit(reduced)(jax.tree_util.tree_map(lambda x: x[i], stacked), q0)
+        for a, b in zip(jax.tree_util.tree_leaves(both), jax.tree_util.tree_leaves(one)):
+            np.testing.assert_allclose(a[i], b, rtol=5e-16, atol=1e-300)
