@@ -7,7 +7,7 @@ whole loop is compiled as one kernel. A rollout of up to a few thousand scenario
 reduced one, ``simulate(..., accumulate=...)``, of tens of thousands) has a state of a few
 MiB: raising the threshold to 16 MiB made 1024 reduced rollouts ≈ 3–4× faster and a tuning
 objective of 3200 ≈ 1.8× (experiments/bench/NOTES.md). It changes how loops are compiled,
-not what they compute.
+not what they compute. (A loop over tiles of such loops is kept out of it: :mod:`diffwmr._tiles`.)
 
 The flag goes into ``XLA_FLAGS`` only if that does not already set
 ``xla_backend_extra_options``, and not at all with ``DIFFWMR_XLA_FLAGS=0``. It has no effect
