@@ -22,6 +22,7 @@ they may round an ulp away from one untiled ``vmap``'s (the 3.9 rollout: bit for
 
 from __future__ import annotations
 
+import math
 from functools import partial
 
 import jax
@@ -36,10 +37,12 @@ LANES = 16
 """A tile's size is a multiple of this (AVX-512's float32 lanes): whole vectors."""
 
 
-def batched(run, q0, *, reduced=False, out_axes=0, forward_mode=True):
-    """``run`` (one scenario: a (3,) start → a pytree) over the leading axes of ``q0``
-    (..., 3), ``vmap``-ed with ``out_axes``; tile by tile when ``reduced`` (no per-step
-    output, every output batched) and the batch has at least two tiles' worth of scenarios.
+def batched(run, static, params, q0, *, reduced, out_axes=0, forward_mode=True):
+    """``run(params, q, static)`` (one scenario: a (3,) start ``q`` → a pytree) over the
+    leading axes of ``q0`` (..., 3), ``vmap``-ed with ``out_axes``; tile by tile when
+    ``reduced`` (no per-step output, every output batched) and the batch has at least two
+    tiles' worth of scenarios. ``params`` holds the arrays, ``static`` the hashable rest (the
+    tiled program is compiled once per ``run``, ``static`` and shapes).
 
     Derivatives are the untiled ``vmap``'s, whose backward pass is the faster (tiled, each tile
     stores and re-reads its residuals): by a ``custom_jvp`` rule where ``forward_mode``
@@ -47,17 +50,21 @@ def batched(run, q0, *, reduced=False, out_axes=0, forward_mode=True):
     its own ``custom_vjp``: under a ``jvp`` rule its forward pass would be differentiated, not
     run as it is written)."""
     shape = q0.shape[:-1]
-    n = 1
-    for d in shape:
-        n *= d
+    n = math.prod(shape)
     if not reduced or len(shape) == 0 or n < 2 * TILE:
+        def one(q):
+            return run(params, q, static)
+
         for _ in shape:
-            run = jax.vmap(run, out_axes=out_axes)
-        return run(q0)
-    flat_q0 = q0.reshape(n, q0.shape[-1])
-    run, consts = jax.closure_convert(run, flat_q0[0])
-    flat = (_tiled if forward_mode else _tiled_reverse)(run, tuple(consts), flat_q0)
+            one = jax.vmap(one, out_axes=out_axes)
+        return one(q0)
+    flat = _tiled_program(run, static, forward_mode, params, q0.reshape(n, q0.shape[-1]))
     return jax.tree_util.tree_map(lambda x: x.reshape(shape + x.shape[1:]), flat)
+
+
+@partial(jax.jit, static_argnums=(0, 1, 2))
+def _tiled_program(run, static, forward_mode, params, q0):
+    return (_tiled if forward_mode else _tiled_reverse)((run, static), params, q0)
 
 
 def tile_size(n):
@@ -68,18 +75,19 @@ def tile_size(n):
     return tiles, -(-size // LANES) * LANES
 
 
-def _vmapped(run, consts, q0):
-    return jax.vmap(lambda q: run(q, *consts))(q0)
+def _vmapped(bound, params, q0):
+    run, static = bound
+    return jax.vmap(lambda q: run(params, q, static))(q0)
 
 
-def _tiled_values(run, consts, q0):
+def _tiled_values(bound, params, q0):
     n = q0.shape[0]
     tiles, size = tile_size(n)
     padded = jnp.concatenate([q0, jnp.broadcast_to(q0[:1], (tiles * size - n, q0.shape[1]))])
 
     def tile(i):
         start = jnp.sort(jnp.stack([i * size, i * size]))[0]  # the kept loop (module docstring)
-        return _vmapped(run, consts, lax.dynamic_slice_in_dim(padded, start, size))
+        return _vmapped(bound, params, lax.dynamic_slice_in_dim(padded, start, size))
 
     out = lax.map(tile, jnp.arange(tiles))
     return jax.tree_util.tree_map(lambda x: x.reshape((tiles * size,) + x.shape[2:])[:n], out)
@@ -89,7 +97,7 @@ _tiled = jax.custom_jvp(_tiled_values, nondiff_argnums=(0,))
 _tiled_reverse = jax.custom_vjp(_tiled_values, nondiff_argnums=(0,))
 
 
-def _tiled_jvp(run, primals, tangents):
+def _tiled_jvp(bound, primals, tangents):
     """The untiled ``vmap``'s ``jvp`` in the inputs that have a tangent (the others held, so
     that the program is the one ``jvp`` of the untiled ``vmap`` would be)."""
     leaves, tree = jax.tree_util.tree_flatten(primals)
@@ -100,15 +108,15 @@ def _tiled_jvp(run, primals, tangents):
         full = list(leaves)
         for i, x in zip(moving, xs):
             full[i] = x
-        return _vmapped(run, *jax.tree_util.tree_unflatten(tree, full))
+        return _vmapped(bound, *jax.tree_util.tree_unflatten(tree, full))
 
     return jax.jvp(of_moving, [leaves[i] for i in moving], [dleaves[i] for i in moving])
 
 
 _tiled.defjvp(_tiled_jvp, symbolic_zeros=True)
 _tiled_reverse.defvjp(
-    lambda run, consts, q0: jax.vjp(partial(_vmapped, run), consts, q0),
-    lambda run, pullback, cotangent: pullback(cotangent),
+    lambda bound, params, q0: jax.vjp(partial(_vmapped, bound), params, q0),
+    lambda bound, pullback, cotangent: pullback(cotangent),
 )
 
 

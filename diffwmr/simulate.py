@@ -275,6 +275,13 @@ def _rollout(
     return Rollout(t, jnp.concatenate([q0[None], jnp.stack(poses, axis=-1)]), us)
 
 
+def _run_one(params, q0, static):
+    """One rollout from ``q0`` (3,): ``params`` the arrays of :func:`simulate`'s arguments,
+    ``static`` the rest as ``(name, value)`` pairs."""
+    model, controller_model, gains, arrays = params
+    return _rollout(model, controller_model, gains, q0, **arrays, **dict(static))
+
+
 def simulate(
     model,
     controller,
@@ -369,32 +376,40 @@ def simulate(
             raise TypeError(
                 f"accumulate must be hashable (it is static under jit), got {accumulate!r}"
             ) from None
-    run = partial(
-        _rollout,
+    params = (
         models.commanded(model, controller_model),
         model if controller_model is None else controller_model,
         gains,
-        reference=reference,
-        actuator=actuators.resolve(actuator),
-        noise=noise,
-        key=key,
-        dt=dt,
-        init=controller.init,
-        step=controller.step,
-        pose=controller.pose,
-        command=controller.command,
-        steps=int(steps),
-        integrator=integrator,
-        wrap_heading=bool(wrap_heading),
-        checkpoint_every=None if checkpoint_every is None else int(checkpoint_every),
-        accumulate=accumulate,
-        adjoint=adjoint,
-        truncate=None if truncate is None else int(truncate),
+        {
+            "reference": reference,
+            "actuator": actuators.resolve(actuator),
+            "noise": noise,
+            "key": key,
+            "dt": dt,
+        },
     )
-    if accumulate is None:
-        out = _tiles.batched(run, jnp.asarray(q0), out_axes=Rollout(None, 0, 0))
-    else:
-        out = _tiles.batched(run, jnp.asarray(q0), reduced=True, forward_mode=adjoint == "autodiff")
+    static = (
+        ("init", controller.init),
+        ("step", controller.step),
+        ("pose", controller.pose),
+        ("command", controller.command),
+        ("steps", int(steps)),
+        ("integrator", integrator),
+        ("wrap_heading", bool(wrap_heading)),
+        ("checkpoint_every", None if checkpoint_every is None else int(checkpoint_every)),
+        ("accumulate", accumulate),
+        ("adjoint", adjoint),
+        ("truncate", None if truncate is None else int(truncate)),
+    )
+    out = _tiles.batched(
+        _run_one,
+        static,
+        params,
+        jnp.asarray(q0),
+        reduced=accumulate is not None,
+        out_axes=Rollout(None, 0, 0) if accumulate is None else 0,
+        forward_mode=adjoint == "autodiff",
+    )
     _report_non_finite(out, dt)
     return out
 

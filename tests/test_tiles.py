@@ -105,3 +105,14 @@ def test_a_vmap_over_gains_of_a_tiled_batch_is_a_loop_over_them():
         one = jax.jit(reduced)(jax.tree_util.tree_map(lambda x: x[i], stacked), q0)
         for a, b in zip(jax.tree_util.tree_leaves(both), jax.tree_util.tree_leaves(one)):
             np.testing.assert_allclose(a[i], b, rtol=5e-16, atol=1e-300)
+
+
+def test_a_tiled_batch_run_eagerly_compiles_once():
+    """Called outside ``jit`` with new gains and starts, the tiled program is not compiled
+    again (it was, once per call, while it closed over a fresh function)."""
+    q0 = starts(N)
+    reduced(CTRL.default_gains, q0)
+    size = _tiles._tiled_program._cache_size()
+    again = reduced(CTRL.default_gains._replace(g=CTRL.default_gains.g * 1.1), q0 + 0.01)
+    assert _tiles._tiled_program._cache_size() == size
+    assert jnp.all(jnp.isfinite(again[1].ise_position))
