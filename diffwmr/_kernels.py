@@ -15,10 +15,10 @@ same bits. XLA:CPU has no multi-output fusion, and it copies cheap producers int
 consumer. A control step's pose update is three such consumers (x, y, φ), so without this each
 of them re-evaluated the ~40-operation polynomial of ``sincos φ`` (and the law around it). A
 division counts as expensive, so XLA computes it once, in a fusion of its own, and the
-consumers read the result. Measured on the 3.9 rollout (1000 steps): 0.70 → 1.06 × a vectorised C
-kernel at 1024 starts, 0.68 → 0.93 × at 65536 (float32), 0.72 → 0.92 × and 0.68 → 0.82–0.86 × in
-float64 (experiments/bench/NOTES.md). Materialising the law's command or the wrapped angles as
-well was slower.
+consumers read the result. Measured on the 3.9 rollout at 1024 starts (1000 steps), against a
+vectorised C kernel: float32 0.70 → 1.03–1.09 ×, float64 0.72 → 0.93–0.95 ×
+(experiments/bench/NOTES.md). Materialising the law's command or the wrapped angles as well
+was slower.
 
 Each kernel's body is a jitted function: a rollout calls it a few times a step, and each call
 would otherwise trace its ~40 operations again (and every transform of the rollout process
