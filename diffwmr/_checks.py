@@ -179,3 +179,18 @@ def check_instance(name, value, types, text):
     if not isinstance(value, types):
         raise TypeError(f"{name} must be {text}, got {echo(value)}")
     return value
+
+
+def check_accumulator(accumulate):
+    """``simulate(..., accumulate=...)``: ``None`` or an object with ``init``, ``update`` and
+    ``result`` methods that hashes (it is static under ``jit``)."""
+    if accumulate is None:
+        return
+    if not all(callable(getattr(accumulate, m, None)) for m in ("init", "update", "result")):
+        raise TypeError(f"accumulate must have init, update and result methods, got {accumulate!r}")
+    try:
+        hash(accumulate)
+    except TypeError:
+        raise TypeError(
+            f"accumulate must be hashable (it is static under jit), got {accumulate!r}"
+        ) from None

@@ -18,6 +18,7 @@ from diffwmr.controllers.base import POSES, Controller, soa_step
 from diffwmr.integrators import INTEGRATORS, get_integrator
 from diffwmr.layout import Command, Posture, model_rates
 from diffwmr.validation import (
+    check_accumulator,
     check_close,
     check_commands,
     check_delay_within,
@@ -365,28 +366,14 @@ def simulate(
     check_option_int("checkpoint_every", checkpoint_every, none_ok=True)
     check_option_choice("adjoint", adjoint, _adjoint.ADJOINTS)
     check_option_int("truncate", truncate, none_ok=True)
-    if accumulate is not None:
-        if not all(callable(getattr(accumulate, m, None)) for m in ("init", "update", "result")):
-            raise TypeError(
-                f"accumulate must have init, update and result methods, got {accumulate!r}"
-            )
-        try:
-            hash(accumulate)
-        except TypeError:
-            raise TypeError(
-                f"accumulate must be hashable (it is static under jit), got {accumulate!r}"
-            ) from None
+    check_accumulator(accumulate)
     params = (
         models.commanded(model, controller_model),
         model if controller_model is None else controller_model,
         gains,
-        {
-            "reference": reference,
-            "actuator": actuators.resolve(actuator),
-            "noise": noise,
-            "key": key,
-            "dt": dt,
-        },
+        dict(
+            reference=reference, actuator=actuators.resolve(actuator), noise=noise, key=key, dt=dt
+        ),
     )
     static = (
         ("init", controller.init),

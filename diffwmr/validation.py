@@ -25,6 +25,7 @@ import numpy as np
 from diffwmr._checks import (  # noqa: F401 (the generic checks live there; they are these)
     ECHO_LIMIT,
     _is_real,
+    check_accumulator,
     check_at_most,
     check_bounds,
     check_close,

@@ -357,3 +357,19 @@ def test_the_generic_checks_name_the_argument_and_the_range():
         v.check_subset("fields", ["a", "b"], ("a",))
     with pytest.raises(ValueError, match="^pid=True needs dt$"):
         v.check_needs("pid=True", "dt", False)
+
+
+def test_an_accumulator_without_its_methods_or_a_hash_is_refused():
+    setup = book.example("3.9")._replace(steps=3)
+
+    class Unhashable(NamedTuple):
+        fields: list
+
+        def init(self, *a):
+            return 0
+
+        update = result = init
+
+    for bad, said in ((object(), "init, update and result"), (Unhashable([1]), "hashable")):
+        with pytest.raises(TypeError, match=f"accumulate must .*{said}"):
+            setup.run(accumulate=bad)
