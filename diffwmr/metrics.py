@@ -16,6 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from diffwmr.running import Running, Totals, is_late  # noqa: F401 (metrics.Running as before)
+from diffwmr.running import margin as _margin
 from diffwmr.running import sample_errors as _sample_errors
 from diffwmr.validation import check_at_most, check_option_nonnegative, check_option_positive
 
@@ -157,7 +158,9 @@ class ScenarioMetrics(NamedTuple):
     ``late_max_error`` and ``late_rms_error`` are the largest and the root-mean-square
     position error from the criteria's settle time on (m): what success judges, and the
     headline error of a study (the whole-run ``max_error`` mostly measures the start
-    offset)."""
+    offset). ``margin`` is the run's robustness margin (:func:`diffwmr.running.margin`:
+    the smallest normalised distance to the criterion's limits, ``≥ 0`` exactly when it
+    succeeds)."""
 
     rms_error: jax.Array
     max_error: jax.Array
@@ -167,6 +170,7 @@ class ScenarioMetrics(NamedTuple):
     final_heading_error: jax.Array
     settling_time: jax.Array
     saturation_time: jax.Array
+    margin: jax.Array
     success: jax.Array
     diverged: jax.Array
 
@@ -308,6 +312,11 @@ def scenario_metrics(rollout, reference, criteria=None):
     else:
         sat = saturation_time(rollout, criteria.u_max)
     late_position = jnp.where(late, e.position, 0.0)
+    finite = jnp.all(jnp.isfinite(rollout.q)) & jnp.all(jnp.isfinite(rollout.u))
+    late_heading = jnp.max(jnp.where(late, jnp.abs(e.heading), 0.0))
+    margin = _margin(
+        jnp.max(late_position), late_heading, jnp.max(e.position), finite, *criteria_scales(criteria)
+    )
     return ScenarioMetrics(
         rms_error=jnp.sqrt(jnp.mean(e.position**2)),
         max_error=jnp.max(e.position),
@@ -317,6 +326,7 @@ def scenario_metrics(rollout, reference, criteria=None):
         final_heading_error=jnp.abs(e.heading[-1]),
         settling_time=_settling(e.position, criteria.tolerance, _dt(rollout)),
         saturation_time=sat,
+        margin=margin,
         success=~gone & jnp.all(inside | ~late),
         diverged=gone,
     )
@@ -324,6 +334,13 @@ def scenario_metrics(rollout, reference, criteria=None):
 
 _TOTALS = ("ise_position", "final_position", "final_heading", "max_error", "finite")
 _LATE = ("late_error", "late_heading", "late_rms")
+
+
+def criteria_scales(criteria):
+    """``(tolerance, heading_tolerance or None, bound)`` of ``criteria``: the scales of
+    :func:`~diffwmr.running.margin` (the heading ``None`` when it is not judged)."""
+    heading = criteria.heading_tolerance if criteria.judges_heading else None
+    return criteria.tolerance, heading, criteria.bound
 
 
 class RunningMetrics(NamedTuple):
@@ -381,6 +398,13 @@ class RunningMetrics(NamedTuple):
             final_heading_error=totals.final_heading,
             settling_time=jnp.where(outside_at_end, jnp.inf, acc["settled"] * dt),
             saturation_time=sat,
+            margin=_margin(
+                totals.late_error,
+                totals.late_heading,
+                totals.max_error,
+                totals.finite,
+                *criteria_scales(c),
+            ),
             success=~gone & inside,
             diverged=gone,
         )

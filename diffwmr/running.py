@@ -40,6 +40,9 @@ class Totals(NamedTuple):
         violation: ``∫ Σ max(|u_i| − u_max_i, 0)² dt`` (0 without ``u_max``).
         saturation_time: time a command channel is at ``|u_i| ≥ u_max_i`` (s; needs ``u_max``).
         finite: every pose and command was finite.
+        soft_margin: the smooth :func:`margin`: ``−T log Σ exp(−m_i / T)`` over its terms
+            ``m_i`` at every sample (:func:`margin_terms`), below the exact margin by at most
+            ``T log(number of terms)`` (needs ``margin_scales``).
     """
 
     ise_position: jax.Array
@@ -57,6 +60,50 @@ class Totals(NamedTuple):
     violation: jax.Array
     saturation_time: jax.Array
     finite: jax.Array
+    soft_margin: jax.Array = None
+
+
+_NOT_JUDGED = 1e6  # a term before the settle time: finite, so the log-sum-exp stays finite
+
+
+def margin_terms(d2, heading, late, scales):
+    """The terms ``m_i`` of a sample whose minimum over the run is its :func:`margin`
+    (normalised, ≥ 0 within the criterion): ``(bound − e_pos) / bound`` at every sample, and
+    ``(tolerance − e_pos) / tolerance`` and ``(heading_tolerance − |e_φ|) /
+    heading_tolerance`` when ``late`` (a large number before). ``scales``: ``(tolerance,
+    heading_tolerance or None, bound, T)``."""
+    tolerance, heading_tolerance, bound, _ = scales
+    position = safe_sqrt(d2)
+    terms = [(bound - position) / bound, (tolerance - position) / tolerance]
+    if heading_tolerance is not None and heading_tolerance != float("inf"):
+        terms.append((heading_tolerance - jnp.abs(heading)) / heading_tolerance)
+    return terms[:1] + [jnp.where(late, m, _NOT_JUDGED) for m in terms[1:]]
+
+
+def margin(late_error, late_heading, max_error, finite, tolerance, heading_tolerance, bound):
+    """The robustness margin of a run against the success criterion (book §3.3's tracking
+    judged as :class:`~diffwmr.metrics.Criteria` does) — the one definition: the smallest of
+    ``(tolerance − e_pos)/tolerance`` and ``(heading_tolerance − |e_φ|)/heading_tolerance``
+    from the settle time on (``late_error`` m, ``late_heading`` rad: their largest values)
+    and ``(bound − e_pos)/bound`` over the run (``max_error`` m); ``−inf`` for a non-finite
+    run. ``≥ 0`` exactly when the run succeeds; ``heading_tolerance`` ``None``/``inf``: not
+    judged."""
+    value = jnp.minimum((tolerance - late_error) / tolerance, (bound - max_error) / bound)
+    if heading_tolerance is not None and heading_tolerance != float("inf"):
+        value = jnp.minimum(value, (heading_tolerance - late_heading) / heading_tolerance)
+    return jnp.where(finite & ~jnp.isnan(value), value, -jnp.inf)
+
+
+def _soft_fold(acc, terms, temperature):
+    """Fold the terms into the running log-sum-exp ``(peak, Σ exp(z − peak))`` of
+    ``z = −m / T`` (stable: no overflow for a diverging run)."""
+    peak, total = acc
+    for m in terms:
+        z = -m / temperature
+        new = jnp.maximum(peak, z)
+        total = total * jnp.exp(peak - new) + jnp.exp(z - new)
+        peak = new
+    return peak, total
 
 
 # How each total folds one sample in: the pose terms at every sample k = 0 … steps, from
@@ -83,6 +130,7 @@ _AS_IS = ("final_position", "final_heading", "max_error", "late_error", "late_he
 _NEEDS = {"violation": "u_max", "saturation_time": "u_max"} | {
     n: "settle_time" for n in _LATE_TERMS
 }
+_NEEDS["soft_margin"] = "margin_scales"
 
 
 def sample_squared_errors(reference, t, q):
@@ -110,11 +158,14 @@ class Running(NamedTuple):
             ``violation``, ``saturation_time`` need ``u_max``, the late terms
             ``settle_time``); the others are ``None``.
         settle_time: the time (s) from which the late terms count (:func:`is_late`).
+        margin_scales: ``(tolerance, heading_tolerance or None, bound, temperature T)`` of
+            the ``soft_margin`` (m, rad, m, normalised); it needs ``settle_time`` too.
     """
 
     u_max: tuple | None = None
     fields: tuple | None = None
     settle_time: float | None = None
+    margin_scales: tuple | None = None
 
     # The accumulator: a dict of scalars, each command channel apart (diffwmr._xla's rule).
     pose = "soa"  # update takes q and u in either layout of diffwmr.layout
@@ -140,6 +191,11 @@ class Running(NamedTuple):
                 if name in self:
                     acc[name] = jnp.where(late, f(d2, heading), zero)
             acc["late_count"] = jnp.where(late, 1.0, 0.0).astype(zero.dtype)
+        if "soft_margin" in self:
+            late = is_late(t0, self.settle_time, 0.0)
+            first, *rest = margin_terms(d2, heading, late, self.margin_scales)
+            start = (-first / self.margin_scales[3], jnp.ones_like(d2))
+            acc["soft_margin"] = _soft_fold(start, rest, self.margin_scales[3])
         return acc
 
     def __contains__(self, name):
@@ -179,6 +235,10 @@ class Running(NamedTuple):
                     value = jnp.where(late, f(d2, heading), 0.0)
                     new[name] = _FOLDS[fold](acc[name], value)
             new["late_count"] = acc["late_count"] + late
+        if "soft_margin" in self:
+            late = is_late(t, self.settle_time, t / (k + 1).astype(t.dtype))
+            terms = margin_terms(d2, heading, late, self.margin_scales)
+            new["soft_margin"] = _soft_fold(acc["soft_margin"], terms, self.margin_scales[3])
         return new
 
     def result(self, acc, dt):
@@ -190,6 +250,9 @@ class Running(NamedTuple):
                 value = jnp.stack(value)
             if name in ("max_error", "late_error"):  # the largest squared error (NaN-propagating)
                 value = safe_sqrt(value)
+            if name == "soft_margin":
+                peak, total = value
+                return -self.margin_scales[3] * (peak + jnp.log(total))
             if name == "late_rms":
                 return safe_sqrt(value / jnp.maximum(acc["late_count"], 1.0))
             if name in _AS_IS:
