@@ -45,6 +45,7 @@ SUBMODULES = (
     "config",
     "controllers",
     "distributed",
+    "falsify",
     "files",
     "identified",
     "identify",

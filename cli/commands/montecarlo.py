@@ -78,6 +78,9 @@ def configure(p):
     )
     p.add_argument("--no-plots", action="store_true", help="skip fan.png and metrics.png")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument(
+        "--replay", metavar="WORST.json", help="re-simulate a diffwmr falsify result's scenarios"
+    )
     from diffwmr import distributed
 
     distributed.add_flags(p)
@@ -100,6 +103,10 @@ summary never outlives its metrics; a new study writes them in the reverse order
 def run(args):
     """Build the study from the config or preset and the flags, run each gain set on the
     same scenarios, write and print the summaries; Ctrl-C: exit 130, the chunks kept."""
+    if args.replay:  # diffwmr falsify's scenarios (diffwmr_cli.commands.falsify.replay)
+        from .falsify import replay
+
+        return replay(args.replay)
     from diffwmr import distributed
 
     distributed.initialize(args)  # before any JAX computation
