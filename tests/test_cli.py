@@ -105,7 +105,9 @@ def test_the_bounded_parameter_transform_has_one_home():
 
 def test_the_subcommands_are_the_modules_of_the_commands_package():
     # (the order diffwmr --help has always listed them in)
-    assert list(app.subcommands()) == ["example", "montecarlo", "tune", "identify", "export"]
+    listed = ["example", "montecarlo", "tune", "identify", "export"]
+    assert list(app.subcommands())[:5] == listed  # then the newer ones, by name
+    assert "falsify" in app.subcommands()
     for module in app.subcommands().values():
         assert isinstance(module.HELP, str) and callable(module.configure)
         assert callable(module.run)

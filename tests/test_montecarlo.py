@@ -189,8 +189,9 @@ def test_four_devices_give_the_numbers_of_one(tmp_path, on_cpu_devices):
     np.testing.assert_array_equal(four["diverged"], one.diverged)
     # each scenario keeps its own numbers; XLA compiles the per-device programs separately and
     # may round a sum of products (cos φ_ref cos φ + sin φ_ref sin φ) 1 ulp apart
-    for f in mc.METRICS:
-        np.testing.assert_allclose(four[f], one.metrics[f], rtol=1e-12, atol=1e-14)
+    for f in mc.METRICS:  # (the margin, normalised and 0 at the limit: to 1e-12 of its scale 1)
+        atol = 1e-12 if f == "margin" else 1e-14
+        np.testing.assert_allclose(four[f], one.metrics[f], rtol=1e-12, atol=atol)
 
 
 def _write(path, text):
