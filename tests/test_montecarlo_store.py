@@ -134,7 +134,7 @@ def test_a_store_without_the_space_is_refused_before_the_study_runs(tmp_path, mo
         "diffwmr.validation.shutil.disk_usage", lambda path: SimpleNamespace(free=0)
     )
     calls = _count_calls(monkeypatch, study)
-    with pytest.raises(ValueError, match="needs about 61.5 GiB of disk in .*; it has 0 GiB"):
+    with pytest.raises(ValueError, match="needs about 68.9 GiB of disk in .*; it has 0 GiB"):
         study()
     assert calls == []
 

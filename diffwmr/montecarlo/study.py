@@ -136,7 +136,7 @@ def _check_run_args(n, chunk_size, seed):
     check_option_int("seed", seed, 0, 2**32 - 1)
 
 
-BYTES_PER_SCENARIO = 8 * len(METRICS) + 2  # six float64 metrics and two bool flags
+BYTES_PER_SCENARIO = 8 * len(METRICS) + 2  # the float64 metrics and two bool flags
 CHUNK_FILE_BYTES = 4096  # a checkpoint chunk's zip and .npy headers and metadata
 FIXED_BYTES = 4 * 2**20  # a study's summaries, comparison and two plots
 
