@@ -180,14 +180,17 @@ def fields_of(records, box_):
     }
 
 
-def _accumulator(criteria, temperature):
+def _accumulator(criteria, temperature=None):
+    """The running totals of the exact margin, and of the soft one at ``temperature``."""
+    fields = ("late_error", "late_heading", "max_error", "finite")
+    if temperature is None:
+        return Running(None, fields, float(criteria.settle_time))
     scales = criteria_scales(criteria) + (float(temperature),)
-    fields = ("late_error", "late_heading", "max_error", "finite", "soft_margin")
-    return Running(None, fields, float(criteria.settle_time), scales)
+    return Running(None, fields + ("soft_margin",), float(criteria.settle_time), scales)
 
 
 def _judge(setup, box_, criteria, temperature, noise, gains, fields):
-    """``(soft margin, (exact margin, late error))`` of one scenario's fields."""
+    """``(soft margin or None, (exact margin, late error))`` of one scenario's fields."""
     scenario = build(setup, box_, fields, noise)
     accumulate = _accumulator(criteria, temperature)
     totals = simulate_scenario(setup, gains, scenario, accumulate=accumulate).value
@@ -196,24 +199,24 @@ def _judge(setup, box_, criteria, temperature, noise, gains, fields):
     return totals.soft_margin, (exact, totals.late_error)
 
 
-def _programs(setup, box_, criteria, temperature, noise):
-    """The jitted ``forward(gains, fields)`` and ``gradient(gains, u, delay, seed)``."""
-    key = ("falsify", setup_key(setup), value_key((box_, criteria, temperature, noise)))
+def _program(setup, box_, criteria, noise, temperature=None):
+    """The jitted ``forward(gains, fields) -> (exact margins, late errors)`` (``temperature``
+    ``None``), or ``gradient(gains, u, delay, seed)`` of the soft margin at ``temperature``."""
+    key = ("falsify", setup_key(setup), value_key((box_, criteria, noise, temperature)))
 
     def make():
-        judge = lambda gains, fields: _judge(setup, box_, criteria, temperature, noise, gains, fields)
-        forward = jax.jit(jax.vmap(lambda g, f: judge(g, f)[1], (None, 0)))
+        judge = lambda g, f: _judge(setup, box_, criteria, temperature, noise, g, f)
+        if temperature is None:
+            return jax.jit(jax.vmap(lambda g, f: judge(g, f)[1], (None, 0)))
         at = lambda g, u, d, s: judge(g, _from_unit(box_, u, d, s))
-        gradient = jax.jit(jax.vmap(jax.value_and_grad(at, 1, has_aux=True), (None, 0, 0, 0)))
-        return forward, gradient
+        return jax.jit(jax.vmap(jax.value_and_grad(at, 1, has_aux=True), (None, 0, 0, 0)))
 
     return memoised(key, make)
 
 
-def _forward(programs, gains, fields, n):
+def _forward(forward, gains, fields, n):
     """Exact margins and late errors (NumPy) of ``n`` batched fields, in chunks of
     :data:`CHUNK` (the last padded: one program whatever ``n``)."""
-    forward = programs[0]
     margins, late = [], []
     for start in range(0, n, CHUNK):
         stop = min(start + CHUNK, n)
@@ -225,12 +228,12 @@ def _forward(programs, gains, fields, n):
     return np.concatenate(margins), np.concatenate(late)
 
 
-def margins_of(setup, gains, spec, criteria, records, noise="off", temperature=0.02):
+def margins_of(setup, gains, spec, criteria, records, noise="off"):
     """``(exact margins, late errors)`` of ``records`` (:func:`record`) re-simulated: what
     :func:`falsify` reports and ``diffwmr montecarlo --replay`` checks, bit for bit."""
     box_ = box(spec, setup)
-    programs = _programs(setup, box_, criteria or Criteria(), temperature, noise)
-    return _forward(programs, gains, fields_of(records, box_), len(records))
+    forward = _program(setup, box_, criteria or Criteria(), noise)
+    return _forward(forward, gains, fields_of(records, box_), len(records))
 
 
 class Found(NamedTuple):
@@ -248,8 +251,9 @@ class Found(NamedTuple):
     delays: list | None
 
 
-def falsify(setup, gains, spec, criteria=None, budget=10_000, restarts=8, noise="off",
-            noise_seeds=8, seed=0, temperature=0.02, sample_fraction=0.25, learning_rate=0.1):  # fmt: skip
+def falsify(setup, gains, spec, criteria=None, budget=10_000, restarts=16, noise="off",
+            noise_seeds=8, seed=0, temperatures=(0.3, 0.02), sample_fraction=0.25,
+            learning_rate=0.2):  # fmt: skip
     """The worst scenarios of ``spec``'s box for ``gains`` (module docstring).
 
     Args:
@@ -261,7 +265,9 @@ def falsify(setup, gains, spec, criteria=None, budget=10_000, restarts=8, noise=
         restarts: climbs, from the worst points of the sample.
         noise: ``"off"`` or ``"fixed"`` (each scenario's noise from one of ``noise_seeds``
             seeds: a random choice, kept while climbing).
-        seed: the sample's seed. temperature: the soft-min's ``T`` (normalised margin).
+        seed: the sample's seed. temperatures: the soft-min's ``T`` (normalised margin) of
+            the climb's first half (large: the gradient of every term, which finds the
+            transients), and of its second (small: the smallest term's).
         sample_fraction: the budget's share of the random sample. learning_rate: Adam's
             first step in the box's unit coordinates (decays linearly to a tenth).
     Returns:
@@ -271,53 +277,82 @@ def falsify(setup, gains, spec, criteria=None, budget=10_000, restarts=8, noise=
     check_option_choice("noise", noise, NOISES)
     restarts = check_option_int("restarts", restarts, 1)
     box_ = box(spec, setup)
-    delays = None if box_.delay is None else list(range(box_.delay[0], box_.delay[1] + 1))
-    fixed = restarts * (len(delays or [0]) + 1)  # the enumeration and the final evaluation
+    delays = [0] if box_.delay is None else list(range(box_.delay[0], box_.delay[1] + 1))
+    fixed = restarts * (2 * len(delays) + 1)  # the delays twice and the final evaluation
     budget = check_option_int("budget", budget, fixed + restarts * (1 + GRADIENT_COST))
-    programs = _programs(setup, box_, criteria, temperature, noise)
+    forward = _program(setup, box_, criteria, noise)
+    gradients = [_program(setup, box_, criteria, noise, t) for t in temperatures]
     rng = np.random.default_rng(seed)
-    dim = dimension(box_)
     n_sample = max(restarts, int(budget * sample_fraction))
     steps = (budget - fixed - n_sample) // (GRADIENT_COST * restarts)
-    u = rng.uniform(-1.0, 1.0, (n_sample, dim))
-    d = rng.choice(delays, n_sample) if delays else np.zeros(n_sample, int)
+    u = rng.uniform(-1.0, 1.0, (n_sample, dimension(box_)))
+    d = rng.choice(delays, n_sample)
     s = rng.integers(0, noise_seeds, n_sample) if noise == "fixed" else np.zeros(n_sample, int)
-    fields = jax.vmap(lambda u, d, s: _from_unit(box_, u, d, s))(jnp.asarray(u), d, s)
-    m, _ = _forward(programs, gains, fields, n_sample)
-    first = int(np.argmax(m < 0)) + 1 if np.any(m < 0) else None
-    used = n_sample
-    order = np.argsort(m, kind="stable")[:restarts]
-    best_u, best_m, d, s = u[order], m[order], d[order], s[order]
+    m = _forward(forward, gains, _batch(box_, u, d, s), n_sample)[0]
+    seen = _Seen(first=int(np.argmax(m < 0)) + 1 if np.any(m < 0) else None, used=n_sample)
+    chosen = _diverse(u, m, restarts)
+    best_u, s = u[chosen], s[chosen]
+    d, best_m = _worst_delay(forward, gains, box_, best_u, s, delays, seen)
     x, mean, var = jnp.asarray(best_u), jnp.zeros_like(best_u), jnp.zeros_like(best_u)
     for k in range(steps):
-        (soft, (exact, _)), g = programs[1](gains, x, jnp.asarray(d), jnp.asarray(s))
-        used += GRADIENT_COST * restarts
-        exact = np.asarray(exact)
+        gradient = gradients[k * len(gradients) // max(steps, 1)]
+        (_, (exact, _)), g = gradient(gains, x, jnp.asarray(d), jnp.asarray(s))
+        seen.count(GRADIENT_COST * restarts, exact := np.asarray(exact))
         better = exact < best_m
         best_u[better], best_m[better] = np.asarray(x)[better], exact[better]
-        if first is None and np.any(exact < 0):
-            first = used
         g = jnp.where(jnp.isfinite(g), g, 0.0)
         mean, var = 0.9 * mean + 0.1 * g, 0.999 * var + 0.001 * g * g
         rate = learning_rate * (1.0 - 0.9 * k / max(steps - 1, 1))
         step = (mean / (1 - 0.9 ** (k + 1))) / (jnp.sqrt(var / (1 - 0.999 ** (k + 1))) + 1e-8)
         x = jnp.clip(x - rate * step, -1.0, 1.0)  # descent on the margin, projected on the box
-    if delays:  # every delay at each restart's worst point
-        grid_u = np.repeat(best_u, len(delays), 0)
-        grid_d = np.tile(delays, restarts)
-        grid_s = np.repeat(s, len(delays))
-        grid = jax.vmap(lambda u, d, s: _from_unit(box_, u, d, s))(
-            jnp.asarray(grid_u), grid_d, grid_s
-        )
-        gm, _ = _forward(programs, gains, grid, len(grid_d))
-        used += len(grid_d)
-        if first is None and np.any(gm < 0):
-            first = used
-        d = grid_d.reshape(restarts, -1)[np.arange(restarts), gm.reshape(restarts, -1).argmin(1)]
+    d, _ = _worst_delay(forward, gains, box_, best_u, s, delays, seen)
+    d = d if box_.delay is not None else np.zeros(restarts, int)
     records = [record(setup, box_, best_u[i], d[i], s[i], noise) for i in range(restarts)]
-    margins, late = _forward(programs, gains, fields_of(records, box_), restarts)
-    used += restarts
+    margins, late = _forward(forward, gains, fields_of(records, box_), restarts)
+    seen.count(restarts, margins)
     for r, mi, ei in zip(records, margins, late):
         r.update(margin=float(mi), late_error=float(ei), success=bool(mi >= 0))
     order = sorted(range(restarts), key=lambda i: (records[i]["margin"], i))
-    return Found([records[i] for i in order], used, float(np.min(m)), n_sample, first, delays)
+    shown = None if box_.delay is None else delays
+    return Found([records[i] for i in order], seen.used, float(np.min(m)), n_sample, seen.first, shown)
+
+
+class _Seen:
+    """The rollouts counted so far, and when a failure was first seen."""
+
+    def __init__(self, first, used):
+        self.first, self.used = first, used
+
+    def count(self, cost, margins):
+        self.used += cost
+        if self.first is None and np.any(np.asarray(margins) < 0):
+            self.first = self.used
+
+
+def _batch(box_, u, d, s):
+    return jax.vmap(lambda u, d, s: _from_unit(box_, u, d, s))(jnp.asarray(u), d, s)
+
+
+def _diverse(u, margins, k, spread=0.5):
+    """Indices of ``k`` of the lowest ``margins`` whose points ``u`` lie at least ``spread``
+    apart (sup norm, unit coordinates), worst first; the next worst if too few are."""
+    order = np.argsort(margins, kind="stable")
+    chosen = []
+    for i in order:
+        if all(np.max(np.abs(u[i] - u[j])) >= spread for j in chosen):
+            chosen.append(i)
+            if len(chosen) == k:
+                return np.array(chosen)
+    rest = [i for i in order if i not in chosen]
+    return np.array(chosen + rest[: k - len(chosen)])
+
+
+def _worst_delay(forward, gains, box_, u, s, delays, seen):
+    """``(delays, margins)``: the worst delay of ``delays`` at each point ``u`` (every one
+    simulated) and its margin."""
+    n = len(u)
+    grid = _batch(box_, np.repeat(u, len(delays), 0), np.tile(delays, n), np.repeat(s, len(delays)))
+    margins = _forward(forward, gains, grid, n * len(delays))[0].reshape(n, -1)
+    seen.count(n * len(delays), margins)
+    worst = margins.argmin(1)
+    return np.asarray(delays)[worst], margins[np.arange(n), worst]
