@@ -180,35 +180,39 @@ def fields_of(records, box_):
     }
 
 
-def _accumulator(criteria, temperature=None):
-    """The running totals of the exact margin, and of the soft one at ``temperature``."""
+def _accumulator(criteria, temperature=None, position_only=False):
+    """The running totals of the exact margin, and of the soft one at ``temperature`` (of the
+    position and bound terms alone if ``position_only``)."""
     fields = ("late_error", "late_heading", "max_error", "finite")
     if temperature is None:
         return Running(None, fields, float(criteria.settle_time))
-    scales = criteria_scales(criteria) + (float(temperature),)
+    tolerance, heading, bound = criteria_scales(criteria)
+    scales = (tolerance, None if position_only else heading, bound, float(temperature))
     return Running(None, fields + ("soft_margin",), float(criteria.settle_time), scales)
 
 
-def _judge(setup, box_, criteria, temperature, noise, gains, fields):
-    """``(soft margin or None, (exact margin, late error))`` of one scenario's fields."""
+def judge(setup, box_, criteria, temperature, noise, gains, fields, position_only=False):
+    """``(soft margin or None, (exact margin, late error))`` of one scenario's fields (the
+    soft one of the position and bound terms alone if ``position_only``)."""
     scenario = build(setup, box_, fields, noise)
-    accumulate = _accumulator(criteria, temperature)
+    accumulate = _accumulator(criteria, temperature, position_only)
     totals = simulate_scenario(setup, gains, scenario, accumulate=accumulate).value
     exact = margin(totals.late_error, totals.late_heading, totals.max_error, totals.finite,
                    *criteria_scales(criteria))  # fmt: skip
     return totals.soft_margin, (exact, totals.late_error)
 
 
-def _program(setup, box_, criteria, noise, temperature=None):
+def _program(setup, box_, criteria, noise, temperature=None, position_only=False):
     """The jitted ``forward(gains, fields) -> (exact margins, late errors)`` (``temperature``
     ``None``), or ``gradient(gains, u, delay, seed)`` of the soft margin at ``temperature``."""
-    key = ("falsify", setup_key(setup), value_key((box_, criteria, noise, temperature)))
+    settings = (box_, criteria, noise, temperature, position_only)
+    key = ("falsify", setup_key(setup), value_key(settings))
 
     def make():
-        judge = lambda g, f: _judge(setup, box_, criteria, temperature, noise, g, f)
+        judge_ = lambda g, f: judge(setup, box_, criteria, temperature, noise, g, f, position_only)
         if temperature is None:
-            return jax.jit(jax.vmap(lambda g, f: judge(g, f)[1], (None, 0)))
-        at = lambda g, u, d, s: judge(g, _from_unit(box_, u, d, s))
+            return jax.jit(jax.vmap(lambda g, f: judge_(g, f)[1], (None, 0)))
+        at = lambda g, u, d, s: judge_(g, _from_unit(box_, u, d, s))
         return jax.jit(jax.vmap(jax.value_and_grad(at, 1, has_aux=True), (None, 0, 0, 0)))
 
     return memoised(key, make)
@@ -281,23 +285,39 @@ def falsify(setup, gains, spec, criteria=None, budget=10_000, restarts=16, noise
     fixed = restarts * (2 * len(delays) + 1)  # the delays twice and the final evaluation
     budget = check_option_int("budget", budget, fixed + restarts * (1 + GRADIENT_COST))
     forward = _program(setup, box_, criteria, noise)
-    gradients = [_program(setup, box_, criteria, noise, t) for t in temperatures]
+    # the margin is the least of its terms, so its worst is the least of each term's worst:
+    # the odd restarts climb the position terms alone (the heading's saturates at π, where
+    # its gradient vanishes), the even ones the whole margin
+    groups = [np.arange(restarts) % 2 == 0, np.arange(restarts) % 2 == 1]
+    alone = [False, criteria.judges_heading]
+    gradients = [
+        [_program(setup, box_, criteria, noise, t, a) for a in alone] for t in temperatures
+    ]
     rng = np.random.default_rng(seed)
     n_sample = max(restarts, int(budget * sample_fraction))
     steps = (budget - fixed - n_sample) // (GRADIENT_COST * restarts)
     u = rng.uniform(-1.0, 1.0, (n_sample, dimension(box_)))
     d = rng.choice(delays, n_sample)
     s = rng.integers(0, noise_seeds, n_sample) if noise == "fixed" else np.zeros(n_sample, int)
-    m = _forward(forward, gains, _batch(box_, u, d, s), n_sample)[0]
+    m, late = _forward(forward, gains, _batch(box_, u, d, s), n_sample)
     seen = _Seen(first=int(np.argmax(m < 0)) + 1 if np.any(m < 0) else None, used=n_sample)
-    chosen = _diverse(u, m, restarts)
+    position = np.where(np.isfinite(late), (criteria.tolerance - late) / criteria.tolerance, -np.inf)
+    chosen = np.zeros(restarts, int)  # each group from the worst of the sample by its terms
+    chosen[groups[0]] = _diverse(u, m, int(groups[0].sum()))
+    chosen[groups[1]] = _diverse(u, position if alone[1] else m, int(groups[1].sum()))
     best_u, s = u[chosen], s[chosen]
-    d, best_m = _worst_delay(forward, gains, box_, best_u, s, delays, seen)
+    d, best_m = _worst_delay(
+        forward, gains, box_, best_u, s, delays, seen, criteria.tolerance, groups[1] & alone[1]
+    )
     x, mean, var = jnp.asarray(best_u), jnp.zeros_like(best_u), jnp.zeros_like(best_u)
     for k in range(steps):
-        gradient = gradients[k * len(gradients) // max(steps, 1)]
-        (_, (exact, _)), g = gradient(gains, x, jnp.asarray(d), jnp.asarray(s))
-        seen.count(GRADIENT_COST * restarts, exact := np.asarray(exact))
+        programs = gradients[k * len(gradients) // max(steps, 1)]
+        exact, g = np.zeros(restarts), np.zeros(x.shape)
+        for group, gradient in zip(groups, programs):
+            if group.any():
+                args = (x[group], jnp.asarray(d[group]), jnp.asarray(s[group]))
+                (_, (exact[group], _)), g[group] = gradient(gains, *args)
+        seen.count(GRADIENT_COST * restarts, exact)
         better = exact < best_m
         best_u[better], best_m[better] = np.asarray(x)[better], exact[better]
         g = jnp.where(jnp.isfinite(g), g, 0.0)
@@ -347,12 +367,28 @@ def _diverse(u, margins, k, spread=0.5):
     return np.array(chosen + rest[: k - len(chosen)])
 
 
-def _worst_delay(forward, gains, box_, u, s, delays, seen):
+def _worst_delay(forward, gains, box_, u, s, delays, seen, tolerance=None, by_position=None):
     """``(delays, margins)``: the worst delay of ``delays`` at each point ``u`` (every one
-    simulated) and its margin."""
+    simulated) and its margin; the points ``by_position`` (a mask) ranked by their position
+    margin ``(tolerance − late error) / tolerance`` instead."""
     n = len(u)
     grid = _batch(box_, np.repeat(u, len(delays), 0), np.tile(delays, n), np.repeat(s, len(delays)))
-    margins = _forward(forward, gains, grid, n * len(delays))[0].reshape(n, -1)
+    margins, late = (x.reshape(n, -1) for x in _forward(forward, gains, grid, n * len(delays)))
     seen.count(n * len(delays), margins)
-    worst = margins.argmin(1)
+    rank = margins
+    if by_position is not None:
+        position = np.where(np.isfinite(late), (tolerance - late) / tolerance, -np.inf)
+        rank = np.where(by_position[:, None], position, margins)
+    worst = rank.argmin(1)
     return np.asarray(delays)[worst], margins[np.arange(n), worst]
+
+
+def random_records(setup, spec, n, seed=0, noise="off", noise_seeds=8):
+    """``n`` records of points drawn uniformly in ``spec``'s box (delays uniform among the
+    integers of its range), e.g. a tuner's training scenarios."""
+    box_ = box(spec, setup)
+    rng = np.random.default_rng(seed)
+    u = rng.uniform(-1.0, 1.0, (n, dimension(box_)))
+    d = rng.integers(box_.delay[0], box_.delay[1] + 1, n) if box_.delay else np.zeros(n, int)
+    s = rng.integers(0, noise_seeds, n) if noise == "fixed" else np.zeros(n, int)
+    return [record(setup, box_, u[i], d[i], s[i], noise) for i in range(n)]

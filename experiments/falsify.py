@@ -72,7 +72,7 @@ def one_law(example, n, budget, box_name="standard"):
     margins = np.asarray(study.metrics["margin"])
     failed = np.flatnonzero(margins < 0)
     start = time.perf_counter()
-    found = fz.falsify(setup, setup.gains, spec, criteria, budget=budget, restarts=8)
+    found = fz.falsify(setup, setup.gains, spec, criteria, budget=budget)
     search_s = time.perf_counter() - start
     worst = found.records[0]
     return {
