@@ -154,3 +154,33 @@ def test_falsify_writes_worst_json_and_replay_reproduces_it_bit_for_bit(tmp_path
 def test_a_gaussian_start_has_no_box(setup, spec):
     with pytest.raises(ValueError, match="falsify needs a bounded start"):
         fz.box(spec._replace(q0_std=(0.1, 0.1, 0.1)), setup)
+
+
+@pytest.fixture(scope="module")
+def robust(setup, spec):
+    from diffwmr_tuning.falsify import robust_tune
+
+    def run(goal, **options):
+        settings = dict(rounds=3, steps=8, training=8, budget=200, seed=2) | options
+        return robust_tune(setup, spec, CRITERIA, worst_margin=goal, **settings)
+
+    return run
+
+
+def _worst_found(setup, spec, gains):
+    found = fz.falsify(setup, gains, spec, CRITERIA, budget=200, seed=2)
+    return found.records[0]["margin"]
+
+
+@pytest.mark.parametrize("goal", [-1.0, 0.0, 0.9])
+def test_tuning_with_worst_margin_never_returns_gains_whose_worst_case_is_below_it(
+    setup, spec, robust, goal
+):
+    result = robust(goal)
+    assert result.selected in ("tuned", "book", "none")
+    assert result.book["worst_margin"] == _worst_found(setup, spec, setup.gains)
+    if result.gains is None:  # none met it: the last candidate's worst case is below it
+        assert not result.met and result.tuned["worst_margin"] < goal
+        assert result.book["worst_margin"] < goal
+    else:
+        assert result.met and _worst_found(setup, spec, result.gains) >= goal
