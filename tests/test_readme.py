@@ -20,3 +20,12 @@ def test_readme_snippet_runs_as_written(index, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     code = compile(BLOCKS[index], f"README.md python block {index + 1}", "exec")
     exec(code, {"__name__": f"readme_{index}"})  # noqa: S102 - the README's own code
+
+
+def test_the_readme_is_a_reference_not_a_history():
+    """≤ 400 lines (room for new sections in a reference, the long tables in docs/), and no
+    figure tied to a commit name: a figure names the command that prints it."""
+    assert len(README.splitlines()) <= 400
+    assert not re.search(r"commit `[0-9a-f]{7}", README)
+    quick_start = re.search(r"## Quick start\n\n```bash\n(.*?)```", README, re.S).group(1)
+    assert len(quick_start.strip().splitlines()) == 2
