@@ -46,8 +46,9 @@ from diffwmr.simulate import Noise
 from diffwmr.validation import check_needs, check_option_choice, check_option_int
 
 GRADIENT_COST = 3
-"""Rollouts a gradient counts as: its forward pass and the reverse pass (measured at
-2.2–2.9 forward runs on CPU for these rollouts, rounded up)."""
+"""Rollouts a gradient counts as by default: its forward pass and the reverse pass (measured
+at 2.1 and 2.6 forward runs for Examples 3.9 and 3.10 on CPU, rounded up; 10 for 3.8, whose
+searches pass ``gradient_cost``: python -m experiments.falsify measures it)."""
 CHUNK = 512  # scenarios per compiled evaluation: one program for every batch size
 NOISES = ("off", "fixed")
 
@@ -257,7 +258,7 @@ class Found(NamedTuple):
 
 def falsify(setup, gains, spec, criteria=None, budget=10_000, restarts=16, noise="off",
             noise_seeds=8, seed=0, temperatures=(0.3, 0.02), sample_fraction=0.25,
-            learning_rate=0.2):  # fmt: skip
+            learning_rate=0.2, gradient_cost=GRADIENT_COST):  # fmt: skip
     """The worst scenarios of ``spec``'s box for ``gains`` (module docstring).
 
     Args:
@@ -274,6 +275,7 @@ def falsify(setup, gains, spec, criteria=None, budget=10_000, restarts=16, noise
             transients), and of its second (small: the smallest term's).
         sample_fraction: the budget's share of the random sample. learning_rate: Adam's
             first step in the box's unit coordinates (decays linearly to a tenth).
+        gradient_cost: the rollouts one gradient counts as (what it costs, in forward runs).
     Returns:
         :class:`Found`; its records are the ``restarts`` points found, worst first.
     """
@@ -283,7 +285,8 @@ def falsify(setup, gains, spec, criteria=None, budget=10_000, restarts=16, noise
     box_ = box(spec, setup)
     delays = [0] if box_.delay is None else list(range(box_.delay[0], box_.delay[1] + 1))
     fixed = restarts * (2 * len(delays) + 1)  # the delays twice and the final evaluation
-    budget = check_option_int("budget", budget, fixed + restarts * (1 + GRADIENT_COST))
+    gradient_cost = check_option_int("gradient_cost", gradient_cost, 1)
+    budget = check_option_int("budget", budget, fixed + restarts * (1 + gradient_cost))
     forward = _program(setup, box_, criteria, noise)
     # the margin is the least of its terms, so its worst is the least of each term's worst:
     # the odd restarts climb the position terms alone (the heading's saturates at π, where
@@ -295,7 +298,7 @@ def falsify(setup, gains, spec, criteria=None, budget=10_000, restarts=16, noise
     ]
     rng = np.random.default_rng(seed)
     n_sample = max(restarts, int(budget * sample_fraction))
-    steps = (budget - fixed - n_sample) // (GRADIENT_COST * restarts)
+    steps = (budget - fixed - n_sample) // (gradient_cost * restarts)
     u = rng.uniform(-1.0, 1.0, (n_sample, dimension(box_)))
     d = rng.choice(delays, n_sample)
     s = rng.integers(0, noise_seeds, n_sample) if noise == "fixed" else np.zeros(n_sample, int)
@@ -317,7 +320,7 @@ def falsify(setup, gains, spec, criteria=None, budget=10_000, restarts=16, noise
             if group.any():
                 args = (x[group], jnp.asarray(d[group]), jnp.asarray(s[group]))
                 (_, (exact[group], _)), g[group] = gradient(gains, *args)
-        seen.count(GRADIENT_COST * restarts, exact)
+        seen.count(gradient_cost * restarts, exact)
         better = exact < best_m
         best_u[better], best_m[better] = np.asarray(x)[better], exact[better]
         g = jnp.where(jnp.isfinite(g), g, 0.0)

@@ -12,6 +12,7 @@ Writes experiments/falsify_results/: RESULTS.md (the table), results.json, worst
 from __future__ import annotations
 
 import argparse
+import math
 import time
 from pathlib import Path
 
@@ -71,8 +72,10 @@ def one_law(example, n, budget, box_name="standard"):
     sampling_s = time.perf_counter() - start
     margins = np.asarray(study.metrics["margin"])
     failed = np.flatnonzero(margins < 0)
+    cost = gradient_cost(setup, spec, criteria)  # a gradient counts as what it costs
     start = time.perf_counter()
-    found = fz.falsify(setup, setup.gains, spec, criteria, budget=budget)
+    counted = max(fz.GRADIENT_COST, math.ceil(cost))
+    found = fz.falsify(setup, setup.gains, spec, criteria, budget=budget, gradient_cost=counted)
     search_s = time.perf_counter() - start
     worst = found.records[0]
     return {
@@ -93,7 +96,8 @@ def one_law(example, n, budget, box_name="standard"):
         "search_sample_worst_margin": found.sample_worst,
         "search_s": search_s,
         "worst": worst,
-        "gradient_cost": gradient_cost(setup, spec, criteria),
+        "gradient_cost": cost,
+        "gradient_counted_as": counted,
     }, (setup, spec, found)
 
 
@@ -140,7 +144,10 @@ def main(argv=None):
             name = f"worst_{example}{'' if box_name == 'standard' else '_small_box'}.png"
             plot_worst(setup, setup.gains, spec, found.records, "off", OUT / name)
     write_json(OUT / "results.json", {"rows": rows, "dtype": str(jnp.result_type(float))})
-    costs = ", ".join(f"{r['example']} {r['gradient_cost']:.2f}" for r in rows[:3])
+    costs = ", ".join(
+        f"{r['example']} ({r['conditions']}) {r['gradient_cost']:.2f} → {r['gradient_counted_as']}"
+        for r in rows
+    )
     text = [
         "# Falsification against sampling",
         "",
@@ -150,10 +157,11 @@ def main(argv=None):
         *table(rows),
         "",
         "Margin: the smallest normalised distance to the success criterion's limits "
-        "(`diffwmr.running.margin`), negative when the run fails. Rollouts are counted as "
-        f"`diffwmr.falsify` counts them (a gradient = {fz.GRADIENT_COST}); measured gradient "
-        f"cost in forward runs: {costs}. First failure: the rollouts spent when a failing "
-        "scenario was first evaluated (sampling: its index + 1 in the study).",
+        "(`diffwmr.running.margin`), negative when the run fails. Rollouts: a forward run "
+        "counts 1, a gradient (forward and reverse pass) what it cost, measured here in "
+        f"forward runs of the same batch ({costs}) and rounded up, at least "
+        f"{fz.GRADIENT_COST}. First failure: the rollouts spent when a failing scenario was "
+        "first evaluated (sampling: its index + 1 in the study).",
         "",
         "Seconds: " + ", ".join(
             f"{r['example']} ({r['conditions']}) sampling {r['sampling_s']:.0f} s, search "

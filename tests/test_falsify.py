@@ -161,23 +161,24 @@ def robust(setup, spec):
     from diffwmr_tuning.falsify import robust_tune
 
     def run(goal, **options):
-        settings = dict(rounds=3, steps=8, training=8, budget=200, seed=2) | options
+        settings = dict(rounds=3, steps=8, training=8, budget=200, restarts=4, seed=2) | options
         return robust_tune(setup, spec, CRITERIA, worst_margin=goal, **settings)
 
     return run
 
 
 def _worst_found(setup, spec, gains):
-    found = fz.falsify(setup, gains, spec, CRITERIA, budget=200, seed=2)
+    found = fz.falsify(setup, gains, spec, CRITERIA, budget=200, restarts=4, seed=2)
     return found.records[0]["margin"]
 
 
-@pytest.mark.parametrize("goal", [-1.0, 0.0, 0.9])
+# the book's worst margin found is −0.54; the first tuned candidate's −0.29
+@pytest.mark.parametrize("goal, selected", [(-1.0, "book"), (-0.3, "tuned"), (0.9, "none")])
 def test_tuning_with_worst_margin_never_returns_gains_whose_worst_case_is_below_it(
-    setup, spec, robust, goal
+    setup, spec, robust, goal, selected
 ):
     result = robust(goal)
-    assert result.selected in ("tuned", "book", "none")
+    assert result.selected == selected
     assert result.book["worst_margin"] == _worst_found(setup, spec, setup.gains)
     if result.gains is None:  # none met it: the last candidate's worst case is below it
         assert not result.met and result.tuned["worst_margin"] < goal

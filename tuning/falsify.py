@@ -70,8 +70,8 @@ def _searched(found):
 
 
 def robust_tune(setup, spec, criteria=None, worst_margin=0.0, soft=False, rounds=4, steps=30,
-                training=16, budget=1000, learning_rate=0.05, temperature=0.05, seed=0,
-                noise="off"):  # fmt: skip
+                training=16, budget=1000, restarts=8, learning_rate=0.05, temperature=0.05,
+                seed=0, noise="off"):  # fmt: skip
     """Tune ``setup``'s gains against the worst cases of ``spec``'s box (module docstring).
 
     Args:
@@ -84,7 +84,7 @@ def robust_tune(setup, spec, criteria=None, worst_margin=0.0, soft=False, rounds
         rounds: searches of a candidate (the book gains' is the first).
         steps: Adam steps on the training set between searches (gains as log factors).
         training: random scenarios of the box to start the set with.
-        budget: rollouts of each search (:func:`diffwmr.falsify.falsify`).
+        budget, restarts: each search's (:func:`diffwmr.falsify.falsify`).
         temperature: the soft-min's over a run and over the set (normalised margin).
     Returns:
         :class:`RobustResult`.
@@ -95,7 +95,7 @@ def robust_tune(setup, spec, criteria=None, worst_margin=0.0, soft=False, rounds
     check_positive(book, *book._fields)
     box = fz.box(spec, setup)
     train = fz.random_records(setup, spec, training, seed, noise)
-    search = lambda gains: fz.falsify(setup, gains, spec, criteria, budget, noise=noise, seed=seed)
+    search = lambda gains: fz.falsify(setup, gains, spec, criteria, budget, restarts, noise, seed=seed)
     book_found = _searched(search(book))
     theta = jax.tree_util.tree_map(lambda b: jnp.zeros_like(jnp.asarray(b, float)), book)
     optimiser = optax.adam(learning_rate)

@@ -35,6 +35,12 @@ def configure(p):
         help="noise off, or each scenario's drawn from one of 8 fixed seeds (default off)",
     )
     p.add_argument("--seed", type=int, default=0, help="seed of the random sample (0)")
+    p.add_argument(
+        "--gradient-cost",
+        type=int,
+        default=3,
+        help="rollouts a gradient counts as (its forward and reverse pass; default 3)",
+    )
     p.add_argument("--out", default="out/falsify", help="output directory")
     p.add_argument("--force", action="store_true", help="overwrite --out's worst.json")
     p.add_argument("--no-plots", action="store_true", help="skip worst.png")
@@ -68,7 +74,7 @@ def run(args):
     check_out(out, FILES, args.force)
     found = fz.falsify(
         study.setup, gains, study.spec, study.criteria, args.budget, args.restarts, args.noise,
-        seed=args.seed,
+        seed=args.seed, gradient_cost=args.gradient_cost,
     )  # fmt: skip
     if args.force:
         remove(out, FILES)
@@ -84,8 +90,6 @@ def run(args):
 
 def document(study, config, gains, found, args):
     """worst.json: the search's settings, counts and the scenarios found, worst first."""
-    from diffwmr import falsify as fz
-
     delays = found.delays
     return {
         "setup": study.setup.name,
@@ -100,7 +104,7 @@ def document(study, config, gains, found, args):
         "at each climb's worst point",
         "budget": args.budget,
         "rollouts": found.rollouts,
-        "rollout_count": f"a forward run counts 1, a gradient {fz.GRADIENT_COST}",
+        "rollout_count": f"a forward run counts 1, a gradient {args.gradient_cost}",
         "sample_size": found.sample_size,
         "sample_worst_margin": found.sample_worst,
         "first_failure_rollouts": found.first_failure,
