@@ -45,10 +45,10 @@ from diffwmr.scenarios import Scenario, resolve, setup_key, simulate_scenario
 from diffwmr.simulate import Noise
 from diffwmr.validation import check_needs, check_option_choice, check_option_int
 
-GRADIENT_COST = 3
+GRADIENT_COST = 4
 """Rollouts a gradient counts as by default: its forward pass and the reverse pass (measured
-at 2.1 and 2.6 forward runs for Examples 3.9 and 3.10 on CPU, rounded up; 10 for 3.8, whose
-searches pass ``gradient_cost``: python -m experiments.falsify measures it)."""
+at 2.8–3.7 forward runs of the same batch for Examples 3.8, 3.9 and 3.10 on CPU, the fastest
+of 7 calls; rounded up). ``python -m experiments.falsify`` measures it for each law."""
 CHUNK = 512  # scenarios per compiled evaluation: one program for every batch size
 NOISES = ("off", "fixed")
 
@@ -242,7 +242,7 @@ def margins_of(setup, gains, spec, criteria, records, noise="off"):
 
 
 class Found(NamedTuple):
-    """What :func:`falsify` found: ``records`` worst first (each with its ``margin``,
+    """What :func:`falsify` found: ``records`` worst first, distinct (each with its ``margin``,
     ``late_error`` (m) and ``success``), ``rollouts`` used (as counted: module docstring),
     ``sample_worst`` (the worst exact margin of the random sample, of ``sample_size``),
     ``first_failure`` (rollouts counted when a negative margin was first seen, ``None``: no
@@ -277,7 +277,7 @@ def falsify(setup, gains, spec, criteria=None, budget=10_000, restarts=16, noise
             first step in the box's unit coordinates (decays linearly to a tenth).
         gradient_cost: the rollouts one gradient counts as (what it costs, in forward runs).
     Returns:
-        :class:`Found`; its records are the ``restarts`` points found, worst first.
+        :class:`Found`; its records are the distinct points the restarts found, worst first.
     """
     criteria = Criteria() if criteria is None else criteria
     check_option_choice("noise", noise, NOISES)
@@ -304,7 +304,8 @@ def falsify(setup, gains, spec, criteria=None, budget=10_000, restarts=16, noise
     s = rng.integers(0, noise_seeds, n_sample) if noise == "fixed" else np.zeros(n_sample, int)
     m, late = _forward(forward, gains, _batch(box_, u, d, s), n_sample)
     seen = _Seen(first=int(np.argmax(m < 0)) + 1 if np.any(m < 0) else None, used=n_sample)
-    position = np.where(np.isfinite(late), (criteria.tolerance - late) / criteria.tolerance, -np.inf)
+    tolerance = criteria.tolerance
+    position = np.where(np.isfinite(late), (tolerance - late) / tolerance, -np.inf)
     chosen = np.zeros(restarts, int)  # each group from the worst of the sample by its terms
     chosen[groups[0]] = _diverse(u, m, int(groups[0].sum()))
     chosen[groups[1]] = _diverse(u, position if alone[1] else m, int(groups[1].sum()))
@@ -337,7 +338,14 @@ def falsify(setup, gains, spec, criteria=None, budget=10_000, restarts=16, noise
         r.update(margin=float(mi), late_error=float(ei), success=bool(mi >= 0))
     order = sorted(range(restarts), key=lambda i: (records[i]["margin"], i))
     shown = None if box_.delay is None else delays
-    return Found([records[i] for i in order], seen.used, float(np.min(m)), n_sample, seen.first, shown)
+    worst_first, seen_points = [], set()
+    for i in order:  # restarts that met at one point (a corner of the box) listed once
+        point = repr([records[i][k] for k in ("start_offset", "factors", "reference_offsets",
+                                              "delay", "noise_seed")])  # fmt: skip
+        if point not in seen_points:
+            seen_points.add(point)
+            worst_first.append(records[i])
+    return Found(worst_first, seen.used, float(np.min(m)), n_sample, seen.first, shown)
 
 
 class _Seen:

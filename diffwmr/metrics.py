@@ -314,9 +314,8 @@ def scenario_metrics(rollout, reference, criteria=None):
     late_position = jnp.where(late, e.position, 0.0)
     finite = jnp.all(jnp.isfinite(rollout.q)) & jnp.all(jnp.isfinite(rollout.u))
     late_heading = jnp.max(jnp.where(late, jnp.abs(e.heading), 0.0))
-    margin = _margin(
-        jnp.max(late_position), late_heading, jnp.max(e.position), finite, *criteria_scales(criteria)
-    )
+    scales = criteria_scales(criteria)
+    margin = _margin(jnp.max(late_position), late_heading, jnp.max(e.position), finite, *scales)
     return ScenarioMetrics(
         rms_error=jnp.sqrt(jnp.mean(e.position**2)),
         max_error=jnp.max(e.position),

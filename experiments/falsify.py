@@ -43,24 +43,28 @@ def conditions(setup, q0_box=None):
     return spec, cfg.criteria(cfg.STANDARD_CRITERIA)
 
 
-def gradient_cost(setup, spec, criteria, restarts=8, repeats=5):
-    """Measured seconds of a batch of ``restarts`` gradients over a batch of as many forward
-    runs (both compiled first): what :data:`diffwmr.falsify.GRADIENT_COST` rounds."""
+def gradient_cost(setup, spec, criteria, batch=16, repeats=7):
+    """Seconds of a batch of ``batch`` gradients over a batch of as many forward runs, each
+    the fastest of ``repeats`` calls (the machine is shared: the least disturbed), both
+    compiled first: what a gradient counts as in :func:`diffwmr.falsify.falsify`."""
     box = fz.box(spec, setup)
     forward = fz._program(setup, box, criteria, "off")
     gradient = fz._program(setup, box, criteria, "off", 0.02)
-    u = jnp.zeros((restarts, fz.dimension(box)))
-    d = jnp.zeros(restarts, int)
+    u = jnp.asarray(np.random.default_rng(0).uniform(-1, 1, (batch, fz.dimension(box))))
+    d = jnp.full(batch, spec.delay[1] if spec.delay else 0)
+    seeds = jnp.zeros(batch, int)
     fields = jax.vmap(lambda u, d: fz._from_unit(box, u, d, 0))(u, d)
     fwd = lambda: jax.block_until_ready(forward(setup.gains, fields))
-    grad = lambda: jax.block_until_ready(gradient(setup.gains, u, d, d))
+    grad = lambda: jax.block_until_ready(gradient(setup.gains, u, d, seeds))
     times = {}
     for name, f in (("forward", fwd), ("gradient", grad)):
         f()
-        start = time.perf_counter()
+        runs = []
         for _ in range(repeats):
+            start = time.perf_counter()
             f()
-        times[name] = (time.perf_counter() - start) / repeats
+            runs.append(time.perf_counter() - start)
+        times[name] = min(runs)
     return times["gradient"] / times["forward"]
 
 
@@ -107,7 +111,8 @@ def _cell(x):
 
 def table(rows):
     lines = [
-        "| conditions | law | worst margin of the million (failures, rate) | first failure, sampling | "
+        "| conditions | law | worst margin of the million (failures, rate) | "
+        "first failure, sampling | "
         "search's worst margin (rollouts) | first failure, search | where (start; factors; "
         "delay) |",
         "|---|---|---|---|---|---|---|",
@@ -145,7 +150,8 @@ def main(argv=None):
             plot_worst(setup, setup.gains, spec, found.records, "off", OUT / name)
     write_json(OUT / "results.json", {"rows": rows, "dtype": str(jnp.result_type(float))})
     costs = ", ".join(
-        f"{r['example']} ({r['conditions']}) {r['gradient_cost']:.2f} → {r['gradient_counted_as']}"
+        f"{r['example']} ({r['conditions']}) {r['gradient_cost']:.2f} → "
+        f"{r['gradient_counted_as']}"
         for r in rows
     )
     text = [

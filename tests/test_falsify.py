@@ -37,7 +37,8 @@ def batch(setup, spec):
 
 
 def _soft(setup, gains, q0, temperature, criteria=CRITERIA):
-    acc = Running(None, ("soft_margin",), criteria.settle_time, criteria_scales(criteria) + (temperature,))
+    scales = criteria_scales(criteria) + (temperature,)
+    acc = Running(None, ("soft_margin",), criteria.settle_time, scales)
     return setup.run(gains=gains, q0=q0, accumulate=acc).value.soft_margin
 
 
@@ -48,7 +49,8 @@ def test_the_soft_margin_gradient_matches_central_differences(setup):
     h = 1e-6
     for i in range(3):
         e = jnp.zeros(3).at[i].set(h)
-        fd = (_soft(setup, setup.gains, q0 + e, 0.05) - _soft(setup, setup.gains, q0 - e, 0.05)) / (2 * h)
+        up, down = (_soft(setup, setup.gains, q0 + sign * e, 0.05) for sign in (1, -1))
+        fd = (up - down) / (2 * h)
         assert abs(float(grad_q0[i]) - float(fd)) <= 1e-6 + 1e-5 * abs(float(fd)), (i, grad_q0, fd)
     assert np.any(np.abs(np.asarray(grad_q0)) > 1e-3)  # not a flat function
 
@@ -74,7 +76,10 @@ def _numpy_margin(rollout, reference, c):
     late = t >= c.settle_time - 1e-9 * (t[1] - t[0])
     if not (np.isfinite(q).all() and np.isfinite(np.asarray(rollout.u)).all()):
         return -np.inf
-    terms = [(c.tolerance - e[late]) / c.tolerance, (c.heading_tolerance - h[late]) / c.heading_tolerance]
+    terms = [
+        (c.tolerance - e[late]) / c.tolerance,
+        (c.heading_tolerance - h[late]) / c.heading_tolerance,
+    ]
     return min(min(x.min() for x in terms), ((c.bound - e) / c.bound).min())
 
 
@@ -82,7 +87,8 @@ def test_the_exact_margin_is_a_numpy_recomputation_and_its_sign_is_success(setup
     rollouts, _ = replay(setup, setup.gains, batch)
     assert batch.reference is None  # (the standard box moves no reference)
     stored = jax.vmap(lambda r: scenario_metrics(r, setup.reference, CRITERIA))(rollouts)
-    run = lambda s: simulate_scenario(setup, setup.gains, s, accumulate=RunningMetrics(CRITERIA)).value
+    accumulate = RunningMetrics(CRITERIA)
+    run = lambda s: simulate_scenario(setup, setup.gains, s, accumulate=accumulate).value
     running = jax.vmap(run)(batch)
     for k in range(batch.q0.shape[0]):
         one = jax.tree_util.tree_map(lambda x: x[k], rollouts)
@@ -145,7 +151,8 @@ def test_falsify_writes_worst_json_and_replay_reproduces_it_bit_for_bit(tmp_path
     assert data["noise"] == "off" and data["rollouts"] <= 150 and "enumerated" in data["delay_note"]
     assert (out / "worst.png").stat().st_size > 0
     assert main(["montecarlo", "--replay", str(out / "worst.json")]) == 0
-    assert "2 of 2 margins reproduced bit for bit" in capsys.readouterr().out
+    n = len(data["scenarios"])
+    assert f"{n} of {n} margins reproduced bit for bit" in capsys.readouterr().out
     data["scenarios"][0]["margin"] += 1e-15  # a changed margin is caught
     (out / "worst.json").write_text(json.dumps(data))
     assert main(["montecarlo", "--replay", str(out / "worst.json")]) == 1

@@ -95,12 +95,13 @@ def robust_tune(setup, spec, criteria=None, worst_margin=0.0, soft=False, rounds
     check_positive(book, *book._fields)
     box = fz.box(spec, setup)
     train = fz.random_records(setup, spec, training, seed, noise)
-    search = lambda gains: fz.falsify(setup, gains, spec, criteria, budget, restarts, noise, seed=seed)
+    search = lambda g: fz.falsify(setup, g, spec, criteria, budget, restarts, noise, seed=seed)
     book_found = _searched(search(book))
     theta = jax.tree_util.tree_map(lambda b: jnp.zeros_like(jnp.asarray(b, float)), book)
     optimiser = optax.adam(learning_rate)
     state = optimiser.init(theta)
-    gains, found, history, best = book, book_found, [], (book_found["worst_margin"], book, book_found)
+    gains, found, history = book, book_found, []
+    best = (book_found["worst_margin"], book, book_found)
     for k in range(rounds):
         if k > 0:
             found = _searched(search(gains))

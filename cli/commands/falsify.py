@@ -19,7 +19,9 @@ def configure(p):
         metavar="NAME",
         help="the law (default: the --gains result's, else the example's)",
     )
-    p.add_argument("--example", metavar="N", help="the book's set-up (default: the result's, else 3.9)")
+    p.add_argument(
+        "--example", metavar="N", help="the book's set-up (default: the result's, else 3.9)"
+    )
     p.add_argument(
         "--scenarios",
         metavar="FILE",
@@ -27,7 +29,7 @@ def configure(p):
         "(default: the standard conditions)",
     )
     p.add_argument("--budget", type=int, default=10_000, help="rollouts to spend (default 10000)")
-    p.add_argument("--restarts", type=int, default=8, help="climbs from the sample's worst (8)")
+    p.add_argument("--restarts", type=int, default=16, help="climbs from the sample's worst (16)")
     p.add_argument(
         "--noise",
         choices=("off", "fixed"),
@@ -38,8 +40,8 @@ def configure(p):
     p.add_argument(
         "--gradient-cost",
         type=int,
-        default=3,
-        help="rollouts a gradient counts as (its forward and reverse pass; default 3)",
+        default=4,
+        help="rollouts a gradient counts as (its forward and reverse pass; default 4)",
     )
     p.add_argument("--out", default="out/falsify", help="output directory")
     p.add_argument("--force", action="store_true", help="overwrite --out's worst.json")
@@ -100,8 +102,10 @@ def document(study, config, gains, found, args):
         "noise": args.noise,
         "noise_note": "off: no noise" if args.noise == "off" else "fixed: seeds 0-7, the "
         "scenarios' sigmas",
-        "delay_note": None if delays is None else f"enumerated: every delay {delays[0]}..{delays[-1]} "
-        "at each climb's worst point",
+        "delay_note": None
+        if delays is None
+        else f"enumerated: every delay {delays[0]}..{delays[-1]} at each climb's start and "
+        "worst point",
         "budget": args.budget,
         "rollouts": found.rollouts,
         "rollout_count": f"a forward run counts 1, a gradient {args.gradient_cost}",
