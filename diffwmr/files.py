@@ -3,9 +3,11 @@
 Every file of a results directory (``result.json``, ``summary.json``, ``metrics.npz``,
 checkpoints, plots) is written by :func:`atomic`: a unique temporary file in the same
 directory (created exclusively, never through a link), synced, renamed over the target, and
-the directory synced — a reader, a resumed run or a power cut sees the old file or the new
-one, never a torn one, and two runs never share a temporary file. :func:`lock` keeps two runs
-out of one directory.
+the directory synced: a reader, a resumed run or a power cut sees the old file or the new
+one, never a torn one, and two runs never share a temporary file. The file gets the mode a
+plain ``open`` gives it (``0666`` less the umask: 0644 under umask 022), so that a ROS node
+or a colleague running as another user can read it. :func:`lock` keeps two runs out of one
+directory.
 """
 
 from __future__ import annotations
@@ -40,6 +42,8 @@ def atomic(path):
     # planted in advance, or a symbolic link, is never written through
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
+        # mkstemp's 0600 is for the temporary name; the file is the user's: 0666 − umask
+        os.fchmod(fd, 0o666 & ~_umask())
         with os.fdopen(fd, "wb") as f:
             yield f
             f.flush()
@@ -56,6 +60,13 @@ def atomic(path):
         os.fsync(directory)
     finally:
         os.close(directory)
+
+
+def _umask():
+    """The process's file-mode creation mask (read by setting it and setting it back)."""
+    mask = os.umask(0o077)
+    os.umask(mask)
+    return mask
 
 
 def write_atomic(path, data):

@@ -485,7 +485,7 @@ def test_export_writes_gains_that_load_back_as_ros_parameters(tmp_path):
     loaded = yaml.safe_load(target.read_text())  # YAML 1.1, as ROS 2 launch reads it
     params = loaded["/robot/tracker"]["ros__parameters"]
     saved = json.loads((tmp_path / "result.json").read_text())["all_gains"]
-    assert set(params) == set(saved) | {"K_shape"}
+    assert set(params) == set(saved) | {"K_shape", "controller", "control_period"}
     for name, value in saved.items():
         if name == "K":
             assert params["K_shape"] == [4, 2, 3]

@@ -18,8 +18,10 @@ starts, noise, mismatch, delay, saturation). Hard goals ``g_h``:
 - ``saturation_time``, ``effort``: the mean time in saturation (s), the mean
   ``∫ v² + ω² dt``, at most a threshold.
 
-(A zero threshold is read as half a scenario's share, ``0.5 / n``, so that one scenario
-over it gives ``g = 2``.) Soft goals ``g_s``, each relative to the book gains' value on the
+(A rate goal's zero threshold — ``success = 1``, ``diverged = 0`` — is read as half a
+scenario's share, ``0.5 / n``, so that one scenario over it gives ``g = 2``; the continuous
+goals, in metres, seconds or effort, are strictly positive and judged against their own
+threshold.) Soft goals ``g_s``, each relative to the book gains' value on the
 same scenarios (the book scores 1): ``late_p95``; ``late_cvar`` (the CVaR at ``alpha`` of
 the late error); ``success`` (the failure rate); ``ise``, ``effort``, ``smoothness`` (means);
 ``cost`` (the ``[objective]``'s weighted cost, aggregated as it says).
@@ -237,15 +239,18 @@ own (about 30, each traced, lowered and loaded from the compilation cache)."""
 def normalised(goals, values, book, n):
     """``(hard {name: g}, soft {name: g})`` of a batch's raw values, ``book``: the book
     gains' raw values on the same batch (the success threshold ``"book"`` and every soft
-    goal's scale); ``n``: the batch size (a zero threshold reads as ``0.5 / n``)."""
+    goal's scale); ``n``: the batch size (a rate goal's zero threshold reads as ``0.5 / n``;
+    a continuous goal is judged against its own threshold, never a floor)."""
     floor = 0.5 / n
     hard = {}
     for name, threshold in goals.hard().items():
         if name == "success":
             p = book["success"] if threshold == "book" else threshold
             hard[name] = values["failure"] / jnp.maximum(1.0 - p, floor)
-        else:
+        elif name == "diverged":
             hard[name] = values[name] / jnp.maximum(threshold, floor)
+        else:  # metres, seconds, effort: strictly positive thresholds (tuning.config)
+            hard[name] = values[name] / threshold
     soft = {}
     for name in goals.soft:
         key = "failure" if name == "success" else name

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import os
 
-from diffwmr_tuning.export import parameters, read_gains, ros_params
+from diffwmr_tuning.export import control_period, law_summary, parameters, read_gains, ros_params
 
 from diffwmr.files import write_atomic
 
@@ -28,13 +28,23 @@ def configure(parser):
 def run(args):
     """Write ``--ros-params`` from the ``--gains`` result (``--force``: over an old one)."""
     gains, result = read_gains(args.gains)
-    node = args.node or str(result.get("controller", ""))
+    controller = str(result.get("controller", ""))
+    node = args.node or controller
+    period = control_period(result, args.gains)
     comment = (
-        f"diffwmr export of {args.gains}: {result.get('controller', '?')} gains "
-        f"({result.get('selected', 'tuned')}) for example {result.get('example', '?')}"
+        f"diffwmr export of {args.gains}: {controller or '?'} gains "
+        f"({result.get('selected', 'tuned')}) for example {result.get('example', '?')}, "
+        f"control period {period} s"
     )
-    text = ros_params(gains, node, comment)
-    if os.path.exists(args.ros_params) and not args.force:
+    summary = law_summary(controller)
+    if summary:
+        comment += f"\nlaw: {summary}"
+    text = ros_params(gains, node, comment, controller or None, period)
+    # lexists: a dangling symbolic link is an existing name too
+    if os.path.lexists(args.ros_params) and not args.force:
         raise ValueError(f"--ros-params {args.ros_params} exists; pass --force to overwrite it")
     write_atomic(args.ros_params, text)
-    print(f"wrote {len(parameters(gains))} parameters of node {node} to {args.ros_params}")
+    print(
+        f"wrote {len(parameters(gains))} parameters of node {node} to {args.ros_params} "
+        f"(control period {period} s)"
+    )
