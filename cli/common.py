@@ -1,8 +1,9 @@
-"""What several subcommands share: the ``--out`` check, removing a run's files, and the one
-line that describes a ``[scenarios]`` table."""
+"""What several subcommands share: the ``--out`` check, removing a run's files, the
+``--seed`` type, and the one line that describes a ``[scenarios]`` table."""
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import shutil
@@ -36,6 +37,22 @@ def remove(out, files):
             shutil.rmtree(path)
         else:
             path.unlink(missing_ok=True)
+
+
+def seed(text):
+    """The ``argparse`` type of a ``--seed``: an integer in ``[0, 2³² − 1]`` (the config
+    files' range), so that a huge one is a usage error, not an overflow deep in JAX."""
+    from diffwmr.schema import SEED_LIMIT
+
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be an integer, got {text!r:.40}") from None
+    if not 0 <= value < SEED_LIMIT:
+        raise argparse.ArgumentTypeError(
+            f"must be an integer in [0, {SEED_LIMIT - 1}], got {text:.40}"
+        )
+    return value
 
 
 def describe_conditions(conditions):

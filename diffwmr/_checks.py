@@ -194,3 +194,21 @@ def check_accumulator(accumulate):
         raise TypeError(
             f"accumulate must be hashable (it is static under jit), got {accumulate!r}"
         ) from None
+
+
+def check_float_range(name, value, dtype=None):
+    """Raise ValueError unless the finite number ``value`` stays finite and, if nonzero,
+    normal in the floating precision ``dtype`` (default: JAX's, float32 unless x64 is on):
+    ``1e300`` overflows to infinity in float32, ``1e-300`` rounds to 0 (an infinity given as
+    such passes: it means no bound)."""
+    info = np.finfo(jax.numpy.result_type(float) if dtype is None else dtype)
+    try:
+        x = abs(float(value))
+    except OverflowError:  # an integer beyond any float
+        x = None
+    if x is None or (math.isfinite(x) and (x > float(info.max) or 0 < x < float(info.tiny))):
+        raise ValueError(
+            f"{name} must lie within the {info.dtype} range ({float(info.tiny):.3g} ≤ |x| ≤ "
+            f"{float(info.max):.3g}, or 0), got {echo(value)}"
+        )
+    return value

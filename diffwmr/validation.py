@@ -29,6 +29,7 @@ from diffwmr._checks import (  # noqa: F401 (the generic checks live there; they
     check_at_most,
     check_bounds,
     check_close,
+    check_float_range,
     check_instance,
     check_known,
     check_needs,

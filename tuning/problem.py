@@ -15,7 +15,8 @@ from diffwmr import book, identified, scenarios
 from diffwmr import config as cfg
 from diffwmr._memo import memoised
 from diffwmr.montecarlo.study import criteria_for
-from diffwmr.validation import check_memory
+from diffwmr.controllers.base import step_bytes
+from diffwmr.validation import check_float_range, check_memory
 
 from . import goals, gradient, objectives, parametrize
 from .config import conditions, config_hash
@@ -146,9 +147,11 @@ def prepare(config):
     particles = (
         config["tuner"]["pso"]["particles"] if config["tuner"]["method"] != "gradient" else 1
     )
+    law = step_bytes(setup.controller, setup.gains, setup.q0, setup.reference)  # its own arrays
+    per_rollout = BYTES_PER_ROLLOUT + law
     check_memory(
         f"tuning over {counts['n_train']} scenarios with {particles} particles at once",
-        BYTES_PER_ROLLOUT * (particles * counts["n_train"] + counts["n_validation"]),
+        per_rollout * (particles * counts["n_train"] + counts["n_validation"]),
     )
     return Settings(setup, param, objective, spec, criteria, goal_set, _run_settings(config))
 
@@ -334,6 +337,8 @@ def _check_gain_tables(free):
         for field in ("lo", "hi"):
             if field in bounds and not cfg.is_number(bounds[field]):
                 raise ValueError(f"config key gains.{cfg.show_key(key)}.{field} must be a number")
+            if field in bounds:
+                check_float_range(f"config key gains.{cfg.show_key(key)}.{field}", bounds[field])
 
 
 def cached(digest, name, make):

@@ -11,7 +11,7 @@ from diffwmr import identified
 from diffwmr.files import lock
 from diffwmr.identify import bags, demo, fitting, report
 
-from ..common import check_out
+from ..common import check_out, seed
 
 HELP = "fit the plant to logged runs: wheel radii, track width, actuator lag and delay"
 POOR_FIT_EXIT = 3  # the exit status of a failed fit (bad input: 2)
@@ -57,7 +57,7 @@ def configure(parser):
     parser.add_argument(
         "--force", action="store_true", help="write into an --out that holds another run's files"
     )
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seed", type=seed, default=0)
 
 
 def _pairs(text, what):

@@ -8,7 +8,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-from ..common import check_out, describe_conditions, remove
+from ..common import check_out, describe_conditions, remove, seed
 
 HELP = "Monte Carlo robustness study: summary.json, metrics.npz, plots"
 
@@ -66,7 +66,7 @@ def configure(p):
         help="with --model: the plant mismatch is ±K σ of the identified parameters",
     )
     p.add_argument("--n", type=int, help="number of scenarios (overrides the config)")
-    p.add_argument("--seed", type=int, help="seed (overrides the config)")
+    p.add_argument("--seed", type=seed, help="seed (overrides the config)")
     p.add_argument("--out", default="out/montecarlo", help="output directory")
     p.add_argument(
         "--force", action="store_true", help="write into an --out that holds another run's files"

@@ -9,6 +9,8 @@ import warnings
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
+import jax
+import jax.extend.core as jax_core
 import jax.numpy as jnp
 import numpy as np
 
@@ -193,3 +195,41 @@ def heading_error_cos(q, q_ref):
     s, c = sincos(q[2])
     s_ref, c_ref = sincos(q_ref[2])
     return c_ref * c + s_ref * s
+
+
+def step_bytes(controller, gains, q0, reference):
+    """The bytes of the arrays one control step of ``controller`` computes for one scenario
+    (those that depend on its pose, state or time: a swarm law's particles, a residual's
+    activations; its state too), counted on the step's traced program without running it —
+    an upper bound of its working set, for memory estimates that scale it by a batch. The
+    arrays of the gains alone (a residual's weights) are one per gain set, not counted."""
+    q0 = jnp.asarray(q0)
+    state = jax.eval_shape(controller.init, gains, q0, reference)
+    program = jax.make_jaxpr(controller.step)(gains, state, q0, reference, 0.0)
+    n_gains = len(jax.tree_util.tree_leaves(gains))
+    varying = set(program.jaxpr.invars[n_gains:])
+    total = sum(_nbytes(leaf) for leaf in jax.tree_util.tree_leaves(state))
+    for eqn in program.jaxpr.eqns:
+        if any(v in varying for v in eqn.invars if not isinstance(v, jax_core.Literal)):
+            varying.update(eqn.outvars)
+            total += sum(_nbytes(v.aval) for v in eqn.outvars)
+            total += sum(_all_bytes(sub) for sub in jax_core.jaxprs_in_params(eqn.params))
+    return total
+
+
+def _all_bytes(jaxpr):
+    """Bytes of every array a (sub-)program computes, its own sub-programs' included."""
+    total = 0
+    for eqn in jaxpr.eqns:
+        total += sum(_nbytes(v.aval) for v in eqn.outvars)
+        total += sum(_all_bytes(sub) for sub in jax_core.jaxprs_in_params(eqn.params))
+    return total
+
+
+def _nbytes(aval):
+    """Bytes of an array, number or abstract value (a PRNG key: its key data)."""
+    if not hasattr(aval, "dtype"):
+        aval = jnp.asarray(aval)
+    dtype = aval.dtype
+    itemsize = 8 if jax.dtypes.issubdtype(dtype, jax.dtypes.prng_key) else dtype.itemsize
+    return int(np.prod(aval.shape, dtype=np.int64)) * itemsize

@@ -40,7 +40,13 @@ from diffwmr.controllers.base import (
     robot_frame_error,
 )
 from diffwmr.layout import command_like
+from diffwmr.schema import SEED_LIMIT
 from diffwmr.validation import check_vector
+
+
+LIMITS = {"horizon": 100, "particles": 1024, "iterations": 1000}
+"""The largest swarm a control step searches (40 times the book's 25 particles and 20
+iterations; the horizon in steps): every scenario of a batch holds its own swarm."""
 
 
 class PSOGains(NamedTuple):
@@ -88,9 +94,10 @@ def pso_tracking(
 
     Args:
         dt: sampling time ``Ts`` of the prediction (s).
-        horizon: prediction steps ``H`` with the candidate input held.
-        seed: seed of the PRNG key carried in the state.
-        particles, iterations: swarm size and iterations per control step.
+        horizon: prediction steps ``H`` with the candidate input held (at most 100).
+        seed: seed of the PRNG key carried in the state, in ``[0, 2³² − 1]``.
+        particles, iterations: swarm size and iterations per control step (at most
+            :data:`LIMITS`: 1024 and 1000).
         inertia, c1, c2: PSO inertia and cognitive/social weights.
         spread: (2,) standard deviations of the initial swarm about the last solution.
         step_max: (2,) limits of a particle's step ``(|Δv|, |Δω|)``.
@@ -99,7 +106,8 @@ def pso_tracking(
         A :class:`~diffwmr.controllers.Controller` with :class:`PSOGains` (book values).
     """
     for name, value in (("horizon", horizon), ("particles", particles), ("iterations", iterations)):
-        check_option_int(name, value)
+        check_option_int(name, value, 1, LIMITS[name])
+    check_option_int("seed", seed, 0, SEED_LIMIT - 1)
     dt = check_option_positive("dt", dt, "s")
     v_max = check_option_positive("v_max", v_max, "m/s")
     omega_max = check_option_positive("omega_max", omega_max, "rad/s")

@@ -34,9 +34,14 @@ from diffwmr.controllers.base import (
     robot_frame_error,
 )
 from diffwmr.layout import command_like
-from diffwmr.validation import check_shape
+from diffwmr.schema import SEED_LIMIT
+from diffwmr.validation import check_shape, echo
 
 N_FEATURES = 6
+MAX_WIDTH = 1024
+"""The widest hidden layer (4 of them: about 3.2 million weights, 13 MB in float32 a gain
+set; wider ones would not fit a tuning swarm's batch, and their ``init_weights`` alone
+can exhaust memory)."""
 POSITION_SCALE = 0.1  # m: the tracking errors the features see are of this order
 
 
@@ -113,18 +118,21 @@ def residual(base="linear_tracking", hidden=(32, 32), bound=(0.2, 2.0), seed=0):
 
     Args:
         base: a registered unicycle tracking law (its factory's defaults).
-        hidden: hidden layer widths, each a positive integer (at most 4 layers).
+        hidden: hidden layer widths, a sequence of 1 to 4 integers in ``[1, MAX_WIDTH]``.
         bound: the correction's limits ``(b_v, b_ω)``, m/s and rad/s, each > 0.
-        seed: the key of :func:`init_weights` (the default gains' hidden layers).
+        seed: the key of :func:`init_weights` (the default gains' hidden layers), an
+            integer in ``[0, 2³² − 1]``.
     """
     check_option_choice("base", base, sorted(set(REGISTRY) - {"residual"}))
+    if isinstance(hidden, (str, bytes)) or not hasattr(hidden, "__len__"):  # tuple("32"): 3, 2
+        raise TypeError(f"hidden must be a list of 1 to 4 layer widths, got {echo(hidden)}")
     hidden = tuple(hidden)
     check_shape("hidden", hidden, (range(1, 5),), "1 to 4 layer widths")
     for width in hidden:
-        check_option_int("hidden width", width, 1)
+        check_option_int("hidden width", width, 1, MAX_WIDTH)
     check_shape("bound", bound, (2,), "(b_v, b_omega)")
     bound = tuple(check_option_positive("bound", b) for b in bound)
-    check_option_int("seed", seed, 0)
+    check_option_int("seed", seed, 0, SEED_LIMIT - 1)
     law = make(base)
     check_option_choice(f"the command of base {base}", law.command, ["unicycle"])
 

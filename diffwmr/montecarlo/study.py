@@ -40,6 +40,7 @@ from jax.sharding import PartitionSpec as P
 
 from diffwmr import mapped
 from diffwmr._memo import memoised
+from diffwmr.controllers.base import step_bytes
 from diffwmr.metrics import METRICS, Criteria, RunningMetrics, ScenarioMetrics, column_dtype
 from diffwmr.montecarlo import resume
 from diffwmr.montecarlo.stats import failure_indices, paired_comparison, summarize
@@ -170,6 +171,8 @@ class Study:
         # equal chunks (little padding in the last), each a multiple of the device count
         per_chunk = math.ceil(self.n / math.ceil(self.n / chunk_size))
         self.chunk = n_dev * math.ceil(per_chunk / n_dev)
+        law = step_bytes(setup.controller, setup.gains, setup.q0, setup.reference)
+        check_memory(f"a chunk of {self.chunk} scenarios of this law", self.chunk * law)
         # one program for equal set-ups and spec structures (diffwmr._memo): a sweep over
         # spreads, or a study of a set-up prepared again, traces and compiles nothing new
         self.fn = memoised(
