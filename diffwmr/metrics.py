@@ -116,8 +116,9 @@ class Criteria(NamedTuple):
         settle_time: … at every sample from ``settle_time`` (s) to the end.
         heading_tolerance: … and ``|e_φ| ≤ heading_tolerance`` (rad) from then on;
             ``inf`` or ``None``: the heading is not judged.
-        bound: a run whose position error ever exceeds ``bound`` (m), or whose poses or
-            commands are ever non-finite, has diverged; a diverged run is a failure.
+        bound: a run whose position error ever exceeds its start's own error plus
+            ``bound`` (m), or whose poses or commands are ever non-finite, has diverged
+            (:func:`divergence`); a diverged run is a failure.
         u_max: (2,) saturation levels for :func:`saturation_time`, or ``None`` (not counted).
     """
 
@@ -183,21 +184,25 @@ def column_dtype(field):
     return np.bool_ if field in FLAGS else np.float64
 
 
-def divergence(max_error, finite, bound):
-    """Whether a run diverged — the one definition every module uses: a pose or command was
-    ever non-finite (``finite`` False), or the position error ever exceeded ``bound`` (m),
-    its largest value being ``max_error`` (NaN, from a NaN pose, counts as exceeded)."""
-    return ~finite | ~(max_error <= bound)
+def divergence(max_error, finite, bound, start_error):
+    """Whether a run diverged — the one definition every module uses (a study, the tuner's
+    score and its goals): a pose or command was ever non-finite (``finite`` False), or the
+    position error ever exceeded ``start_error + bound`` (m), its largest value being
+    ``max_error`` (NaN, from a NaN pose, counts as exceeded). The bound is measured from the
+    start's own error ``e_pos(0)``: a run that starts 5 m from its goal and converges has
+    not diverged under a 2 m bound; one that ends up 2 m further off than it started has."""
+    return ~finite | ~(max_error <= start_error + bound)
 
 
 def diverged(rollout, reference, bound):
-    """Whether the run left ``bound`` (position error, m) or went non-finite anywhere."""
+    """Whether the run went ``bound`` (m) beyond its start's position error, or non-finite,
+    anywhere (:func:`divergence`)."""
     return _diverged(rollout, errors(rollout, reference).position, bound)
 
 
 def _diverged(rollout, position, bound):
     finite = jnp.all(jnp.isfinite(rollout.q)) & jnp.all(jnp.isfinite(rollout.u))
-    return divergence(jnp.max(position), finite, bound)
+    return divergence(jnp.max(position), finite, bound, position[0])
 
 
 def tail_count(n, alpha):
@@ -322,7 +327,7 @@ def scenario_metrics(rollout, reference, criteria=None):
     )
 
 
-_TOTALS = ("ise_position", "final_position", "final_heading", "max_error", "finite")
+_TOTALS = ("ise_position", "final_position", "final_heading", "max_error", "start_error", "finite")
 _LATE = ("late_error", "late_heading", "late_rms")
 
 
@@ -366,7 +371,7 @@ class RunningMetrics(NamedTuple):
     def result(self, acc, dt):
         c = self.criteria
         totals = self._totals.result(acc["totals"], dt)
-        gone = divergence(totals.max_error, totals.finite, c.bound)
+        gone = divergence(totals.max_error, totals.finite, c.bound, totals.start_error)
         inside = totals.late_error <= c.tolerance
         if c.judges_heading:
             inside = inside & (totals.late_heading <= c.heading_tolerance)

@@ -32,6 +32,8 @@ class Totals(NamedTuple):
         itae_position: ``∫ t e_pos dt`` (m·s²); itae_heading: ``∫ t |e_φ| dt`` (rad·s²).
         final_position: ``e_pos(T)`` (m); final_heading: ``|e_φ(T)|`` (rad).
         max_error: largest ``e_pos`` (m); NaN if a pose was NaN.
+        start_error: ``e_pos(0)`` (m), the start's own offset, which the divergence bound
+            is measured from (:func:`~diffwmr.metrics.divergence`).
         late_error: largest ``e_pos`` from the accumulator's ``settle_time`` on (m), the
             error a success criterion judges (:class:`~diffwmr.metrics.Criteria`).
         late_heading: largest ``|e_φ|`` from ``settle_time`` on (rad).
@@ -49,6 +51,7 @@ class Totals(NamedTuple):
     final_position: jax.Array
     final_heading: jax.Array
     max_error: jax.Array
+    start_error: jax.Array
     late_error: jax.Array
     late_heading: jax.Array
     late_rms: jax.Array
@@ -70,6 +73,7 @@ _POSE_TERMS = {
     "final_position": ("last", lambda t, d2, h: safe_sqrt(d2)),
     "final_heading": ("last", lambda t, d2, h: jnp.abs(h)),
     "max_error": ("max", lambda t, d2, h: d2),
+    "start_error": ("first", lambda t, d2, h: safe_sqrt(d2)),
 }
 # the late terms: (fold, value) of the samples from the settle time on (0 before it)
 _LATE_TERMS = {
@@ -77,9 +81,22 @@ _LATE_TERMS = {
     "late_heading": ("max", lambda d2, h: jnp.abs(h)),
     "late_rms": ("sum", lambda d2, h: d2),
 }
-_FOLDS = {"sum": jnp.add, "last": lambda old, value: value, "max": jnp.maximum}
+_FOLDS = {
+    "sum": jnp.add,
+    "last": lambda old, value: value,
+    "first": lambda old, value: old,
+    "max": jnp.maximum,
+}
 _PER_DT = ("smoothness",)  # Σ Δu² / dt; the other sums are rectangle rules (× dt)
-_AS_IS = ("final_position", "final_heading", "max_error", "late_error", "late_heading", "finite")
+_AS_IS = (
+    "final_position",
+    "final_heading",
+    "max_error",
+    "start_error",
+    "late_error",
+    "late_heading",
+    "finite",
+)
 _NEEDS = {"violation": "u_max", "saturation_time": "u_max"} | {
     n: "settle_time" for n in _LATE_TERMS
 }

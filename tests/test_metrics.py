@@ -195,7 +195,7 @@ def test_running_accumulates_only_the_fields_asked_for():
     [
         Criteria(),
         Criteria(tolerance=0.02, settle_time=3.3, heading_tolerance=0.05, u_max=(0.5, 2.0)),
-        Criteria(tolerance=1e-4, settle_time=0.0, bound=0.25, u_max=(0.3, float("inf"))),
+        Criteria(tolerance=1e-4, settle_time=0.0, bound=0.01, u_max=(0.3, float("inf"))),
     ],
 )
 def test_running_metrics_equal_the_metrics_of_the_stored_rollout(criteria):
@@ -214,7 +214,7 @@ def test_running_metrics_equal_the_metrics_of_the_stored_rollout(criteria):
     # the set-ups exercise both outcomes of success, settling and saturation
     if criteria.u_max is not None:
         assert np.any(stored.saturation_time > 0)
-    if criteria.bound == 0.25:
+    if criteria.bound == 0.01:  # the first start goes 0.017 m beyond its own 0.1 m
         assert np.any(stored.diverged) and not np.all(stored.diverged)
 
 

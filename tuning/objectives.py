@@ -7,8 +7,8 @@ The cost of gains ``k`` in one scenario is a weighted sum of :mod:`diffwmr.metri
     + w_du smoothness + w_lim violation``,
 
 ``violation = ∫ Σ max(|u_i| − u_max_i, 0)² dt`` (commands beyond the allowed limits). A scenario
-*diverges* when its rollout is non-finite or its position error ever exceeds ``bound``
-(:func:`diffwmr.metrics.divergence`, a flag carried from the rollout, never inferred from a
+*diverges* when its rollout is non-finite or its position error ever exceeds its start's
+error plus ``bound`` (:func:`diffwmr.metrics.divergence`, a flag carried from the rollout, never inferred from a
 cost); its gradient is then exactly zero (never NaN).
 
 The regular scenarios' costs are aggregated by their mean, their CVaR at level ``alpha``
@@ -54,7 +54,8 @@ class Objective(NamedTuple):
         u_max: (2,) allowed command magnitudes for ``limit`` (e.g. ``(v_max, ω_max)``).
         aggregate: ``"mean"``, ``"cvar"`` or ``"worst"``.
         alpha: CVaR level in ``[0, 1)``: the mean of the worst ``1 − alpha`` of the scenarios.
-        bound: a position error above this (m) counts as divergence.
+        bound: a position error above the start's own error plus this (m) counts as
+            divergence (:func:`diffwmr.metrics.divergence`).
         settle_time: from when ``late_error`` counts (s).
     """
 
@@ -112,7 +113,7 @@ def cost_accumulator(objective):
     fields = [total for weight, total in _WEIGHTED.items() if getattr(objective, weight)]
     u_max = tuple(float(x) for x in np.ravel(objective.u_max)) if objective.limit else None
     settle = float(objective.settle_time) if objective.late_error else None
-    return metrics.Running(u_max, tuple(fields) + ("max_error", "finite"), settle)
+    return metrics.Running(u_max, tuple(fields) + ("max_error", "start_error", "finite"), settle)
 
 
 def terms(objective, totals):
@@ -123,7 +124,9 @@ def terms(objective, totals):
     for weight, total in _WEIGHTED.items():
         if getattr(objective, weight):
             cost = cost + getattr(objective, weight) * jnp.sum(getattr(totals, total))
-    diverged = metrics.divergence(totals.max_error, totals.finite, objective.bound)
+    diverged = metrics.divergence(
+        totals.max_error, totals.finite, objective.bound, totals.start_error
+    )
     return cost, diverged | ~jnp.isfinite(cost)
 
 
