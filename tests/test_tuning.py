@@ -233,10 +233,12 @@ def test_divergent_scenarios_are_flagged_with_zero_finite_gradient(mode):
     value, grad = jax.jit(jax.value_and_grad(total))(wild)
     assert bool(jnp.all(costs(wild, batch)[1]))  # every scenario flagged from the rollout
     assert float(value) == 0.0 and float(grad.zeta) == 0.0 and float(grad.g) == 0.0
-    # escaping the bound counts as divergence too: the score counts it first
+    # escaping the bound (1 mm beyond a start's own error) counts as divergence too: the
+    # score counts it first
     tight = objective._replace(bound=1e-3)
+    flags = objectives.batch_costs(setup, tight, gradient=mode)(setup.gains, batch)[1]
     J = jax.jit(objectives.objective_fn(setup, tight, batch))
-    assert objectives.decode(J(setup.gains)) == (4, 0.0)
+    assert 0 < int(jnp.sum(flags)) == objectives.decode(J(setup.gains))[0]
 
 
 def test_more_divergence_never_scores_better_whatever_the_weights():
@@ -277,8 +279,9 @@ def test_objective_gradient_matches_finite_differences(fd, mode):
 def test_forward_and_reverse_gradients_agree_with_a_partly_divergent_batch():
     setup = short_setup()
     batch = scenarios.sample(scenarios.ScenarioSpec(q0_box=(0.2, 0.2, 0.3)), setup, 2, 6)
-    # a bound that some perturbed starts escape: costs mix penalties and regular values
-    objective = objectives.Objective(ise_heading=0.1, smoothness=1e-4, bound=0.2)
+    # a bound that some perturbed starts escape (3 of 6 go 3 mm beyond their own start
+    # error): costs mix penalties and regular values
+    objective = objectives.Objective(ise_heading=0.1, smoothness=1e-4, bound=0.003)
     grads = {}
     for mode in ("forward", "reverse"):
         costs = objectives.batch_costs(setup, objective, mode)
