@@ -330,10 +330,10 @@ def test_a_gradient_step_and_a_swarm_generation_run_under_debug_nans():
         {
             "example": "3.3",
             "controller": "intermediate_point",
-            # the nominal start lies on the divergence bound (5 m from the goal): some
-            # scenarios diverge (the penalty path), some do not (the plain gradient)
-            "scenarios": {"n_train": 4, "n_validation": 2, "q0_box": [0.2, 0.2, 0.3]},
-            "criteria": {"bound": 5.0},
+            # starts turned up to 3 rad away: some scenarios go 5 cm beyond their start's
+            # error, diverged (the penalty path), some do not (the plain gradient)
+            "scenarios": {"n_train": 4, "n_validation": 2, "q0_box": [0.2, 0.2, 3.0]},
+            "criteria": {"bound": 0.05},
             "objective": {"smoothness": 1e-3},
         }
     )
@@ -366,7 +366,7 @@ def test_montecarlo_cli_reports_every_diverged_scenario_by_index(tmp_path):
     path = tmp_path / "mc.toml"
     path.write_text(
         "[study]\nexample = '3.9'\nn_scenarios = 20\nseed = 1\nchunk_size = 8\n"
-        "[scenarios]\nq0_box = [0.6, 0.6, 3.0]\n[criteria]\nbound = 0.5\ntolerance = 0.05\n"
+        "[scenarios]\nq0_box = [0.6, 0.6, 3.0]\n[criteria]\nbound = 0.1\ntolerance = 0.05\n"
     )
     out = tmp_path / "out"
     code, _ = _quiet(["montecarlo", "--config", str(path), "--out", str(out), "--no-plots"])
