@@ -1,13 +1,17 @@
 """The ``diffwmr`` parser: every module of :mod:`diffwmr_cli.commands` is a subcommand of its
 name (``HELP``, ``configure(parser)``, ``run(args)``), found on disk, so adding one is adding
-its file. Usage errors and bad input give one line on stderr and exit code 2."""
+its file. Usage errors and bad input give one line on stderr and exit code 2; SIGTERM stops a
+command as Ctrl-C does (a tune or a study checkpoints, then exit 130)."""
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
 import pkgutil
+import signal
 import sys
+import threading
 
 from . import commands as _commands
 
@@ -52,12 +56,32 @@ def main(argv=None):
     0, 2 for bad input (one line on stderr), or the command's own (identify's poor fit: 3)."""
     args = build_parser().parse_args(argv)
     try:
-        code = args.func(args)
+        with _terminate_as_interrupt():
+            code = args.func(args)
     except (ValueError, TypeError, OSError) as err:
         message = " ".join(str(err).splitlines())  # one line, whatever the message holds
         print(f"diffwmr {args.command}: error: {message}", file=sys.stderr)
         return 2
     return code or 0
+
+
+@contextlib.contextmanager
+def _terminate_as_interrupt():
+    """SIGTERM (what ``kill`` and a job scheduler send) handled as Ctrl-C while a command
+    runs: a tune or a study checkpoints and exits 130, as it does on SIGINT. (Only in the
+    main thread, where Python delivers signals; the previous handler is put back.)"""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGTERM, _interrupt)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def _interrupt(signum, frame):
+    raise KeyboardInterrupt(f"signal {signal.Signals(signum).name}")
 
 
 def entry():

@@ -12,10 +12,12 @@ from pathlib import Path
 from diffwmr import distributed
 from diffwmr.files import lock, read_json
 
-from ..common import check_out, describe_conditions
+from ..common import check_out, describe_conditions, remove
 
 HELP = "tune a controller's gains over many scenarios: swarm and/or gradient"
-FILES = ("result.json", "checkpoint.npz", "config.json")
+FILES = ("result.json", "convergence.png", "trajectories.png", "checkpoint.npz", "config.json")
+"""A run's files, the result first: ``--force`` removes them in this order (as montecarlo's
+do), so that no file of an older run outlives an interrupted new one."""
 
 
 def configure(p):
@@ -137,6 +139,8 @@ def _results_dir(args):
 
     if jax.process_index() == 0:
         with lock(args.out):
+            if args.force and not args.resume:
+                remove(args.out, FILES)
             yield args.out
         return
     with tempfile.TemporaryDirectory(prefix="diffwmr-tune-") as scratch:
