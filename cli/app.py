@@ -53,7 +53,8 @@ def build_parser():
 
 def main(argv=None):
     """Run the command line ``argv`` (default: ``sys.argv[1:]``); returns the exit status:
-    0, 2 for bad input (one line on stderr), or the command's own (identify's poor fit: 3)."""
+    0, 2 for bad input (one line on stderr), 130 when interrupted (Ctrl-C, SIGTERM), or the
+    command's own (identify's poor fit: 3)."""
     args = build_parser().parse_args(argv)
     try:
         with _terminate_as_interrupt():
@@ -62,6 +63,9 @@ def main(argv=None):
         message = " ".join(str(err).splitlines())  # one line, whatever the message holds
         print(f"diffwmr {args.command}: error: {message}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:  # a command with nothing to save (tune and montecarlo save first)
+        print(f"diffwmr {args.command}: interrupted", file=sys.stderr)
+        return 130
     return code or 0
 
 
