@@ -24,7 +24,7 @@ import pytest
 
 import diffwmr as dw
 from diffwmr import book, controllers, files, metrics, validation
-from diffwmr.controllers.base import step_bytes
+from diffwmr.controllers import base as laws
 from diffwmr.metrics import Criteria
 from tuning import export, goals, objectives, problem, run
 
@@ -266,9 +266,9 @@ def test_the_memory_estimate_counts_the_laws_own_arrays(monkeypatch):
     """A swarm law of 1024 particles, 1000 iterations and a 100-step horizon holds MBs a
     scenario: the tuner's estimate (2 KB a rollout before) must see it."""
     setup = book.example("3.14")
-    book_bytes = step_bytes(setup.controller, setup.gains, setup.q0, setup.reference)
+    book_bytes = laws.step_bytes(setup.controller, setup.gains, setup.q0, setup.reference)
     big = controllers.make("pso_tracking", dt=setup.dt, particles=1000, horizon=100)
-    big_bytes = step_bytes(big, big.default_gains, setup.q0, setup.reference)
+    big_bytes = laws.step_bytes(big, big.default_gains, setup.q0, setup.reference)
     # a step's arrays (its swarm loop's body once) scale with the particles: 40 × the book's
     assert 30 * book_bytes < big_bytes < 4000 * book_bytes
     monkeypatch.setattr(validation, "available_memory", lambda: 8 * 2**30)
