@@ -86,5 +86,5 @@ def test_warm_started_one_step_search_finds_the_one_step_optimum():
 
 
 def test_bad_configuration_is_refused():
-    with pytest.raises(ValueError, match="particles must be a positive integer"):
+    with pytest.raises(ValueError, match=r"particles must be an integer in \[1, 1024\]"):
         make("pso_tracking", dt=TS, particles=0)
