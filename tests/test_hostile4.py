@@ -24,6 +24,7 @@ import pytest
 
 import diffwmr as dw
 from diffwmr import book, controllers, files, metrics, validation
+from diffwmr import montecarlo as mc
 from diffwmr.controllers import base as laws
 from diffwmr.metrics import Criteria
 from tuning import export, goals, objectives, problem, run
@@ -283,6 +284,10 @@ def test_the_memory_estimate_counts_the_laws_own_arrays(monkeypatch):
     )
     with pytest.raises(ValueError, match="needs about .* GiB of memory; this machine has 8 GiB"):
         problem.prepare(config)
+    # a study of 10⁴ scenarios in chunks of at most 8192 (two of 5000) of that law, likewise
+    study_setup = setup._replace(controller=big, gains=big.default_gains)
+    with pytest.raises(ValueError, match="a chunk of 5000 scenarios of this law needs about"):
+        mc.Study(study_setup, None, 10**4, 0, Criteria(), 8192, None)
 
 
 def test_a_huge_seed_is_a_usage_error_in_one_line(tmp_path, capsys):
