@@ -141,13 +141,14 @@ def _result(tmp_path, data, name="result.json"):
 @pytest.mark.parametrize(
     "gains, match",
     [
-        ({"base": {"zeta": 1.0}, "base.zeta": 2.0}, "two values would be exported as parameter 'base.zeta'"),
-        ({"K": [[1.0, 2.0, 3.0], [4.0, 5.0, 6.0]], "K_shape": [9.0]}, "as parameter 'K_shape'"),
-        ({"controller": 3.0}, "as parameter 'controller'"),
+        ({"base": {"zeta": 1.0}, "base.zeta": 2.0}, "two values would be exported as 'base.zeta'"),
+        ({"K": [[1.0, 2.0, 3.0], [4.0, 5.0, 6.0]], "K_shape": [9.0]}, "as 'K_shape'"),
+        ({"controller": 3.0}, "as 'controller'"),
     ],
 )
 def test_export_refuses_two_values_of_one_parameter_name(tmp_path, gains, match):
-    path = _result(tmp_path, {"controller": "linear_tracking", "example": "3.9", "all_gains": gains})
+    result = {"controller": "linear_tracking", "example": "3.9", "all_gains": gains}
+    path = _result(tmp_path, result)
     _one_line_error(["export", "--gains", path, "--ros-params", str(tmp_path / "g.yaml")], match)
     assert not (tmp_path / "g.yaml").exists()
 
@@ -201,7 +202,8 @@ def test_export_does_not_replace_a_dangling_link_without_force(tmp_path):
     target.symlink_to(tmp_path / "nowhere.yaml")
     result = {"controller": "linear_tracking", "example": "3.9", "all_gains": {"g": 40.0}}
     path = _result(tmp_path, result)
-    _one_line_error(["export", "--gains", path, "--ros-params", str(target)], "exists; pass --force")
+    argv = ["export", "--gains", path, "--ros-params", str(target)]
+    _one_line_error(argv, "exists; pass --force")
     assert target.is_symlink() and not (tmp_path / "nowhere.yaml").exists()
 
 
@@ -249,13 +251,13 @@ def test_gain_bounds_beyond_the_float_precision_are_refused(bounds, match):
 @pytest.mark.parametrize(
     "name, options, error, match",
     [
-        ("pso_tracking", {"dt": 0.1, "particles": 10**8}, ValueError, r"particles must be an integer in \[1, 1024\]"),
-        ("pso_tracking", {"dt": 0.1, "iterations": 10**6}, ValueError, "iterations must be"),
-        ("pso_tracking", {"dt": 0.1, "horizon": 10**4}, ValueError, "horizon must be"),
-        ("pso_tracking", {"dt": 0.1, "seed": 10**20}, ValueError, r"seed must be an integer in \[0, 4294967295\]"),
-        ("residual", {"hidden": (200000, 200000)}, ValueError, r"hidden width must be an integer in \[1, 1024\]"),
+        ("pso_tracking", {"dt": 0.1, "particles": 10**8}, ValueError, r"particles .* \[1, 1024\]"),
+        ("pso_tracking", {"dt": 0.1, "iterations": 10**6}, ValueError, r"iterations .* 1000"),
+        ("pso_tracking", {"dt": 0.1, "horizon": 10**4}, ValueError, r"horizon .* \[1, 100\]"),
+        ("pso_tracking", {"dt": 0.1, "seed": 10**20}, ValueError, r"seed .* \[0, 4294967295\]"),
+        ("residual", {"hidden": (200000, 200000)}, ValueError, r"hidden width .* \[1, 1024\]"),
         ("residual", {"hidden": "32"}, TypeError, "layer widths, got '32'"),
-        ("residual", {"seed": 10**20}, ValueError, r"seed must be an integer in \[0, 4294967295\]"),
+        ("residual", {"seed": 10**20}, ValueError, r"seed .* \[0, 4294967295\]"),
     ],
 )
 def test_a_laws_own_sizes_and_seed_are_bounded(name, options, error, match):

@@ -88,7 +88,7 @@ def _claim(out, name, value):
     """``out[name] = value``, refused when ``name`` is taken: no value is dropped."""
     if name in out:
         raise ValueError(
-            f"gains: two values would be exported as parameter {name!r}; rename one of them"
+            f"gains: two values would be exported as {name!r}; rename one of them"
         )
     out[name] = value
 

@@ -8,8 +8,8 @@ The cost of gains ``k`` in one scenario is a weighted sum of :mod:`diffwmr.metri
 
 ``violation = ∫ Σ max(|u_i| − u_max_i, 0)² dt`` (commands beyond the allowed limits). A scenario
 *diverges* when its rollout is non-finite or its position error ever exceeds its start's
-error plus ``bound`` (:func:`diffwmr.metrics.divergence`, a flag carried from the rollout, never inferred from a
-cost); its gradient is then exactly zero (never NaN).
+error plus ``bound`` (:func:`diffwmr.metrics.divergence`, a flag carried from the rollout,
+never inferred from a cost); its gradient is then exactly zero (never NaN).
 
 The regular scenarios' costs are aggregated by their mean, their CVaR at level ``alpha``
 (mean of the worst ``1 − alpha`` fraction) or the worst case, into ``J ≥ 0``. What a tuner
