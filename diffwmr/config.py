@@ -70,7 +70,11 @@ def build_controller(name, options, setup, where):
     check_options(name, options, where)
     if "dt" in inspect.signature(REGISTRY[name]).parameters and "dt" not in options:
         options["dt"] = setup.dt
-    controller = make(name, **options)
+    try:
+        controller = make(name, **options)
+    except (ValueError, TypeError) as err:  # the factory's own check, named as a config key
+        kind = TypeError if isinstance(err, TypeError) else ValueError
+        raise kind(f"config key {where} of {name}: {err}") from None
     if controller.dt is not None and not math.isclose(controller.dt, setup.dt):
         raise ValueError(
             f"config key {where}.dt must be the sampling time {setup.dt} s of example "
