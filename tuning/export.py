@@ -140,7 +140,7 @@ def law_summary(controller):
 
     doc = getattr(REGISTRY.get(controller), "__doc__", None) or ""
     lines = doc.strip().splitlines()
-    return lines[0].rstrip(":") if lines else None
+    return lines[0].rstrip(":").replace("``", "") if lines else None
 
 
 def ros_params(gains, node, comment="", controller=None, period=None):
