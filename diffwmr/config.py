@@ -94,7 +94,7 @@ def build_controller(name, options, setup, where):
 
 STANDARD_CRITERIA = {"tolerance": 0.02, "settle_time": 5.0, "heading_tolerance": 0.5, "bound": 2.0}
 """Success: within 2 cm and 0.5 rad of the reference from 5 s on (so tracking the path in
-reverse fails); diverged: ever 2 m off (or non-finite)."""
+reverse fails); diverged: ever 2 m further off than at the start (or non-finite)."""
 
 CRITERIA = {
     "tolerance": number(STANDARD_CRITERIA["tolerance"], 0, strict=True, unit="m"),
