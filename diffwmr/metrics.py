@@ -108,9 +108,8 @@ class Criteria(NamedTuple):
 
     The defaults mean "the robot converged and stayed there, facing the way the reference
     goes": within 2 cm and 0.5 rad of the reference from 5 s on, and never 2 m further off
-    than it started. The
-    heading test tells a run that tracks the path *in reverse* (``|e_φ| ≈ π``, e.g. feedback
-    linearisation's other equilibrium) from one that tracks it.
+    than it started. The heading test tells a run that tracks the path *in reverse*
+    (``|e_φ| ≈ π``, e.g. feedback linearisation's other equilibrium) from one that tracks it.
 
     Attributes:
         tolerance: success needs the position error ``≤ tolerance`` (m) …
