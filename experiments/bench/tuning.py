@@ -96,6 +96,7 @@ class NumpyObjective:
             ise_p += d2
             ise_h += ep * ep
             worst = np.maximum(worst, np.sqrt(d2))
+            start = np.sqrt(d2) if k == 0 else start  # the bound is measured from e_pos(0)
             if k == self.steps:
                 break
             c, s = np.cos(phi), np.sin(phi)
@@ -112,7 +113,7 @@ class NumpyObjective:
         with np.errstate(invalid="ignore", over="ignore"):
             cost = o.ise_position * ise_p * dt + o.ise_heading * ise_h * dt
             cost = cost + o.smoothness * rough / dt
-            bad = ~np.isfinite(cost) | ~(worst <= o.bound)
+            bad = ~np.isfinite(cost) | ~(worst <= start + o.bound)
         # the lexicographic score of tuning.objectives: diverged count, then mean cost
         regular = np.where(bad, 0.0, cost)
         mean = regular.sum(axis=1) / np.maximum((~bad).sum(axis=1), 1)

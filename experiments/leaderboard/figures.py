@@ -72,7 +72,8 @@ def table(board):
     lines += [
         "",
         f"Success: within {c['tolerance']} m and {c['heading_tolerance']} rad of the reference "
-        f"from {c['settle_time']} s on; diverged: ever {c['bound']} m off. Late error: the "
+        f"from {c['settle_time']} s on; diverged: ever {c['bound']} m further off than at the "
+        "start. Late error: the "
         "largest position error from the settle time on. Intervals: 95 % (Wilson for rates, "
         "order statistics for percentiles, normal for means: ± half-width).",
         "",
