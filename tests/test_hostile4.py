@@ -255,6 +255,8 @@ def test_gain_bounds_beyond_the_float_precision_are_refused(bounds, match):
         ("pso_tracking", {"dt": 0.1, "iterations": 10**6}, ValueError, r"iterations .* 1000"),
         ("pso_tracking", {"dt": 0.1, "horizon": 10**4}, ValueError, r"horizon .* \[1, 100\]"),
         ("pso_tracking", {"dt": 0.1, "seed": 10**20}, ValueError, r"seed .* \[0, 4294967295\]"),
+        ("mpc_tracking", {"dt": 0.1, "horizon": 10**6}, ValueError, r"horizon .* \[1, 100\]"),
+        ("mpc_tracking", {"dt": 0.1, "iterations": 10**9}, ValueError, r"iterations .* 10000"),
         ("residual", {"hidden": (200000, 200000)}, ValueError, r"hidden width .* \[1, 1024\]"),
         ("residual", {"hidden": "32"}, TypeError, "layer widths, got '32'"),
         ("residual", {"seed": 10**20}, ValueError, r"seed .* \[0, 4294967295\]"),

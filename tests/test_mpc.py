@@ -115,7 +115,7 @@ def test_derivative_in_the_gains_matches_finite_differences():
 
 
 def test_bad_configuration_and_gains_are_refused():
-    with pytest.raises(ValueError, match="horizon must be a positive integer"):
+    with pytest.raises(ValueError, match=r"horizon must be an integer in \[1, 100\]"):
         make("mpc_tracking", dt=TS, horizon=0)
     ctrl = make("mpc_tracking", dt=TS)
     with pytest.raises(ValueError, match=r"gain a_r must be in \[0, 1\)"):

@@ -149,6 +149,10 @@ def box_qp(P, c, lo, hi, x0, iterations):
     return jax.lax.fori_loop(0, iterations, body, jnp.clip(x0, lo, hi))
 
 
+LIMITS = {"horizon": 100, "iterations": 10**4}
+"""The largest horizon (steps; its QP is ``2h × 2h`` a scenario) and QP iterations."""
+
+
 @register(
     "mpc_tracking",
     tunable=("Q", "R"),
@@ -160,21 +164,21 @@ def mpc_tracking(dt, horizon=4, v_max=1.0, omega_max=15.0, constrained=False, it
 
     Args:
         dt: sampling time ``Ts`` of the discrete error model (s).
-        horizon: prediction horizon ``h`` (steps), a positive integer.
+        horizon: prediction horizon ``h`` (steps), an integer in ``[1, 100]``.
         v_max: speed limit (m/s); omega_max: yaw-rate limit (rad/s).
         constrained: keep the limits inside the optimisation (box-constrained QP) instead of
             only saturating the applied move.
-        iterations: projected-gradient iterations of the constrained QP.
+        iterations: projected-gradient iterations of the constrained QP (at most 10⁴).
     Returns:
         A :class:`~diffwmr.controllers.Controller` with :class:`MPCGains` (book values); the
         command is ``(v, ω)``.
     """
     check_option_positive("dt", dt, "s")
-    horizon = check_option_int("horizon", horizon)
+    horizon = check_option_int("horizon", horizon, 1, LIMITS["horizon"])
     check_option_positive("v_max", v_max, "m/s", infinite_ok=True)
     check_option_positive("omega_max", omega_max, "rad/s", infinite_ok=True)
     check_option_flag("constrained", constrained)
-    iterations = check_option_int("iterations", iterations)
+    iterations = check_option_int("iterations", iterations, 1, LIMITS["iterations"])
 
     def step(gains, state, q, reference, t):
         times = t + dt * jnp.arange(horizon, dtype=jnp.result_type(t, float))
