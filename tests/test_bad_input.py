@@ -221,7 +221,7 @@ def test_bad_configuration_is_refused_by_the_factory_naming_it(scene, pname, val
         ("linear_tracking", {"schedule": "Scheduled"}, "schedule must be one of"),
         ("orientation", {"drive": "car"}, "drive must be one of"),
         ("orientation", {"drive": ["diff"]}, "drive must be one of"),
-        ("mpc_tracking", {"dt": TS, "horizon": 4.0}, "horizon must be a positive integer"),
+        ("mpc_tracking", {"dt": TS, "horizon": 4.0}, r"horizon must be an integer in \[1, 100\]"),
         ("feedback_linearization", {"dt": math.inf}, "dt must be a finite number > 0"),
         ("reference_position", {"v_max": -1.0}, r"v_max must be a number > 0 \(inf"),
         ("intermediate_point", {"temperature": math.inf}, "temperature must be None"),
