@@ -1,5 +1,8 @@
 """One-step integrators of ``q̇ = f(q, u)`` with the input held over the step (zero-order hold).
 
+``"exact"``, the plant in continuous time (the kinematics integrated in closed form over the
+hold, the actuator's lag inside it), is :mod:`diffwmr.plant`'s.
+
 The state ``q`` may be any pytree of arrays (an array, or a tuple of components); ``f``
 returns a pytree of the same structure.
 """
@@ -32,8 +35,10 @@ def rk4(f, q, u, dt):
 
 
 INTEGRATORS = {"euler": euler, "rk4": rk4}
+NAMES = ("euler", "exact", "rk4")
 
 
 def get_integrator(name):
-    """The integrator called ``name``; a ValueError lists the valid names otherwise."""
-    return INTEGRATORS[check_option_choice("integrator", name, sorted(INTEGRATORS))]
+    """The integrator called ``name`` (``None`` for ``"exact"``: :mod:`diffwmr.plant`
+    integrates the hold); a ValueError lists the valid names otherwise."""
+    return INTEGRATORS.get(check_option_choice("integrator", name, NAMES))

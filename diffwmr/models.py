@@ -65,6 +65,10 @@ class DiffDrive(NamedTuple):
         s, c = sincos(q[2])
         return posture_like(q, u[0] * c, u[0] * s, u[1])
 
+    def velocity(self, u):
+        """The body's ``(v, ω)`` (m/s, rad/s) under the input ``u``: ``u`` itself."""
+        return u[0], u[1]
+
     def wheel_speeds(self, v, omega):
         """Rim speeds ``(v_R, v_L) = v ± ωL/2`` (m/s); divide by ``r`` for wheel rates."""
         return v + 0.5 * omega * self.L, v - 0.5 * omega * self.L
@@ -110,8 +114,11 @@ class WheelMismatch(NamedTuple):
 
     def derivative(self, q, u):
         """Pose derivative of the plant for the commanded ``u`` (2,) ``(v, ω)``."""
-        v, omega = self.plant.from_wheel_rates(*self.nominal.wheel_rates(u[0], u[1]))
-        return self.plant.derivative(q, command_like(u, v, omega))
+        return self.plant.derivative(q, command_like(u, *self.velocity(u)))
+
+    def velocity(self, u):
+        """The plant's ``(v, ω)`` (m/s, rad/s) for the commanded ``u``, through the wheels."""
+        return self.plant.from_wheel_rates(*self.nominal.wheel_rates(u[0], u[1]))
 
     def from_unicycle(self, u):
         return u
@@ -161,6 +168,13 @@ class Ackermann(NamedTuple):
 
     def derivative(self, q, u):
         """Pose derivative. ``q``: (3,) pose; ``u``: (2,) ``(v, α)`` (m/s, rad)."""
+        v, omega = self.velocity(u)
+        s, c = sincos(q[2])
+        return posture_like(q, v * c, v * s, omega)
+
+    def velocity(self, u):
+        """The car's ``(v, ω)`` (m/s, rad/s) for the input ``(v, α)``, with its
+        ``speed_scale``, ``steer_gain`` and ``steer_offset``: ``ω = (v/d) tan α``."""
         v, alpha = u[0], u[1]
         if self.speed_scale is not None:
             v = self.speed_scale * v
@@ -168,8 +182,7 @@ class Ackermann(NamedTuple):
             alpha = self.steer_gain * alpha
         if self.steer_offset is not None:
             alpha = alpha + self.steer_offset
-        s, c = sincos(q[2])
-        return posture_like(q, v * c, v * s, v / self.d * tan(alpha))
+        return v, v / self.d * tan(alpha)
 
     def steering(self, v, omega):
         """Structural equivalence: the steering ``α = arctan(d ω / v)`` that gives yaw rate ω.

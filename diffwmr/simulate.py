@@ -12,11 +12,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from diffwmr import _adjoint, _tiles, actuators, models
+from diffwmr import _adjoint, _tiles, actuators, models, plant
 from diffwmr._math import wrap_angle
 from diffwmr.controllers.base import POSES, Controller, soa_step
-from diffwmr.integrators import INTEGRATORS, get_integrator
-from diffwmr.layout import Command, Posture, model_rates
+from diffwmr.layout import Command, Posture
 from diffwmr.validation import (
     check_accumulator,
     check_close,
@@ -82,7 +81,7 @@ def _check_args(
 ):
     if not isinstance(controller, Controller):
         raise TypeError(f"controller must be a diffwmr Controller, got {type(controller).__name__}")
-    get_integrator(integrator)
+    check_option_choice("integrator", integrator, plant.NAMES)
     check_option_choice("Controller.pose", controller.pose, POSES)
     check_option_int("steps", steps)
     check_scalar_positive("dt", dt, "s")
@@ -171,6 +170,7 @@ def _tie_to_inputs(carry, inputs):
         "command",
         "steps",
         "integrator",
+        "substeps",
         "wrap_heading",
         "checkpoint_every",
         "accumulate",
@@ -195,13 +195,13 @@ def _rollout(
     command,
     steps,
     integrator,
+    substeps,
     wrap_heading,
     checkpoint_every,
     accumulate,
     adjoint,
     truncate,
 ):
-    integrate = INTEGRATORS[integrator]
     q0 = jnp.asarray(q0, dtype=jnp.result_type(float))
     dtype = q0.dtype
     zeros2 = jnp.zeros(2, dtype)
@@ -249,11 +249,8 @@ def _rollout(
         u, ctrl_state = step(gains, ctrl_state, q_meas, reference, t)
         u = Command(*(jnp.asarray(c, dtype) for c in u))
         u = _plant_command(command, controller_model, u)
-        u, act_state = actuators.apply(actuator, act_state, u, dt)
-        u = model.limit(u)
-        u = Command(u[0], u[1])  # (a model of the old contract limits to a (2,) array)
-        moved = u if slip is None else Command(u[0] * slip[0], u[1] * slip[1])
-        x, y, phi = integrate(model_rates(model), pose, moved, dt)
+        parts = (model, controller_model, actuator, act_state, pose, u, slip, dt, substeps)
+        (x, y, phi), u, act_state = plant.advance(integrator, *parts)
         if noise is not None and noise.process is not None:
             process_key = jax.random.fold_in(step_key, 2)  # keeps the other draws unchanged
             kick = jnp.asarray(noise.process) * jnp.sqrt(dt)
@@ -293,6 +290,7 @@ def simulate(
     dt,
     steps,
     integrator="euler",
+    substeps=None,
     actuator=None,
     controller_model=None,
     noise=None,
@@ -318,9 +316,11 @@ def simulate(
         reference: a reference pytree with ``sample(t)`` (see :mod:`diffwmr.references`).
         dt: sampling time (s), positive.
         steps: number of control steps, a positive integer.
-        integrator: ``"euler"`` (the book's) or ``"rk4"``.
-        actuator: optional :class:`~diffwmr.actuators.Actuator` (delay, filter, rate limit,
-            saturation).
+        integrator: ``"euler"`` (the book's), ``"rk4"``, or ``"exact"``: the plant in
+            continuous time under the zero-order-hold controller (:mod:`diffwmr.plant`).
+        substeps: ``"exact"`` with a lag: RK4 substeps per hold (default
+            :data:`diffwmr.plant.SUBSTEPS`).
+        actuator: optional :class:`~diffwmr.actuators.Actuator` (delay, limits, lag).
         controller_model: the model the controller believes in, of the plant's kind. A
             differential drive's turns the command ``(v, ω)`` into wheel rates, which the
             plant's wheels (``r_right``, ``r_left``, ``L``) turn into its motion
@@ -363,6 +363,7 @@ def simulate(
     )
     if actuator is not None and isinstance(steps, numbers.Integral):
         check_delay_within("actuator", actuator.delay, steps)
+    plant.check(integrator, actuator, models.commanded(model, controller_model), substeps)
     check_option_int("checkpoint_every", checkpoint_every, none_ok=True)
     check_option_choice("adjoint", adjoint, _adjoint.ADJOINTS)
     check_option_int("truncate", truncate, none_ok=True)
@@ -382,6 +383,7 @@ def simulate(
         ("command", controller.command),
         ("steps", int(steps)),
         ("integrator", integrator),
+        ("substeps", substeps),
         ("wrap_heading", bool(wrap_heading)),
         ("checkpoint_every", None if checkpoint_every is None else int(checkpoint_every)),
         ("accumulate", accumulate),

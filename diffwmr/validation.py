@@ -443,3 +443,13 @@ def check_delay_within(where, delay, steps):
             f"{where}: an actuator delay of {int(longest)} steps is longer than the {steps} "
             "steps of the run"
         )
+
+
+def check_delay_steps(name, steps, max_steps):
+    """Raise ValueError unless the concrete delay ``steps`` are in ``[0, max_steps]``: whole
+    numbers, unless they are floats (a fractional delay, for ``integrator="exact"``)."""
+    if jnp.issubdtype(jnp.result_type(steps), jnp.floating):
+        check_range(name, steps, 0, max_steps, unit="steps")
+    else:
+        check_integers(name, steps, 0, max_steps, "steps")
+

@@ -1,0 +1,129 @@
+"""One control period of the plant: the actuator, then the motion over the hold.
+
+``integrator="euler"`` or ``"rk4"`` (the book's simulation, Euler at the control period
+``Ts``): the actuator's output is held over the period and the kinematics integrated by one
+step of :mod:`diffwmr.integrators`.
+
+``integrator="exact"``: the plant in continuous time under a zero-order-hold controller —
+the controller runs every ``dt``, the robot moves continuously in between:
+
+- with the lag's input constant over the hold (no lag, or ``τ = 0``) the kinematics are
+  integrated in closed form: every model moves as a unicycle at its body velocity
+  ``(v, ω)`` (``model.velocity``: a differential drive's command, a
+  :class:`~diffwmr.models.WheelMismatch`'s wheel rates turned into its motion, a car's
+  ``ω = v tan α / d`` with its ``speed_scale``, ``steer_gain``, ``steer_offset``), an arc
+  (book eq. 2.2 integrated) in the midpoint form
+  ``Δx = v h sinc(ωh/2) cos(φ + ωh/2)``, ``Δy = v h sinc(ωh/2) sin(φ + ωh/2)``,
+  ``Δφ = ωh``, whose value and gradient stay finite at ``ω = 0`` (:func:`diffwmr._math.sinc`);
+- the first-order lag (book 3.2.2) acts continuously inside the hold,
+  ``u*(s) = u + (u*₀ − u) e^{−s/τ}``, exact; the pose under that varying input is
+  integrated by classical RK4 in ``substeps`` substeps per segment (order 4);
+- a delay that is not a whole number of control periods switches the held command inside
+  the hold at the fractional instant: the hold is integrated in two segments.
+"""
+
+from __future__ import annotations
+
+from diffwmr import actuators
+from diffwmr._math import sinc, sincos
+from diffwmr.integrators import INTEGRATORS, NAMES  # noqa: F401 (NAMES: simulate's choices)
+from diffwmr.layout import Command, Posture, model_rates
+from diffwmr.validation import check_needs, check_option_int, echo
+
+SUBSTEPS = 4
+"""RK4 substeps per segment of a hold with a lag: the end pose within 1e-7 m of a fine
+reference integration at the 33 ms control period (tests/test_plant.py)."""
+
+
+def check(integrator, actuator, model, substeps):
+    """The plant's options (``integrator`` checked by ``simulate``): ``substeps`` a positive
+    integer, a fractional delay only under ``"exact"``, wheel
+    limits only on a differential drive, a steering-rate limit only on a car, and under
+    ``"exact"`` a model with a body velocity (``model.velocity``)."""
+    check_option_int("substeps", substeps, none_ok=True)
+    if integrator == "exact":
+        check_needs('integrator="exact"', "a model with velocity(u): DiffDrive, WheelMismatch or "
+                    f"Ackermann, got {type(model).__name__}", callable(getattr(model, "velocity", None)))
+    if actuator is None:
+        return
+    delay = actuators.resolve(actuator).delay
+    check_needs(f"Actuator.delay={echo(actuator.delay)} (a fraction of a control step)",
+                'integrator="exact"', integrator == "exact" or not actuators.is_fractional(delay))
+    kind = type(getattr(model, "plant", model)).__name__
+    for key, drive in (("wheel_speed_max", "DiffDrive"), ("wheel_accel_max", "DiffDrive"),
+                       ("steer_rate_max", "Ackermann")):
+        given = getattr(actuator, key) is not None
+        check_needs(f"Actuator.{key}", f"a {drive} plant, got a {kind}", not given or kind == drive)
+
+
+def arc(pose, v, omega, h):
+    """The unicycle's exact motion over ``h`` seconds at constant ``(v, ω)`` (m/s, rad/s)."""
+    half = 0.5 * omega * h
+    s, c = sincos(pose.phi + half)
+    run = v * h * sinc(half)
+    return Posture(pose.x + run * c, pose.y + run * s, pose.phi + omega * h)
+
+
+def _axpy(a, x, y):
+    return Posture(*(yi + a * xi for xi, yi in zip(x, y)))
+
+
+def _lagged(u, start, tau, s):
+    """The lag's output ``s`` seconds into a segment of constant input ``u`` (pairs)."""
+    return tuple(c + (m - c) * actuators.lag_decay(t, s) for c, m, t in zip(u, start, tau))
+
+
+def _rk4_lagged(rates, pose, u, start, tau, h, substeps):
+    """The pose after ``h`` seconds of input ``u`` through the lag from ``start``: RK4 in
+    ``substeps`` substeps, the lag's output exact at every stage."""
+    step = h / substeps
+    for i in range(substeps):
+        s = i * step
+        k1 = rates(pose, _lagged(u, start, tau, s))
+        mid = _lagged(u, start, tau, s + 0.5 * step)
+        k2 = rates(_axpy(0.5 * step, k1, pose), mid)
+        k3 = rates(_axpy(0.5 * step, k2, pose), mid)
+        k4 = rates(_axpy(step, k3, pose), _lagged(u, start, tau, s + step))
+        slope = (a + 2.0 * b + 2.0 * c + d for a, b, c, d in zip(k1, k2, k3, k4))
+        pose = _axpy(step / 6.0, Posture(*slope), pose)
+    return pose
+
+
+def advance(integrator, model, nominal, actuator, state, pose, u, slip, dt, substeps):
+    """Actuate and move the plant ``model`` over one control period ``dt`` (s) from ``pose``
+    (a :class:`~diffwmr.layout.Posture`) under the command ``u`` (a
+    :class:`~diffwmr.layout.Command` the plant takes); ``nominal`` the controller's model
+    (for wheel limits), ``slip`` ``None`` or the pair of relative factors on the input.
+
+    Returns:
+        ``(pose, u_applied, state)``: ``u_applied`` the plant's input over the period (under
+        ``"exact"`` with a lag: the lag's output at its end, as the book's discrete lag).
+    """
+
+    def plant_input(u):
+        u = model.limit(Command(*u))
+        u = Command(u[0], u[1])  # (a model of the old contract limits to a (2,) array)
+        return u if slip is None else Command(u[0] * slip[0], u[1] * slip[1])
+
+    if integrator != "exact":
+        u, state = actuators.apply(actuator, state, u, dt, nominal)
+        u = plant_input(u)
+        return INTEGRATORS[integrator](model_rates(model), pose, u, dt), u, state
+    if actuator is None:
+        hold = actuators.Hold(None, u, None)
+    else:
+        hold, state = actuators.setpoint(actuator, state, u, dt, nominal)
+    segments = [(hold.later, dt)]
+    if hold.split is not None:
+        segments = [(hold.earlier, hold.split * dt), (hold.later, (1.0 - hold.split) * dt)]
+    if actuator is None or actuator.tau is None:
+        for held, h in segments:
+            pose = arc(pose, *model.velocity(plant_input(held)), h)
+        return pose, plant_input(hold.later), state
+    rates = lambda p, lag_out: model_rates(model)(p, plant_input(lag_out))
+    tau, lag_out = actuators.channels(actuator.tau), state.filtered
+    for held, h in segments:
+        pose = _rk4_lagged(rates, pose, held, lag_out, tau, h, substeps or SUBSTEPS)
+        lag_out = _lagged(held, lag_out, tau, h)
+    return pose, plant_input(lag_out), state._replace(filtered=lag_out)
+
