@@ -54,6 +54,7 @@ SUBMODULES = (
     "metrics",
     "models",
     "montecarlo",
+    "plant",
     "plot",
     "poles",
     "references",

@@ -35,7 +35,7 @@ def rk4(f, q, u, dt):
 
 
 INTEGRATORS = {"euler": euler, "rk4": rk4}
-NAMES = ("euler", "exact", "rk4")
+NAMES = ["euler", "exact", "rk4"]
 
 
 def get_integrator(name):

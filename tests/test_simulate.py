@@ -176,7 +176,7 @@ def test_measurement_noise_is_reproducible_and_keyed():
         (dict(q0=jnp.array([0.0, np.nan, 0.0])), "q0 must be finite"),
         (dict(gains=GAINS._replace(K=jnp.nan)), r"gains.*K.* must be finite"),
         (dict(gains=GAINS._replace(K=-1.0)), "gain K must be > 0"),
-        (dict(integrator="rk5"), r"integrator must be one of \['euler', 'rk4'\]"),
+        (dict(integrator="rk5"), r"integrator must be one of \['euler', 'exact', 'rk4'\]"),
         (dict(noise=dw.Noise(measurement=jnp.ones(3))), "noise needs a PRNG key"),
     ],
 )
