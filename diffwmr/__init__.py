@@ -59,6 +59,7 @@ SUBMODULES = (
     "poles",
     "references",
     "running",
+    "scenario_actuator",
     "scenario_fields",
     "scenarios",
     "schema",

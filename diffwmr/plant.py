@@ -96,19 +96,22 @@ def advance(integrator, model, nominal, actuator, state, pose, u, slip, dt, subs
     (for wheel limits), ``slip`` ``None`` or the pair of relative factors on the input.
 
     Returns:
-        ``(pose, u_applied, state)``: ``u_applied`` the plant's input over the period (under
-        ``"exact"`` with a lag: the lag's output at its end, as the book's discrete lag).
+        ``(pose, u_applied, state)``: ``u_applied`` the plant's input over the period, before
+        slip (under ``"exact"`` with a lag: the lag's output at its end, as the book's
+        discrete lag gives it).
     """
 
-    def plant_input(u):
+    def limited(u):
         u = model.limit(Command(*u))
-        u = Command(u[0], u[1])  # (a model of the old contract limits to a (2,) array)
+        return Command(u[0], u[1])  # (a model of the old contract limits to a (2,) array)
+
+    def plant_input(u):
+        u = limited(u)
         return u if slip is None else Command(u[0] * slip[0], u[1] * slip[1])
 
     if integrator != "exact":
         u, state = actuators.apply(actuator, state, u, dt, nominal)
-        u = plant_input(u)
-        return INTEGRATORS[integrator](model_rates(model), pose, u, dt), u, state
+        return INTEGRATORS[integrator](model_rates(model), pose, plant_input(u), dt), limited(u), state
     if actuator is None:
         hold = actuators.Hold(None, u, None)
     else:
@@ -119,11 +122,11 @@ def advance(integrator, model, nominal, actuator, state, pose, u, slip, dt, subs
     if actuator is None or actuator.tau is None:
         for held, h in segments:
             pose = arc(pose, *model.velocity(plant_input(held)), h)
-        return pose, plant_input(hold.later), state
+        return pose, limited(hold.later), state
     rates = lambda p, lag_out: model_rates(model)(p, plant_input(lag_out))
     tau, lag_out = actuators.channels(actuator.tau), state.filtered
     for held, h in segments:
         pose = _rk4_lagged(rates, pose, held, lag_out, tau, h, substeps or SUBSTEPS)
         lag_out = _lagged(held, lag_out, tau, h)
-    return pose, plant_input(lag_out), state._replace(filtered=lag_out)
+    return pose, limited(lag_out), state._replace(filtered=lag_out)
 

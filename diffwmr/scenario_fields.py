@@ -30,19 +30,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from diffwmr import scenario_actuator as act
 from diffwmr import schema as cfg
-from diffwmr.actuators import Actuator, Delay
 from diffwmr.models import DiffDrive, WheelMismatch
-from diffwmr.validation import (
-    check_at_most,
-    check_delay_within,
-    check_instance,
-    check_known,
-    check_needs,
-    check_option_int,
-    check_range,
-    check_vector,
-)
+from diffwmr.scenario_actuator import ACTUATOR_SCHEMA
+from diffwmr.validation import check_instance, check_known, check_needs, check_range, check_vector
 
 STANDARD_MISMATCH = {
     "DiffDrive": {"L": 0.1, "r": 0.05},
@@ -51,13 +43,6 @@ STANDARD_MISMATCH = {
 }
 """Relative half-widths of the plant's parameters when ``scenarios.mismatch`` is not given:
 ±10 % track width and ±5 % wheel radius (each wheel's), or ±10 % wheelbase (0: none)."""
-
-ACTUATOR_SCHEMA = {  # the [scenarios.actuator] table (u_max: the standard saturation)
-    "u_max": cfg.vector(2, [0.6, 6.0], 0, True, infinite_ok=True, unit="m/s, rad/s; inf: no limit"),
-    "rate_max": cfg.vector(2, low=0, strict=True, infinite_ok=True, unit="per s; inf: no limit"),
-    "tau": cfg.vector(2, low=0, unit="s"),
-}
-
 
 def _as_given(value, setup):  # a config's value as a spec's: a list becomes a tuple
     return tuple(value) if isinstance(value, list) else value
@@ -118,12 +103,7 @@ def field_keys(key, names):
     return legacy[NOISE_STREAM], keys
 
 
-def _float():
-    return jnp.result_type(float)
-
-
-def _floats(x):
-    return None if x is None else np.asarray(x, float)
+_float, _floats = act.float_dtype, act.as_floats  # (the float dtype; float arrays, None kept)
 
 
 # --- spreads: vectors of numbers --------------------------------------------------------------
@@ -273,62 +253,7 @@ MISMATCH = Field(
 )
 
 
-# --- the actuator and its delay ---------------------------------------------------------------
-
-
-def _delay_range(delay):
-    if delay is None:
-        return None
-    lo, hi = delay
-    return check_option_int("delay", lo, 0), check_option_int("delay", hi, lo)
-
-
-def _check_delay(delay, setup):
-    # a longer delay never acts within the run, and its command buffer is sized by it
-    if (delays := _delay_range(delay)) is not None:
-        check_at_most("delay", delays[1], setup.steps, f"the {setup.steps} steps of the run")
-
-
-def _draw_delay(delay, setup, key, scenario):
-    """The set-up's actuator with the drawn delay (``actuator``, drawn next, keeps it)."""
-    lo, hi = delay
-    steps = jax.random.randint(key, (), lo, hi + 1)
-    base = setup.options.get("actuator") or Actuator()
-    return scenario._replace(actuator=base._replace(delay=Delay(steps, hi)))
-
-
-def _check_actuator(actuator, setup):
-    if actuator is not None:
-        check_instance("actuator", actuator, Actuator, "a diffwmr.Actuator")
-    own = setup.options.get("actuator")
-    for where, given in (("actuator", actuator), ("the set-up's actuator", own)):
-        if given is not None:
-            check_delay_within(where, given.delay, setup.steps)
-
-
-def _resolve_actuator(actuator, setup):
-    if actuator is None:
-        return None
-    # its delay (an int or a Delay) shapes the program: kept as is
-    return Actuator(*(_floats(x) for x in actuator[:3]), actuator.delay)
-
-
-def _draw_actuator(actuator, setup, key, scenario):
-    """``actuator`` for the set-up's, with the delay that ``delay`` drew if it drew one."""
-    own = Actuator(
-        *(None if x is None else jnp.asarray(x, _float()) for x in actuator[:3]), actuator.delay
-    )
-    if scenario.actuator is not None:
-        own = own._replace(delay=scenario.actuator.delay)
-    return scenario._replace(actuator=own)
-
-
-def _actuator_from_config(table, setup):
-    """What the table does not say, the set-up's actuator keeps (an identified lag, its delay)."""
-    if table is None:
-        return None
-    own = setup.options.get("actuator") or Actuator()
-    return own._replace(**{k: tuple(v) for k, v in table.items() if v is not None})
+# --- the actuator and its delay (their functions: diffwmr.scenario_actuator) ----------------
 
 
 DELAY = Field(
@@ -337,24 +262,28 @@ DELAY = Field(
     "control steps",
     "``(lo, hi)``: the actuator delay, uniform over the integers ``lo … hi``",
     None,
-    cfg.vector(2, [0, 6], 0, integral=True, allowed="[lo, hi] integers with 0 <= lo <= hi (steps)"),
-    _check_delay,
-    lambda delay, setup: _delay_range(delay),
-    _draw_delay,
+    cfg.vector(
+        2, list(act.STANDARD_DELAY), 0, integral=True,
+        allowed="[lo, hi] integers with 0 <= lo <= hi (steps)",
+    ),  # fmt: skip
+    act.check_delay,
+    lambda delay, setup: act.delay_range(delay),
+    act.draw_delay,
 )
 ACTUATOR = Field(
     "actuator",
     None,
     "",
     "the actuator of every scenario, replacing the set-up's: saturation ``u_max`` (``inf``: "
-    "none), rate limits ``rate_max`` (per s), filter constants ``tau`` (s) and delay, which "
-    "a ``delay`` range replaces",
+    "none), rate limits ``rate_max`` (per s), lag constants ``tau`` (s), a differential "
+    "drive's wheel limits ``wheel_speed_max`` (rad/s) and ``wheel_accel_max`` (rad/s²), a "
+    "car's ``steer_rate_max`` (rad/s), and delay, which a ``delay`` range replaces",
     None,
     ACTUATOR_SCHEMA,
-    _check_actuator,
-    _resolve_actuator,
-    _draw_actuator,
-    _actuator_from_config,
+    act.check_actuator,
+    act.resolve_actuator,
+    act.draw_actuator,
+    act.actuator_from_config,
     detail="An :class:`~diffwmr.Actuator`; ``None`` keeps the set-up's (a config's keys "
     "not given keep the set-up's).",
 )
@@ -400,9 +329,23 @@ REFERENCE = Field(
 )
 
 
+DELAY_TIME = Field(
+    "delay_time",
+    (2,),
+    "s",
+    "``(lo, hi)``, replacing a ``delay`` range: the actuator delay uniform on the interval "
+    "``lo … hi``, a fraction of a control step (needs the set-up's integrator ``exact``)",
+    None,
+    cfg.vector(2, None, 0, unit="s, lo <= hi"),
+    act.check_delay_time,
+    act.resolve_delay_time,
+    act.draw_delay_time,
+)
+
+
 # fmt: off
 FIELDS = (Q0_BOX, Q0_STD, MEASUREMENT_STD, SLIP_STD, MISMATCH, PROCESS_STD, DELAY, ACTUATOR,
-          REFERENCE)
+          REFERENCE, DELAY_TIME)
 # fmt: on
 """The fields of :class:`~diffwmr.scenarios.ScenarioSpec`, in its order (append, never insert:
 a spec may be built from positional arguments)."""

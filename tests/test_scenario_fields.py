@@ -175,8 +175,9 @@ def test_the_spec_is_the_namedtuple_it_was():
         "delay",
         "actuator",
         "reference",
+        "delay_time",
     )
-    defaults = ((0.0,) * 3, (0.0,) * 3, None, None, 0.0, None, None, None, None)
+    defaults = ((0.0,) * 3, (0.0,) * 3, None, None, 0.0, None, None, None, None, None)
     assert tuple(ScenarioSpec()) == defaults
     copy = pickle.loads(pickle.dumps(FULL))
     assert copy == FULL and type(copy) is ScenarioSpec
