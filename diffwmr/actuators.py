@@ -242,7 +242,8 @@ def apply(actuator, state, u, dt, nominal=None):
     hold, state = setpoint(actuator, state, u, dt, nominal)
     out = hold.later
     if actuator.tau is not None:
-        out = tuple(_lag(c, m, t, dt) for c, m, t in zip(out, state.filtered, channels(actuator.tau)))
+        tau = channels(actuator.tau)
+        out = tuple(_lag(c, m, t, dt) for c, m, t in zip(out, state.filtered, tau))
         state = state._replace(filtered=out)
     return command_like(u, *out), state
 

@@ -42,8 +42,9 @@ def check(integrator, actuator, model, substeps):
     ``"exact"`` a model with a body velocity (``model.velocity``)."""
     check_option_int("substeps", substeps, none_ok=True)
     if integrator == "exact":
-        check_needs('integrator="exact"', "a model with velocity(u): DiffDrive, WheelMismatch or "
-                    f"Ackermann, got {type(model).__name__}", callable(getattr(model, "velocity", None)))
+        known = "DiffDrive, WheelMismatch or Ackermann"
+        has = callable(getattr(model, "velocity", None))
+        check_needs('integrator="exact"', f"a model with velocity(u) ({known}), got {model!r}", has)
     if actuator is None:
         return
     delay = actuators.resolve(actuator).delay
@@ -111,7 +112,8 @@ def advance(integrator, model, nominal, actuator, state, pose, u, slip, dt, subs
 
     if integrator != "exact":
         u, state = actuators.apply(actuator, state, u, dt, nominal)
-        return INTEGRATORS[integrator](model_rates(model), pose, plant_input(u), dt), limited(u), state
+        moved = INTEGRATORS[integrator](model_rates(model), pose, plant_input(u), dt)
+        return moved, limited(u), state
     if actuator is None:
         hold = actuators.Hold(None, u, None)
     else:

@@ -1,0 +1,161 @@
+"""The faithful plant (issue 39): ``simulate(..., integrator="exact")`` against an independent
+fine integration, its convergence order, fractional delays, and the wheel and steering limits
+of :class:`diffwmr.Actuator`."""
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.integrate import solve_ivp
+
+import diffwmr as dw
+from diffwmr import actuators, book, plant
+from diffwmr import config as cfg
+from diffwmr.layout import Posture
+from diffwmr.models import WheelMismatch
+from diffwmr.scenarios import ScenarioSpec, sample
+
+SETUP = book.example("3.9")  # linear tracking law (book 3.9), figure eight, Ts = 0.033 s
+NOMINAL = dw.DiffDrive(L=0.2, r=0.03)
+ROBOT = dw.DiffDrive(L=0.21, r=0.03, r_right=0.0306, r_left=0.0297)
+TAU = (0.05, 0.08)
+
+
+@pytest.fixture(autouse=True)
+def _x64():
+    with jax.enable_x64(True):
+        yield
+
+
+def _simulate(dt, steps, delay, integrator="exact", tau=TAU, model=ROBOT, **options):
+    actuator = dw.Actuator(tau=None if tau is None else jnp.asarray(tau), delay=delay)
+    return dw.simulate(
+        model, SETUP.controller, SETUP.gains, jnp.asarray(SETUP.q0), SETUP.reference, dt=dt,
+        steps=steps, integrator=integrator, actuator=actuator, controller_model=NOMINAL,
+        **options,
+    )  # fmt: skip
+
+
+def _reference_run(dt, steps, delay, tau=TAU):
+    """The same closed loop integrated independently: the law evaluated every ``dt`` (through
+    JAX, on the sampled pose), the plant in continuous time — the pose and the lag
+    ``τ u̇* = u − u*`` as one ODE solved by ``solve_ivp`` (rtol 1e-11) over each piece of
+    constant input (no lag: the pose alone); the delayed command switches ``delay − ⌊delay⌋``
+    into each hold; the robot's motion from the wheel rates the nominal model asks for."""
+    controller, gains, reference = SETUP.controller, SETUP.gains, SETUP.reference
+    law = jax.jit(lambda state, q, t: controller.step(gains, state, q, reference, t))
+    lag = tau is not None
+
+    def motion(u):  # the robot's (v, ω) for the command u = (v, ω): book eq. 2.2 by wheels
+        w_right = (u[0] + 0.5 * u[1] * NOMINAL.L) / NOMINAL.r
+        w_left = (u[0] - 0.5 * u[1] * NOMINAL.L) / NOMINAL.r
+        rim_right, rim_left = ROBOT.r_right * w_right, ROBOT.r_left * w_left
+        return 0.5 * (rim_right + rim_left), (rim_right - rim_left) / ROBOT.L
+
+    def ode(t, z, u):
+        v, omega = motion(z[3:] if lag else u)
+        lagging = (u - z[3:]) / np.asarray(tau) if lag else np.zeros(2)
+        return [v * math.cos(z[2]), v * math.sin(z[2]), omega, *lagging]
+
+    whole, fraction = int(math.floor(delay)), delay - math.floor(delay)
+    q = np.asarray(SETUP.q0, float)
+    state = controller.init(gains, jnp.asarray(q), reference)
+    lagged, commands, poses = np.zeros(2), [], [q]
+    arrived = lambda j: commands[j] if j >= 0 else np.zeros(2)  # at rest before the first
+    for k in range(steps):
+        u, state = law(state, jnp.asarray(q), k * dt)
+        commands.append(np.asarray(u, float))
+        pieces = [(arrived(k - whole - 1), fraction * dt), (arrived(k - whole), (1 - fraction) * dt)]
+        z = np.concatenate([q, lagged])
+        for u_held, h in pieces:
+            if h > 0:
+                z = solve_ivp(ode, (0.0, h), z, args=(u_held,), rtol=1e-11, atol=1e-13).y[:, -1]
+        q, lagged = z[:3].copy(), z[3:]
+        q[2] = (q[2] + math.pi) % (2 * math.pi) - math.pi  # the rollout wraps the heading
+        poses.append(q)
+    return np.array(poses)
+
+
+@pytest.mark.parametrize("dt, tau", [(0.01, TAU), (0.02, TAU), (0.033, TAU), (0.033, None)])
+def test_exact_plant_equals_an_independent_fine_integration_at_each_control_period(dt, tau):
+    steps, delay = int(round(0.66 / dt)), 1.4
+    expected = _reference_run(dt, steps, delay, tau)
+    exact = np.asarray(_simulate(dt, steps, delay, tau=tau).q)
+    error = np.abs(exact[:, :2] - expected[:, :2]).max()
+    assert error < 1e-6, error  # measured 1e-11 … 2e-9 m with a lag; the issue asks 0.1 mm
+    # the book's Euler at the same period is millimetres off: the test tells them apart
+    euler = np.asarray(_simulate(dt, steps, round(delay), "euler", tau).q)
+    rounded = _reference_run(dt, steps, round(delay), tau)
+    assert np.abs(euler[:, :2] - rounded[:, :2]).max() > 1e-3
+
+
+def test_end_pose_converges_at_the_fourth_order_as_the_substeps_shrink():
+    # the standard run (3.9's law, figure eight) with a lag and a fractional delay, against
+    # the independent fine integration
+    steps = 20
+    finest = _reference_run(0.033, steps, 1.4)[-1]
+    substeps = np.array([1, 2, 4])
+    end = lambda m: np.asarray(_simulate(0.033, steps, 1.4, substeps=m).q[-1])
+    errors = [np.abs(end(m) - finest).max() for m in substeps]
+    slope = np.polyfit(np.log(1.0 / substeps), np.log(errors), 1)[0]
+    assert 3.7 < slope < 4.3, (slope, errors)
+    assert errors[-1] < 1e-8 and plant.SUBSTEPS == 4  # the default's
+
+
+def test_arc_is_the_closed_form_and_finite_in_value_and_gradient_at_zero_turn_rate():
+    pose, v, h = Posture(0.3, -0.2, 0.7), 0.4, 0.033
+    for omega in (1.3, -0.02):
+        x, y, phi = plant.arc(pose, v, omega, h)
+        np.testing.assert_allclose(
+            [x, y, phi],
+            [0.3 + v / omega * (math.sin(0.7 + omega * h) - math.sin(0.7)),
+             -0.2 - v / omega * (math.cos(0.7 + omega * h) - math.cos(0.7)), 0.7 + omega * h],
+            rtol=0, atol=1e-12,
+        )  # fmt: skip
+    end = lambda p: jnp.stack(plant.arc(Posture(p[0], p[1], p[2]), p[3], p[4], h))
+    at_zero = jnp.array([0.3, -0.2, 0.7, 0.4, 0.0])
+    with jax.debug_nans(True):
+        jacobian = np.asarray(jax.jit(jax.jacobian(end))(at_zero))
+    eps = 1e-6
+    central = [(end(at_zero.at[i].add(eps)) - end(at_zero.at[i].add(-eps))) / (2 * eps)
+               for i in range(5)]  # fmt: skip
+    np.testing.assert_allclose(jacobian, np.stack(central, axis=1), rtol=1e-7, atol=1e-9)
+    # ∂x/∂ω = −v h² sin φ / 2 at ω = 0
+    assert jacobian[0, 4] == pytest.approx(-0.4 * h * h * math.sin(0.7) / 2, rel=1e-12)
+
+
+def test_a_car_moves_on_its_arc_with_speed_scale_steer_gain_and_offset():
+    car = dw.Ackermann(d=0.12, speed_scale=0.95, steer_gain=1.1, steer_offset=0.02)
+    u, dt = dw.layout.Command(0.5, 0.3), 0.2
+    pose, _, _ = plant.advance("exact", car, car, None, None, Posture(0.1, 0.2, 0.3), u, None,
+                               dt, None)  # fmt: skip
+    v, alpha = 0.95 * 0.5, 1.1 * 0.3 + 0.02
+
+    def bicycle(t, q):
+        return [v * math.cos(q[2]), v * math.sin(q[2]), v / 0.12 * math.tan(alpha)]
+
+    expected = solve_ivp(bicycle, (0, dt), [0.1, 0.2, 0.3], rtol=1e-12, atol=1e-14).y[:, -1]
+    np.testing.assert_allclose(np.asarray(pose), expected, rtol=0, atol=1e-11)
+
+
+def test_a_whole_delay_given_as_a_float_is_the_integer_delay_and_a_fraction_lies_between():
+    # a Delay's steps are data: each dtype compiles once
+    delayed = lambda steps: np.asarray(_simulate(0.033, 20, dw.actuators.Delay(steps, 3)).q)
+    whole = [delayed(jnp.array(n)) for n in (2, 3)]  # integer delays: one hold
+    floats = [delayed(jnp.array(d)) for d in (2.0, 3.0, 2.5)]  # split holds
+    np.testing.assert_allclose(floats[:2], whole, rtol=0, atol=1e-13)
+    off_two, off_three = (np.abs(floats[2] - w).max() for w in whole)
+    assert 1e-4 < off_two < np.abs(whole[1] - whole[0]).max() and off_three > 1e-4
+
+
+def test_a_fractional_delay_under_euler_or_rk4_is_refused_naming_the_actuator_delay():
+    for integrator in ("euler", "rk4"):
+        with pytest.raises(ValueError, match=r"Actuator.delay=1.4 \(a fraction of a control step\) "
+                                             r'needs integrator="exact"'):  # fmt: skip
+            _simulate(0.033, 10, 1.4, integrator)
+    with pytest.raises(ValueError, match=r"Actuator.delay=.*needs integrator=\"exact\""):
+        _simulate(0.033, 10, dw.actuators.Delay(jnp.array(1.0), 2), "euler")
+    with pytest.raises(ValueError, match=r"delay must be in \[0, 2\] \(steps\)"):
+        _simulate(0.033, 10, dw.actuators.Delay(jnp.array(2.5), 2))
