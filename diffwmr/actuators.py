@@ -74,6 +74,11 @@ class Actuator(NamedTuple):
     steer_rate_max: Any = None
 
 
+DRIVE_KEYS = {"wheel_speed_max": "a DiffDrive", "wheel_accel_max": "a DiffDrive",
+              "steer_rate_max": "an Ackermann"}  # fmt: skip
+"""The limits that only one drive has, with the plant that has them."""
+
+
 class ActuatorState(NamedTuple):
     """The actuator's memory, only for the stages in use (``None`` otherwise), each a pair of
     channel scalars (the layout rule of :mod:`diffwmr._xla`): the lag's output ``u*``, the last

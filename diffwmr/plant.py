@@ -25,6 +25,7 @@ the controller runs every ``dt``, the robot moves continuously in between:
 from __future__ import annotations
 
 from diffwmr import actuators
+from diffwmr.actuators import DRIVE_KEYS
 from diffwmr._math import sinc, sincos
 from diffwmr.integrators import INTEGRATORS, NAMES  # noqa: F401 (NAMES: simulate's choices)
 from diffwmr.layout import Command, Posture, model_rates
@@ -51,10 +52,9 @@ def check(integrator, actuator, model, substeps):
     check_needs(f"Actuator.delay={echo(actuator.delay)} (a fraction of a control step)",
                 'integrator="exact"', integrator == "exact" or not actuators.is_fractional(delay))
     kind = type(getattr(model, "plant", model)).__name__
-    for key, drive in (("wheel_speed_max", "DiffDrive"), ("wheel_accel_max", "DiffDrive"),
-                       ("steer_rate_max", "Ackermann")):
+    for key, drive in DRIVE_KEYS.items():
         given = getattr(actuator, key) is not None
-        check_needs(f"Actuator.{key}", f"a {drive} plant, got a {kind}", not given or kind == drive)
+        check_needs(f"Actuator.{key}", f"{drive} plant, got {kind}", not given or kind in drive)
 
 
 def arc(pose, v, omega, h):

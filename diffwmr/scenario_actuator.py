@@ -12,7 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from diffwmr import schema as cfg
-from diffwmr.actuators import Actuator, Delay
+from diffwmr.actuators import DRIVE_KEYS, Actuator, Delay
 from diffwmr.validation import (
     check_at_most,
     check_delay_within,
@@ -34,9 +34,6 @@ ACTUATOR_SCHEMA = {  # the [scenarios.actuator] table (u_max: the standard satur
     ),
     "steer_rate_max": cfg.number(low=0, strict=True, unit="rad/s; Ackermann", infinite_ok=True),
 }
-DRIVE_KEYS = {"wheel_speed_max": "DiffDrive", "wheel_accel_max": "DiffDrive",
-              "steer_rate_max": "Ackermann"}  # fmt: skip
-"""The actuator's limits that only one drive has, with the plant class that has them."""
 
 STANDARD_DELAY = (0, 6)
 
@@ -126,8 +123,8 @@ def check_actuator(actuator, setup):
         if given is not None:
             check_delay_within(where, given.delay, setup.steps)
             for key, drive in DRIVE_KEYS.items():
-                check_needs(f"[scenarios.actuator] {key}", f"a {drive} set-up, got a {plant}",
-                            getattr(given, key) is None or plant == drive)  # fmt: skip
+                check_needs(f"[scenarios.actuator] {key}", f"{drive} set-up, got {plant}",
+                            getattr(given, key) is None or plant in drive)  # fmt: skip
 
 
 def _limits(actuator, convert):

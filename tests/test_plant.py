@@ -159,3 +159,83 @@ def test_a_fractional_delay_under_euler_or_rk4_is_refused_naming_the_actuator_de
         _simulate(0.033, 10, dw.actuators.Delay(jnp.array(1.0), 2), "euler")
     with pytest.raises(ValueError, match=r"delay must be in \[0, 2\] \(steps\)"):
         _simulate(0.033, 10, dw.actuators.Delay(jnp.array(2.5), 2))
+
+
+# --- wheel and steering limits ----------------------------------------------------------------
+
+
+def _stack(actuator, commands, nominal=NOMINAL, dt=0.033):
+    """The actuator's outputs for a sequence of commands, from rest."""
+    state, out = actuators.init(actuator, jnp.zeros(2)), []
+    for u in commands:
+        u, state = actuators.apply(actuator, state, jnp.asarray(u, float), dt, nominal)
+        out.append(u)
+    return jnp.stack(out)
+
+
+def test_a_command_beyond_the_wheel_speed_limit_is_clipped_wheel_by_wheel():
+    act = dw.Actuator(wheel_speed_max=jnp.array([10.0, 20.0]))
+    # both wheels asked 1/0.03 = 33.3 rad/s: clipped to (10, 20) rad/s, back to (v, ω)
+    # v = 0.03 (10 + 20)/2 = 0.45 m/s, ω = 0.03 (10 − 20)/0.2 = −1.5 rad/s
+    clipped, inside = np.asarray(_stack(act, [[1.0, 0.0], [0.1, 0.5]]))
+    np.testing.assert_allclose(clipped, [0.45, -1.5], rtol=1e-12)
+    np.testing.assert_allclose(inside, [0.1, 0.5], rtol=1e-12)  # (5 and 1.7 rad/s): untouched
+    # a WheelMismatch controller model converts with its nominal
+    mismatch = WheelMismatch(NOMINAL, ROBOT)
+    np.testing.assert_allclose(_stack(act, [[1.0, 0.0]], mismatch)[0], [0.45, -1.5], rtol=1e-12)
+
+
+def test_the_wheel_acceleration_and_steering_rate_limits_hold_between_control_steps():
+    dt, accel = 0.033, 40.0
+    run = SETUP._replace(steps=30).run(integrator="exact", actuator=dw.Actuator(wheel_accel_max=accel))
+    rates = np.stack(NOMINAL.wheel_rates(*np.asarray(run.u).T), axis=-1)
+    steps = np.abs(np.diff(np.concatenate([np.zeros((1, 2)), rates]), axis=0))
+    assert steps.max() <= accel * dt * (1 + 1e-12)
+    assert steps.max() > accel * dt * (1 - 1e-9)  # the limit acts
+    free = np.asarray(SETUP._replace(steps=30).run(integrator="exact").u)
+    assert np.abs(np.diff(np.stack(NOMINAL.wheel_rates(*free.T), -1), axis=0)).max() > 3 * accel * dt
+
+    car, rate = book.example("3.7"), 1.5
+    run = car._replace(steps=30).run(integrator="exact", actuator=dw.Actuator(steer_rate_max=rate))
+    alpha = np.concatenate([[0.0], np.asarray(run.u)[:, 1]])
+    assert np.abs(np.diff(alpha)).max() <= rate * car.dt * (1 + 1e-12)
+    assert np.abs(np.diff(alpha)).max() > rate * car.dt * (1 - 1e-9)
+    assert np.abs(alpha).max() <= car.model.alpha_max
+
+
+def test_the_limits_jitted_equal_eager_and_vmapped_equal_a_loop():
+    commands = [[1.0, 2.0], [-0.8, 5.0], [0.2, -6.0], [0.0, 0.0]]
+
+    def limited(speed, accel):
+        act = dw.Actuator(wheel_speed_max=speed, wheel_accel_max=accel, u_max=jnp.array([0.6, 6.0]))
+        return _stack(act, commands)
+
+    limits = [(jnp.array([20.0, 15.0]), jnp.array(200.0)), (jnp.array([8.0, 30.0]), jnp.array(90.0))]
+    eager = [limited(*lim) for lim in limits]
+    np.testing.assert_allclose(jax.jit(limited)(*limits[0]), eager[0], rtol=0, atol=1e-15)
+    batched = jax.vmap(limited)(*(jnp.stack(x) for x in zip(*limits)))
+    np.testing.assert_allclose(batched, np.stack(eager), rtol=0, atol=1e-15)
+    assert np.abs(eager[0] - eager[1]).max() > 0.05
+
+    car = dw.Ackermann()
+    steer = lambda r: _stack(dw.Actuator(steer_rate_max=r), [[0.5, 0.7], [0.5, -0.7]], car)
+    rates = jnp.array([2.0, 9.0])
+    np.testing.assert_allclose(jax.vmap(steer)(rates), np.stack([steer(r) for r in rates]),
+                               rtol=0, atol=1e-15)  # fmt: skip
+    np.testing.assert_allclose(jax.jit(steer)(rates[0]), steer(rates[0]), rtol=0, atol=1e-15)
+
+
+def test_gradients_through_the_wheel_limits_are_finite_and_match_central_differences():
+    def end_x(speed, zeta):
+        act = dw.Actuator(wheel_speed_max=speed, wheel_accel_max=jnp.array(60.0), tau=jnp.asarray(TAU))
+        short = SETUP._replace(steps=20)
+        return short.run(SETUP.gains._replace(zeta=zeta), integrator="exact", actuator=act).q[-1, 0]
+
+    speed, zeta = jnp.array(12.0), jnp.array(0.9)
+    with jax.debug_nans(True):
+        grads = jax.jit(jax.grad(end_x, argnums=(0, 1)))(speed, zeta)
+    eps = 1e-6
+    central = [(end_x(speed + eps, zeta) - end_x(speed - eps, zeta)) / (2 * eps),
+               (end_x(speed, zeta + eps) - end_x(speed, zeta - eps)) / (2 * eps)]  # fmt: skip
+    np.testing.assert_allclose(np.asarray(grads), np.asarray(central), rtol=1e-5, atol=1e-9)
+    assert abs(float(grads[0])) > 1e-4  # the clip is active: the limit moves the robot
