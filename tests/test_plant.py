@@ -239,3 +239,53 @@ def test_gradients_through_the_wheel_limits_are_finite_and_match_central_differe
                (end_x(speed, zeta + eps) - end_x(speed, zeta - eps)) / (2 * eps)]  # fmt: skip
     np.testing.assert_allclose(np.asarray(grads), np.asarray(central), rtol=1e-5, atol=1e-9)
     assert abs(float(grads[0])) > 1e-4  # the clip is active: the limit moves the robot
+
+
+# --- the config keys --------------------------------------------------------------------------
+
+
+def _spec(table, setup=SETUP):
+    return cfg.scenario_spec(cfg.resolve(table, cfg.SCENARIOS, "scenarios."), setup)
+
+
+def test_a_delay_in_seconds_is_drawn_on_the_interval_as_fractional_steps_under_exact():
+    exact = SETUP._replace(options={"integrator": "exact"}, steps=20)
+    spec = _spec({"delay_time": [0.02, 0.05]}, exact)
+    batch = sample(spec, exact, seed=3, n=64)
+    steps = np.asarray(batch.actuator.delay.steps)
+    assert batch.actuator.delay.max_steps == 2 and steps.dtype.kind == "f"
+    assert steps.min() >= 0.02 / 0.033 and steps.max() <= 0.05 / 0.033
+    assert len(np.unique(np.round(steps, 6))) == 64  # continuous, not whole steps
+    from diffwmr.scenarios import simulate_scenario
+
+    one = jax.tree_util.tree_map(lambda x: x[0], batch)
+    run = simulate_scenario(exact, exact.gains, one)
+    assert np.isfinite(np.asarray(run.q)).all()
+    with pytest.raises(ValueError, match=r'\[scenarios\] delay_time .* needs the set-up\'s '
+                                         r'integrator = "exact"'):  # fmt: skip
+        sample(_spec({"delay_time": [0.02, 0.05]}), SETUP, seed=0, n=2)
+    with pytest.raises(ValueError, match=r"delay_time must be >= its low end 0.05 s"):
+        sample(_spec({"delay_time": [0.05, 0.02]}, exact), exact, seed=0, n=2)
+    with pytest.raises(ValueError, match=r"scenarios.delay_time must be 2 finite numbers >= 0"):
+        _spec({"delay_time": [-0.01, 0.02]}, exact)
+
+
+def test_a_limit_of_the_other_drive_is_refused_in_the_config_and_in_simulate():
+    with pytest.raises(ValueError, match=r"\[scenarios.actuator\] steer_rate_max needs an "
+                                         r"Ackermann set-up, got DiffDrive"):  # fmt: skip
+        sample(_spec({"actuator": {"steer_rate_max": 2.0}}), SETUP, seed=0, n=2)
+    car = book.example("3.7")
+    with pytest.raises(ValueError, match=r"\[scenarios.actuator\] wheel_speed_max needs a "
+                                         r"DiffDrive set-up, got Ackermann"):  # fmt: skip
+        sample(_spec({"actuator": {"wheel_speed_max": [9.0, 9.0]}}, car), car, seed=0, n=2)
+    with pytest.raises(ValueError, match=r"Actuator.steer_rate_max needs an Ackermann plant"):
+        SETUP.run(actuator=dw.Actuator(steer_rate_max=1.0))
+    with pytest.raises(ValueError, match=r"Actuator.wheel_accel_max needs a DiffDrive plant"):
+        car.run(actuator=dw.Actuator(wheel_accel_max=1.0))
+    # the drive's own keys reach the scenario's actuator
+    spec = _spec({"actuator": {"wheel_speed_max": [9.0, 8.0], "wheel_accel_max": [50.0, 40.0]}})
+    drawn = sample(spec, SETUP, seed=0, n=2).actuator
+    np.testing.assert_array_equal(drawn.wheel_speed_max, [[9.0, 8.0]] * 2)
+    np.testing.assert_array_equal(drawn.wheel_accel_max, [[50.0, 40.0]] * 2)
+    drawn = sample(_spec({"actuator": {"steer_rate_max": 2.0}}, car), car, seed=0, n=2).actuator
+    np.testing.assert_array_equal(drawn.steer_rate_max, [2.0, 2.0])
