@@ -67,7 +67,8 @@ def _reference_run(dt, steps, delay, tau=TAU):
     for k in range(steps):
         u, state = law(state, jnp.asarray(q), k * dt)
         commands.append(np.asarray(u, float))
-        pieces = [(arrived(k - whole - 1), fraction * dt), (arrived(k - whole), (1 - fraction) * dt)]
+        earlier, later = arrived(k - whole - 1), arrived(k - whole)
+        pieces = [(earlier, fraction * dt), (later, (1 - fraction) * dt)]
         z = np.concatenate([q, lagged])
         for u_held, h in pieces:
             if h > 0:
@@ -187,13 +188,14 @@ def test_a_command_beyond_the_wheel_speed_limit_is_clipped_wheel_by_wheel():
 
 def test_the_wheel_acceleration_and_steering_rate_limits_hold_between_control_steps():
     dt, accel = 0.033, 40.0
-    run = SETUP._replace(steps=30).run(integrator="exact", actuator=dw.Actuator(wheel_accel_max=accel))
+    short = SETUP._replace(steps=30)
+    run = short.run(integrator="exact", actuator=dw.Actuator(wheel_accel_max=accel))
     rates = np.stack(NOMINAL.wheel_rates(*np.asarray(run.u).T), axis=-1)
     steps = np.abs(np.diff(np.concatenate([np.zeros((1, 2)), rates]), axis=0))
     assert steps.max() <= accel * dt * (1 + 1e-12)
     assert steps.max() > accel * dt * (1 - 1e-9)  # the limit acts
-    free = np.asarray(SETUP._replace(steps=30).run(integrator="exact").u)
-    assert np.abs(np.diff(np.stack(NOMINAL.wheel_rates(*free.T), -1), axis=0)).max() > 3 * accel * dt
+    free = np.stack(NOMINAL.wheel_rates(*np.asarray(short.run(integrator="exact").u).T), -1)
+    assert np.abs(np.diff(free, axis=0)).max() > 3 * accel * dt  # (without the limit)
 
     car, rate = book.example("3.7"), 1.5
     run = car._replace(steps=30).run(integrator="exact", actuator=dw.Actuator(steer_rate_max=rate))
@@ -210,7 +212,7 @@ def test_the_limits_jitted_equal_eager_and_vmapped_equal_a_loop():
         act = dw.Actuator(wheel_speed_max=speed, wheel_accel_max=accel, u_max=jnp.array([0.6, 6.0]))
         return _stack(act, commands)
 
-    limits = [(jnp.array([20.0, 15.0]), jnp.array(200.0)), (jnp.array([8.0, 30.0]), jnp.array(90.0))]
+    limits = [(jnp.array([20.0, 15.0]), jnp.array(200.0)), (jnp.array([8.0, 30.0]), jnp.array(90))]
     eager = [limited(*lim) for lim in limits]
     np.testing.assert_allclose(jax.jit(limited)(*limits[0]), eager[0], rtol=0, atol=1e-15)
     batched = jax.vmap(limited)(*(jnp.stack(x) for x in zip(*limits)))
@@ -227,7 +229,8 @@ def test_the_limits_jitted_equal_eager_and_vmapped_equal_a_loop():
 
 def test_gradients_through_the_wheel_limits_are_finite_and_match_central_differences():
     def end_x(speed, zeta):
-        act = dw.Actuator(wheel_speed_max=speed, wheel_accel_max=jnp.array(60.0), tau=jnp.asarray(TAU))
+        tau, accel = jnp.asarray(TAU), jnp.array(60.0)
+        act = dw.Actuator(wheel_speed_max=speed, wheel_accel_max=accel, tau=tau)
         short = SETUP._replace(steps=20)
         return short.run(SETUP.gains._replace(zeta=zeta), integrator="exact", actuator=act).q[-1, 0]
 
