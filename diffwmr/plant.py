@@ -32,8 +32,10 @@ from diffwmr.layout import Command, Posture, model_rates
 from diffwmr.validation import check_needs, check_option_int, echo
 
 SUBSTEPS = 4
-"""RK4 substeps per segment of a hold with a lag: the end pose within 1e-7 m of a fine
-reference integration at the 33 ms control period (tests/test_plant.py)."""
+"""RK4 substeps per segment of a hold with a lag. Against an independent fine integration
+(tests/test_plant.py; 3.9's law, a fractional delay, 0.66 s) at the 33 ms control period:
+2e-9 m with lags of 50 and 80 ms, 1.4e-7 m with lags of 10 and 20 ms (1 substep: 5e-7 m and
+3e-5 m); the error falls as the fourth power of the substep."""
 
 
 def check(integrator, actuator, model, substeps):

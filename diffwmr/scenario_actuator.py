@@ -93,6 +93,16 @@ def check_delay_time(value, setup):
         _delay_time(value, setup)
 
 
+def check_exclusive(spec):
+    """A spec's ``delay_time`` replaces the standard ``delay`` range (a config's default);
+    with another ``delay`` range it is refused."""
+    delay, seconds = getattr(spec, "delay", None), getattr(spec, "delay_time", None)
+    standard = delay is None or tuple(delay) == STANDARD_DELAY
+    check_needs("[scenarios] delay_time", f"no [scenarios] delay range other than the standard "
+                f"{list(STANDARD_DELAY)} (it replaces it), got delay = {delay}",
+                seconds is None or standard)  # fmt: skip
+
+
 def resolve_delay_time(value, setup):
     """``((lo, hi) seconds as float arrays, max_steps)``, or None."""
     if value is None:

@@ -332,9 +332,10 @@ REFERENCE = Field(
 DELAY_TIME = Field(
     "delay_time",
     (2,),
-    "s",
-    "``(lo, hi)``, replacing a ``delay`` range: the actuator delay uniform on the interval "
-    "``lo … hi``, a fraction of a control step (needs the set-up's integrator ``exact``)",
+    "",
+    "``(lo, hi)`` (s): the actuator delay uniform on the interval ``lo … hi``, in fractions of "
+    "a control step (needs the set-up's integrator ``exact``); it replaces the standard "
+    "``delay`` range, another is refused",
     None,
     cfg.vector(2, None, 0, unit="s, lo <= hi"),
     act.check_delay_time,

@@ -22,6 +22,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
+from diffwmr import scenario_actuator
 from diffwmr._memo import memoised, value_key
 from diffwmr.models import WheelMismatch  # noqa: F401 (re-exported: a scenario's plant)
 from diffwmr.scenario_fields import FIELDS, field_keys, spec_type
@@ -50,9 +51,10 @@ class Scenario(NamedTuple):
 
 def check(spec, setup):
     """Raise ValueError naming the first entry of ``spec`` that ``setup`` cannot take (each
-    field's declared check, in order)."""
+    field's declared check, in order; then the fields that exclude each other)."""
     for field in spec._declared:
         field.check(getattr(spec, field.name), setup)
+    scenario_actuator.check_exclusive(spec)
 
 
 def resolve(spec, setup):

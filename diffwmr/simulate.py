@@ -40,7 +40,8 @@ class Rollout(NamedTuple):
         t: (steps+1,) sample times ``k·dt`` (s).
         q: (steps+1, 3) poses; ``q[k]`` is the pose at ``t[k]``.
         u: (steps, 2) commands the plant applied over ``[t[k], t[k+1])``: ``(v, ω)`` for a
-            differential drive, ``(v, α)`` for an Ackermann drive.
+            differential drive, ``(v, α)`` for an Ackermann drive (``"exact"`` with a lag:
+            the lag's output at ``t[k+1]``).
     """
 
     t: Any

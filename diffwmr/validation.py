@@ -438,9 +438,9 @@ def check_delay_within(where, delay, steps):
     :class:`~diffwmr.actuators.Delay` by its ``max_steps``) is at most the ``steps`` of the
     run: a longer one never acts within it, and its command buffer is sized by it."""
     longest = getattr(delay, "max_steps", delay)
-    if isinstance(longest, numbers.Integral) and not isinstance(longest, bool) and longest > steps:
+    if isinstance(longest, numbers.Real) and not isinstance(longest, bool) and longest > steps:
         raise ValueError(
-            f"{where}: an actuator delay of {int(longest)} steps is longer than the {steps} "
+            f"{where}: an actuator delay of {longest} steps is longer than the {steps} "
             "steps of the run"
         )
 

@@ -158,6 +158,8 @@ def test_a_fractional_delay_under_euler_or_rk4_is_refused_naming_the_actuator_de
             _simulate(0.033, 10, 1.4, integrator)
     with pytest.raises(ValueError, match=r"Actuator.delay=.*needs integrator=\"exact\""):
         _simulate(0.033, 10, dw.actuators.Delay(jnp.array(1.0), 2), "euler")
+    with pytest.raises(ValueError, match=r"an actuator delay of 10.5 steps is longer than the 10"):
+        _simulate(0.033, 10, 10.5)
     with pytest.raises(ValueError, match=r"delay must be in \[0, 2\] \(steps\)"):
         _simulate(0.033, 10, dw.actuators.Delay(jnp.array(2.5), 2))
 
@@ -267,6 +269,9 @@ def test_a_delay_in_seconds_is_drawn_on_the_interval_as_fractional_steps_under_e
     with pytest.raises(ValueError, match=r'\[scenarios\] delay_time .* needs the set-up\'s '
                                          r'integrator = "exact"'):  # fmt: skip
         sample(_spec({"delay_time": [0.02, 0.05]}), SETUP, seed=0, n=2)
+    with pytest.raises(ValueError, match=r"\[scenarios\] delay_time needs no \[scenarios\] "
+                                         r"delay range other than the standard \[0, 6\]"):
+        sample(_spec({"delay_time": [0.02, 0.05], "delay": [1, 2]}, exact), exact, seed=0, n=2)
     with pytest.raises(ValueError, match=r"delay_time must be >= its low end 0.05 s"):
         sample(_spec({"delay_time": [0.05, 0.02]}, exact), exact, seed=0, n=2)
     with pytest.raises(ValueError, match=r"scenarios.delay_time must be 2 finite numbers >= 0"):
