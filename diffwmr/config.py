@@ -172,3 +172,154 @@ def scenarios_file(path):
     if "criteria" in raw:
         out["criteria"] = resolve(raw["criteria"], CRITERIA, "criteria.")
     return out
+
+
+# --- the user's set-up: [setup] ---------------------------------------------------------------
+
+
+def default_integrator():
+    """``"exact"`` (the continuous-time plant) where the simulator has it, else ``"rk4"``."""
+    from diffwmr.integrators import INTEGRATORS
+
+    return "exact" if "exact" in INTEGRATORS else "rk4"
+
+
+SETUP = {
+    "dt": number(None, 0, strict=True, unit="s, the control period; default: the example's"),
+    "duration": number(
+        None, 0, strict=True, unit="s; default: the reference file's span, else the example's"
+    ),
+    "q0": vector(3, unit="m, m, rad; default: the reference's first pose"),
+    "reference": text(),  # a CSV trajectory (t,x,y) or waypoints (x,y), or a ROS bag
+    "path_topic": text(),  # the bag's nav_msgs/Path topic
+    "smoothing": number(0.0, 0, unit="λ of a smoothing spline; 0: through every row"),
+    "integrator": text(None, ("exact", "rk4", "euler")),
+    "feasibility": text("refuse", ("refuse", "warn")),
+    "model": text(),  # the identified model's file (model.json), recorded
+    "profile": {  # timing waypoints: the optimal velocity profile (book 3.4)
+        "v_max": number(None, 0, strict=True, unit="m/s"),
+        "a_max": number(None, 0, strict=True, unit="m/s², radial and tangential"),
+    },
+}
+"""The ``[setup]`` table of ``tune`` and ``montecarlo``: the user's control period,
+duration, start, reference and integrator (``null``: the example's; the integrator
+defaults to ``"exact"``)."""
+
+
+def build_setup(
+    example,
+    table,
+    model=None,
+    controller=None,
+    options=None,
+    wheel_speed_max=None,
+    where="setup",
+    options_where="controller_options",
+):
+    """The one place a command's set-up is built: the book's ``example`` with the resolved
+    ``[setup]`` ``table`` (its ``dt``, reference, ``duration`` → ``steps = round(duration /
+    dt)``, ``q0``, integrator), the identified ``model`` (an
+    :class:`~diffwmr.identified.Identified`) as the nominal plant, and the law
+    ``controller`` built with its factory ``options`` (a law that needs ``Ts`` gets ``dt``);
+    ``wheel_speed_max`` (rad/s) bounds the rim speed that times waypoints.
+
+    Returns ``(setup, record)``: the :class:`~diffwmr.Setup` and what it is, as
+    ``result.json`` and ``summary.json`` record it (:func:`setup_record`).
+    """
+    from diffwmr import book, identified, user_reference
+
+    setup = book.closed_loop_example(example, "example")
+    dt = table.get("dt") or setup.dt
+    reference, q0, span, source = setup.reference, setup.q0, setup.steps * setup.dt, None
+    if table.get("reference") is not None:
+        nominal = setup.options.get("controller_model", setup.model)
+        rim = _rim_speed(nominal, wheel_speed_max)
+        ref = user_reference.load(
+            table["reference"],
+            table.get("smoothing") or 0.0,
+            table.get("profile"),
+            table.get("path_topic"),
+            rim,
+            getattr(nominal, "L", None),
+        )
+        reference, q0, span, source = ref.reference, ref.start, ref.span, ref.record
+    duration = table.get("duration") or span
+    if source is not None and duration > span * (1 + 1e-9) + dt:
+        raise ValueError(
+            f"config key {where}.duration = {duration:g} s is longer than the reference "
+            f"{table['reference']}'s span {span:g} s"
+        )
+    steps = max(int(round(duration / dt)), 1)
+    q0 = [float(x) for x in (table.get("q0") or q0)]
+    integrator = table.get("integrator") or default_integrator()
+    simulate_options = {**setup.options, "integrator": integrator}
+    setup = setup._replace(
+        dt=dt, steps=steps, q0=_jnp_array(q0), reference=reference, options=simulate_options
+    )
+    if model is not None:
+        setup = identified.apply(setup, model)
+    if controller is not None:
+        setup = build_controller(controller, dict(options or {}), setup, options_where)
+    return setup, setup_record(setup, example, table, source, model)
+
+
+def _jnp_array(values):
+    import jax.numpy as jnp
+
+    return jnp.asarray(values, dtype=jnp.result_type(float))
+
+
+def _rim_speed(nominal, wheel_speed_max):
+    """The rim-speed limit (m/s) of a differential drive's slower wheel at
+    ``wheel_speed_max`` (rad/s, scalar or (right, left)); ``None`` without one."""
+    if wheel_speed_max is None or not hasattr(nominal, "radii"):
+        return None
+    limits = wheel_speed_max if isinstance(wheel_speed_max, list) else [wheel_speed_max] * 2
+    return float(min(w * r for w, r in zip(limits, nominal.radii)))
+
+
+def _builtin(reference):
+    """A built-in reference's record: its type and fields."""
+    fields = getattr(reference, "_asdict", None)
+    params = {k: _plain(v) for k, v in fields().items()} if fields else None
+    return {"builtin": type(reference).__name__, "params": params}
+
+
+def _plain(value):
+    import numpy as np
+
+    array = np.asarray(value)
+    return array.item() if array.ndim == 0 else array.tolist()
+
+
+def setup_record(setup, example, table, source=None, model=None):
+    """What a set-up is, for ``result.json`` and ``summary.json`` (``setup``): the example,
+    ``dt`` (s), ``duration`` (s) and ``steps``, ``q0``, the reference (a file's path and
+    sha256, or the built-in's name and parameters), the integrator, the identified model
+    (its file and the sha256 of its contents) and the actuator's limits."""
+    from diffwmr import feasibility
+
+    return {
+        "example": str(example),
+        "dt": float(setup.dt),
+        "duration": float(setup.steps * setup.dt),
+        "steps": int(setup.steps),
+        "q0": [float(x) for x in _plain(setup.q0)],
+        "reference": source if source is not None else _builtin(setup.reference),
+        "integrator": setup.options.get("integrator", "euler"),
+        "model": None if model is None else {"path": table.get("model"), "sha256": model_digest(model)},
+        "limits": feasibility.limits_of(setup),
+        "table": copy.deepcopy(dict(table)),
+    }
+
+
+def model_digest(model):
+    """The sha256 of an identified model's parameters, nominal and σ (what the set-up uses)."""
+    import hashlib
+    import json
+
+    data = {"name": model.name, "params": model.params, "std": model.std,
+            "nominal": model.nominal._asdict(), "lag": model.lag,
+            "sample_time": model.sample_time}
+    text = json.dumps(data, sort_keys=True, default=float)
+    return hashlib.sha256(text.encode()).hexdigest()

@@ -27,6 +27,10 @@ plus the hold's ``dt/2``, as the continuous lag does), which of the mappings ``�
                                   # or the sandwich σ where the residual tests failed
      "nominal": {name: value},    # the model the robot's commands were computed with
      "lag": "continuous" | "discrete",  # what tau is (absent: "discrete", older files)
+     "delay_s": s,                # the delay in seconds (absent: params.delay samples of the
+                                  # logs' sample time); params.delay may be fractional
+     "wheel_speed_max": rad/s | [right, left] | null,   # the wheels' saturation (absent: none)
+     "noise_std": {"position": m, "heading": rad},       # the pose measurement noise
      "free": [names], "rms_position": m, "rms_heading": rad, "logs": [{...}, ...], ...}
 """
 
@@ -64,6 +68,9 @@ class Identified(NamedTuple):
         sample_time: the logs' sample time (s), the unit of ``params["delay"]`` (``None``:
             unknown, the delay is taken in the set-up's steps).
         lag: ``"continuous"`` or ``"discrete"``, what ``tau`` is (module docstring).
+        delay_s: the delay in seconds (``None``: ``params["delay"]`` samples).
+        wheel_speed_max: the wheels' saturation (rad/s, a number or (right, left); ``None``).
+        noise_std: ``{"position": m, "heading": rad}`` of the pose measurements, or ``None``.
     """
 
     name: str
@@ -74,6 +81,9 @@ class Identified(NamedTuple):
     std: dict
     sample_time: float | None = None
     lag: str = "discrete"
+    delay_s: float | None = None
+    wheel_speed_max: Any = None
+    noise_std: dict | None = None
 
 
 def defaults(name, nominal):
@@ -186,6 +196,10 @@ def from_dict(data, path="model"):
     for key, value in params.items():
         if not _finite(value):
             raise ValueError(f"{path}: params[{key!r}] must be a finite number, got {value!r}")
+        if key == "delay" and isinstance(value, float) and not value.is_integer():
+            if not 0 <= value <= 1000:  # fractional samples (newer files)
+                raise ValueError(f"{path}: params['delay'] must be in [0, 1000] samples")
+            continue
         try:
             check_parameter(f"params[{key!r}]", key, value)
         except ValueError as err:
@@ -199,7 +213,36 @@ def from_dict(data, path="model"):
             raise ValueError(f"{path}: std[{key!r}] must be a finite σ ≥ 0 of a parameter")
     params = {**defaults(name, nominal), **params}
     model, actuator = plant(name, params, nominal)
-    return Identified(name, model, actuator, nominal, params, std, _sample_time(data, path), lag)
+    extra = _extras(data, path)
+    return Identified(
+        name, model, actuator, nominal, params, std, _sample_time(data, path), lag, *extra
+    )
+
+
+def _extras(data, path):
+    """``(delay_s, wheel_speed_max, noise_std)`` of a ``model.json`` (each ``None`` when
+    absent), checked."""
+    delay_s = data.get("delay_s")
+    if delay_s is not None and not (_finite(delay_s) and 0 <= delay_s <= 10):
+        raise ValueError(f"{path}: delay_s must be a delay in [0, 10] s, got {delay_s!r}")
+    limit = data.get("wheel_speed_max")
+    values = limit if isinstance(limit, list) else [limit]
+    if limit is not None and not (
+        len(values) in (1, 2) and all(_finite(v) and v > 0 for v in values)
+    ):
+        raise ValueError(
+            f"{path}: wheel_speed_max must be a speed > 0 (rad/s) or [right, left], got {limit!r}"
+        )
+    noise = data.get("noise_std")
+    if noise is not None:
+        ok = isinstance(noise, dict) and set(noise) >= {"position", "heading"}
+        if not ok or not all(_finite(noise[k]) and noise[k] >= 0 for k in ("position", "heading")):
+            raise ValueError(
+                f'{path}: noise_std must be {{"position": m, "heading": rad}} (each ≥ 0), '
+                f"got {noise!r}"
+            )
+        noise = {k: float(noise[k]) for k in ("position", "heading")}
+    return (None if delay_s is None else float(delay_s)), limit, noise
 
 
 def _sample_time(data, path):
@@ -218,13 +261,23 @@ def _sample_time(data, path):
     return duration / steps
 
 
-def delay_steps(identified, dt):
-    """The identified transport delay in control steps of ``dt`` (s): the logged delay
-    (samples of the logs' sample time) rounded to the nearest step."""
-    delay = identified.params["delay"]
-    if identified.sample_time is None or delay == 0:
-        return int(delay)
-    return int(round(delay * identified.sample_time / dt))
+def delay_seconds(identified):
+    """The identified transport delay in seconds (``delay_s``, else the logged delay's
+    samples times the logs' sample time); ``None`` when the sample time is unknown."""
+    if identified.delay_s is not None:
+        return identified.delay_s
+    if identified.sample_time is None:
+        return None if identified.params["delay"] else 0.0
+    return float(identified.params["delay"]) * identified.sample_time
+
+
+def delay_steps(identified, dt, fractional=False):
+    """The identified transport delay in control steps of ``dt`` (s): a float under the
+    exact integrator (``fractional``), else rounded to the nearest step (without a known
+    sample time: the logged samples taken as steps)."""
+    seconds = delay_seconds(identified)
+    steps = identified.params["delay"] if seconds is None else seconds / dt
+    return float(steps) if fractional else int(round(steps))
 
 
 MISMATCH_FLOOR = 0.005
@@ -232,14 +285,26 @@ MISMATCH_FLOOR = 0.005
 covers the noise of its logs, not wear, load or temperature."""
 
 
-def conditions(identified, dt, k=3.0, floor=MISMATCH_FLOOR):
+def conditions(identified, dt, k=3.0, floor=MISMATCH_FLOOR, integrator="euler"):
     """The ``[scenarios]`` entries an identified robot is tuned and studied under — the one
     home of them, which ``diffwmr tune --model`` and ``diffwmr montecarlo --model`` share:
-    ``mismatch`` of ``±max(k σ / value, floor)`` of each fitted field, and the identified
-    ``delay`` converted to steps of ``dt`` (s), fixed."""
+    ``mismatch`` of ``±max(k σ / value, floor)`` of each fitted field, the identified delay
+    fixed (``delay_time`` in s under the exact integrator where the scenarios have it, else
+    ``delay`` in steps of ``dt``), and the identified pose noise as ``measurement_std``."""
+    from diffwmr.config import SCENARIOS
+
     mismatch = {name: max(h, floor) for name, h in mismatch_from_std(identified, k).items()}
-    d = delay_steps(identified, dt)
-    return {"mismatch": mismatch, "delay": [d, d]}
+    out = {"mismatch": mismatch}
+    seconds = delay_seconds(identified)
+    if integrator == "exact" and "delay_time" in SCENARIOS and seconds is not None:
+        out["delay_time"] = [seconds, seconds]
+    else:
+        d = delay_steps(identified, dt)
+        out["delay"] = [d, d]
+    if identified.noise_std is not None:
+        p, h = identified.noise_std["position"], identified.noise_std["heading"]
+        out["measurement_std"] = [p, p, h]
+    return out
 
 
 def simulator_tau(identified, dt):
@@ -256,9 +321,11 @@ def apply(setup, identified):
     """``setup`` with the identified plant as its nominal plant.
 
     The controller keeps the set-up's model (``controller_model``); the set-up's actuator
-    keeps its saturation and rate limit and takes the identified lag and ``delay``: ``tau``
-    converted to the set-up's step (:func:`simulator_tau`), the delay to its steps
-    (:func:`delay_steps`).
+    keeps its saturation and rate limit and takes the identified lag, ``delay`` and
+    ``wheel_speed_max``. Under the exact integrator (``setup.options["integrator"]``) the
+    lag is the physical ``τ`` and the delay fractional steps; under ``euler``/``rk4``
+    ``tau`` is converted to the set-up's step (:func:`simulator_tau`) and the delay rounded
+    to its steps (:func:`delay_steps`).
     """
     base = setup.options.get("controller_model", setup.model)
     if not isinstance(base, MODELS[identified.name]):
@@ -267,9 +334,14 @@ def apply(setup, identified):
             f"{identified.name}"
         )
     actuator = setup.options.get("actuator") or Actuator()
-    tau = simulator_tau(identified, setup.dt)
-    delay = delay_steps(identified, setup.dt)  # the logs' samples → the set-up's steps
+    exact = setup.options.get("integrator") == "exact"
+    tau = identified.actuator.tau if exact else simulator_tau(identified, setup.dt)
+    delay = delay_steps(identified, setup.dt, fractional=exact)  # the logs' → the set-up's
+    if exact and float(delay).is_integer():
+        delay = int(delay)
     actuator = actuator._replace(tau=tau, delay=delay)
+    if identified.wheel_speed_max is not None and "wheel_speed_max" in Actuator._fields:
+        actuator = actuator._replace(wheel_speed_max=identified.wheel_speed_max)
     options = {**setup.options, "controller_model": base, "actuator": actuator}
     return setup._replace(model=identified.model, options=options)
 

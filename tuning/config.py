@@ -98,6 +98,8 @@ SCHEMA = {
     "example": cfg.text("3.9"),
     "controller_options": cfg.table({}),
     "model": cfg.table(),  # an identified plant (model.json's contents): the nominal plant
+    "setup": cfg.SETUP,  # the user's set-up: dt, duration, q0, reference, integrator
+    "conditions_from": cfg.table({}),  # [scenarios] key → where it came from (printed)
     "gains": cfg.table(),
     "pole_design": cfg.text("none", ("none",) + parametrize.POLE_DESIGNS),
     "scenarios": {
@@ -190,19 +192,35 @@ def with_scenarios(config, tables):
     return resolve(config)
 
 
-def with_model(config, model, k=3.0):
-    """``config`` tuned for an identified plant (``model``: a ``model.json``'s contents): the
-    nominal plant, and the conditions a study of it is run under
-    (:func:`diffwmr.identified.conditions`: ±max(k σ, 0.5 %) mismatch, the identified delay in
-    the set-up's steps)."""
-    from diffwmr import book, identified
+def with_model(config, model, k=3.0, explicit=(), path=None):
+    """``config`` tuned for an identified plant (``model``: a ``model.json``'s contents, read
+    from ``path``): the nominal plant, and the conditions a study of it is run under
+    (:func:`diffwmr.identified.conditions`: ±max(k σ, 0.5 %) mismatch, the identified delay,
+    the identified pose noise) — except the ``[scenarios]`` keys the user gave
+    (``explicit``), which win; ``conditions_from`` records which came from the model."""
+    from diffwmr import identified
 
     plant = identified.from_dict(model, "model")
-    dt = book.closed_loop_example(config["example"], "example").dt
     config = copy.deepcopy(config)
+    dt = config["setup"]["dt"] or book_dt(config["example"])
+    integrator = config["setup"]["integrator"] or cfg.default_integrator()
     config["model"] = model
-    config["scenarios"].update(identified.conditions(plant, dt, k))
+    config["setup"]["model"] = None if path is None else str(path)
+    derived = identified.conditions(plant, dt, k, integrator=integrator)
+    for key, value in derived.items():
+        if key in explicit or (key in ("delay", "delay_time") and {"delay", "delay_time"} & set(explicit)):
+            config["conditions_from"][key] = "given"
+            continue
+        config["scenarios"][key] = value
+        config["conditions_from"][key] = f"model ({'±%g σ' % k if key == 'mismatch' else 'identified'})"
     return resolve(config)
+
+
+def book_dt(example):
+    """The sampling time (s) of the book's ``example``."""
+    from diffwmr import book
+
+    return book.closed_loop_example(example, "example").dt
 
 
 def conditions(config):

@@ -11,7 +11,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from diffwmr import book, identified, scenarios
+from diffwmr import feasibility, identified, scenarios
 from diffwmr import config as cfg
 from diffwmr._memo import memoised
 from diffwmr.montecarlo.study import criteria_for
@@ -45,7 +45,8 @@ class RunSettings(NamedTuple):
     ``phases`` in order, ``checkpoint_every``, the ``swarm`` and ``gradient`` settings), the
     law's ``controller`` and ``example`` names, the scenario ``conditions``, and, for the
     record only (``config.json``, ``result["config"]``), the resolved ``config`` (a copy)
-    and its ``digest``."""
+    and its ``digest``, the ``setup_record`` (:func:`diffwmr.config.setup_record`) and the
+    ``infeasible`` sentences of the feasibility check (:mod:`diffwmr.feasibility`)."""
 
     seed: int
     n_train: int
@@ -62,6 +63,8 @@ class RunSettings(NamedTuple):
     conditions: dict
     config: dict
     digest: str
+    setup_record: dict | None = None
+    infeasible: list = []
 
 
 PHASES = {
@@ -116,11 +119,16 @@ def prepare(config):
     Raises:
         ValueError, TypeError: naming the config key at fault and what it allows.
     """
-    setup = book.closed_loop_example(config["example"], "example")
+    plant = None
     if config["model"] is not None:
-        setup = identified.apply(setup, identified.from_dict(config["model"], "config key model"))
-    setup = cfg.build_controller(
-        config["controller"], config["controller_options"], setup, "controller_options"
+        plant = identified.from_dict(config["model"], "config key model")
+    setup, record = cfg.build_setup(
+        config["example"],
+        config["setup"],
+        plant,
+        config["controller"],
+        config["controller_options"],
+        _wheel_speed_max(config, plant),
     )
     # arrays of one dtype, so that the book's and the tuned gains share compiled functions
     dtype = jnp.result_type(float)
@@ -136,6 +144,9 @@ def prepare(config):
         param.box_bounds  # noqa: B018 - the swarm needs finite bounds: refuse others now
     spec = cfg.scenario_spec(config["scenarios"], setup)
     scenarios.check(spec, setup)
+    infeasible = feasibility.check(
+        setup, spec.actuator, config["setup"]["feasibility"] == "warn", "tune"
+    )
     criteria = criteria_for(cfg.criteria(config["criteria"]), spec, setup)
     criteria.check(setup.steps * setup.dt)
     objective = objectives.Objective(**_judged_as_criteria(config["objective"], criteria))
@@ -150,7 +161,16 @@ def prepare(config):
         f"tuning over {counts['n_train']} scenarios with {particles} particles at once",
         BYTES_PER_ROLLOUT * (particles * counts["n_train"] + counts["n_validation"]),
     )
-    return Settings(setup, param, objective, spec, criteria, goal_set, _run_settings(config))
+    record = record | {"limits": feasibility.limits_of(setup, spec.actuator)}
+    run = _run_settings(config)._replace(setup_record=record, infeasible=infeasible)
+    return Settings(setup, param, objective, spec, criteria, goal_set, run)
+
+
+def _wheel_speed_max(config, plant):
+    """The wheel-speed limit (rad/s) that times waypoints: ``[scenarios.actuator]``'s, else
+    the identified model's (``None``: none)."""
+    given = config["scenarios"].get("actuator", {}).get("wheel_speed_max")
+    return given if given is not None else getattr(plant, "wheel_speed_max", None)
 
 
 def _run_settings(config):

@@ -118,6 +118,9 @@ def report(settings, problem, design, history, wall, comparison):
         "all_gains": gains_record(tuned),
         **stats,
         "conditions": run.conditions,
+        "conditions_from": run.config.get("conditions_from", {}),
+        "setup": run.setup_record,
+        "feasibility": run.infeasible,
         "study": None,
         "history": history,
         "wall_time_s": wall,
@@ -179,7 +182,38 @@ def rejections(comparison, rows):
     ]
     if comparison is not None and montecarlo.significant_regression(comparison):
         out += montecarlo.regressions(comparison, "the book gains", "the tuned gains")
+    if comparison is not None:
+        out += [s for s in (nothing_meets(comparison), p99_regression(comparison)) if s]
     return out
+
+
+NOTHING_MEETS = 0.01
+"""Below this success rate of both gain sets no set meets the criteria: no verdict."""
+
+
+def nothing_meets(comparison):
+    """``"no gain set meets the criteria on these conditions ..."`` when the book's and the
+    tuned gains both succeed in under 1 % of the paired study, else ``None``."""
+    a, b = comparison["a"]["success_rate"], comparison["b"]["success_rate"]
+    if max(a, b) >= NOTHING_MEETS:
+        return None
+    return (
+        f"no gain set meets the criteria on these conditions (success: book {a:.1%}, "
+        f"tuned {b:.1%}); check the reference's feasibility and the criteria"
+    )
+
+
+def p99_regression(comparison):
+    """A sentence when the tuned gains' 99th-percentile late error lies beyond the book's
+    interval (a significant regression in the tail), else ``None``."""
+    a, b = comparison["a"], comparison["b"]
+    hi = (a.get("p99_late_error_ci") or [None, None])[1]
+    if hi is None or not b["p99_late_error"] > hi:
+        return None
+    return (
+        f"larger 99th-percentile late error with the tuned gains: {b['p99_late_error']:.4g} m "
+        f"vs {a['p99_late_error']:.4g} m (beyond the book's interval, up to {hi:.4g} m)"
+    )
 
 
 def format_goals(result):
@@ -257,9 +291,13 @@ def format_table(result):
         diff = study["success_difference"]
         lo, hi = diff["ci"]
         text += (
-            f"\npaired success difference (tuned − book): {_pct(diff['mean'])} "
-            f"[{_pct(lo)}, {_pct(hi)}], {diff['significance']}"
+            f"\npaired success difference (tuned − book): {_points(diff['mean'])} "
+            f"[{_points(lo)}, {_points(hi)}] points, {diff['significance']}"
         )
+        verdict = nothing_meets({"a": study["book"], "b": study["tuned"]})
+        if verdict:
+            return text + "\n\n" + verdict
+
     if result.get("goals"):
         text += "\n\n" + format_goals(result)
     selected = result.get("selected")
@@ -275,8 +313,9 @@ def _soft_or_nan(score):
     return decoded["max_soft"] if decoded["feasible"] else float("nan")
 
 
-def _pct(x):
-    return "?" if x is None else f"{x:+.2%}"
+def _points(x):
+    """A difference of rates in percentage points."""
+    return "?" if x is None else f"{100 * x:+.2f}"
 
 
 SHOWN_ENTRIES = 8  # the table shows a gain array up to this size entry by entry
