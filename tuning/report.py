@@ -191,19 +191,19 @@ NOTHING_MEETS = 0.01
 """Below this success rate of both gain sets no set meets the criteria: no verdict."""
 
 
-def nothing_meets(comparison):
+def nothing_meets(comparison, a_label="book", b_label="tuned"):
     """``"no gain set meets the criteria on these conditions ..."`` when the book's and the
     tuned gains both succeed in under 1 % of the paired study, else ``None``."""
     a, b = comparison["a"]["success_rate"], comparison["b"]["success_rate"]
     if max(a, b) >= NOTHING_MEETS:
         return None
     return (
-        f"no gain set meets the criteria on these conditions (success: book {a:.1%}, "
-        f"tuned {b:.1%}); check the reference's feasibility and the criteria"
+        f"no gain set meets the criteria on these conditions (success: {a_label} {a:.1%}, "
+        f"{b_label} {b:.1%}); check the reference's feasibility and the criteria"
     )
 
 
-def p99_regression(comparison):
+def p99_regression(comparison, b_label="the tuned gains"):
     """A sentence when the tuned gains' 99th-percentile late error lies beyond the book's
     interval (a significant regression in the tail), else ``None``."""
     a, b = comparison["a"], comparison["b"]
@@ -211,7 +211,7 @@ def p99_regression(comparison):
     if hi is None or not b["p99_late_error"] > hi:
         return None
     return (
-        f"larger 99th-percentile late error with the tuned gains: {b['p99_late_error']:.4g} m "
+        f"larger 99th-percentile late error with {b_label}: {b['p99_late_error']:.4g} m "
         f"vs {a['p99_late_error']:.4g} m (beyond the book's interval, up to {hi:.4g} m)"
     )
 

@@ -8,7 +8,15 @@ import sys
 import tempfile
 from pathlib import Path
 
-from ..common import check_out, describe_conditions, remove
+from ..common import (
+    add_setup_flags,
+    check_out,
+    describe_actuator,
+    describe_conditions,
+    given_scenario_keys,
+    remove,
+    setup_flags,
+)
 
 HELP = "Monte Carlo robustness study: summary.json, metrics.npz, plots"
 
@@ -65,6 +73,13 @@ def configure(p):
         metavar="K",
         help="with --model: the plant mismatch is ±K σ of the identified parameters",
     )
+    add_setup_flags(p)
+    p.add_argument(
+        "--other-setup",
+        action="store_true",
+        help="study --gains results on a set-up other than the one they were tuned for "
+        "(a warning names the differences; without it they are refused)",
+    )
     p.add_argument("--n", type=int, help="number of scenarios (overrides the config)")
     p.add_argument("--seed", type=int, help="seed (overrides the config)")
     p.add_argument("--out", default="out/montecarlo", help="output directory")
@@ -107,20 +122,31 @@ def run(args):
 
     from diffwmr import config as cfg
     from diffwmr import montecarlo as mc
-    from diffwmr.files import lock
-
-    raw = cfg.load_toml(args.config) if args.config else mc.PRESETS[args.preset or "default"]
-    from diffwmr import identified
-    from diffwmr.files import read_json
+    from diffwmr.files import lock, read_json
 
     given = args.gains or []
     if len(given) > 2 or (args.compare and len(given) != 1):
         raise ValueError("give --gains once (with --compare: book vs those) or twice (A vs B)")
     tuned = {g: read_json(g, "tuning result") for g in given}
+    _same_setups(tuned)
+    if args.config:
+        raw = cfg.load_toml(args.config)
+    elif tuned and args.preset is None:  # the set-up the result was tuned for
+        raw = mc.config.from_result(next(iter(tuned.values())))
+    else:
+        raw = mc.PRESETS[args.preset or "default"]
+    raw = {**raw, "setup": {**(raw.get("setup") or {}), **setup_flags(args)}}
     config = _law_to_study(mc.config.resolve(raw), raw, args, tuned)
     tables = cfg.scenarios_file(args.scenarios) if args.scenarios else None
-    model = identified.load_model(args.model) if args.model else None
-    study = mc.study_from_config(config, tables, model, args.mismatch_from_std)
+    explicit = given_scenario_keys(raw, *([cfg.load_toml(args.scenarios)] if tables else []))
+    if tuned and not args.config:  # the result's model-derived conditions stay the model's
+        sources = next(iter(tuned.values())).get("conditions_from") or {}
+        explicit -= {k for k, v in sources.items() if str(v).startswith("model")}
+    model = _model(args, tuned)
+    study = mc.study_from_config(config, tables, model, args.mismatch_from_std, explicit)
+    _check_tuned_for(study, tuned, args.other_setup)
+    for sentence in study.infeasible:
+        print(f"warning: {sentence} (--allow-infeasible)", file=sys.stderr)
     for flag in ("n", "seed"):
         if getattr(args, flag) is not None:
             study = study._replace(**{flag: getattr(args, flag)})
@@ -173,6 +199,68 @@ def run(args):
             raise SystemExit(130) from None
         if first:
             _write_study(args, study, engine, identity, gains, results, out)
+
+
+def _model(args, tuned):
+    """The identified plant to study: ``--model``'s, else the one the ``--gains`` result
+    was tuned for (its ``config.model``), else none."""
+    from diffwmr import identified
+
+    if args.model:
+        return identified.load_model(args.model)
+    for path, result in tuned.items():
+        model = (result.get("config") or {}).get("model")
+        if isinstance(model, dict):
+            return identified.from_dict(model, f"{path}: config.model")
+    return None
+
+
+def _options(result):
+    config = result.get("config") if isinstance(result.get("config"), dict) else {}
+    return config.get("controller_options") or {}
+
+
+def _same_setups(tuned):
+    """Refuse two results tuned for different set-ups, laws or factory options (naming the
+    difference): a comparison runs both on one set-up."""
+    from diffwmr import montecarlo as mc
+
+    if len(tuned) != 2:
+        return
+    (pa, a), (pb, b) = tuned.items()
+    found = []
+    for key in ("controller", "example"):
+        if a.get(key) != b.get(key):
+            found.append(f"{key}: {a.get(key)!r} vs {b.get(key)!r}")
+    if _options(a) != _options(b):
+        found.append(f"controller_options: {_options(a)} vs {_options(b)}")
+    if isinstance(a.get("setup"), dict) and isinstance(b.get("setup"), dict):
+        found += mc.config.setup_differences(a["setup"], b["setup"])
+    if found:
+        raise ValueError(
+            f"{pa} and {pb} were tuned for different set-ups ({'; '.join(found)}); "
+            "compare results of one set-up, or study each on its own"
+        )
+
+
+def _check_tuned_for(study, tuned, other_setup):
+    """Refuse (or, with ``--other-setup``, warn) where the study's set-up is not the one a
+    ``--gains`` result was tuned for, naming each difference."""
+    from diffwmr import montecarlo as mc
+
+    for path, result in tuned.items():
+        record = result.get("setup")
+        found = []
+        if isinstance(record, dict):
+            found = mc.config.setup_differences(record, study.record)
+        if not found:
+            continue
+        message = (
+            f"{path} was tuned for another set-up than this study's ({'; '.join(found)})"
+        )
+        if not other_setup:
+            raise ValueError(message + "; drop the flags that change it, or pass --other-setup")
+        print(f"warning: {message}", file=sys.stderr)
 
 
 def _law_to_study(config, raw, args, tuned):
@@ -235,6 +323,9 @@ def _write_study(args, study, engine, identity, gains, results, out):
             "fingerprint": fingerprint(engine, gains[label], identity),
             "seconds": result.seconds,
             "conditions": study.conditions,
+            "conditions_from": study.conditions_from,
+            "setup_record": study.record,
+            "feasibility": study.infeasible,
         } | result.summary()
     comparison = None
     if len(results) == 2:
@@ -250,7 +341,8 @@ def _write_study(args, study, engine, identity, gains, results, out):
             study=f"{study.n} scenarios of {name}",
         )
     if study.conditions is not None:
-        print("conditions: " + describe_conditions(study.conditions))
+        print("conditions: " + describe_conditions(study.conditions, study.conditions_from))
+    print(describe_actuator(study.setup))
     for (path, summary), (label, result) in zip(summaries.items(), results.items()):
         write_json(path, summary)
         lo, hi = summary["success_ci"]
@@ -266,22 +358,37 @@ def _write_study(args, study, engine, identity, gains, results, out):
 
 
 def describe_comparison(comparison, label_a, label_b):
-    """The printed lines of a paired comparison: the success difference with its interval,
-    each side's 95th-percentile late error, diverged and reversed runs, and a warning for
-    every headline metric that got worse."""
+    """The printed lines of a paired comparison: the success difference in percentage points
+    with its interval, each side's 95th-percentile late error with its interval, diverged and
+    reversed runs, a warning for every headline metric that got worse (the 99th percentile's
+    too), and, when neither set succeeds in 1 % of the scenarios, that no set meets the
+    criteria (no verdict)."""
+    from diffwmr_tuning.report import nothing_meets, p99_regression
+
     from diffwmr import montecarlo as mc
 
     diff = comparison["success"]
     lo, hi = diff["ci"]
     ha, hb = comparison["a"], comparison["b"]
+
+    def p95(h):
+        ci = h.get("p95_late_error_ci") or [None, None]
+        shown = "" if None in ci else f" [{ci[0]:.4g}, {ci[1]:.4g}]"
+        return f"{h['p95_late_error']:.4g} m{shown}"
+
     lines = [
         f"paired comparison ({diff['n_pairs']} scenarios): success {label_b} − {label_a} = "
-        f"{diff['mean']:+.2%} [{lo:+.2%}, {hi:+.2%}] ({mc.significance(lo, hi)}); "
-        f"p95 late error "
-        f"{ha['p95_late_error']:.4g} m vs {hb['p95_late_error']:.4g} m; diverged "
+        f"{100 * diff['mean']:+.2f} [{100 * lo:+.2f}, {100 * hi:+.2f}] points "
+        f"({mc.significance(lo, hi)}); p95 late error {p95(ha)} vs {p95(hb)}; diverged "
         f"{ha['n_diverged']} vs {hb['n_diverged']}; ending reversed "
         f"{ha['n_reversed']} vs {hb['n_reversed']}"
     ]
     for sentence in mc.regressions(comparison, label_a, label_b):
         lines.append(f"warning: {sentence}")
+    tail = p99_regression(comparison, label_b)
+    if tail:
+        lines.append(f"warning: {tail}")
+    verdict = nothing_meets(comparison, label_a, label_b)
+    if verdict:
+        lines.append(verdict)
     return "\n".join(lines)

@@ -12,7 +12,14 @@ from pathlib import Path
 from diffwmr import distributed
 from diffwmr.files import lock, read_json
 
-from ..common import check_out, describe_conditions
+from ..common import (
+    add_setup_flags,
+    check_out,
+    describe_actuator,
+    describe_conditions,
+    given_scenario_keys,
+    setup_flags,
+)
 
 HELP = "tune a controller's gains over many scenarios: swarm and/or gradient"
 FILES = ("result.json", "checkpoint.npz", "config.json")
@@ -47,6 +54,7 @@ def configure(p):
         metavar="K",
         help="with --model: the plant mismatch in σ of the fit (default 3)",
     )
+    add_setup_flags(p)
     p.add_argument("--controller", help="the law to tune (a name of diffwmr.controllers)")
     p.add_argument("--example", help="the book's set-up it runs in (e.g. 3.8)")
     p.add_argument("--out", required=True, help="results directory")
@@ -82,8 +90,14 @@ def run(args):
         config = tuning_config.resolve(raw)
     else:
         config = tuning_config.load_config(args.config, args.preset)
+    raws = [cfg.load_toml(args.config)] if args.config else []
     if args.scenarios:
         config = tuning_config.with_scenarios(config, cfg.scenarios_file(args.scenarios))
+        raws.append(cfg.load_toml(args.scenarios))
+    if setup_flags(args):
+        config = tuning_config.resolve(
+            {**config, "setup": {**config["setup"], **setup_flags(args)}}
+        )
     for key in ("controller", "example"):
         if getattr(args, key) is not None:
             config = tuning_config.resolve({**config, key: getattr(args, key)})
@@ -91,10 +105,14 @@ def run(args):
         config = tuning_config.resolve({**config, "example": _book_example(args.controller)})
     if args.model:
         model = read_json(args.model, "model")
-        config = tuning_config.with_model(config, model, args.mismatch_from_std)
+        config = tuning_config.with_model(
+            config, model, args.mismatch_from_std, given_scenario_keys(*raws), args.model
+        )
     from diffwmr_tuning.problem import prepare
 
     settings = prepare(config)  # every check before anything is written; once a run
+    for sentence in settings.run.infeasible:
+        print(f"warning: {sentence} (--allow-infeasible)", file=sys.stderr)
     import jax
 
     if jax.process_index() == 0:  # the others write nothing into --out
@@ -115,7 +133,8 @@ def run(args):
     if jax.process_index() != 0:  # every process has the result; process 0 reports it
         return
     print(f"{result['controller']} on example {result['example']} ({result['method']}):")
-    print("conditions: " + describe_conditions(result["conditions"]))
+    print("conditions: " + describe_conditions(result["conditions"], result["conditions_from"]))
+    print(describe_actuator(settings.setup))
     print(format_table(result))
     print(f"wrote {args.out}/result.json, convergence.png and trajectories.png")
 
