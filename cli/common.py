@@ -91,7 +91,7 @@ def add_setup_flags(p):
     p.add_argument(
         "--integrator",
         choices=("exact", "rk4", "euler"),
-        help="the plant's integrator (default: exact where available): [setup] integrator",
+        help="the plant's integrator (default: exact): [setup] integrator",
     )
     p.add_argument(
         "--allow-infeasible",

@@ -177,11 +177,9 @@ def scenarios_file(path):
 # --- the user's set-up: [setup] ---------------------------------------------------------------
 
 
-def default_integrator():
-    """``"exact"`` (the continuous-time plant) where the simulator has it, else ``"rk4"``."""
-    from diffwmr.integrators import INTEGRATORS
-
-    return "exact" if "exact" in INTEGRATORS else "rk4"
+DEFAULT_INTEGRATOR = "exact"
+"""``tune`` and ``montecarlo`` simulate the continuous-time plant (:mod:`diffwmr.plant`):
+they are not book examples, which keep Euler."""
 
 
 SETUP = {
@@ -251,7 +249,7 @@ def build_setup(
         )
     steps = max(int(round(duration / dt)), 1)
     q0 = [float(x) for x in (table.get("q0") or q0)]
-    integrator = table.get("integrator") or default_integrator()
+    integrator = table.get("integrator") or DEFAULT_INTEGRATOR
     simulate_options = {**setup.options, "integrator": integrator}
     setup = setup._replace(
         dt=dt, steps=steps, q0=_jnp_array(q0), reference=reference, options=simulate_options

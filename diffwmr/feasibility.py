@@ -111,10 +111,11 @@ def demands(v, omega, dt, model, limits):
 
 
 def nominal_model(setup):
-    """The model the controller believes in (its ``controller_model``, else the plant's
-    nominal side)."""
-    model = setup.options.get("controller_model", setup.model)
-    return model.nominal if isinstance(model, WheelMismatch) else model
+    """The robot's nominal model: an identified plant's (the model its commands become
+    wheel rates with), else the controller's (``controller_model``), else the plant."""
+    if isinstance(setup.model, WheelMismatch):
+        return setup.model.nominal
+    return setup.options.get("controller_model", setup.model)
 
 
 def limits_of(setup, actuator=None):

@@ -196,7 +196,7 @@ def from_dict(data, path="model"):
     for key, value in params.items():
         if not _finite(value):
             raise ValueError(f"{path}: params[{key!r}] must be a finite number, got {value!r}")
-        if key == "delay" and isinstance(value, float) and not value.is_integer():
+        if key == "delay" and isinstance(value, float):
             if not 0 <= value <= 1000:  # fractional samples (newer files)
                 raise ValueError(f"{path}: params['delay'] must be in [0, 1000] samples")
             continue

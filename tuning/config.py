@@ -203,7 +203,7 @@ def with_model(config, model, k=3.0, explicit=(), path=None):
     plant = identified.from_dict(model, "model")
     config = copy.deepcopy(config)
     dt = config["setup"]["dt"] or book_dt(config["example"])
-    integrator = config["setup"]["integrator"] or cfg.default_integrator()
+    integrator = config["setup"]["integrator"] or cfg.DEFAULT_INTEGRATOR
     config["model"] = model
     config["setup"]["model"] = None if path is None else str(path)
     derived = identified.conditions(plant, dt, k, integrator=integrator)
