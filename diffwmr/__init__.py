@@ -45,6 +45,7 @@ SUBMODULES = (
     "config",
     "controllers",
     "distributed",
+    "feasibility",
     "files",
     "identified",
     "identify",
@@ -62,6 +63,7 @@ SUBMODULES = (
     "scenario_fields",
     "scenarios",
     "schema",
+    "user_reference",
     "validation",
     "velocity_profile",
 )

@@ -242,7 +242,7 @@ def test_load_model_refuses_bad_files(tmp_path, noiseless_fit):
     for change, message in [
         (lambda d: d.update(model="tank"), "model must be one of"),
         (lambda d: d["params"].update(L=-1.0), "must be > 0"),
-        (lambda d: d["params"].update(delay=1.5), "integer"),
+        (lambda d: d["params"].update(delay=-1.5), r"delay.*\[0, 1000\]"),  # fractional: ok
         (lambda d: d["params"].update(wheelbase=1.0), "unknown params"),
         (lambda d: d["nominal"].update(r=float("nan")), "finite"),
         (lambda d: d["nominal"].update(r_left=0.0), r"nominal\['r_left'\] must be > 0"),
@@ -372,8 +372,12 @@ def test_model_json_reaches_tune_and_montecarlo_through_the_command(noiseless_fi
     assert isinstance(settings.setup.model, dw.models.WheelMismatch)
     np.testing.assert_allclose(settings.setup.model.plant.r_right, plant.params["r_right"])
     assert plant.lag == "continuous"
+    # the exact integrator (tune's default) takes the physical τ; euler/rk4 their filter's
+    assert settings.setup.options["integrator"] == "exact"
+    assert settings.setup.options["actuator"].tau == pytest.approx(plant.actuator.tau)
+    rk4 = tuning_config.resolve({**config, "setup": {"integrator": "rk4"}})
     tau = identified.simulator_tau(plant, settings.setup.dt)
-    assert settings.setup.options["actuator"].tau == pytest.approx(tau)
+    assert tuning_problem.prepare(rk4).setup.options["actuator"].tau == pytest.approx(tau)
     # the standard mismatch perturbs each wheel of an identified plant
     assert set(settings.spec.mismatch) == {"L", "r_right", "r_left"}
     study = mc.study_from_config(mc.PRESETS["quick"], model=plant, mismatch_from_std=3.0)
