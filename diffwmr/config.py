@@ -213,6 +213,7 @@ def build_setup(
     wheel_speed_max=None,
     where="setup",
     options_where="controller_options",
+    example_where="example",
 ):
     """The one place a command's set-up is built: the book's ``example`` with the resolved
     ``[setup]`` ``table`` (its ``dt``, reference, ``duration`` → ``steps = round(duration /
@@ -226,7 +227,7 @@ def build_setup(
     """
     from diffwmr import book, identified, user_reference
 
-    setup = book.closed_loop_example(example, "example")
+    setup = book.closed_loop_example(example, example_where)
     dt = table.get("dt") or setup.dt
     reference, q0, span, source = setup.reference, setup.q0, setup.steps * setup.dt, None
     if table.get("reference") is not None:

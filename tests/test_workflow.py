@@ -51,13 +51,16 @@ def test_every_tunable_law_of_the_book_has_an_example_to_tune_on():
 def test_every_laws_result_gains_are_read_back_by_a_study(law, tmp_path):
     """The fast twin of the round trip below: the gains as result.json writes them (numbers
     and lists) become the law's gains in the study of the same law, for every law."""
-    settings = tuning_problem.prepare(_config(law))
+    # (the book's car of Example 3.7 steers less than its figure eight's curvature needs)
+    allow = {"feasibility": "warn"}
+    settings = tuning_problem.prepare(_config(law, setup=allow))
     values = settings.param.free_values(settings.param.template)
     path = tmp_path / "result.json"
     write_json(path, {"controller": law, "gains": values})
     study_config = {
         "study": {"example": LAW_EXAMPLES[law], "controller": law, "n_scenarios": 4},
         "criteria": {"settle_time": 0.0},
+        "setup": allow,
     }
     study = mc.study_from_config(study_config)
     gains = mc.load_gains(path, study)
@@ -78,7 +81,8 @@ def test_every_law_round_trips_through_tune_and_montecarlo(law, tmp_path):
     tuned = tmp_path / "tuned"
     toml = tmp_path / "tune.toml"
     toml.write_text(_toml(_config(law)))
-    code, printed = _run(["tune", "--config", str(toml), "--out", str(tuned), "--no-progress"])
+    argv = ["tune", "--config", str(toml), "--out", str(tuned), "--no-progress"]
+    code, printed = _run(argv + ["--allow-infeasible"])  # Example 3.7's car: see above
     assert code == 0, printed
     study = tmp_path / "study.toml"
     study.write_text(
@@ -94,6 +98,7 @@ def test_every_law_round_trips_through_tune_and_montecarlo(law, tmp_path):
             str(tuned / "result.json"),
             "--compare",
             "--no-plots",
+            "--allow-infeasible",
             "--out",
             str(tmp_path / "mc"),
         ]

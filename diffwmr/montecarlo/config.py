@@ -127,7 +127,9 @@ def study_from_config(config, scenarios=None, model=None, mismatch_from_std=None
         study["controller"],
         study["controller_options"],
         wheel,
+        where="setup",
         options_where="study.controller_options",
+        example_where="study.example",
     )
     sources = {}
     if model is not None:
