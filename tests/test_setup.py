@@ -12,6 +12,7 @@ from diffwmr import config as cfg
 from diffwmr.actuators import Actuator
 from diffwmr.models import DiffDrive
 from diffwmr.montecarlo import config as mc_config
+from diffwmr.references import sampled
 
 ISSUE_ROBOT = DiffDrive(L=0.168, r=0.0335)  # issue 39's robot, its nominal model
 
@@ -66,10 +67,9 @@ def test_a_csv_trajectory_gives_the_closed_form_feedforward(tmp_path):
     ref = user_reference.trajectory(_write_csv(tmp_path / "ref.csv", "txy", rows))
     assert ref.span == pytest.approx(30.0) and ref.record["rows"] == len(rows)
     t = np.linspace(1.0, 29.0, 57)
-    s = [ref.reference.sample(x) for x in t]
+    s = sampled(ref.reference, t)
     right, _ = _figure_eight_wheels(t, ISSUE_ROBOT.L, ISSUE_ROBOT.r)
-    v = np.array([float(x.v) for x in s])
-    omega = np.array([float(x.omega) for x in s])
+    v, omega = np.asarray(s.v), np.asarray(s.omega)
     wheel = (v + omega * ISSUE_ROBOT.L / 2) / ISSUE_ROBOT.r
     np.testing.assert_allclose(wheel, right, rtol=2e-3, atol=2e-3)
 
@@ -89,6 +89,20 @@ def test_bad_rows_of_a_csv_reference_are_refused_naming_the_line(tmp_path, edit,
     with pytest.raises(ValueError) as err:
         user_reference.trajectory(path)
     assert str(err.value).startswith(f"{path}: ") and message in str(err.value)
+
+
+def test_waypoints_are_timed_within_the_profiles_limits(tmp_path):
+    theta = np.linspace(0, 1.5 * np.pi, 12)
+    path = _write_csv(tmp_path / "wp.csv", "xy", np.stack([np.cos(theta), np.sin(theta)], 1))
+    with pytest.raises(ValueError, match=r"give \[setup.profile\] v_max"):
+        user_reference.load(path)
+    ref = user_reference.load(path, profile={"v_max": 0.3, "a_max": 0.5})
+    assert ref.record["kind"] == "waypoints" and ref.span > 1.5 * np.pi / 0.3
+    s = sampled(ref.reference, np.linspace(0.0, ref.span, 400))
+    assert np.max(np.abs(np.asarray(s.v))) <= 0.3 * (1 + 1e-6)
+    # the start heads between the circle's tangent and the first segment's direction
+    assert np.pi / 2 < ref.start[2] < np.pi / 2 + theta[1] / 2
+    np.testing.assert_allclose([float(s.x[-1]), float(s.y[-1])], [0.0, -1.0], atol=1e-6)
 
 
 def test_a_too_short_reference_file_is_refused(tmp_path):
@@ -231,3 +245,30 @@ def test_no_verdict_when_neither_gain_set_meets_the_criteria():
     assert nothing_meets(comparison) is None
     comparison["b"] = headline(0.5) | {"p99_late_error": 1.5}
     assert any("99th-percentile" in r for r in rejections(comparison, []))
+
+
+def test_a_tune_on_a_csv_reference_is_studied_on_the_same_setup(tmp_path):
+    """prepare's set-up record, as result.json holds it, rebuilds the same set-up in a study
+    (its reference file by sha256, dt, steps, q0, integrator, conditions)."""
+    from tests.tiny_tuning import CONFIG
+    from tuning import config as tuning_config
+    from tuning.problem import prepare
+
+    path = _write_csv(tmp_path / "ref.csv", "txy", _eight_rows(dt=0.1, span=10.0))
+    config = tuning_config.resolve({**CONFIG, "setup": {"reference": str(path), "dt": 0.05}})
+    settings = prepare(config)
+    assert settings.setup.steps == 200 and settings.run.setup_record["dt"] == 0.05
+    result = {
+        "controller": "linear_tracking",
+        "example": "3.9",
+        "setup": settings.run.setup_record,
+        "conditions": settings.run.conditions,
+        "config": settings.run.config,
+    }
+    study = mc_config.study_from_config(mc_config.from_result(result))
+    assert mc_config.setup_differences(result["setup"], study.record) == []
+    assert study.spec == settings.spec
+    _write_csv(path, "txy", _eight_rows(dt=0.1, span=9.0))  # the file changed since
+    changed = mc_config.study_from_config(mc_config.from_result(result))
+    found = mc_config.setup_differences(result["setup"], changed.record)
+    assert [f.split(":")[0] for f in found] == ["steps", "reference"]
