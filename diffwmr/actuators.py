@@ -74,6 +74,11 @@ class Actuator(NamedTuple):
     steer_rate_max: Any = None
 
 
+DRIVE_KEYS = {"wheel_speed_max": "a DiffDrive", "wheel_accel_max": "a DiffDrive",
+              "steer_rate_max": "an Ackermann"}  # fmt: skip
+"""The limits that only one drive has, with the plant that has them."""
+
+
 class ActuatorState(NamedTuple):
     """The actuator's memory, only for the stages in use (``None`` otherwise), each a pair of
     channel scalars (the layout rule of :mod:`diffwmr._xla`): the lag's output ``u*``, the last
@@ -242,7 +247,8 @@ def apply(actuator, state, u, dt, nominal=None):
     hold, state = setpoint(actuator, state, u, dt, nominal)
     out = hold.later
     if actuator.tau is not None:
-        out = tuple(_lag(c, m, t, dt) for c, m, t in zip(out, state.filtered, channels(actuator.tau)))
+        tau = channels(actuator.tau)
+        out = tuple(_lag(c, m, t, dt) for c, m, t in zip(out, state.filtered, tau))
         state = state._replace(filtered=out)
     return command_like(u, *out), state
 

@@ -25,6 +25,7 @@ the controller runs every ``dt``, the robot moves continuously in between:
 from __future__ import annotations
 
 from diffwmr import actuators
+from diffwmr.actuators import DRIVE_KEYS
 from diffwmr._math import sinc, sincos
 from diffwmr.integrators import INTEGRATORS, NAMES  # noqa: F401 (NAMES: simulate's choices)
 from diffwmr.layout import Command, Posture, model_rates
@@ -42,18 +43,18 @@ def check(integrator, actuator, model, substeps):
     ``"exact"`` a model with a body velocity (``model.velocity``)."""
     check_option_int("substeps", substeps, none_ok=True)
     if integrator == "exact":
-        check_needs('integrator="exact"', "a model with velocity(u): DiffDrive, WheelMismatch or "
-                    f"Ackermann, got {type(model).__name__}", callable(getattr(model, "velocity", None)))
+        known = "DiffDrive, WheelMismatch or Ackermann"
+        has = callable(getattr(model, "velocity", None))
+        check_needs('integrator="exact"', f"a model with velocity(u) ({known}), got {model!r}", has)
     if actuator is None:
         return
     delay = actuators.resolve(actuator).delay
     check_needs(f"Actuator.delay={echo(actuator.delay)} (a fraction of a control step)",
                 'integrator="exact"', integrator == "exact" or not actuators.is_fractional(delay))
     kind = type(getattr(model, "plant", model)).__name__
-    for key, drive in (("wheel_speed_max", "DiffDrive"), ("wheel_accel_max", "DiffDrive"),
-                       ("steer_rate_max", "Ackermann")):
+    for key, drive in DRIVE_KEYS.items():
         given = getattr(actuator, key) is not None
-        check_needs(f"Actuator.{key}", f"a {drive} plant, got a {kind}", not given or kind == drive)
+        check_needs(f"Actuator.{key}", f"{drive} plant, got {kind}", not given or kind in drive)
 
 
 def arc(pose, v, omega, h):
@@ -96,19 +97,23 @@ def advance(integrator, model, nominal, actuator, state, pose, u, slip, dt, subs
     (for wheel limits), ``slip`` ``None`` or the pair of relative factors on the input.
 
     Returns:
-        ``(pose, u_applied, state)``: ``u_applied`` the plant's input over the period (under
-        ``"exact"`` with a lag: the lag's output at its end, as the book's discrete lag).
+        ``(pose, u_applied, state)``: ``u_applied`` the plant's input over the period, before
+        slip (under ``"exact"`` with a lag: the lag's output at its end, as the book's
+        discrete lag gives it).
     """
 
-    def plant_input(u):
+    def limited(u):
         u = model.limit(Command(*u))
-        u = Command(u[0], u[1])  # (a model of the old contract limits to a (2,) array)
+        return Command(u[0], u[1])  # (a model of the old contract limits to a (2,) array)
+
+    def plant_input(u):
+        u = limited(u)
         return u if slip is None else Command(u[0] * slip[0], u[1] * slip[1])
 
     if integrator != "exact":
         u, state = actuators.apply(actuator, state, u, dt, nominal)
-        u = plant_input(u)
-        return INTEGRATORS[integrator](model_rates(model), pose, u, dt), u, state
+        moved = INTEGRATORS[integrator](model_rates(model), pose, plant_input(u), dt)
+        return moved, limited(u), state
     if actuator is None:
         hold = actuators.Hold(None, u, None)
     else:
@@ -119,11 +124,11 @@ def advance(integrator, model, nominal, actuator, state, pose, u, slip, dt, subs
     if actuator is None or actuator.tau is None:
         for held, h in segments:
             pose = arc(pose, *model.velocity(plant_input(held)), h)
-        return pose, plant_input(hold.later), state
+        return pose, limited(hold.later), state
     rates = lambda p, lag_out: model_rates(model)(p, plant_input(lag_out))
     tau, lag_out = actuators.channels(actuator.tau), state.filtered
     for held, h in segments:
         pose = _rk4_lagged(rates, pose, held, lag_out, tau, h, substeps or SUBSTEPS)
         lag_out = _lagged(held, lag_out, tau, h)
-    return pose, plant_input(lag_out), state._replace(filtered=lag_out)
+    return pose, limited(lag_out), state._replace(filtered=lag_out)
 
