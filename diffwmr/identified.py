@@ -289,15 +289,14 @@ def conditions(identified, dt, k=3.0, floor=MISMATCH_FLOOR, integrator="euler"):
     """The ``[scenarios]`` entries an identified robot is tuned and studied under — the one
     home of them, which ``diffwmr tune --model`` and ``diffwmr montecarlo --model`` share:
     ``mismatch`` of ``±max(k σ / value, floor)`` of each fitted field, the identified delay
-    fixed (``delay_time`` in s under the exact integrator where the scenarios have it, else
+    fixed (``delay_time`` in s under the exact integrator, with ``delay = [0, 0]``; else
     ``delay`` in steps of ``dt``), and the identified pose noise as ``measurement_std``."""
-    from diffwmr.config import SCENARIOS
-
     mismatch = {name: max(h, floor) for name, h in mismatch_from_std(identified, k).items()}
     out = {"mismatch": mismatch}
     seconds = delay_seconds(identified)
-    if integrator == "exact" and "delay_time" in SCENARIOS and seconds is not None:
+    if integrator == "exact" and seconds is not None:
         out["delay_time"] = [seconds, seconds]
+        out["delay"] = [0, 0]  # no delay in steps besides it
     else:
         d = delay_steps(identified, dt)
         out["delay"] = [d, d]
