@@ -230,7 +230,8 @@ def test_a_pole_design_result_is_read_by_its_every_gain():
 
 
 def test_no_verdict_when_neither_gain_set_meets_the_criteria():
-    from tuning.report import nothing_meets, rejections
+    from tuning.report import rejections
+    from tuning.verdicts import nothing_meets
 
     def headline(rate):
         return {"success_rate": rate, "p95_late_error": 1.0, "p99_late_error": 1.0,
@@ -272,3 +273,23 @@ def test_a_tune_on_a_csv_reference_is_studied_on_the_same_setup(tmp_path):
     changed = mc_config.study_from_config(mc_config.from_result(result))
     found = mc_config.setup_differences(result["setup"], changed.record)
     assert [f.split(":")[0] for f in found] == ["steps", "reference"]
+
+
+def test_the_paired_p95_difference_of_a_shift_is_the_shift_and_beside_success():
+    from diffwmr.montecarlo.paired_quantile import paired_quantile_difference
+
+    rng = np.random.default_rng(0)
+    late = rng.exponential(0.01, 500)
+
+    def result(x, diverged=None):
+        d = np.zeros(x.size, bool) if diverged is None else diverged
+        return types.SimpleNamespace(metrics={"late_max_error": x}, diverged=d)
+
+    shifted = paired_quantile_difference(result(late), result(late + 0.003))
+    assert shifted["difference"] == pytest.approx(0.003)
+    assert shifted["ci"] == pytest.approx([0.003, 0.003])  # paired: the shift, no spread
+    other = paired_quantile_difference(result(late), result(rng.permutation(late) * 1.2))
+    lo, hi = other["ci"]
+    assert lo < other["difference"] < hi and hi - lo > 1e-4
+    gone = paired_quantile_difference(result(late, late > 0), result(late, late > 0))
+    assert gone == {"difference": None, "ci": [None, None]}  # every run diverged in both

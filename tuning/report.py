@@ -38,6 +38,7 @@ from diffwmr.montecarlo.stats import quantile_ci, wilson
 
 from . import goals, objectives
 from .problem import on_host
+from .verdicts import nothing_meets, p99_regression, paired_p95, points
 
 
 class PairedCheck:
@@ -138,6 +139,7 @@ def report(settings, problem, design, history, wall, comparison):
                 "ci": comparison["success"]["ci"],
                 "significance": montecarlo.significance(*comparison["success"]["ci"]),
             },
+            "p95_late_error_difference": comparison.get("p95_late_error"),
             "warnings": montecarlo.regressions(comparison, "the book gains", "the tuned gains"),
         }
     return result
@@ -185,35 +187,6 @@ def rejections(comparison, rows):
     if comparison is not None:
         out += [s for s in (nothing_meets(comparison), p99_regression(comparison)) if s]
     return out
-
-
-NOTHING_MEETS = 0.01
-"""Below this success rate of both gain sets no set meets the criteria: no verdict."""
-
-
-def nothing_meets(comparison, a_label="book", b_label="tuned"):
-    """``"no gain set meets the criteria on these conditions ..."`` when the book's and the
-    tuned gains both succeed in under 1 % of the paired study, else ``None``."""
-    a, b = comparison["a"]["success_rate"], comparison["b"]["success_rate"]
-    if max(a, b) >= NOTHING_MEETS:
-        return None
-    return (
-        f"no gain set meets the criteria on these conditions (success: {a_label} {a:.1%}, "
-        f"{b_label} {b:.1%}); check the reference's feasibility and the criteria"
-    )
-
-
-def p99_regression(comparison, b_label="the tuned gains"):
-    """A sentence when the tuned gains' 99th-percentile late error lies beyond the book's
-    interval (a significant regression in the tail), else ``None``."""
-    a, b = comparison["a"], comparison["b"]
-    hi = (a.get("p99_late_error_ci") or [None, None])[1]
-    if hi is None or not b["p99_late_error"] > hi:
-        return None
-    return (
-        f"larger 99th-percentile late error with {b_label}: {b['p99_late_error']:.4g} m "
-        f"vs {a['p99_late_error']:.4g} m (beyond the book's interval, up to {hi:.4g} m)"
-    )
 
 
 def format_goals(result):
@@ -291,9 +264,9 @@ def format_table(result):
         diff = study["success_difference"]
         lo, hi = diff["ci"]
         text += (
-            f"\npaired success difference (tuned − book): {_points(diff['mean'])} "
-            f"[{_points(lo)}, {_points(hi)}] points, {diff['significance']}"
-        )
+            f"\npaired success difference (tuned − book): {points(diff['mean'])} "
+            f"[{points(lo)}, {points(hi)}] points, {diff['significance']}"
+        ) + paired_p95(study.get("p95_late_error_difference"))
         verdict = nothing_meets({"a": study["book"], "b": study["tuned"]})
         if verdict:
             return text + "\n\n" + verdict
@@ -311,11 +284,6 @@ def _soft_or_nan(score):
     """The largest soft goal of an exact goal score, NaN when a hard goal is unmet."""
     decoded = goals.decode(score)
     return decoded["max_soft"] if decoded["feasible"] else float("nan")
-
-
-def _points(x):
-    """A difference of rates in percentage points."""
-    return "?" if x is None else f"{100 * x:+.2f}"
 
 
 SHOWN_ENTRIES = 8  # the table shows a gain array up to this size entry by entry

@@ -363,7 +363,7 @@ def describe_comparison(comparison, label_a, label_b):
     reversed runs, a warning for every headline metric that got worse (the 99th percentile's
     too), and, when neither set succeeds in 1 % of the scenarios, that no set meets the
     criteria (no verdict)."""
-    from diffwmr_tuning.report import nothing_meets, p99_regression
+    from diffwmr_tuning.verdicts import nothing_meets, p99_regression, paired_p95
 
     from diffwmr import montecarlo as mc
 
@@ -379,7 +379,8 @@ def describe_comparison(comparison, label_a, label_b):
     lines = [
         f"paired comparison ({diff['n_pairs']} scenarios): success {label_b} − {label_a} = "
         f"{100 * diff['mean']:+.2f} [{100 * lo:+.2f}, {100 * hi:+.2f}] points "
-        f"({mc.significance(lo, hi)}); p95 late error {p95(ha)} vs {p95(hb)}; diverged "
+        f"({mc.significance(lo, hi)}){paired_p95(comparison.get('p95_late_error'))}; "
+        f"p95 late error {p95(ha)} vs {p95(hb)}; diverged "
         f"{ha['n_diverged']} vs {hb['n_diverged']}; ending reversed "
         f"{ha['n_reversed']} vs {hb['n_reversed']}"
     ]

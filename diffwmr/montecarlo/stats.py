@@ -346,7 +346,9 @@ def paired_comparison(a, b, confidence=0.95):
 
     Returns:
         dict with ``a`` and ``b`` (each's :func:`headline`), ``success`` (rates, difference,
-        CI, discordant counts) and ``metrics`` (metric → mean of a, of b, difference and CI
+        CI, discordant counts), ``p95_late_error`` (the paired bootstrap interval of the
+        difference of the 95th percentiles, :mod:`~diffwmr.montecarlo.paired_quantile`) and
+        ``metrics`` (metric → mean of a, of b, difference and CI
         over the scenarios finite in both).
     """
     if (a.n_scenarios, a.seed) != (b.n_scenarios, b.seed):
@@ -373,11 +375,14 @@ def paired_comparison(a, b, confidence=0.95):
             "mean_a": _sums(lambda: (x for x, _ in both()))[1],
             "mean_b": _sums(lambda: (y for _, y in both()))[1],
         } | _paired(lambda: (y - x for x, y in both()), z)
+    from diffwmr.montecarlo.paired_quantile import paired_quantile_difference
+
     return {
         "confidence": confidence,
         "a": headline(a, confidence),
         "b": headline(b, confidence),
         "success": success,
+        "p95_late_error": paired_quantile_difference(a, b, 0.95, confidence),
         "metrics": metrics,
     }
 
