@@ -306,7 +306,9 @@ def setup_record(setup, example, table, source=None, model=None):
         "q0": [float(x) for x in _plain(setup.q0)],
         "reference": source if source is not None else _builtin(setup.reference),
         "integrator": setup.options.get("integrator", "euler"),
-        "model": None if model is None else {"path": table.get("model"), "sha256": model_digest(model)},
+        "model": None
+        if model is None
+        else {"path": table.get("model"), "sha256": model_digest(model)},
         "limits": feasibility.limits_of(setup),
         "table": copy.deepcopy(dict(table)),
     }
@@ -322,3 +324,23 @@ def model_digest(model):
             "sample_time": model.sample_time}
     text = json.dumps(data, sort_keys=True, default=float)
     return hashlib.sha256(text.encode()).hexdigest()
+
+
+def model_conditions(scenarios, model, dt, k=3.0, integrator=DEFAULT_INTEGRATOR, explicit=()):
+    """``(scenarios, sources)``: the resolved ``[scenarios]`` table with the identified
+    ``model``'s conditions (:func:`diffwmr.identified.conditions`, ±``k`` σ) in the keys the
+    user did not give (``explicit``, which win: ``delay`` and ``delay_time`` as one), and
+    ``{key: "model (±k σ)" | "model (identified)" | "given"}`` saying where each came from."""
+    from diffwmr import identified
+
+    given = set(explicit)
+    if given & {"delay", "delay_time"}:
+        given |= {"delay", "delay_time"}
+    scenarios, sources = dict(scenarios), {}
+    for key, value in identified.conditions(model, dt, k, integrator=integrator).items():
+        if key in given:
+            sources[key] = "given"
+        else:
+            scenarios[key] = value
+            sources[key] = f"model (±{k:g} σ)" if key == "mismatch" else "model (identified)"
+    return scenarios, sources

@@ -143,7 +143,8 @@ def setup_demands(setup, actuator=None):
         return []
     t = np.arange(setup.steps + 1) * setup.dt
     s = sampled(setup.reference, t)
-    return demands(np.asarray(s.v), np.asarray(s.omega), setup.dt, model, limits_of(setup, actuator))
+    limits = limits_of(setup, actuator)
+    return demands(np.asarray(s.v), np.asarray(s.omega), setup.dt, model, limits)
 
 
 def check(setup, actuator=None, allow=False, where="the set-up"):

@@ -180,7 +180,7 @@ def test_explicit_scenario_entries_win_over_the_models_conditions():
     assert "9.79 rad/s at the right wheel, above wheel_speed_max = 7" in given.infeasible[0]
     assert given.spec.mismatch == {"L": 0.0, "r": 0.3}
     assert given.conditions_from["mismatch"] == "given"
-    assert given.conditions_from["measurement_std"] == "model"
+    assert given.conditions_from["measurement_std"] == "model (identified)"
     derived = mc_config.study_from_config(config, model=plant)
     assert derived.spec.mismatch == identified.conditions(plant, 0.033, 3.0)["mismatch"]
 

@@ -206,13 +206,10 @@ def with_model(config, model, k=3.0, explicit=(), path=None):
     integrator = config["setup"]["integrator"] or cfg.DEFAULT_INTEGRATOR
     config["model"] = model
     config["setup"]["model"] = None if path is None else str(path)
-    derived = identified.conditions(plant, dt, k, integrator=integrator)
-    for key, value in derived.items():
-        if key in explicit or (key in ("delay", "delay_time") and {"delay", "delay_time"} & set(explicit)):
-            config["conditions_from"][key] = "given"
-            continue
-        config["scenarios"][key] = value
-        config["conditions_from"][key] = f"model ({'±%g σ' % k if key == 'mismatch' else 'identified'})"
+    config["scenarios"], sources = cfg.model_conditions(
+        config["scenarios"], plant, dt, k, integrator, explicit
+    )
+    config["conditions_from"] = sources
     return resolve(config)
 
 

@@ -34,7 +34,8 @@ def p99_regression(comparison, b_label="the tuned gains"):
 
 
 def paired_p95(d):
-    """``; p95 late error difference +0.0012 m [-0.0004, +0.0027] (paired)`` of a paired difference."""
+    """``; p95 late error difference +0.0012 m [-0.0004, +0.0027] (paired)`` of a paired
+    difference (``""`` without one)."""
     if not d or d["difference"] is None:
         return ""
     lo, hi = ("?" if v is None else f"{v:+.4g}" for v in d["ci"])

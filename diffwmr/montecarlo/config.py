@@ -110,7 +110,7 @@ def study_from_config(config, scenarios=None, model=None, mismatch_from_std=None
     3 by default, the identified delay and pose noise) fill the ``[scenarios]`` keys the user
     did not give (``explicit``: those given win) — those ``diffwmr tune --model`` trains
     under. The set-up is :func:`diffwmr.config.build_setup`'s (``[setup]``)."""
-    from diffwmr import feasibility, identified
+    from diffwmr import feasibility
 
     config = resolve(config)
     config.update(scenarios or {})
@@ -134,21 +134,15 @@ def study_from_config(config, scenarios=None, model=None, mismatch_from_std=None
     sources = {}
     if model is not None:
         k = 3.0 if mismatch_from_std is None else mismatch_from_std
-        derived = identified.conditions(model, setup.dt, k, integrator=record["integrator"])
-        given = set(explicit)
-        if given & {"delay", "delay_time"}:
-            given |= {"delay", "delay_time"}
-        for key, value in derived.items():
-            if key in given:
-                sources[key] = "given"
-            else:
-                config["scenarios"][key] = value
-                sources[key] = f"model (±{k:g} σ)" if key == "mismatch" else "model"
+        config["scenarios"], sources = cfg.model_conditions(
+            config["scenarios"], model, setup.dt, k, record["integrator"], explicit
+        )
     elif mismatch_from_std is not None:
         raise ValueError("--mismatch-from-std needs --model (the identified plant and its σ)")
     spec = cfg.scenario_spec(config["scenarios"], setup)
     check(spec, setup)
-    infeasible = feasibility.check(setup, spec.actuator, table["feasibility"] == "warn", "montecarlo")
+    allow = table["feasibility"] == "warn"
+    infeasible = feasibility.check(setup, spec.actuator, allow, "montecarlo")
     criteria = cfg.criteria(config["criteria"])
     criteria.check(setup.steps * setup.dt)
     return StudyConfig(
