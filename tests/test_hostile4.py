@@ -392,3 +392,34 @@ def test_sigterm_checkpoints_a_study_then_resume_ends_as_a_whole_one(tmp_path):
     assert "continue with --resume" in process.stderr.read()
     assert start("resume", out).wait(timeout=300) == 0
     _assert_same_outputs(out, whole)
+
+
+@pytest.mark.slow
+def test_sigterm_checkpoints_a_tune_that_resumes(tmp_path):
+    """The fast twin: the sleeper above; this one sends SIGTERM to a real tune after its
+    first checkpoint: exit 130, the checkpoint kept, and ``--resume`` finishes the run."""
+    from tests.test_runs_reliability import SMALL
+
+    config = tmp_path / "small.toml"
+    config.write_text(SMALL)
+    out = tmp_path / "run"
+    env = dict(os.environ, PYTHONPATH=str(ROOT), JAX_PLATFORMS="cpu", DIFFWMR_XLA_FLAGS="0")
+    argv = [sys.executable, "-m", "diffwmr_cli", "tune", "--config", str(config)]
+    argv += ["--out", str(out), "--no-progress"]
+    process = subprocess.Popen(argv, cwd=ROOT, env=env, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 240
+        while not (out / "checkpoint.npz").exists():
+            assert process.poll() is None and time.monotonic() < deadline, process.stderr.read()
+            time.sleep(0.02)
+        process.send_signal(signal.SIGTERM)
+        assert process.wait(timeout=120) == 130
+        assert "checkpoint saved" in process.stderr.read()
+    finally:
+        process.kill()
+    assert not (out / "result.json").exists()
+    resumed = subprocess.run(
+        [*argv, "--resume"], cwd=ROOT, env=env, capture_output=True, text=True, timeout=300
+    )
+    assert resumed.returncode == 0, resumed.stderr[-500:]
+    assert json.loads((out / "result.json").read_text())["controller"] == "intermediate_point"
