@@ -309,16 +309,16 @@ def test_book_example_gains_pass_their_law_check_and_nan_is_refused(num):
         ("line_circle", "3.5"),
     ],
 )
-def test_make_without_dt_takes_the_book_set_ups_and_says_so(name, num):
-    ts = book.example(num).dt
-    with pytest.warns(UserWarning, match=rf"{name}: dt={ts} s, the sampling time of Example {num}"):
-        ctrl = make(name)
-    assert ctrl.dt == ts
-    assert make(name, dt=0.01).dt == 0.01  # a dt given is used, silently
+def test_make_without_dt_refuses_naming_the_book_set_up_that_has_one(name, num):
+    """The sampling time is the set-up's: the laws never import the set-ups (issue 44)."""
+    with pytest.raises(TypeError, match=rf"{name} needs dt=.*book\.example\('{num}'\)"):
+        make(name)
+    assert make(name, dt=0.01).dt == 0.01
+    assert book.example(num).controller.dt == book.example(num).dt  # the set-up builds its own
 
 
 def test_make_without_dt_of_a_law_with_no_book_set_up_says_what_is_missing():
-    with pytest.raises(TypeError, match=r"orientation_pi needs dt="):
+    with pytest.raises(TypeError, match=r"orientation_pi needs dt=.*no book set-up gives one"):
         make("orientation_pi")
 
 

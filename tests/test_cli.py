@@ -1,97 +1,14 @@
 """The command-line package: every subcommand is one module of ``diffwmr_cli.commands``,
-found on disk. The names that moved — out of diffwmr.cli, tuning.cli, tuning.export_cli, and
-the identification out of tuning into diffwmr.identify — still import from their old
-modules, with a DeprecationWarning, for one release."""
+found on disk."""
 
-import importlib
 import sys
 
 import diffwmr_cli
 import pytest
-from diffwmr_cli import app, commands, common
-from diffwmr_cli.commands import example, export, identify, montecarlo, tune
+from diffwmr_cli import app, commands
 
 from diffwmr import bounded
-from diffwmr.identify import bags, demo, fitting, logs, report, residuals
-
-OLD = {
-    "diffwmr.cli": {
-        "main": app.main,
-        "build_parser": app.build_parser,
-        "check_out": common.check_out,
-        "describe_conditions": common.describe_conditions,
-        "describe_comparison": montecarlo.describe_comparison,
-        "MONTECARLO_FILES": montecarlo.FILES,
-        "run_example": example.run,
-        "run_montecarlo": montecarlo.run,
-    },
-    "diffwmr_tuning.cli": {
-        "main": app.main,
-        "entry": app.entry,
-        "TUNE_FILES": tune.FILES,
-        "run_tune": tune.run,
-        "run_identify": identify.run,
-        "run_export": export.run,
-    },
-    "diffwmr_tuning.export_cli": {
-        "configure": export.configure,
-        "main": export.run,
-        "read_gains": importlib.import_module("diffwmr_tuning.export").read_gains,
-        "ros_params": importlib.import_module("diffwmr_tuning.export").ros_params,
-    },
-    "diffwmr_tuning.identify_cli": {
-        "configure": identify.configure,
-        "main": identify.run,
-        "POOR_FIT_EXIT": 3,
-        "MAX_DELAY": identify.MAX_DELAY,
-        "write": report.write,
-        "format_table": report.format_table,
-        "umbmark": demo.umbmark,
-        "demo": demo.demo,
-        "DEMO_TRUTH": demo.DEMO_TRUTH,
-    },
-    "diffwmr_tuning.identify": {
-        "fit": fitting.fit,
-        "Fit": fitting.Fit,
-        "replay": fitting.replay,
-        "BOUNDS": fitting.BOUNDS,
-        "read_log": logs.read_log,
-        "Log": logs.Log,
-    },
-    "diffwmr_tuning.logs": {"read_log": logs.read_log, "MAX_SAMPLES": logs.MAX_SAMPLES},
-    "diffwmr_tuning.bags": {"read_bag": bags.read_bag, "read_logs": bags.read_logs},
-    "diffwmr_tuning.residuals": {"ljung_box": residuals.ljung_box, "assess": residuals.assess},
-}
-
-
-@pytest.mark.parametrize(
-    "module, name", [(m, n) for m, names in OLD.items() for n in names], ids=str
-)
-def test_an_old_name_warns_and_is_the_new_object(module, name):
-    old = importlib.import_module(module)
-    with pytest.warns(DeprecationWarning, match=rf"{module}\.{name} is deprecated: it moved to"):
-        value = getattr(old, name)
-    assert value is OLD[module][name] or value == OLD[module][name]
-    with pytest.warns(DeprecationWarning):
-        exec(f"from {module} import {name}", {})
-    with pytest.raises(AttributeError, match="has no attribute 'mian'"):
-        old.mian  # noqa: B018
-
-
-ALIAS_MODULES = ("diffwmr.cli", "diffwmr_tuning.cli", "diffwmr_tuning.export_cli")
-ALIAS_MODULES += ("diffwmr_tuning.identify_cli",)
-
-
-@pytest.mark.parametrize(
-    "module, name",
-    [(m, n) for m in ALIAS_MODULES for n in importlib.import_module(m).MOVED],
-    ids=str,
-)
-def test_every_name_of_an_alias_table_warns_and_resolves(module, name):
-    target, _, new = importlib.import_module(module).MOVED[name].partition(":")
-    with pytest.warns(DeprecationWarning, match=rf"moved to {target}\.{new or name} "):
-        value = getattr(importlib.import_module(module), name)
-    assert value is getattr(importlib.import_module(target), new or name)
+from diffwmr.identify import fitting
 
 
 def test_the_bounded_parameter_transform_has_one_home():

@@ -241,7 +241,7 @@ def _log(tmp_path, text, name="run.csv"):
 def test_a_duplicate_csv_column_is_refused(tmp_path):
     path = _log(tmp_path, CSV.replace("omega\n", "omega,x\n").replace(",0\n", ",0,99\n"))
     with pytest.raises(ValueError, match="run.csv: column x appears twice"):
-        logs.read_log(path)
+        logs.read_file(path)
 
 
 @pytest.mark.parametrize(
@@ -266,7 +266,7 @@ def test_a_duplicate_csv_column_is_refused(tmp_path):
 )
 def test_bad_csv_logs_name_the_file_line_and_column(tmp_path, content, match):
     with pytest.raises(ValueError) as err:
-        logs.read_log(_log(tmp_path, content))
+        logs.read_file(_log(tmp_path, content))
     assert match in str(err.value)
 
 
@@ -279,7 +279,7 @@ def _npz(tmp_path, name="run.npz", **columns):
 
 
 def test_npz_logs_name_the_file_and_the_column(tmp_path):
-    assert logs.read_log(_npz(tmp_path, note=np.array("robot 7"))).t.shape == (8,)  # ignored
+    assert logs.read_file(_npz(tmp_path, note=np.array("robot 7"))).t.shape == (8,)  # ignored
     cases = [
         (dict(x=np.arange(7.0)), "run.npz: column x has 7 values; t has 8"),
         (dict(y=np.zeros((8, 2))), "run.npz: column y has shape (8, 2); a column is 1-D"),
@@ -287,7 +287,7 @@ def test_npz_logs_name_the_file_and_the_column(tmp_path):
     ]
     for columns, match in cases:
         with pytest.raises(ValueError) as err:
-            logs.read_log(_npz(tmp_path, **columns))
+            logs.read_file(_npz(tmp_path, **columns))
         assert match in str(err.value)
     path = tmp_path / "obj.npz"
     with zipfile.ZipFile(path, "w") as archive:
@@ -297,16 +297,16 @@ def test_npz_logs_name_the_file_and_the_column(tmp_path):
         with archive.open("phi.npy", "w") as f:
             np.lib.format.write_array(f, np.array([None] * 8, object), allow_pickle=True)
     with pytest.raises(ValueError, match="obj.npz: column phi holds object values"):
-        logs.read_log(path)
+        logs.read_file(path)
     with pytest.raises(ValueError, match="fake.npz: is not an NPZ"):
-        logs.read_log(_log(tmp_path, CSV, "fake.npz"))
+        logs.read_file(_log(tmp_path, CSV, "fake.npz"))
 
 
 def test_oversized_logs_are_refused_before_they_are_read(tmp_path):
     rows = "0,0,0,0,0,0\n" * (logs.MAX_SAMPLES + 1)
     tic = time.perf_counter()
     with pytest.raises(ValueError, match=f"more than {logs.MAX_SAMPLES} samples"):
-        logs.read_log(_log(tmp_path, "t,x,y,phi,v,omega\n" + rows))
+        logs.read_file(_log(tmp_path, "t,x,y,phi,v,omega\n" + rows))
     assert time.perf_counter() - tic < 10
     # a zip bomb: a small file that would inflate beyond a log's largest size
     bomb = tmp_path / "bomb.npz"
@@ -315,7 +315,7 @@ def test_oversized_logs_are_refused_before_they_are_read(tmp_path):
             np.lib.format.write_array(f, np.zeros(2 * logs.MAX_SAMPLES))
     assert bomb.stat().st_size < 100_000
     with pytest.raises(ValueError, match="bomb.npz: entry 't.npy' would unpack to"):
-        logs.read_log(bomb)
+        logs.read_file(bomb)
     # a header that claims 10^12 values
     liar = tmp_path / "liar.npz"
     with zipfile.ZipFile(liar, "w") as archive:
@@ -325,14 +325,14 @@ def test_oversized_logs_are_refused_before_they_are_read(tmp_path):
             )
             f.write(b"\x00" * 64)
     with pytest.raises(ValueError, match="liar.npz: column t claims 1000000000000 values"):
-        logs.read_log(liar)
+        logs.read_file(liar)
 
 
 def test_a_fifo_is_never_opened(tmp_path):
     fifo = tmp_path / "run.csv"
     os.mkfifo(fifo)
     with _alarm(10), pytest.raises(ValueError, match="run.csv: is not a regular file"):
-        logs.read_log(fifo)
+        logs.read_file(fifo)
 
 
 @contextlib.contextmanager
@@ -416,7 +416,7 @@ def test_identify_writes_through_no_link(tmp_path):
     out.mkdir()
     for name in ("model.json", "fit.png"):
         (out / name).symlink_to(victim)
-    log = logs.read_log(_log(tmp_path, CSV))
+    log = logs.read_file(_log(tmp_path, CSV))
     report.write(_fake_fit(), [log], str(out))
     assert victim.read_text() == "precious"
     assert json.loads((out / "model.json").read_text())["model"] == "diff_drive"

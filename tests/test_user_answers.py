@@ -65,6 +65,14 @@ def test_the_exact_late_cvar_is_the_mean_of_the_worst_regular_runs(alpha, expect
     assert smooth == pytest.approx(exact, rel=1e-9)
 
 
+def test_the_cvar_of_a_study_and_of_a_batch_is_the_same_tail_mean():
+    """metrics.cvar, the one definition, on the host (a study's summaries) and in JAX."""
+    for alpha, expected in ((0.9, 0.037), (0.75, 0.034), (0.95, 0.038)):
+        assert metrics.cvar(LATE, alpha) == pytest.approx(expected, rel=1e-12)
+        assert float(metrics.cvar(jnp.asarray(LATE), alpha)) == pytest.approx(expected, rel=1e-12)
+    assert metrics.tail_count(20, 0.9) == 2 and metrics.tail_count(21, 0.9) == 3
+
+
 @pytest.fixture(scope="module")
 def late_cvar_tune(tmp_path_factory):
     """A tiny tune (tests.tiny_tuning) minimising ``late_cvar``, and its problem."""
@@ -213,7 +221,8 @@ def test_a_circle_run_whose_heading_crosses_pi_succeeds_by_every_path():
 
 
 def test_success_is_within_the_tolerance_inclusive_by_every_path():
-    """A run exactly ``tolerance`` off (0.02 m: 0.02² has an exact square root here) succeeds."""
+    """A run exactly ``tolerance`` off (0.02 m: 0.02² has an exact square root here) succeeds;
+    so does one exactly ``heading_tolerance`` off in the tuning goals."""
     t = jnp.arange(0, 2.01, 0.1)
     q = jnp.stack([jnp.full_like(t, 0.02), jnp.zeros_like(t), jnp.zeros_like(t)], 1)
     rollout, goal = Rollout(t, q, jnp.zeros((t.size - 1, 2))), Pose()
@@ -225,6 +234,10 @@ def test_success_is_within_the_tolerance_inclusive_by_every_path():
     assert float(_goal_values(late, [False], 0.9, heading=heading)["success"]) == 1.0
     outside = np.nextafter(late, 1.0)
     assert float(_goal_values(outside, [False], 0.9, heading=heading)["success"]) == 0.0
+    at = np.asarray([CRITERIA.heading_tolerance])  # the heading tolerance is inclusive too
+    assert float(_goal_values(late, [False], 0.9, heading=at)["success"]) == 1.0
+    beyond = np.nextafter(at, 1.0)
+    assert float(_goal_values(late, [False], 0.9, heading=beyond)["success"]) == 0.0
 
 
 def test_an_actuator_delay_of_n_steps_applies_the_command_n_steps_late():
@@ -235,6 +248,32 @@ def test_an_actuator_delay_of_n_steps_applies_the_command_n_steps_late():
         u = np.asarray(dw.simulate(*args, dt=0.1, steps=8, actuator=dw.Actuator(delay=n)).u)
         np.testing.assert_array_equal(u[:n], 0.0)  # the queue starts empty (at rest)
         np.testing.assert_array_equal(u[n:], np.tile([0.5, 1.0], (8 - n, 1)))
+
+
+def test_a_nan_error_is_divergence_and_so_is_an_error_beyond_the_bound():
+    """metrics.divergence, the one definition: NaN (a NaN reference, a NaN pose) is no
+    number within the bound."""
+    finite = jnp.asarray(True)
+    assert bool(metrics.divergence(jnp.asarray(math.nan), finite, 2.0))
+    assert bool(metrics.divergence(jnp.asarray(2.5), finite, 2.0))
+    assert not bool(metrics.divergence(jnp.asarray(2.0), finite, 2.0))
+    assert bool(metrics.divergence(jnp.asarray(0.1), jnp.asarray(False), 2.0))
+
+
+def test_one_rk4_step_of_a_linear_system_is_the_fourth_order_taylor_polynomial():
+    """``q̇ = λ q`` (a pytree of two leaves): one step multiplies by ``Σ_{k≤4} z^k / k!``,
+    ``z = λ dt`` — every stage counts (a unicycle at constant (v, ω) cannot tell them apart)."""
+    from diffwmr.integrators import euler, rk4
+
+    lam, dt = -1.3, 0.4
+    z = lam * dt
+    q = (jnp.asarray(1.0), jnp.asarray([2.0, -0.5]))
+    f = lambda q, u: jax.tree_util.tree_map(lambda x: lam * x, q)
+    one = rk4(f, q, None, dt)
+    factor = 1 + z + z**2 / 2 + z**3 / 6 + z**4 / 24
+    np.testing.assert_allclose(one[0], factor, rtol=1e-14)
+    np.testing.assert_allclose(one[1], np.asarray([2.0, -0.5]) * factor, rtol=1e-14)
+    np.testing.assert_allclose(euler(f, q, None, dt)[0], 1 + z, rtol=1e-14)
 
 
 # --- the paired success difference -------------------------------------------------------------

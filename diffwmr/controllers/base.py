@@ -5,7 +5,6 @@ from __future__ import annotations
 import functools
 import inspect
 import sys
-import warnings
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
@@ -102,7 +101,7 @@ REGISTRY: dict[str, Callable[..., Controller]] = {}
 
 BOOK_EXAMPLES: dict[str, str] = {}
 """Registry name → the book example whose set-up builds the law (laws that need ``dt``:
-:func:`make` takes that set-up's sampling time when none is given)."""
+:func:`make`'s refusal without one names it)."""
 
 
 def register(name, tunable=(), bounds=None, book_example=None):
@@ -148,25 +147,20 @@ def register(name, tunable=(), bounds=None, book_example=None):
 def make(name, **config):
     """Build the registered controller ``name`` with its factory's keyword ``config``.
 
-    A discrete law that needs ``dt`` and is not given one takes its book set-up's sampling
-    time (e.g. ``Ts = 0.033`` s of Example 3.8 for ``feedback_linearization``) and says so
-    in a ``UserWarning``; a law with no book set-up raises a TypeError asking for ``dt``.
+    A discrete law that needs ``dt`` must be given it: the sampling time is its set-up's
+    fact, which the set-ups give where they meet the laws (:mod:`diffwmr.book` builds each
+    example's law with its ``Ts``; :func:`diffwmr.config.build_controller` passes the
+    set-up's ``dt``). Without it, a TypeError names the book example whose set-up has one.
     """
     check_option_choice("controller", name, sorted(REGISTRY))
     dt = inspect.signature(REGISTRY[name]).parameters.get("dt")
     if "dt" not in config and dt is not None and dt.default is inspect.Parameter.empty:
-        if name not in BOOK_EXAMPLES:
-            raise TypeError(f"{name} needs dt= (s), its sampling time: no book set-up gives one")
-        from diffwmr import book  # the set-ups are built of the laws
-
-        num = BOOK_EXAMPLES[name]
-        config["dt"] = book.example(num).dt
-        warnings.warn(
-            f"{name}: dt={config['dt']} s, the sampling time of Example {num}'s set-up "
-            "(pass dt= for another)",
-            UserWarning,
-            stacklevel=2,
+        where = (
+            f"diffwmr.book.example({BOOK_EXAMPLES[name]!r}) builds it with its set-up's"
+            if name in BOOK_EXAMPLES
+            else "no book set-up gives one"
         )
+        raise TypeError(f"{name} needs dt= (s), its sampling time: {where}")
     return REGISTRY[name](**config)
 
 

@@ -3,7 +3,7 @@ width or wheelbase and steering, actuator lag and delay, initial poses) to a rob
 runs, and keep the fit as ``model.json`` (:mod:`diffwmr.identified` loads it as a plant).
 
 Modules: :mod:`~diffwmr.identify.logs` (CSV and NPZ logs), :mod:`~diffwmr.identify.bags`
-(ROS 1 and 2 bags), :mod:`~diffwmr.identify.fitting` (the open-loop replay and the fit),
+(ROS 1 and 2 bags), :mod:`~diffwmr.identify.reading` (either), :mod:`~diffwmr.identify.fitting` (the open-loop replay and the fit),
 :mod:`~diffwmr.identify.residuals` (σ and the residual tests),
 :mod:`~diffwmr.identify.report` (model.json, fit.png, the table) and
 :mod:`~diffwmr.identify.demo` (simulated logs from a known truth, against UMBmark).
@@ -15,7 +15,8 @@ Example:
 """
 
 from .fitting import Fit, fit, replay
-from .logs import Log, read_log
+from .logs import Log
+from .reading import read_log
 from .report import format_table, write
 
 __all__ = ["Fit", "Log", "fit", "format_table", "read_log", "replay", "write"]

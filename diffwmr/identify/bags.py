@@ -167,7 +167,7 @@ def add_flags(parser):
 def read_logs(paths, model, nominal, args):
     """The logs of ``paths`` for ``diffwmr identify``: a bag's pieces (:func:`read_bag`, its
     topics from the flags of :func:`add_flags` in ``args``), a CSV or NPZ file's log."""
-    from .logs import read_log
+    from .logs import read_file as read_log
 
     given = [f"--{k.replace('_', '-')}" for k, v in FLAGS.items() if getattr(args, k) != v]
     if given and not any(is_bag(p) for p in paths):

@@ -42,7 +42,8 @@ from diffwmr.identified import LAGS
 from diffwmr.integrators import rk4
 
 from . import residuals
-from .logs import COMMANDS, MIN_SAMPLES, POSE, Log, read_log  # noqa: F401 - re-exported
+from .logs import COMMANDS, MIN_SAMPLES, POSE, Log  # noqa: F401 - re-exported
+from .reading import read_log  # noqa: F401 - re-exported
 
 BOUNDS = {  # each parameter's bounds (diffwmr.bounded): positive, or unbounded (None)
     **dict.fromkeys(("r_right", "r_left", "L", "d", "speed_scale", "tau"), Free(lo=0.0)),

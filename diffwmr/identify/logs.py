@@ -1,5 +1,6 @@
 """Logged runs of a robot for :mod:`~diffwmr.identify`: CSV or NPZ files of the
-measured pose and the commands sent, read and checked (:func:`read_log`)."""
+measured pose and the commands sent, read and checked (:func:`read_file`). The layer below
+:mod:`~diffwmr.identify.bags`; :func:`diffwmr.identify.reading.read_log` reads either."""
 
 from __future__ import annotations
 
@@ -165,19 +166,14 @@ def _columns(path, names):
     return columns, lines
 
 
-def read_log(path, model="diff_drive", nominal=None):
+def read_file(path, model="diff_drive", nominal=None):
     """Read a CSV (header row) or NPZ log with columns ``t, x, y, phi`` and the commands
     (:data:`COMMANDS`); wheel rates (rad/s) and yaw rates become the nominal model's input.
-    A ROS bag is read by :func:`~diffwmr.identify.bags.read_run`.
 
     Raises:
         ValueError naming the file: a missing column, a NaN, ``t`` not increasing, fewer
         than :data:`MIN_SAMPLES` samples.
     """
-    from . import bags
-
-    if bags.is_bag(path):  # a ROS bag, on its default topics
-        return bags.read_run(path, model, nominal)
     if model not in COMMANDS:
         raise ValueError(f"model must be one of {sorted(COMMANDS)}, got {model!r}")
     nominal = identified.nominal_model(model, {}) if nominal is None else nominal
