@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import signal
 import subprocess
 import sys
 import tempfile
@@ -140,6 +141,30 @@ MUTANTS = (
         "    h = count * q\n",
         ("tests/test_montecarlo.py",),
         "a study's percentiles are not NumPy's",
+    ),
+    Mutant(
+        "discordant_counts_swapped",
+        "diffwmr/montecarlo/stats.py",
+        '"only_a": sum(int(np.count_nonzero(x & ~y))',
+        '"only_a": sum(int(np.count_nonzero(y & ~x))',
+        (ANSWERS, "tests/test_montecarlo.py"),
+        "comparison.json's only_a counts the runs only b passed",
+    ),
+    Mutant(
+        "significance_both_ends",
+        "diffwmr/montecarlo/stats.py",
+        "and (lo > 0 or hi < 0):",
+        "and (lo > 0 and hi < 0):",
+        (ANSWERS, "tests/test_montecarlo.py"),
+        "no paired difference is ever called significant",
+    ),
+    Mutant(
+        "reversed_threshold",
+        "diffwmr/montecarlo/stats.py",
+        "int(np.count_nonzero(x > REVERSED_HEADING))",
+        "int(np.count_nonzero(x > REVERSED_HEADING / 2))",
+        (ANSWERS, "tests/test_goals.py"),
+        "runs ending π/4 off are counted as tracking in reverse",
     ),
     Mutant(
         "wilson_centre",
@@ -315,6 +340,8 @@ def main(argv=None):
     if unknown:
         parser.error(f"--only names no mutant {unknown}; --list lists them")
     chosen = [m for m in MUTANTS if not args.only or m.name in args.only]
+    # a SIGTERM unwinds through check's finally too, so the module is restored
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
     rows = []
     with tempfile.TemporaryDirectory(prefix="mutation-pycache-") as cache:
         for m in chosen:

@@ -279,10 +279,18 @@ def test_one_rk4_step_of_a_linear_system_is_the_fourth_order_taylor_polynomial()
 # --- the paired success difference -------------------------------------------------------------
 
 
-def _result(success):
+def _result(success, diverged=None, **columns):
     n = len(success)
-    columns = {f: np.zeros(n) for f in montecarlo.METRICS}
-    return montecarlo.Result(n, 0, columns, np.asarray(success), np.zeros(n, bool), CRITERIA, 0.0)
+    columns = {f: np.asarray(columns.get(f, np.zeros(n)), float) for f in montecarlo.METRICS}
+    diverged = np.zeros(n, bool) if diverged is None else np.asarray(diverged)
+    return montecarlo.Result(n, 0, columns, np.asarray(success), diverged, CRITERIA, 0.0)
+
+
+def test_a_run_ends_reversed_beyond_a_quarter_turn_off_and_a_diverged_one_is_not_counted():
+    final = [0.3, 1.0, math.pi / 2, 1.6, 3.0, 3.1]  # rad; the last one diverged
+    diverged = [False] * 5 + [True]
+    result = _result([True] * 6, diverged, final_heading_error=final)
+    assert montecarlo.headline(result)["n_reversed"] == 2
 
 
 def test_the_paired_success_difference_is_b_minus_a_with_its_normal_interval():
