@@ -11,6 +11,7 @@ and *survives* when they all pass; a snippet that is not found exactly once is a
     python -m experiments.mutation                 # every mutant (minutes of CPU)
     python -m experiments.mutation --only NAME …   # some of them
     python -m experiments.mutation --list
+    python -m experiments.mutation --without tests/test_user_answers.py   # what it adds
 
 Run it from the repository root with the project's environment, alone: it edits the tree
 while its tests run. The compiled bytecode of the runs goes to a temporary prefix
@@ -289,6 +290,9 @@ def check(mutant, cache):
         path, original, stat = apply(mutant)
     except ValueError as err:
         return {"name": mutant.name, "outcome": "error", "seconds": 0.0, "detail": str(err)}
+    if not mutant.tests:
+        restore(path, original, stat)
+        return {"name": mutant.name, "outcome": "survived", "seconds": 0.0, "detail": "no tests"}
     try:
         rc, seconds, last = run_tests(mutant.tests, cache)
     finally:
@@ -302,7 +306,7 @@ def check(mutant, cache):
     return {"name": mutant.name, "outcome": outcome, "seconds": seconds, "detail": last}
 
 
-def table(mutants, rows):
+def table(mutants, rows, without=()):
     by_name = {m.name: m for m in mutants}
     counts = {k: sum(r["outcome"] == k for r in rows) for k in ("killed", "survived", "error")}
     lines = [
@@ -310,7 +314,8 @@ def table(mutants, rows):
         "",
         f"{len(rows)} mutants: {counts['killed']} killed, {counts['survived']} survived, "
         f"{counts['error']} errors. Each mutant is put into the tree alone and the test files it "
-        "names are run (`python -m pytest -n 0 -x -q FILES`, the default suite's marks).",
+        "names are run (`python -m pytest -n 0 -x -q FILES`, the default suite's marks)"
+        + (f"; left out: {', '.join(without)}." if without else "."),
         "",
         "| mutant | module | what a user would read wrong | tests | outcome | s |",
         "|---|---|---|---|---|---|",
@@ -329,6 +334,9 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--only", nargs="+", metavar="NAME", help="run only these mutants")
     parser.add_argument("--list", action="store_true", help="list the mutants and exit")
+    parser.add_argument(
+        "--without", nargs="+", default=(), metavar="FILE", help="leave these test files out"
+    )
     parser.add_argument("--out", type=Path, default=RESULTS, help="the results table (markdown)")
     args = parser.parse_args(argv)
     if args.list:
@@ -339,7 +347,11 @@ def main(argv=None):
     unknown = sorted(set(args.only or ()) - names)
     if unknown:
         parser.error(f"--only names no mutant {unknown}; --list lists them")
-    chosen = [m for m in MUTANTS if not args.only or m.name in args.only]
+    chosen = [
+        m._replace(tests=tuple(t for t in m.tests if t not in args.without))
+        for m in MUTANTS
+        if not args.only or m.name in args.only
+    ]
     # a SIGTERM unwinds through check's finally too, so the module is restored
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
     rows = []
@@ -348,7 +360,7 @@ def main(argv=None):
             row = check(m, cache)
             rows.append(row)
             print(f"{m.name:34} {row['outcome']:9} {row['seconds']:6.0f} s  {row['detail']}")
-    args.out.write_text(table(chosen, rows))
+    args.out.write_text(table(chosen, rows, args.without))
     print(f"wrote {args.out}")
     return 0 if all(r["outcome"] == "killed" for r in rows) else 1
 
