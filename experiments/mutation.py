@@ -202,8 +202,8 @@ MUTANTS = (
     Mutant(
         "lag_exponent",
         "diffwmr/actuators.py",
-        "jnp.exp(-dt / jnp.where(active, tau, 1.0))",
-        "jnp.exp(-jnp.where(active, tau, 1.0) / dt)",
+        "jnp.exp(-h / jnp.where(active, tau, 1.0))",
+        "jnp.exp(-jnp.where(active, tau, 1.0) / h)",
         ("tests/test_orientation.py",),
         "the command filter's time constant is dt² / τ",
     ),
