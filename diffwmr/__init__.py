@@ -46,6 +46,7 @@ SUBMODULES = (
     "controllers",
     "distributed",
     "feasibility",
+    "falsify",
     "files",
     "identified",
     "identify",
