@@ -25,17 +25,18 @@ the controller runs every ``dt``, the robot moves continuously in between:
 from __future__ import annotations
 
 from diffwmr import actuators
-from diffwmr.actuators import DRIVE_KEYS
 from diffwmr._math import sinc, sincos
+from diffwmr.actuators import DRIVE_KEYS
 from diffwmr.integrators import INTEGRATORS, NAMES  # noqa: F401 (NAMES: simulate's choices)
 from diffwmr.layout import Command, Posture, model_rates
 from diffwmr.validation import check_needs, check_option_int, echo
 
-SUBSTEPS = 4
+SUBSTEPS = 2
 """RK4 substeps per segment of a hold with a lag. Against an independent fine integration
-(tests/test_plant.py; 3.9's law, a fractional delay, 0.66 s) at the 33 ms control period:
-2e-9 m with lags of 50 and 80 ms, 1.4e-7 m with lags of 10 and 20 ms (1 substep: 5e-7 m and
-3e-5 m); the error falls as the fourth power of the substep."""
+(tests/test_plant.py: 3.9's law, a WheelMismatch robot, a 1.4-step delay, 0.66 s) at the
+33 ms control period: 3e-8 m with lags of 50 and 80 ms, 2e-6 m with lags of 10 and 20 ms
+(4 substeps: 2e-9 and 1.4e-7 m; 1: 5e-7 and 3e-5 m): the error falls as the fourth power of
+the substep. Without a lag the hold is one closed-form arc (6e-13 m)."""
 
 
 def check(integrator, actuator, model, substeps):
@@ -71,25 +72,28 @@ def _axpy(a, x, y):
     return Posture(*(yi + a * xi for xi, yi in zip(x, y)))
 
 
-def _lagged(u, start, tau, s):
-    """The lag's output ``s`` seconds into a segment of constant input ``u`` (pairs)."""
-    return tuple(c + (m - c) * actuators.lag_decay(t, s) for c, m, t in zip(u, start, tau))
+def _lagged(u, start, decay):
+    """The lag's output where its decay from ``start`` towards ``u`` is ``decay`` (pairs)."""
+    return tuple(c + (m - c) * d for c, m, d in zip(u, start, decay))
 
 
 def _rk4_lagged(rates, pose, u, start, tau, h, substeps):
-    """The pose after ``h`` seconds of input ``u`` through the lag from ``start``: RK4 in
-    ``substeps`` substeps, the lag's output exact at every stage."""
+    """``(pose, lag output)`` after ``h`` seconds of input ``u`` through the lag from
+    ``start``: RK4 in ``substeps`` substeps, the lag's output exact at every stage (its
+    decay ``e^{−s/τ}`` at the half substeps as powers of one ``exp``)."""
     step = h / substeps
-    for i in range(substeps):
-        s = i * step
-        k1 = rates(pose, _lagged(u, start, tau, s))
-        mid = _lagged(u, start, tau, s + 0.5 * step)
-        k2 = rates(_axpy(0.5 * step, k1, pose), mid)
-        k3 = rates(_axpy(0.5 * step, k2, pose), mid)
-        k4 = rates(_axpy(step, k3, pose), _lagged(u, start, tau, s + step))
+    per_half = tuple(actuators.lag_decay(t, 0.5 * step) for t in tau)
+    decay = tuple(actuators.lag_decay(t, 0.0) for t in tau)  # 1 (0: no lag)
+    for _ in range(substeps):
+        mid = tuple(d * a for d, a in zip(decay, per_half))
+        end = tuple(d * a for d, a in zip(mid, per_half))
+        k1 = rates(pose, _lagged(u, start, decay))
+        k2 = rates(_axpy(0.5 * step, k1, pose), _lagged(u, start, mid))
+        k3 = rates(_axpy(0.5 * step, k2, pose), _lagged(u, start, mid))
+        k4 = rates(_axpy(step, k3, pose), _lagged(u, start, end))
         slope = (a + 2.0 * b + 2.0 * c + d for a, b, c, d in zip(k1, k2, k3, k4))
-        pose = _axpy(step / 6.0, Posture(*slope), pose)
-    return pose
+        pose, decay = _axpy(step / 6.0, Posture(*slope), pose), end
+    return pose, _lagged(u, start, decay)
 
 
 def advance(integrator, model, nominal, actuator, state, pose, u, slip, dt, substeps):
@@ -130,7 +134,6 @@ def advance(integrator, model, nominal, actuator, state, pose, u, slip, dt, subs
     rates = lambda p, lag_out: model_rates(model)(p, plant_input(lag_out))
     tau, lag_out = actuators.channels(actuator.tau), state.filtered
     for held, h in segments:
-        pose = _rk4_lagged(rates, pose, held, lag_out, tau, h, substeps or SUBSTEPS)
-        lag_out = _lagged(held, lag_out, tau, h)
+        pose, lag_out = _rk4_lagged(rates, pose, held, lag_out, tau, h, substeps or SUBSTEPS)
     return pose, limited(lag_out), state._replace(filtered=lag_out)
 

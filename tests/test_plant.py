@@ -85,7 +85,7 @@ def test_exact_plant_equals_an_independent_fine_integration_at_each_control_peri
     expected = _reference_run(dt, steps, delay, tau)
     exact = np.asarray(_simulate(dt, steps, delay, tau=tau).q)
     error = np.abs(exact[:, :2] - expected[:, :2]).max()
-    assert error < 1e-6, error  # measured 1e-11 … 2e-9 m with a lag; the issue asks 0.1 mm
+    assert error < 1e-6, error  # measured 2e-10 … 3e-8 m with a lag; the issue asks 0.1 mm
     # the book's Euler at the same period is millimetres off: the test tells them apart
     euler = np.asarray(_simulate(dt, steps, round(delay), "euler", tau).q)
     rounded = _reference_run(dt, steps, round(delay), tau)
@@ -102,7 +102,7 @@ def test_end_pose_converges_at_the_fourth_order_as_the_substeps_shrink():
     errors = [np.abs(end(m) - finest).max() for m in substeps]
     slope = np.polyfit(np.log(1.0 / substeps), np.log(errors), 1)[0]
     assert 3.7 < slope < 4.3, (slope, errors)
-    assert errors[-1] < 1e-8 and plant.SUBSTEPS == 4  # the default's
+    assert errors[list(substeps).index(plant.SUBSTEPS)] < 1e-6  # the default meets 1e-6 m
 
 
 def test_arc_is_the_closed_form_and_finite_in_value_and_gradient_at_zero_turn_rate():
