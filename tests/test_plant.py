@@ -151,6 +151,15 @@ def test_a_whole_delay_given_as_a_float_is_the_integer_delay_and_a_fraction_lies
     assert 1e-4 < off_two < np.abs(whole[1] - whole[0]).max() and off_three > 1e-4
 
 
+def test_the_end_pose_is_differentiable_in_a_fractional_delay():
+    end_x = lambda d: _simulate(0.033, 20, dw.actuators.Delay(d, 3)).q[-1, 0]
+    with jax.debug_nans(True):
+        slope = float(jax.jit(jax.grad(end_x))(jnp.array(1.4)))
+    eps = 1e-6
+    central = (end_x(jnp.array(1.4 + eps)) - end_x(jnp.array(1.4 - eps))) / (2 * eps)
+    assert slope == pytest.approx(float(central), rel=1e-6) and abs(slope) > 1e-5
+
+
 def test_a_fractional_delay_under_euler_or_rk4_is_refused_naming_the_actuator_delay():
     for integrator in ("euler", "rk4"):
         with pytest.raises(ValueError, match=r"Actuator.delay=1.4 \(a fraction of a control step\) "
