@@ -38,6 +38,7 @@ from diffwmr.montecarlo.stats import quantile_ci, wilson
 
 from . import goals, objectives
 from .problem import on_host
+from .verdicts import nothing_meets, p99_regression, paired_p95, points
 
 
 class PairedCheck:
@@ -118,6 +119,9 @@ def report(settings, problem, design, history, wall, comparison):
         "all_gains": gains_record(tuned),
         **stats,
         "conditions": run.conditions,
+        "conditions_from": run.config.get("conditions_from", {}),
+        "setup": run.setup_record,
+        "feasibility": run.infeasible,
         "study": None,
         "history": history,
         "wall_time_s": wall,
@@ -135,6 +139,7 @@ def report(settings, problem, design, history, wall, comparison):
                 "ci": comparison["success"]["ci"],
                 "significance": montecarlo.significance(*comparison["success"]["ci"]),
             },
+            "p95_late_error_difference": comparison.get("p95_late_error"),
             "warnings": montecarlo.regressions(comparison, "the book gains", "the tuned gains"),
         }
     return result
@@ -179,6 +184,8 @@ def rejections(comparison, rows):
     ]
     if comparison is not None and montecarlo.significant_regression(comparison):
         out += montecarlo.regressions(comparison, "the book gains", "the tuned gains")
+    if comparison is not None:
+        out += [s for s in (nothing_meets(comparison), p99_regression(comparison)) if s]
     return out
 
 
@@ -257,9 +264,13 @@ def format_table(result):
         diff = study["success_difference"]
         lo, hi = diff["ci"]
         text += (
-            f"\npaired success difference (tuned − book): {_pct(diff['mean'])} "
-            f"[{_pct(lo)}, {_pct(hi)}], {diff['significance']}"
-        )
+            f"\npaired success difference (tuned − book): {points(diff['mean'])} "
+            f"[{points(lo)}, {points(hi)}] points, {diff['significance']}"
+        ) + paired_p95(study.get("p95_late_error_difference"))
+        verdict = nothing_meets({"a": study["book"], "b": study["tuned"]})
+        if verdict:
+            return text + "\n\n" + verdict
+
     if result.get("goals"):
         text += "\n\n" + format_goals(result)
     selected = result.get("selected")
@@ -273,10 +284,6 @@ def _soft_or_nan(score):
     """The largest soft goal of an exact goal score, NaN when a hard goal is unmet."""
     decoded = goals.decode(score)
     return decoded["max_soft"] if decoded["feasible"] else float("nan")
-
-
-def _pct(x):
-    return "?" if x is None else f"{x:+.2%}"
 
 
 SHOWN_ENTRIES = 8  # the table shows a gain array up to this size entry by entry
