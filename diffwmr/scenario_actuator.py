@@ -94,13 +94,14 @@ def check_delay_time(value, setup):
 
 
 def check_exclusive(spec):
-    """A spec's ``delay_time`` replaces the standard ``delay`` range (a config's default);
-    with another ``delay`` range it is refused."""
+    """A spec's ``delay_time`` replaces its ``delay`` range when that is the standard one (a
+    config's default) or none (``[0, 0]``); with another it is refused."""
     delay, seconds = getattr(spec, "delay", None), getattr(spec, "delay_time", None)
-    standard = delay is None or tuple(delay) == STANDARD_DELAY
-    check_needs("[scenarios] delay_time", f"no [scenarios] delay range other than the standard "
-                f"{list(STANDARD_DELAY)} (it replaces it), got delay = {delay}",
-                seconds is None or standard)  # fmt: skip
+    replaced = delay is None or tuple(delay) in (STANDARD_DELAY, (0, 0))
+    other = f"other than the standard {list(STANDARD_DELAY)} or [0, 0] (it replaces it)"
+    got = f"got delay = {list(delay or ())}"
+    check_needs("[scenarios] delay_time", f"no [scenarios] delay range {other}, {got}",
+                seconds is None or replaced)  # fmt: skip
 
 
 def resolve_delay_time(value, setup):

@@ -334,8 +334,8 @@ DELAY_TIME = Field(
     (2,),
     "",
     "``(lo, hi)`` (s): the actuator delay uniform on the interval ``lo … hi``, in fractions of "
-    "a control step (needs the set-up's integrator ``exact``); it replaces the standard "
-    "``delay`` range, another is refused",
+    "a control step (needs the set-up's integrator ``exact``); it replaces a ``delay`` range "
+    "that is the standard one or ``[0, 0]``, another is refused",
     None,
     cfg.vector(2, None, 0, unit="s, lo <= hi"),
     act.check_delay_time,

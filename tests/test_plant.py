@@ -279,7 +279,8 @@ def test_a_delay_in_seconds_is_drawn_on_the_interval_as_fractional_steps_under_e
                                          r'integrator = "exact"'):  # fmt: skip
         sample(_spec({"delay_time": [0.02, 0.05]}), SETUP, seed=0, n=2)
     with pytest.raises(ValueError, match=r"\[scenarios\] delay_time needs no \[scenarios\] "
-                                         r"delay range other than the standard \[0, 6\]"):
+                                         r"delay range other than the standard \[0, 6\] or "
+                                         r"\[0, 0\] \(it replaces it\), got delay = \[1, 2\]"):
         sample(_spec({"delay_time": [0.02, 0.05], "delay": [1, 2]}, exact), exact, seed=0, n=2)
     with pytest.raises(ValueError, match=r"delay_time must be >= its low end 0.05 s"):
         sample(_spec({"delay_time": [0.05, 0.02]}, exact), exact, seed=0, n=2)
