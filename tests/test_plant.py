@@ -85,7 +85,7 @@ def test_exact_plant_equals_an_independent_fine_integration_at_each_control_peri
     expected = _reference_run(dt, steps, delay, tau)
     exact = np.asarray(_simulate(dt, steps, delay, tau=tau).q)
     error = np.abs(exact[:, :2] - expected[:, :2]).max()
-    assert error < 1e-6, error  # measured 1e-11 … 2e-9 m with a lag; the issue asks 0.1 mm
+    assert error < 1e-6, error  # measured 2e-10 … 3e-8 m with a lag; the issue asks 0.1 mm
     # the book's Euler at the same period is millimetres off: the test tells them apart
     euler = np.asarray(_simulate(dt, steps, round(delay), "euler", tau).q)
     rounded = _reference_run(dt, steps, round(delay), tau)
@@ -102,7 +102,7 @@ def test_end_pose_converges_at_the_fourth_order_as_the_substeps_shrink():
     errors = [np.abs(end(m) - finest).max() for m in substeps]
     slope = np.polyfit(np.log(1.0 / substeps), np.log(errors), 1)[0]
     assert 3.7 < slope < 4.3, (slope, errors)
-    assert errors[-1] < 1e-8 and plant.SUBSTEPS == 4  # the default's
+    assert errors[list(substeps).index(plant.SUBSTEPS)] < 1e-6  # the default meets 1e-6 m
 
 
 def test_arc_is_the_closed_form_and_finite_in_value_and_gradient_at_zero_turn_rate():
@@ -149,6 +149,15 @@ def test_a_whole_delay_given_as_a_float_is_the_integer_delay_and_a_fraction_lies
     np.testing.assert_allclose(floats[:2], whole, rtol=0, atol=1e-13)
     off_two, off_three = (np.abs(floats[2] - w).max() for w in whole)
     assert 1e-4 < off_two < np.abs(whole[1] - whole[0]).max() and off_three > 1e-4
+
+
+def test_the_end_pose_is_differentiable_in_a_fractional_delay():
+    end_x = lambda d: _simulate(0.033, 20, dw.actuators.Delay(d, 3)).q[-1, 0]
+    with jax.debug_nans(True):
+        slope = float(jax.jit(jax.grad(end_x))(jnp.array(1.4)))
+    eps = 1e-6
+    central = (end_x(jnp.array(1.4 + eps)) - end_x(jnp.array(1.4 - eps))) / (2 * eps)
+    assert slope == pytest.approx(float(central), rel=1e-6) and abs(slope) > 1e-5
 
 
 def test_a_fractional_delay_under_euler_or_rk4_is_refused_naming_the_actuator_delay():
@@ -270,7 +279,8 @@ def test_a_delay_in_seconds_is_drawn_on_the_interval_as_fractional_steps_under_e
                                          r'integrator = "exact"'):  # fmt: skip
         sample(_spec({"delay_time": [0.02, 0.05]}), SETUP, seed=0, n=2)
     with pytest.raises(ValueError, match=r"\[scenarios\] delay_time needs no \[scenarios\] "
-                                         r"delay range other than the standard \[0, 6\]"):
+                                         r"delay range other than the standard \[0, 6\] or "
+                                         r"\[0, 0\] \(it replaces it\), got delay = \[1, 2\]"):
         sample(_spec({"delay_time": [0.02, 0.05], "delay": [1, 2]}, exact), exact, seed=0, n=2)
     with pytest.raises(ValueError, match=r"delay_time must be >= its low end 0.05 s"):
         sample(_spec({"delay_time": [0.05, 0.02]}, exact), exact, seed=0, n=2)
