@@ -319,7 +319,7 @@ def simulator_tau(identified, dt):
 def apply(setup, identified):
     """``setup`` with the identified plant as its nominal plant.
 
-    The controller keeps the set-up's model (``controller_model``); the set-up's actuator
+    The controller's model (``controller_model``) is the robot's nominal one; the set-up's actuator
     keeps its saturation and rate limit and takes the identified lag, ``delay`` and
     ``wheel_speed_max``. Under the exact integrator (``setup.options["integrator"]``) the
     lag is the physical ``τ`` and the delay fractional steps; under ``euler``/``rk4``
@@ -341,7 +341,9 @@ def apply(setup, identified):
     actuator = actuator._replace(tau=tau, delay=delay)
     if identified.wheel_speed_max is not None and "wheel_speed_max" in Actuator._fields:
         actuator = actuator._replace(wheel_speed_max=identified.wheel_speed_max)
-    options = {**setup.options, "controller_model": base, "actuator": actuator}
+    # the controller believes in the robot's nominal model (the one its commands become
+    # wheel rates with, and its wheel limits act through)
+    options = {**setup.options, "controller_model": identified.nominal, "actuator": actuator}
     return setup._replace(model=identified.model, options=options)
 
 

@@ -209,9 +209,13 @@ def test_tune_and_montecarlo_share_the_identified_robots_conditions():
     settings = run.prepare(tuned)
     study = mc_config.study_from_config({}, model=identified.from_dict(model), mismatch_from_std=3)
     assert settings.spec == study.spec
-    assert settings.spec.delay == (2, 2)  # one 50 ms sample → 2 steps of 33 ms
+    # the exact integrator (the default): one 50 ms sample is 0.05 s, fractional steps
+    assert settings.spec.delay_time == pytest.approx((0.05, 0.05))
+    assert settings.spec.delay == (0, 0)
     assert settings.spec.mismatch["L"] == pytest.approx(identified.MISMATCH_FLOOR)
-    assert tuned["scenarios"]["delay"] == [2, 2]
+    rk4 = tuning_config.resolve({**tuning_config.load_config(), "setup": {"integrator": "rk4"}})
+    tuned = tuning_config.with_model(rk4, model, 3.0)
+    assert tuned["scenarios"]["delay"] == [2, 2]  # one 50 ms sample → 2 steps of 33 ms
 
 
 # --- the objective judges what the criteria judge ---------------------------------------------
