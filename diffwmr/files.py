@@ -63,7 +63,16 @@ def atomic(path):
 
 
 def _umask():
-    """The process's file-mode creation mask (read by setting it and setting it back)."""
+    """The process's file-mode creation mask: Linux's ``/proc/self/status`` says it without
+    changing it; elsewhere it is read by setting it and setting it back (a file another
+    thread creates in between gets the stricter 077)."""
+    try:
+        with open("/proc/self/status") as status:
+            for line in status:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except OSError:
+        pass
     mask = os.umask(0o077)
     os.umask(mask)
     return mask

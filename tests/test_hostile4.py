@@ -21,13 +21,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from diffwmr_cli.common import check_out
 
 import diffwmr as dw
 from diffwmr import book, controllers, files, metrics, validation
 from diffwmr import montecarlo as mc
 from diffwmr.controllers import base as laws
 from diffwmr.metrics import Criteria
-from tuning import export, goals, objectives, problem, run
+from tuning import goals, objectives, problem, run
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -217,7 +218,7 @@ def test_written_files_have_the_mode_the_umask_gives(tmp_path, mask, mode):
         files.write_json(tmp_path / "result.json", {"a": 1})
         files.write_npz(tmp_path / "m.npz", meta={"b": 2}, x=np.zeros(3))
         files.save_npz(tmp_path / "s.npz", x=np.zeros(3))
-        cli.common.check_out(tmp_path / "out", ())
+        check_out(tmp_path / "out", ())
     finally:
         os.umask(old)
     for name in ("result.json", "m.npz", "s.npz"):
