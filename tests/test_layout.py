@@ -129,6 +129,8 @@ HOT = (
     "metrics.py",
     "scenarios.py",
     "scenario_fields.py",
+    "scenario_actuator.py",
+    "plant.py",
 )
 _RAISE = re.compile(r"\braise\s*\(?\s*ValueError\b")
 
