@@ -15,7 +15,8 @@ from diffwmr import feasibility, identified, scenarios
 from diffwmr import config as cfg
 from diffwmr._memo import memoised
 from diffwmr.montecarlo.study import criteria_for
-from diffwmr.validation import check_memory
+from diffwmr.controllers.base import step_bytes
+from diffwmr.validation import check_float_range, check_memory
 
 from . import goals, gradient, objectives, parametrize
 from .config import conditions, config_hash
@@ -157,9 +158,11 @@ def prepare(config):
     particles = (
         config["tuner"]["pso"]["particles"] if config["tuner"]["method"] != "gradient" else 1
     )
+    law = step_bytes(setup.controller, setup.gains, setup.q0, setup.reference)  # its own arrays
+    per_rollout = BYTES_PER_ROLLOUT + law
     check_memory(
         f"tuning over {counts['n_train']} scenarios with {particles} particles at once",
-        BYTES_PER_ROLLOUT * (particles * counts["n_train"] + counts["n_validation"]),
+        per_rollout * (particles * counts["n_train"] + counts["n_validation"]),
     )
     record = record | {"limits": feasibility.limits_of(setup, spec.actuator)}
     run = _run_settings(config)._replace(setup_record=record, infeasible=infeasible)
@@ -354,6 +357,8 @@ def _check_gain_tables(free):
         for field in ("lo", "hi"):
             if field in bounds and not cfg.is_number(bounds[field]):
                 raise ValueError(f"config key gains.{cfg.show_key(key)}.{field} must be a number")
+            if field in bounds:
+                check_float_range(f"config key gains.{cfg.show_key(key)}.{field}", bounds[field])
 
 
 def cached(digest, name, make):
