@@ -29,7 +29,7 @@ from diffwmr._math import sinc, sincos
 from diffwmr.actuators import DRIVE_KEYS
 from diffwmr.integrators import INTEGRATORS, NAMES  # noqa: F401 (NAMES: simulate's choices)
 from diffwmr.layout import Command, Posture, model_rates
-from diffwmr.validation import check_needs, check_option_int, echo
+from diffwmr.validation import check_needs, check_option_int, check_range, echo
 
 SUBSTEPS = 2
 """RK4 substeps per segment of a hold with a lag. Against an independent fine integration
@@ -39,11 +39,14 @@ SUBSTEPS = 2
 the substep. Without a lag the hold is one closed-form arc (6e-13 m)."""
 
 
+UNITS = {"wheel_speed_max": "rad/s", "wheel_accel_max": "rad/s²", "steer_rate_max": "rad/s"}
+
+
 def check(integrator, actuator, model, substeps):
     """The plant's options (``integrator`` checked by ``simulate``): ``substeps`` a positive
-    integer, a fractional delay only under ``"exact"``, wheel
-    limits only on a differential drive, a steering-rate limit only on a car, and under
-    ``"exact"`` a model with a body velocity (``model.velocity``)."""
+    integer, a fractional delay only under ``"exact"``, wheel limits (> 0) only on a
+    differential drive, a steering-rate limit (> 0) only on a car, and under ``"exact"`` a
+    model with a body velocity (``model.velocity``)."""
     check_option_int("substeps", substeps, none_ok=True)
     if integrator == "exact":
         known = "DiffDrive, WheelMismatch or Ackermann"
@@ -56,8 +59,10 @@ def check(integrator, actuator, model, substeps):
                 'integrator="exact"', integrator == "exact" or not actuators.is_fractional(delay))
     kind = type(getattr(model, "plant", model)).__name__
     for key, drive in DRIVE_KEYS.items():
-        given = getattr(actuator, key) is not None
-        check_needs(f"Actuator.{key}", f"{drive} plant, got {kind}", not given or kind in drive)
+        given = getattr(actuator, key)
+        check_needs(f"Actuator.{key}", f"{drive} plant, got {kind}", given is None or kind in drive)
+        if given is not None:
+            check_range(f"Actuator.{key}", given, 0.0, open_low=True, unit=UNITS[key])
 
 
 def arc(pose, v, omega, h):

@@ -300,6 +300,10 @@ def test_a_limit_of_the_other_drive_is_refused_in_the_config_and_in_simulate():
         SETUP.run(actuator=dw.Actuator(steer_rate_max=1.0))
     with pytest.raises(ValueError, match=r"Actuator.wheel_accel_max needs a DiffDrive plant"):
         car.run(actuator=dw.Actuator(wheel_accel_max=1.0))
+    with pytest.raises(ValueError, match=r"Actuator.wheel_speed_max must be > 0 \(rad/s\), got"):
+        SETUP.run(actuator=dw.Actuator(wheel_speed_max=jnp.array([10.0, -1.0])))
+    with pytest.raises(ValueError, match=r"substeps must be None or a positive integer, got 0"):
+        SETUP.run(integrator="exact", actuator=dw.Actuator(tau=0.1), substeps=0)
     # the drive's own keys reach the scenario's actuator
     spec = _spec({"actuator": {"wheel_speed_max": [9.0, 8.0], "wheel_accel_max": [50.0, 40.0]}})
     drawn = sample(spec, SETUP, seed=0, n=2).actuator
