@@ -97,10 +97,10 @@ def _sincos(x):
     odd = (quadrant == 1.0) | (quadrant == 3.0)
     sin = jnp.where(odd, c, s) * jnp.where(quadrant >= 2.0, -1.0, 1.0)
     cos = jnp.where(odd, s, c) * jnp.where((quadrant == 1.0) | (quadrant == 2.0), -1.0, 1.0)
-    return _materialised(sin), _materialised(cos)
+    return materialised(sin), materialised(cos)
 
 
-def _materialised(x):
+def materialised(x):
     """``x`` unchanged, bit for bit, computed once by XLA rather than copied into each consumer
     (see the module's docstring): ``x / 1`` with a one XLA cannot fold, ``x == x``."""
     return x / (x == x).astype(x.dtype)

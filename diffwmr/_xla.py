@@ -1,5 +1,6 @@
-"""XLA:CPU settings: one applied when diffwmr is imported (before JAX starts its backend),
-two the command line applies (:func:`use_every_core`, :func:`use_compilation_cache`).
+"""XLA:CPU settings: two applied when diffwmr is imported (before JAX starts its backend:
+the loop threshold below and the vector width, :data:`VECTOR_FLAG`), two the command line
+applies (:func:`use_every_core`, :func:`use_compilation_cache`).
 
 XLA:CPU runs a ``while`` loop kernel by kernel — one launch per fusion per step, ≈ 1 µs each —
 unless the loop's state is smaller than ``xla_cpu_small_while_loop_byte_threshold``; then the
@@ -38,6 +39,13 @@ FLAG = (
     f"--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold={SMALL_WHILE_LOOP_BYTES}"
 )
 
+VECTOR_FLAG = "--xla_cpu_prefer_vector_width=512"
+"""XLA:CPU emits 256-bit vectors by default even where the CPU has 512-bit ones (AVX-512:
+8 float32 lanes, not 16). Asked for 512, the reduced 3.9 rollout on a 2-core AMD EPYC with
+AVX-512 ran 1.8–3.6× faster against the C kernel of experiments/bench/anchor_c.py (float32
+0.35–0.55 → 0.97–1.26×, float64 0.24–0.64 → 0.57–1.07×, same process, interleaved), and the
+noise generator (:mod:`diffwmr._noise`) ≈ 2×. A CPU without AVX-512 keeps its widest vectors."""
+
 
 def _add_flag(environ, flag, unless):
     """Append ``flag`` to ``XLA_FLAGS`` unless those mention ``unless`` or the user opted out
@@ -50,8 +58,10 @@ def _add_flag(environ, flag, unless):
 
 
 def configure(environ=os.environ):
-    """Add :data:`FLAG` to ``XLA_FLAGS`` unless the user set extra options or opted out."""
+    """Add :data:`FLAG` to ``XLA_FLAGS`` unless the user set extra options, and
+    :data:`VECTOR_FLAG` unless the user set a vector width; neither if they opted out."""
     _add_flag(environ, FLAG, unless="xla_backend_extra_options")
+    _add_flag(environ, VECTOR_FLAG, unless="xla_cpu_prefer_vector_width")
 
 
 DEVICE_COUNT = "xla_force_host_platform_device_count"

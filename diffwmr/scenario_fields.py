@@ -143,7 +143,8 @@ def _spread(name, n, unit, doc, standard=None, default=None, draw=None, noise=No
         return scenario._replace(noise=scenario.noise._replace(**sigma))
 
     schema = cfg.vector(n, standard, 0, unit=unit)
-    resolve = lambda value, setup: _floats(value)
+    # a noise σ of zeros is an absent stage: the rollout draws nothing (diffwmr._noise)
+    resolve = lambda value, setup: _floats(value) if not noise or np.any(value) else None
     return Field(name, (n,), unit, doc, default, schema, check, resolve, place if noise else draw)
 
 

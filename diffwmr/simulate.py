@@ -12,7 +12,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from diffwmr import _adjoint, _tiles, actuators, models
+from diffwmr import _adjoint, _noise, _tiles, actuators, models
 from diffwmr._math import wrap_angle
 from diffwmr.controllers.base import POSES, Controller, soa_step
 from diffwmr.integrators import INTEGRATORS, get_integrator
@@ -236,16 +236,9 @@ def _rollout(
             updated = accumulated(acc, reference, dt, k - 1, pose, u_prev)
             acc = jax.tree_util.tree_map(lambda a, b: jnp.where(k > 0, a, b), updated, acc)
         t = k.astype(dtype) * dt
-        q_meas = pose
-        slip = None
-        if noise is not None:
-            step_key = jax.random.fold_in(key, k)
-            meas_key, slip_key = jax.random.split(step_key)
-            if noise.measurement is not None:
-                error = jnp.asarray(noise.measurement) * jax.random.normal(meas_key, (3,), dtype)
-                q_meas = Posture(*(c + error[i] for i, c in enumerate(pose)))
-            if noise.slip is not None:
-                slip = 1.0 + jnp.asarray(noise.slip) * jax.random.normal(slip_key, (2,), dtype)
+        noise = Noise() if noise is None else noise  # the draws: diffwmr._noise
+        q_meas = _noise.measured(noise.measurement, key, k, pose)
+        slip = _noise.slip(noise.slip, key, k, dtype)
         u, ctrl_state = step(gains, ctrl_state, q_meas, reference, t)
         u = Command(*(jnp.asarray(c, dtype) for c in u))
         u = _plant_command(command, controller_model, u)
@@ -254,11 +247,7 @@ def _rollout(
         u = Command(u[0], u[1])  # (a model of the old contract limits to a (2,) array)
         moved = u if slip is None else Command(u[0] * slip[0], u[1] * slip[1])
         x, y, phi = integrate(model_rates(model), pose, moved, dt)
-        if noise is not None and noise.process is not None:
-            process_key = jax.random.fold_in(step_key, 2)  # keeps the other draws unchanged
-            kick = jnp.asarray(noise.process) * jnp.sqrt(dt)
-            kick = kick * jax.random.normal(process_key, (3,), dtype)
-            x, y, phi = x + kick[0], y + kick[1], phi + kick[2]
+        x, y, phi = _noise.kicked(noise.process, key, k, dt, (x, y, phi))
         pose = Posture(x, y, wrap_angle(phi) if wrap_heading else phi)
         if accumulate is None:
             return (pose, ctrl_state, act_state), (pose, jnp.stack(u))
@@ -329,7 +318,8 @@ def simulate(
             ``None``: the controller believes in the plant (note: a :class:`DiffDrive`'s
             ``L`` and ``r`` then cannot influence the run, their gradient is 0 — physics).
         noise: optional :class:`Noise`; needs ``key``.
-        key: a JAX PRNG key for the noise; step ``k`` uses ``fold_in(key, k)``.
+        key: a JAX PRNG key for the noise; step ``k``'s draws are a hash of the key and
+            ``k`` (:mod:`diffwmr._noise`). A σ of exactly zero draws nothing.
         wrap_heading: wrap the robot's heading to ``[-π, π)`` after every step.
         checkpoint_every: if set, rematerialise the rollout in blocks of this many steps
             for reverse-mode gradients of long horizons (memory O(steps/block + block)).
@@ -372,7 +362,11 @@ def simulate(
         model if controller_model is None else controller_model,
         gains,
         dict(
-            reference=reference, actuator=actuators.resolve(actuator), noise=noise, key=key, dt=dt
+            reference=reference,
+            actuator=actuators.resolve(actuator),
+            noise=_noise.resolve(noise),
+            key=_noise.key_words(key),
+            dt=dt,
         ),
     )
     static = (

@@ -94,13 +94,13 @@ def test_vectorisable_trigonometry_is_accurate_to_a_few_ulp(dtype):
 
 @pytest.mark.parametrize("dtype", [np.float64, np.float32])
 def test_sincos_hands_on_its_bits_materialised(dtype):
-    """``_kernels._materialised`` gives the same bits for every value (±0, ±inf, NaN; XLA:CPU
+    """``_kernels.materialised`` gives the same bits for every value (±0, ±inf, NaN; XLA:CPU
     flushes subnormals in any arithmetic)."""
     from diffwmr import _kernels
 
     info = np.finfo(dtype)
     x = np.array([0.0, -0.0, np.inf, -np.inf, np.nan, info.tiny, -info.max, info.max, 1.3], dtype)
-    got = np.asarray(jax.jit(_kernels._materialised)(jnp.asarray(x)))
+    got = np.asarray(jax.jit(_kernels.materialised)(jnp.asarray(x)))
     np.testing.assert_array_equal(got.view(f"u{x.itemsize}"), x.view(f"u{x.itemsize}"))
 
 
