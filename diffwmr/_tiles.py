@@ -16,6 +16,12 @@ kernel, so the loop over tiles sorts the pair ``(start, start)`` of its tile's f
 (the same number). Measured on the 3.9 rollout at 65536 starts against the C kernel
 (experiments/bench/anchor_c.md): float64 0.86–0.90 → 0.92–0.96 ×, float32 0.92 → 1.00 ×.
 
+A batch split over several devices (a :class:`~jax.sharding.NamedSharding` along the
+scenarios, as :func:`diffwmr.scenarios.scenario_sharding` makes) runs its tiles on every
+device, each device its own share (``jax.shard_map``): a loop over tiles is sequential, and
+XLA's partitioner ran the whole loop on one device (2 devices: half the speed of an untiled
+``vmap``, experiments/bench/NOTES.md). The result stays split as the batch was.
+
 The values are each scenario's same arithmetic; XLA fuses a loop of another width apart, so
 they may round an ulp away from one untiled ``vmap``'s (the 3.9 rollout: bit for bit).
 """
@@ -28,6 +34,8 @@ from functools import partial
 import jax
 import jax.numpy as jnp
 from jax import lax
+from jax.sharding import NamedSharding
+from jax.sharding import PartitionSpec as P
 
 TILE = 4096
 """Most scenarios a tile: a step's arrays are then 32 KiB each in float64, and the ≈ 10 a
@@ -51,20 +59,51 @@ def batched(run, static, params, q0, *, reduced, out_axes=0, forward_mode=True):
     run as it is written)."""
     shape = q0.shape[:-1]
     n = math.prod(shape)
-    if not reduced or len(shape) == 0 or n < 2 * TILE:
+    split = _split_over_devices(q0)  # (an uneven split: one untiled vmap, which XLA splits)
+    if not reduced or len(shape) == 0 or n < 2 * TILE or split is False:
         def one(q):
             return run(params, q, static)
 
         for _ in shape:
             one = jax.vmap(one, out_axes=out_axes)
         return one(q0)
-    flat = _tiled_program(run, static, forward_mode, params, q0.reshape(n, q0.shape[-1]))
+    q0 = q0.reshape(n, q0.shape[-1])
+    if split is None:
+        flat = _tiled_program(run, static, forward_mode, params, q0)
+    else:  # each device its own share, tile by tile (module docstring)
+        flat = _sharded_program(run, static, forward_mode, *split, params, q0)
     return jax.tree_util.tree_map(lambda x: x.reshape(shape + x.shape[1:]), flat)
+
+
+def _split_over_devices(q0):
+    """``(mesh, axes)`` when ``q0`` (..., 3) is a concrete array split over more than one
+    device along its first axis only (a :class:`~jax.sharding.NamedSharding`), each device an
+    equal share; False when it spans several devices otherwise; None on one device (or
+    traced: the caller's program decides)."""
+    sharding = getattr(q0, "sharding", None)
+    if isinstance(q0, jax.core.Tracer) or sharding is None or len(sharding.device_set) < 2:
+        return None
+    if not isinstance(sharding, NamedSharding) or q0.ndim != 2:
+        return False
+    axes, rest = (tuple(sharding.spec) + (None, None))[:2]
+    names = axes if isinstance(axes, tuple) else (axes,)
+    shares = math.prod(sharding.mesh.shape[a] for a in names) if axes is not None else 1
+    even = axes is not None and rest is None and q0.shape[0] % shares == 0
+    return (sharding.mesh, axes) if even else False
 
 
 @partial(jax.jit, static_argnums=(0, 1, 2))
 def _tiled_program(run, static, forward_mode, params, q0):
     return (_tiled if forward_mode else _tiled_reverse)((run, static), params, q0)
+
+
+@partial(jax.jit, static_argnums=(0, 1, 2, 3, 4))
+def _sharded_program(run, static, forward_mode, mesh, axes, params, q0):
+    tiled = partial(_tiled if forward_mode else _tiled_reverse, (run, static))
+    split = jax.shard_map(
+        tiled, mesh=mesh, in_specs=(P(), P(axes)), out_specs=P(axes), check_vma=False
+    )
+    return split(params, q0)
 
 
 def tile_size(n):
