@@ -23,6 +23,8 @@ BENCHMARKS = {
     # the forward pass against a C kernel (a line saying so where there is no C compiler)
     "anchor_c": ("anchor_c", (), "anchor_c.md"),
     "anchor_c_float64": ("anchor_c", ("--dtype", "float64"), "anchor_c_float64.md"),
+    # the study under the standard conditions (noise) against its noise-free runs and C
+    "noise": ("noise", (), "noise.md"),
 }
 
 

@@ -23,7 +23,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from experiments.bench import host, rollout
+from diffwmr._xla import VECTOR_FLAG
+from experiments.bench import host, isa, rollout
 
 HERE = Path(__file__).parent
 FLAGS = ("-O3", "-march=native", "-mprefer-vector-width=512", "-ffast-math", "-fopenmp-simd")
@@ -79,7 +80,8 @@ def compare(batches, dtype="float32", repeats=20):
 def table(batches, dtype):
     """The Markdown table (a line saying why there is none without a C compiler)."""
     lines = [
-        f"{host()}; C kernel: cc {' '.join(FLAGS)}; {rollout.STEPS} steps, "
+        f"{host()}, vector ISA: {isa()} (XLA: `{VECTOR_FLAG}`); C kernel: cc "
+        f"{' '.join(FLAGS)}; {rollout.STEPS} steps, "
         f"{dtype}, reduced rollout (final pose and position ISE), one thread each"
     ]
     if shutil.which("cc") is None:

@@ -11,6 +11,9 @@ vector); *ops*: the instructions inside the batch-wide fusions (a nested computa
 where it is called). Run:
 
     python -m experiments.bench.hlo [--batch 128] [--dtype float32]
+
+It ends with the vector registers the forward pass's machine code uses at the preferred
+vector widths 256 (XLA:CPU's default) and 512 (diffwmr's, ``diffwmr._xla.VECTOR_FLAG``).
 """
 
 from __future__ import annotations
@@ -88,6 +91,27 @@ def table(batch, dtype):
     return lines
 
 
+def vector_registers(batch, dtype, width):
+    """``{"xmm": …, "ymm": …, "zmm": …}``: the vector registers the machine code of the
+    forward pass names (``objdump -d`` of XLA's object files, ``xla_dump_to``) when compiled
+    with ``xla_cpu_prefer_vector_width=width``: which vectors XLA:CPU emits on this host."""
+    import glob
+    import subprocess
+    import tempfile
+
+    _, gains = rollout.law()
+    gains = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), gains)
+    q0 = jnp.asarray(rollout.starts(batch), dtype)
+    with tempfile.TemporaryDirectory() as directory:
+        options = {"xla_cpu_prefer_vector_width": width, "xla_dump_to": directory}
+        jax.jit(rollout.tracking_cost()).lower(gains, q0).compile(compiler_options=options)
+        code = "".join(
+            subprocess.run(["objdump", "-d", f], capture_output=True, text=True).stdout
+            for f in glob.glob(f"{directory}/*.o")
+        )
+    return {r: len(re.findall(rf"%{r}\d", code)) for r in ("xmm", "ymm", "zmm")}
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--batch", type=int, default=128)
@@ -95,6 +119,12 @@ def main(argv=None):
     args = parser.parse_args(argv)
     with jax.enable_x64(args.dtype == "float64"):
         print("\n".join(table(args.batch, args.dtype)))
+        from experiments.bench import isa
+
+        print(f"\nVector registers in the forward pass's machine code ({isa()} host):")
+        for width in (256, 512):
+            registers = vector_registers(1024, args.dtype, width)
+            print(f"- xla_cpu_prefer_vector_width={width}: {registers}")
 
 
 if __name__ == "__main__":
