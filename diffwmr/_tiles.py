@@ -20,7 +20,9 @@ A batch split over several devices (a :class:`~jax.sharding.NamedSharding` along
 scenarios, as :func:`diffwmr.scenarios.scenario_sharding` makes) runs its tiles on every
 device, each device its own share (``jax.shard_map``): a loop over tiles is sequential, and
 XLA's partitioner ran the whole loop on one device (2 devices: half the speed of an untiled
-``vmap``, experiments/bench/NOTES.md). The result stays split as the batch was.
+``vmap``, experiments/bench/NOTES.md). The result stays split as the batch was. A batch
+traced (under ``jit``) in a process of several devices runs untiled: its split is not known
+when it is traced.
 
 The values are each scenario's same arithmetic; XLA fuses a loop of another width apart, so
 they may round an ulp away from one untiled ``vmap``'s (the 3.9 rollout: bit for bit).
@@ -61,12 +63,7 @@ def batched(run, static, params, q0, *, reduced, out_axes=0, forward_mode=True):
     n = math.prod(shape)
     split = _split_over_devices(q0)  # (an uneven split: one untiled vmap, which XLA splits)
     if not reduced or len(shape) == 0 or n < 2 * TILE or split is False:
-        def one(q):
-            return run(params, q, static)
-
-        for _ in shape:
-            one = jax.vmap(one, out_axes=out_axes)
-        return one(q0)
+        return _vmapped_program(run, static, out_axes, len(shape), params, q0)
     q0 = q0.reshape(n, q0.shape[-1])
     if split is None:
         flat = _tiled_program(run, static, forward_mode, params, q0)
@@ -78,10 +75,13 @@ def batched(run, static, params, q0, *, reduced, out_axes=0, forward_mode=True):
 def _split_over_devices(q0):
     """``(mesh, axes)`` when ``q0`` (..., 3) is a concrete array split over more than one
     device along its first axis only (a :class:`~jax.sharding.NamedSharding`), each device an
-    equal share; False when it spans several devices otherwise; None on one device (or
-    traced: the caller's program decides)."""
+    equal share; False when it spans several devices otherwise, or is traced in a process of
+    several devices (its split unknown: one untiled vmap, which XLA splits as it is); None on
+    one device."""
+    if isinstance(q0, jax.core.Tracer):
+        return False if jax.device_count() > 1 else None
     sharding = getattr(q0, "sharding", None)
-    if isinstance(q0, jax.core.Tracer) or sharding is None or len(sharding.device_set) < 2:
+    if sharding is None or len(sharding.device_set) < 2:
         return None
     if not isinstance(sharding, NamedSharding) or q0.ndim != 2:
         return False
@@ -90,6 +90,20 @@ def _split_over_devices(q0):
     shares = math.prod(sharding.mesh.shape[a] for a in names) if axes is not None else 1
     even = axes is not None and rest is None and q0.shape[0] % shares == 0
     return (sharding.mesh, axes) if even else False
+
+
+@partial(jax.jit, static_argnums=(0, 1, 2, 3))
+def _vmapped_program(run, static, out_axes, batch_dims, params, q0):
+    """``run`` vmapped over ``batch_dims`` leading axes of ``q0``, jitted: called eagerly, a
+    vmap of the jitted rollout is traced again at every call (≈ 2–8 ms, more than 1024
+    rollouts of 300 steps take); jitted, once per shape."""
+
+    def one(q):
+        return run(params, q, static)
+
+    for _ in range(batch_dims):
+        one = jax.vmap(one, out_axes=out_axes)
+    return one(q0)
 
 
 @partial(jax.jit, static_argnums=(0, 1, 2))

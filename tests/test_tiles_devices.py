@@ -1,5 +1,6 @@
 """A tiled batch split over several devices runs its tiles on each of them (diffwmr._tiles,
-issue 42): the result stays split, with the untiled vmap's values and gradient. In a process
+issue 42): the result stays split, with the untiled vmap's values and gradient; traced, it
+runs as one untiled vmap, never as one device's loop of tiles. In a process
 of two CPU devices (``--xla_force_host_platform_device_count=2``), or in this one if it has
 several already."""
 
@@ -47,6 +48,10 @@ SCRIPT = textwrap.dedent(
     grad_ref = jax.grad(total(lambda g: jax.vmap(lambda q: cost(g, q))(q0)))(gains)
     for a, b in zip(jax.tree_util.tree_leaves(grad), jax.tree_util.tree_leaves(grad_ref)):
         np.testing.assert_allclose(a, b, rtol=1e-10)
+    # traced, its split unknown: one untiled vmap, which XLA splits (never one device's tiles)
+    q_jit, _ = jax.jit(lambda q: cost(gains, q))(q0)
+    np.testing.assert_allclose(q_jit, q_ref, rtol=1e-12, atol=1e-12)
+    assert _tiles._tiled_program._cache_size() == 0
     print("ok")
     """
 )

@@ -25,6 +25,8 @@ BENCHMARKS = {
     "anchor_c_float64": ("anchor_c", ("--dtype", "float64"), "anchor_c_float64.md"),
     # the study under the standard conditions (noise) against its noise-free runs and C
     "noise": ("noise", (), "noise.md"),
+    # simulate's tiled batch against vmap(simulate), on 1 and 2 devices
+    "tiles": ("tiles", ("--repeats", "15"), "tiles.md"),
 }
 
 
