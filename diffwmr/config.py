@@ -70,7 +70,11 @@ def build_controller(name, options, setup, where):
     check_options(name, options, where)
     if "dt" in inspect.signature(REGISTRY[name]).parameters and "dt" not in options:
         options["dt"] = setup.dt
-    controller = make(name, **options)
+    try:
+        controller = make(name, **options)
+    except (ValueError, TypeError) as err:  # the factory's own check, named as a config key
+        kind = TypeError if isinstance(err, TypeError) else ValueError
+        raise kind(f"config key {where} of {name}: {err}") from None
     if controller.dt is not None and not math.isclose(controller.dt, setup.dt):
         raise ValueError(
             f"config key {where}.dt must be the sampling time {setup.dt} s of example "
@@ -90,7 +94,7 @@ def build_controller(name, options, setup, where):
 
 STANDARD_CRITERIA = {"tolerance": 0.02, "settle_time": 5.0, "heading_tolerance": 0.5, "bound": 2.0}
 """Success: within 2 cm and 0.5 rad of the reference from 5 s on (so tracking the path in
-reverse fails); diverged: ever 2 m off (or non-finite)."""
+reverse fails); diverged: ever 2 m further off than at the start (or non-finite)."""
 
 CRITERIA = {
     "tolerance": number(STANDARD_CRITERIA["tolerance"], 0, strict=True, unit="m"),

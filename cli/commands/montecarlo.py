@@ -15,6 +15,7 @@ from ..common import (
     describe_conditions,
     given_scenario_keys,
     remove,
+    seed,
     setup_flags,
 )
 
@@ -81,7 +82,7 @@ def configure(p):
         "(a warning names the differences; without it they are refused)",
     )
     p.add_argument("--n", type=int, help="number of scenarios (overrides the config)")
-    p.add_argument("--seed", type=int, help="seed (overrides the config)")
+    p.add_argument("--seed", type=seed, help="seed (overrides the config)")
     p.add_argument("--out", default="out/montecarlo", help="output directory")
     p.add_argument(
         "--force", action="store_true", help="write into an --out that holds another run's files"
