@@ -29,6 +29,7 @@ from diffwmr._checks import (  # noqa: F401 (the generic checks live there; they
     check_at_most,
     check_bounds,
     check_close,
+    check_float_range,
     check_instance,
     check_known,
     check_needs,
@@ -438,8 +439,18 @@ def check_delay_within(where, delay, steps):
     :class:`~diffwmr.actuators.Delay` by its ``max_steps``) is at most the ``steps`` of the
     run: a longer one never acts within it, and its command buffer is sized by it."""
     longest = getattr(delay, "max_steps", delay)
-    if isinstance(longest, numbers.Integral) and not isinstance(longest, bool) and longest > steps:
+    if isinstance(longest, numbers.Real) and not isinstance(longest, bool) and longest > steps:
         raise ValueError(
-            f"{where}: an actuator delay of {int(longest)} steps is longer than the {steps} "
+            f"{where}: an actuator delay of {longest} steps is longer than the {steps} "
             "steps of the run"
         )
+
+
+def check_delay_steps(name, steps, max_steps):
+    """Raise ValueError unless the concrete delay ``steps`` are in ``[0, max_steps]``: whole
+    numbers, unless they are floats (a fractional delay, for ``integrator="exact"``)."""
+    if jnp.issubdtype(jnp.result_type(steps), jnp.floating):
+        check_range(name, steps, 0, max_steps, unit="steps")
+    else:
+        check_integers(name, steps, 0, max_steps, "steps")
+
