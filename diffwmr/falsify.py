@@ -184,7 +184,7 @@ def fields_of(records, box_):
 def _accumulator(criteria, temperature=None, position_only=False):
     """The running totals of the exact margin, and of the soft one at ``temperature`` (of the
     position and bound terms alone if ``position_only``)."""
-    fields = ("late_error", "late_heading", "max_error", "finite")
+    fields = ("late_error", "late_heading", "max_error", "start_error", "finite")
     if temperature is None:
         return Running(None, fields, float(criteria.settle_time))
     tolerance, heading, bound = criteria_scales(criteria)
@@ -199,7 +199,7 @@ def judge(setup, box_, criteria, temperature, noise, gains, fields, position_onl
     accumulate = _accumulator(criteria, temperature, position_only)
     totals = simulate_scenario(setup, gains, scenario, accumulate=accumulate).value
     exact = margin(totals.late_error, totals.late_heading, totals.max_error, totals.finite,
-                   *criteria_scales(criteria))  # fmt: skip
+                   *criteria_scales(criteria), start_error=totals.start_error)  # fmt: skip
     return totals.soft_margin, (exact, totals.late_error)
 
 

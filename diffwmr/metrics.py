@@ -320,7 +320,8 @@ def scenario_metrics(rollout, reference, criteria=None):
     finite = jnp.all(jnp.isfinite(rollout.q)) & jnp.all(jnp.isfinite(rollout.u))
     late_heading = jnp.max(jnp.where(late, jnp.abs(e.heading), 0.0))
     scales = criteria_scales(criteria)
-    margin = _margin(jnp.max(late_position), late_heading, jnp.max(e.position), finite, *scales)
+    margin = _margin(jnp.max(late_position), late_heading, jnp.max(e.position), finite, *scales,
+                     start_error=e.position[0])  # fmt: skip
     return ScenarioMetrics(
         rms_error=jnp.sqrt(jnp.mean(e.position**2)),
         max_error=jnp.max(e.position),
@@ -408,6 +409,7 @@ class RunningMetrics(NamedTuple):
                 totals.max_error,
                 totals.finite,
                 *criteria_scales(c),
+                start_error=totals.start_error,
             ),
             success=~gone & inside,
             diverged=gone,

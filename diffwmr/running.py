@@ -69,29 +69,33 @@ class Totals(NamedTuple):
 _NOT_JUDGED = 1e6  # a term before the settle time: finite, so the log-sum-exp stays finite
 
 
-def margin_terms(d2, heading, late, scales):
+def margin_terms(d2, heading, late, scales, start_error):
     """The terms ``m_i`` of a sample whose minimum over the run is its :func:`margin`
-    (normalised, ≥ 0 within the criterion): ``(bound − e_pos) / bound`` at every sample, and
+    (normalised, ≥ 0 within the criterion): ``(start_error + bound − e_pos) / bound`` at every
+    sample (the divergence bound counts from the start's own error), and
     ``(tolerance − e_pos) / tolerance`` and ``(heading_tolerance − |e_φ|) /
     heading_tolerance`` when ``late`` (a large number before). ``scales``: ``(tolerance,
     heading_tolerance or None, bound, T)``."""
     tolerance, heading_tolerance, bound, _ = scales
     position = safe_sqrt(d2)
-    terms = [(bound - position) / bound, (tolerance - position) / tolerance]
+    terms = [(start_error + bound - position) / bound, (tolerance - position) / tolerance]
     if heading_tolerance is not None and heading_tolerance != float("inf"):
         terms.append((heading_tolerance - jnp.abs(heading)) / heading_tolerance)
     return terms[:1] + [jnp.where(late, m, _NOT_JUDGED) for m in terms[1:]]
 
 
-def margin(late_error, late_heading, max_error, finite, tolerance, heading_tolerance, bound):
+def margin(late_error, late_heading, max_error, finite, tolerance, heading_tolerance, bound, *,
+           start_error):  # fmt: skip
     """The robustness margin of a run against the success criterion (book §3.3's tracking
     judged as :class:`~diffwmr.metrics.Criteria` does) — the one definition: the smallest of
     ``(tolerance − e_pos)/tolerance`` and ``(heading_tolerance − |e_φ|)/heading_tolerance``
     from the settle time on (``late_error`` m, ``late_heading`` rad: their largest values)
-    and ``(bound − e_pos)/bound`` over the run (``max_error`` m); ``−inf`` for a non-finite
-    run. ``≥ 0`` exactly when the run succeeds; ``heading_tolerance`` ``None``/``inf``: not
-    judged."""
-    value = jnp.minimum((tolerance - late_error) / tolerance, (bound - max_error) / bound)
+    and ``(start_error + bound − e_pos)/bound`` over the run (``max_error`` m; the bound
+    counts from the start's error ``e_pos(0)``, as :func:`~diffwmr.metrics.divergence`
+    does); ``−inf`` for a non-finite run. ``≥ 0`` exactly when the run succeeds;
+    ``heading_tolerance`` ``None``/``inf``: not judged."""
+    beyond = (start_error + bound - max_error) / bound
+    value = jnp.minimum((tolerance - late_error) / tolerance, beyond)
     if heading_tolerance is not None and heading_tolerance != float("inf"):
         value = jnp.minimum(value, (heading_tolerance - late_heading) / heading_tolerance)
     return jnp.where(finite & ~jnp.isnan(value), value, -jnp.inf)
@@ -210,7 +214,8 @@ class Running(NamedTuple):
             acc["late_count"] = jnp.where(late, 1.0, 0.0).astype(zero.dtype)
         if "soft_margin" in self:
             late = is_late(t0, self.settle_time, 0.0)
-            first, *rest = margin_terms(d2, heading, late, self.margin_scales)
+            acc["soft_start"] = safe_sqrt(d2)
+            first, *rest = margin_terms(d2, heading, late, self.margin_scales, acc["soft_start"])
             start = (-first / self.margin_scales[3], jnp.ones_like(d2))
             acc["soft_margin"] = _soft_fold(start, rest, self.margin_scales[3])
         return acc
@@ -254,7 +259,8 @@ class Running(NamedTuple):
             new["late_count"] = acc["late_count"] + late
         if "soft_margin" in self:
             late = is_late(t, self.settle_time, t / (k + 1).astype(t.dtype))
-            terms = margin_terms(d2, heading, late, self.margin_scales)
+            terms = margin_terms(d2, heading, late, self.margin_scales, acc["soft_start"])
+            new["soft_start"] = acc["soft_start"]
             new["soft_margin"] = _soft_fold(acc["soft_margin"], terms, self.margin_scales[3])
         return new
 

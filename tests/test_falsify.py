@@ -80,7 +80,7 @@ def _numpy_margin(rollout, reference, c):
         (c.tolerance - e[late]) / c.tolerance,
         (c.heading_tolerance - h[late]) / c.heading_tolerance,
     ]
-    return min(min(x.min() for x in terms), ((c.bound - e) / c.bound).min())
+    return min(min(x.min() for x in terms), ((c.bound + e[0] - e) / c.bound).min())
 
 
 def test_the_exact_margin_is_a_numpy_recomputation_and_its_sign_is_success(setup, batch):
@@ -192,3 +192,18 @@ def test_tuning_with_worst_margin_never_returns_gains_whose_worst_case_is_below_
         assert result.book["worst_margin"] < goal
     else:
         assert result.met and _worst_found(setup, spec, result.gains) >= goal
+
+
+@pytest.mark.parametrize("offset", [2.5, 6.0])
+def test_a_far_start_is_judged_from_its_own_error(setup, offset):
+    """The divergence bound counts from the start's error: the margin's bound term too."""
+    q0 = jnp.asarray(setup.q0) + jnp.array([offset, 0.0, 0.0])
+    rollout = setup.run(q0=q0)
+    stored = scenario_metrics(rollout, setup.reference, CRITERIA)
+    running = setup.run(q0=q0, accumulate=RunningMetrics(CRITERIA)).value
+    expected = _numpy_margin(rollout, setup.reference, CRITERIA)
+    assert float(stored.margin) == pytest.approx(expected, abs=1e-9)
+    assert float(running.margin) == pytest.approx(expected, abs=1e-9)
+    assert bool(running.success) == (float(running.margin) >= 0)
+    assert bool(stored.success) == (float(stored.margin) >= 0)
+    assert float(_soft(setup, setup.gains, q0, 0.001)) <= float(running.margin) + 1e-12
