@@ -49,21 +49,28 @@ def configure(p):
 
 
 def study_of(args):
-    """``(study config, resolved config, gains)`` of the flags, as ``diffwmr montecarlo``
-    builds its study (the same law, set-up, conditions and criteria)."""
+    """``(study config, resolved config, gains)`` of the flags: the law and set-up of
+    ``--controller``/``--example``, else those the ``--gains`` result was tuned for (with its
+    law's options), else Example 3.9's; the conditions of ``--scenarios``, else the
+    standard ones — the study ``diffwmr montecarlo`` builds of the same flags."""
     from diffwmr import config as cfg
     from diffwmr import montecarlo as mc
     from diffwmr.files import read_json
 
-    tuned = {args.gains: read_json(args.gains, "tuning result")} if args.gains else {}
-    from .montecarlo import _law_to_study
-
-    config = _law_to_study(mc.config.resolve({}), {}, args, tuned)
+    result = read_json(args.gains, "tuning result") if args.gains else {}
+    tuning = result.get("config") if isinstance(result.get("config"), dict) else {}
+    study = {
+        "example": args.example or result.get("example") or "3.9",
+        "controller": args.controller or result.get("controller"),
+    }
+    if args.controller is None and tuning.get("controller_options") is not None:
+        study["controller_options"] = tuning["controller_options"]
+    config = mc.config.resolve({"study": study})
     if args.scenarios:
         config.update(cfg.scenarios_file(args.scenarios))
-    study = mc.study_from_config(config)
-    gains = mc.load_gains(args.gains, study) if args.gains else study.setup.gains
-    return study, config, gains
+    built = mc.study_from_config(config)
+    gains = mc.load_gains(args.gains, built) if args.gains else built.setup.gains
+    return built, config, gains
 
 
 def run(args):
