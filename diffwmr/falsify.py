@@ -10,11 +10,14 @@ within ``q0_box`` of the nominal one, each plant parameter's factor within ``1 �
 fixed (each scenario's noise drawn from one of a few seeds, its ``noise_seed``, the spec's
 σ's); a Gaussian start (``q0_std``) has no box and is refused.
 
-Method (:func:`falsify`): the worst of a random sample (``sample_fraction`` of the budget),
-then projected Adam from the ``restarts`` worst of it on the smooth margin (the running
-``soft_margin`` of :mod:`diffwmr.running`), each coordinate clipped to the box, the step
-decaying linearly; then every delay at each restart's worst point. Every run evaluated
-along the way is judged by the exact margin (:func:`diffwmr.running.margin`), the worst kept.
+Method (:func:`falsify`): a random sample (``sample_fraction`` of the budget); from its
+worst points, at least 0.5 apart in the box's unit coordinates, ``restarts`` climbs, each at
+the worst delay of its start (every delay simulated), by projected Adam on the smooth margin
+(the running ``soft_margin`` of :mod:`diffwmr.running`; half the climbs on its position
+terms alone, since the heading's saturates at π), each coordinate clipped to the box, the
+step decaying linearly, the temperature lowered half-way; then every delay at each climb's
+worst point. Every run evaluated is judged by the exact margin
+(:func:`diffwmr.running.margin`), the worst kept.
 
 It lives in ``diffwmr``, not ``diffwmr_tuning``: ``diffwmr montecarlo --replay`` and the
 studies rebuild and re-simulate its scenarios, and ``diffwmr`` may not import the tuning

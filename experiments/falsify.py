@@ -169,16 +169,18 @@ def main(argv=None):
         f"{fz.GRADIENT_COST}. First failure: the rollouts spent when a failing scenario was "
         "first evaluated (sampling: its index + 1 in the study).",
         "",
-        "Reading: the search's worst is at least the million's with a hundredth of the "
-        "rollouts where the failures are transients (3.9, 3.10: late error at the settle "
-        "time, at the corner L = 0.9 × nominal, delay 6), and it sees a rare failure "
-        "(p ≤ 1e-4) after a few thousand rollouts where sampling needs ~1/p. It misses 3.8's "
-        "worst: most of 3.8's failures track the path reversed, at the heading term's floor "
-        "(0.5 − π)/0.5 = −5.28, where the heading's gradient vanishes and every climb stays; "
-        "the million's worse runs are late position bursts (L ≈ 0.9, delay 6; p ≈ 1e-4) that "
-        "the position-only climbs did not reach. The climbs' length follows the gradient's "
-        "measured cost: a run that counted a 3.10 gradient as 5 rollouts, fewer steps, ended "
-        "at −1.09 in the standard box.",
+        "Reading: where failures are rare (the small start box: p ≤ 1.4e-5 for 3.9 and "
+        "3.10) the search sees one after a few thousand rollouts where sampling needs ~1/p, "
+        "and its worst is below the million's with a hundredth of the rollouts. In the "
+        "standard box the failures are transients at the corner L = 0.9 × nominal, delay 6 "
+        "(late error at the settle time): the climbs reach the deepest of them (margin ≈ "
+        "−5) for one of 3.9 and 3.10 and stop near −1 for the other, and which one changes "
+        "with the climbs' length (the gradient's measured cost) and the margin's terms — "
+        "successive runs of this script swapped them. It misses 3.8's worst: most of 3.8's "
+        "failures track the path reversed, at the heading term's floor (0.5 − π)/0.5 = "
+        "−5.28, where the heading's gradient vanishes and every climb stays; the million's "
+        "worse runs are late position bursts (L ≈ 0.9, delay 6; p ≈ 1e-4) that the "
+        "position-only climbs did not reach.",
         "",
         "Seconds: " + ", ".join(
             f"{r['example']} ({r['conditions']}) sampling {r['sampling_s']:.0f} s, search "
