@@ -138,10 +138,11 @@ def run(args):
     raw = {**raw, "setup": {**(raw.get("setup") or {}), **setup_flags(args)}}
     config = _law_to_study(mc.config.resolve(raw), raw, args, tuned)
     tables = cfg.scenarios_file(args.scenarios) if args.scenarios else None
-    explicit = given_scenario_keys(raw, *([cfg.load_toml(args.scenarios)] if tables else []))
+    explicit = given_scenario_keys(raw)
     if tuned and not args.config:  # the result's model-derived conditions stay the model's
         sources = next(iter(tuned.values())).get("conditions_from") or {}
         explicit -= {k for k, v in sources.items() if str(v).startswith("model")}
+    explicit |= given_scenario_keys(*([cfg.load_toml(args.scenarios)] if tables else []))
     model = _model(args, tuned)
     study = mc.study_from_config(config, tables, model, args.mismatch_from_std, explicit)
     _check_tuned_for(study, tuned, args.other_setup)
