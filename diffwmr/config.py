@@ -231,7 +231,7 @@ def build_setup(
     dt = table.get("dt") or setup.dt
     reference, q0, span, source = setup.reference, setup.q0, setup.steps * setup.dt, None
     if table.get("reference") is not None:
-        nominal = setup.options.get("controller_model", setup.model)
+        nominal = model.nominal if model is not None else setup.model
         rim = _rim_speed(nominal, wheel_speed_max)
         ref = user_reference.load(
             table["reference"],

@@ -175,12 +175,13 @@ def main():
             "",
         ]
     )
+    floor = 100 * (predicted["mc0"][0] - predicted["mc"][0])
     text += (
         f"\nEach rate has a sampling error of about ±{100 * (0.06 * 0.94 / args.n) ** 0.5:.1f} "
-        f"points at {args.n} scenarios (the study's and the robot's are independent draws). The model's conditions keep a floor of "
-        "±0.5 % mismatch on every wheel (identified.MISMATCH_FLOOR: wear, load), which the "
-        "true robot, one fixed robot, does not have: they predict the book's marginal gains "
-        "(p95 late error near the 2 cm tolerance) a few points worse than the robot does.\n"
+        f"points at {args.n} scenarios (the study's and the robot's are independent draws). "
+        "The model's conditions keep a floor of ±0.5 % mismatch on every wheel "
+        "(identified.MISMATCH_FLOOR: wear, load) that the true robot, one fixed robot, does "
+        f"not have; dropping it moves the book's predicted rate by {floor:+.1f} points.\n"
     )
     Path(__file__).with_name("RESULTS.md").write_text(text)
     print(text)
