@@ -93,6 +93,17 @@ def check_delay_time(value, setup):
         _delay_time(value, setup)
 
 
+def check_exclusive(spec):
+    """A spec's ``delay_time`` replaces its ``delay`` range when that is the standard one (a
+    config's default) or none (``[0, 0]``); with another it is refused."""
+    delay, seconds = getattr(spec, "delay", None), getattr(spec, "delay_time", None)
+    replaced = delay is None or tuple(delay) in (STANDARD_DELAY, (0, 0))
+    other = f"other than the standard {list(STANDARD_DELAY)} or [0, 0] (it replaces it)"
+    got = f"got delay = {list(delay or ())}"
+    check_needs("[scenarios] delay_time", f"no [scenarios] delay range {other}, {got}",
+                seconds is None or replaced)  # fmt: skip
+
+
 def resolve_delay_time(value, setup):
     """``((lo, hi) seconds as float arrays, max_steps)``, or None."""
     if value is None:

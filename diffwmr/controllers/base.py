@@ -5,10 +5,11 @@ from __future__ import annotations
 import functools
 import inspect
 import sys
-import warnings
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
+import jax
+import jax.extend.core as jax_core
 import jax.numpy as jnp
 import numpy as np
 
@@ -102,7 +103,7 @@ REGISTRY: dict[str, Callable[..., Controller]] = {}
 
 BOOK_EXAMPLES: dict[str, str] = {}
 """Registry name → the book example whose set-up builds the law (laws that need ``dt``:
-:func:`make` takes that set-up's sampling time when none is given)."""
+:func:`make`'s refusal without one names it)."""
 
 
 def register(name, tunable=(), bounds=None, book_example=None):
@@ -148,25 +149,20 @@ def register(name, tunable=(), bounds=None, book_example=None):
 def make(name, **config):
     """Build the registered controller ``name`` with its factory's keyword ``config``.
 
-    A discrete law that needs ``dt`` and is not given one takes its book set-up's sampling
-    time (e.g. ``Ts = 0.033`` s of Example 3.8 for ``feedback_linearization``) and says so
-    in a ``UserWarning``; a law with no book set-up raises a TypeError asking for ``dt``.
+    A discrete law that needs ``dt`` must be given it: the sampling time is its set-up's
+    fact, which the set-ups give where they meet the laws (:mod:`diffwmr.book` builds each
+    example's law with its ``Ts``; :func:`diffwmr.config.build_controller` passes the
+    set-up's ``dt``). Without it, a TypeError names the book example whose set-up has one.
     """
     check_option_choice("controller", name, sorted(REGISTRY))
     dt = inspect.signature(REGISTRY[name]).parameters.get("dt")
     if "dt" not in config and dt is not None and dt.default is inspect.Parameter.empty:
-        if name not in BOOK_EXAMPLES:
-            raise TypeError(f"{name} needs dt= (s), its sampling time: no book set-up gives one")
-        from diffwmr import book  # the set-ups are built of the laws
-
-        num = BOOK_EXAMPLES[name]
-        config["dt"] = book.example(num).dt
-        warnings.warn(
-            f"{name}: dt={config['dt']} s, the sampling time of Example {num}'s set-up "
-            "(pass dt= for another)",
-            UserWarning,
-            stacklevel=2,
+        where = (
+            f"diffwmr.book.example({BOOK_EXAMPLES[name]!r}) builds it with its set-up's"
+            if name in BOOK_EXAMPLES
+            else "no book set-up gives one"
         )
+        raise TypeError(f"{name} needs dt= (s), its sampling time: {where}")
     return REGISTRY[name](**config)
 
 
@@ -193,3 +189,41 @@ def heading_error_cos(q, q_ref):
     s, c = sincos(q[2])
     s_ref, c_ref = sincos(q_ref[2])
     return c_ref * c + s_ref * s
+
+
+def step_bytes(controller, gains, q0, reference):
+    """The bytes of the arrays one control step of ``controller`` computes for one scenario
+    (those that depend on its pose, state or time: a swarm law's particles, a residual's
+    activations; its state too), counted on the step's traced program without running it —
+    an upper bound of its working set, for memory estimates that scale it by a batch. The
+    arrays of the gains alone (a residual's weights) are one per gain set, not counted."""
+    q0 = jnp.asarray(q0)
+    state = jax.eval_shape(controller.init, gains, q0, reference)
+    program = jax.make_jaxpr(controller.step)(gains, state, q0, reference, 0.0)
+    n_gains = len(jax.tree_util.tree_leaves(gains))
+    varying = set(program.jaxpr.invars[n_gains:])
+    total = sum(_nbytes(leaf) for leaf in jax.tree_util.tree_leaves(state))
+    for eqn in program.jaxpr.eqns:
+        if any(v in varying for v in eqn.invars if not isinstance(v, jax_core.Literal)):
+            varying.update(eqn.outvars)
+            total += sum(_nbytes(v.aval) for v in eqn.outvars)
+            total += sum(_all_bytes(sub) for sub in jax_core.jaxprs_in_params(eqn.params))
+    return total
+
+
+def _all_bytes(jaxpr):
+    """Bytes of every array a (sub-)program computes, its own sub-programs' included."""
+    total = 0
+    for eqn in jaxpr.eqns:
+        total += sum(_nbytes(v.aval) for v in eqn.outvars)
+        total += sum(_all_bytes(sub) for sub in jax_core.jaxprs_in_params(eqn.params))
+    return total
+
+
+def _nbytes(aval):
+    """Bytes of an array, number or abstract value (a PRNG key: its key data)."""
+    if not hasattr(aval, "dtype"):
+        aval = jnp.asarray(aval)
+    dtype = aval.dtype
+    itemsize = 8 if jax.dtypes.issubdtype(dtype, jax.dtypes.prng_key) else dtype.itemsize
+    return int(np.prod(aval.shape, dtype=np.int64)) * itemsize
