@@ -293,3 +293,16 @@ def test_the_paired_p95_difference_of_a_shift_is_the_shift_and_beside_success():
     assert lo < other["difference"] < hi and hi - lo > 1e-4
     gone = paired_quantile_difference(result(late, late > 0), result(late, late > 0))
     assert gone == {"difference": None, "ci": [None, None]}  # every run diverged in both
+
+
+def test_a_scenarios_files_mismatch_wins_over_a_results_model_conditions():
+    """``montecarlo --gains result.json --scenarios FILE``: the file's ``mismatch = 0`` is
+    the user's (it was replaced by the model's ±0.5 % before)."""
+    from diffwmr_cli.commands.montecarlo import _explicit_keys
+
+    result = {"conditions": {"mismatch": {"L": 0.005}, "q0_box": [0.1, 0.1, 0.3]},
+              "conditions_from": {"mismatch": "model (±3 σ)"}}
+    raw = mc_config.from_result(result)
+    assert _explicit_keys(raw, {"r.json": result}, None) == {"q0_box"}
+    given = _explicit_keys(raw, {"r.json": result}, {"scenarios": {"mismatch": 0.0}})
+    assert given == {"q0_box", "mismatch"}

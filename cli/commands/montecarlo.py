@@ -146,11 +146,8 @@ def run(args):
     raw = {**raw, "setup": {**(raw.get("setup") or {}), **setup_flags(args)}}
     config = _law_to_study(mc.config.resolve(raw), raw, args, tuned)
     tables = cfg.scenarios_file(args.scenarios) if args.scenarios else None
-    explicit = given_scenario_keys(raw)
-    if tuned and not args.config:  # the result's model-derived conditions stay the model's
-        sources = next(iter(tuned.values())).get("conditions_from") or {}
-        explicit -= {k for k, v in sources.items() if str(v).startswith("model")}
-    explicit |= given_scenario_keys(*([cfg.load_toml(args.scenarios)] if tables else []))
+    scenarios_file = cfg.load_toml(args.scenarios) if tables else None
+    explicit = _explicit_keys(raw, tuned if not args.config else {}, scenarios_file)
     model = _model(args, tuned)
     study = mc.study_from_config(config, tables, model, args.mismatch_from_std, explicit)
     _check_tuned_for(study, tuned, args.other_setup)
@@ -208,6 +205,17 @@ def run(args):
             raise SystemExit(130) from None
         if first:
             _write_study(args, study, engine, identity, gains, results, out)
+
+
+def _explicit_keys(raw, tuned, scenarios_file):
+    """The ``[scenarios]`` keys the user gave, which win over the model's conditions: those
+    of the config ``raw`` (less those a ``tuned`` result's study config took from its model)
+    and every key of the ``--scenarios`` file."""
+    explicit = given_scenario_keys(raw)
+    for result in list(tuned.values())[:1]:  # the result's model-derived conditions stay
+        sources = result.get("conditions_from") or {}
+        explicit -= {k for k, v in sources.items() if str(v).startswith("model")}
+    return explicit | given_scenario_keys(*([scenarios_file] if scenarios_file else []))
 
 
 def _model(args, tuned):
