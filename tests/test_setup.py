@@ -306,3 +306,36 @@ def test_a_scenarios_files_mismatch_wins_over_a_results_model_conditions():
     assert _explicit_keys(raw, {"r.json": result}, None) == {"q0_box"}
     given = _explicit_keys(raw, {"r.json": result}, {"scenarios": {"mismatch": 0.0}})
     assert given == {"q0_box", "mismatch"}
+
+
+def test_a_ros_bags_nav_path_becomes_timed_waypoints(tmp_path):
+    pytest.importorskip("rosbags")
+    from rosbags.rosbag2 import StoragePlugin, Writer
+    from rosbags.typesys import Stores, get_typestore
+
+    store = get_typestore(Stores.ROS2_HUMBLE)
+    msgs = store.types
+    Header, Time = msgs["std_msgs/msg/Header"], msgs["builtin_interfaces/msg/Time"]
+    Pose, Point = msgs["geometry_msgs/msg/Pose"], msgs["geometry_msgs/msg/Point"]
+    Quaternion, PoseStamped = msgs["geometry_msgs/msg/Quaternion"], msgs[
+        "geometry_msgs/msg/PoseStamped"
+    ]
+    header = Header(stamp=Time(sec=1, nanosec=0), frame_id="map")
+    xs = np.linspace(0.0, 2.0, 9)
+    poses = [
+        PoseStamped(header=header, pose=Pose(position=Point(x=x, y=0.3 * x**2, z=0.0),
+                                             orientation=Quaternion(x=0, y=0, z=0, w=1)))
+        for x in xs
+    ]
+    path_msg = msgs["nav_msgs/msg/Path"](header=header, poses=poses)
+    bag = tmp_path / "plan"
+    with Writer(bag, version=9, storage_plugin=StoragePlugin.MCAP) as writer:
+        conn = writer.add_connection("/plan", "nav_msgs/msg/Path", typestore=store)
+        writer.write(conn, 10**9, store.serialize_cdr(path_msg, "nav_msgs/msg/Path"))
+    with pytest.raises(ValueError, match=r"no topic /path"):
+        user_reference.load(bag, path_topic="/path", profile={"v_max": 0.2, "a_max": 0.5})
+    ref = user_reference.load(bag, path_topic="/plan", profile={"v_max": 0.2, "a_max": 0.5})
+    assert ref.record["path_topic"] == "/plan" and ref.record["rows"] == 9
+    end = ref.reference.sample(ref.span)
+    assert float(end.x) == pytest.approx(2.0, abs=1e-6)
+    assert float(end.y) == pytest.approx(1.2, abs=1e-6)
