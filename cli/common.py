@@ -57,10 +57,15 @@ def seed(text):
 
 
 def describe_conditions(conditions, sources=None):
-    """One line of a ``[scenarios]`` table: the entries that are set (the counts left out),
-    each followed by where it came from when ``sources`` (key → "model", "given") says."""
+    """One line of a ``[scenarios]`` table: the entries that are set (the counts and unset
+    sub-table entries left out), each followed by where it came from when ``sources`` (key →
+    "model", "given") says."""
     sources = sources or {}
     shown = {k: v for k, v in conditions.items() if v is not None and not k.startswith("n_")}
+    shown = {  # a sub-table's unset entries (the set-up's: see the plant line) left out
+        k: {i: x for i, x in v.items() if x is not None} if isinstance(v, dict) else v
+        for k, v in shown.items()
+    }
     return ", ".join(
         f"{k} = {json.dumps(v)}" + (f" ({sources[k]})" if k in sources else "")
         for k, v in shown.items()

@@ -334,7 +334,7 @@ def model_conditions(scenarios, model, dt, k=3.0, integrator=DEFAULT_INTEGRATOR,
     """``(scenarios, sources)``: the resolved ``[scenarios]`` table with the identified
     ``model``'s conditions (:func:`diffwmr.identified.conditions`, ±``k`` σ) in the keys the
     user did not give (``explicit``, which win: ``delay`` and ``delay_time`` as one), and
-    ``{key: "model (±k σ)" | "model (identified)" | "given"}`` saying where each came from."""
+    ``{key: "model ±k σ" | "model" | "given"}`` saying where each came from."""
     from diffwmr import identified
 
     given = set(explicit)
@@ -346,5 +346,5 @@ def model_conditions(scenarios, model, dt, k=3.0, integrator=DEFAULT_INTEGRATOR,
             sources[key] = "given"
         else:
             scenarios[key] = value
-            sources[key] = f"model (±{k:g} σ)" if key == "mismatch" else "model (identified)"
+            sources[key] = f"model ±{k:g} σ" if key == "mismatch" else "model"
     return scenarios, sources

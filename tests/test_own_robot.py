@@ -64,7 +64,8 @@ def test_identify_tune_study_of_a_hidden_robot_is_no_worse_than_the_book(tmp_pat
     )
     assert code == 0, err
     result = json.loads((tmp_path / "tuned" / "result.json").read_text())
-    assert result["conditions"]["delay"] == [2, 2]  # one 50 ms sample in 33 ms steps
+    # one 50 ms sample, in seconds under the exact integrator (tune's default)
+    assert result["conditions"]["delay_time"] == pytest.approx([0.05, 0.05])
     study_n = str(tiny_tuning.CONFIG["validation"]["n_scenarios"])
     code, study_out, err = _cli(
         [

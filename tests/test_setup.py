@@ -180,7 +180,7 @@ def test_explicit_scenario_entries_win_over_the_models_conditions():
     assert "9.79 rad/s at the right wheel, above wheel_speed_max = 7" in given.infeasible[0]
     assert given.spec.mismatch == {"L": 0.0, "r": 0.3}
     assert given.conditions_from["mismatch"] == "given"
-    assert given.conditions_from["measurement_std"] == "model (identified)"
+    assert given.conditions_from["measurement_std"] == "model"
     derived = mc_config.study_from_config(config, model=plant)
     assert derived.spec.mismatch == identified.conditions(plant, 0.033, 3.0)["mismatch"]
 
@@ -301,7 +301,7 @@ def test_a_scenarios_files_mismatch_wins_over_a_results_model_conditions():
     from diffwmr_cli.commands.montecarlo import _explicit_keys
 
     result = {"conditions": {"mismatch": {"L": 0.005}, "q0_box": [0.1, 0.1, 0.3]},
-              "conditions_from": {"mismatch": "model (±3 σ)"}}
+              "conditions_from": {"mismatch": "model ±3 σ"}}
     raw = mc_config.from_result(result)
     assert _explicit_keys(raw, {"r.json": result}, None) == {"q0_box"}
     given = _explicit_keys(raw, {"r.json": result}, {"scenarios": {"mismatch": 0.0}})
