@@ -252,12 +252,12 @@ def test_an_actuator_delay_of_n_steps_applies_the_command_n_steps_late():
 
 def test_a_nan_error_is_divergence_and_so_is_an_error_beyond_the_bound():
     """metrics.divergence, the one definition: NaN (a NaN reference, a NaN pose) is no
-    number within the bound."""
-    finite = jnp.asarray(True)
-    assert bool(metrics.divergence(jnp.asarray(math.nan), finite, 2.0))
-    assert bool(metrics.divergence(jnp.asarray(2.5), finite, 2.0))
-    assert not bool(metrics.divergence(jnp.asarray(2.0), finite, 2.0))
-    assert bool(metrics.divergence(jnp.asarray(0.1), jnp.asarray(False), 2.0))
+    number within the bound, and the bound counts from the start's own error."""
+    finite, start = jnp.asarray(True), jnp.asarray(0.5)
+    assert bool(metrics.divergence(jnp.asarray(math.nan), finite, 2.0, start))
+    assert bool(metrics.divergence(jnp.asarray(2.6), finite, 2.0, start))
+    assert not bool(metrics.divergence(jnp.asarray(2.5), finite, 2.0, start))
+    assert bool(metrics.divergence(jnp.asarray(0.1), jnp.asarray(False), 2.0, start))
 
 
 def test_one_rk4_step_of_a_linear_system_is_the_fourth_order_taylor_polynomial():
