@@ -2,11 +2,14 @@
 
 Each mutant is one small plausible bug — a sign, an off-by-one, ``<`` for ``<=``, a dropped
 wrap — in goals, selection, statistics, metrics, identification, actuators or integrators.
-For each, the script puts the mutant into the working tree, runs the test files it names
-(``python -m pytest -n 0 -x -q FILES``, the default suite's marks) and restores the module in
-a ``finally`` (its bytes and its modification time). A mutant is *killed* when a test fails
-and *survives* when they all pass; a snippet that is not found exactly once is an *error*
-(the module changed: update the snippet). The table goes to ``experiments/mutation_results.md``.
+First the listed test files run once unmutated: a test that fails there (a baseline
+failure, not the mutant's doing) is deselected from every mutant's run and named in the
+table. For each mutant, the script puts it into the working tree, runs the test files it
+names (``python -m pytest -n 0 -x -q FILES``, the default suite's marks) and restores the
+module in a ``finally`` (its bytes and its modification time). A mutant is *killed* when a
+test fails and *survives* when they all pass; a snippet that is not found exactly once is an
+*error* (the module changed: update the snippet). The table goes to
+``experiments/mutation_results.md``.
 
     python -m experiments.mutation                 # every mutant (minutes of CPU)
     python -m experiments.mutation --only NAME …   # some of them
@@ -269,22 +272,43 @@ def restore(path, original, stat):
     os.utime(path, ns=(stat.st_atime_ns, stat.st_mtime_ns))
 
 
-def run_tests(files, cache, timeout=TIMEOUT_S):
-    """``(returncode, seconds, last line)`` of the default-suite run of ``files``."""
+def _pytest(arguments, cache, timeout):
+    """``(returncode or None on a timeout, seconds, stdout)`` of a default-suite pytest run."""
     env = {**os.environ, "PYTHONPYCACHEPREFIX": cache, "PYTHONDONTWRITEBYTECODE": "1"}
-    command = [sys.executable, "-m", "pytest", "-n", "0", "-x", "-q", "-p", "no:cacheprovider"]
+    command = [sys.executable, "-m", "pytest", "-n", "0", "-q", "-p", "no:cacheprovider"]
     start = time.perf_counter()
     try:
+        run = [*command, *arguments]
         out = subprocess.run(
-            [*command, *files], cwd=ROOT, env=env, capture_output=True, text=True, timeout=timeout
+            run, cwd=ROOT, env=env, capture_output=True, text=True, timeout=timeout
         )
     except subprocess.TimeoutExpired:
         return None, time.perf_counter() - start, f"timed out after {timeout} s"
-    lines = [line for line in out.stdout.splitlines() if line.strip()]
-    return out.returncode, time.perf_counter() - start, lines[-1] if lines else out.stderr[-200:]
+    return out.returncode, time.perf_counter() - start, out.stdout or out.stderr[-200:]
 
 
-def check(mutant, cache):
+def baseline_failures(files, cache, timeout=3 * TIMEOUT_S):
+    """The node ids of the tests of ``files`` that fail (or error) with no mutant in."""
+    rc, _, out = _pytest(["-rfE", *files], cache, timeout)
+    if rc is None:
+        raise RuntimeError(f"the baseline run of {files} {out}")
+    failed = []
+    for line in out.splitlines():
+        for mark in ("FAILED ", "ERROR "):
+            if line.startswith(mark):
+                failed.append(line[len(mark) :].split(" - ")[0].strip())
+    return failed
+
+
+def run_tests(files, cache, deselect=(), timeout=TIMEOUT_S):
+    """``(returncode, seconds, last line)`` of the default-suite run of ``files`` (``-x``)."""
+    skipped = [a for node in deselect for a in ("--deselect", node)]
+    rc, seconds, out = _pytest(["-x", *skipped, *files], cache, timeout)
+    lines = [line for line in out.splitlines() if line.strip()]
+    return rc, seconds, lines[-1] if lines else ""
+
+
+def check(mutant, cache, deselect=()):
     """``{name, outcome, seconds, detail}``: killed, survived or error."""
     try:
         path, original, stat = apply(mutant)
@@ -294,7 +318,7 @@ def check(mutant, cache):
         restore(path, original, stat)
         return {"name": mutant.name, "outcome": "survived", "seconds": 0.0, "detail": "no tests"}
     try:
-        rc, seconds, last = run_tests(mutant.tests, cache)
+        rc, seconds, last = run_tests(mutant.tests, cache, deselect)
     finally:
         restore(path, original, stat)
     if rc == 0:
@@ -306,7 +330,11 @@ def check(mutant, cache):
     return {"name": mutant.name, "outcome": outcome, "seconds": seconds, "detail": last}
 
 
-def table(mutants, rows, without=()):
+def _code(names):
+    return ", ".join(f"`{name}`" for name in names)
+
+
+def table(mutants, rows, without=(), deselected=()):
     by_name = {m.name: m for m in mutants}
     counts = {k: sum(r["outcome"] == k for r in rows) for k in ("killed", "survived", "error")}
     lines = [
@@ -320,6 +348,8 @@ def table(mutants, rows, without=()):
         "| mutant | module | what a user would read wrong | tests | outcome | s |",
         "|---|---|---|---|---|---|",
     ]
+    if deselected:
+        lines[3:3] = ["", f"Failing with no mutant in, so deselected: {_code(deselected)}."]
     for r in rows:
         m = by_name[r["name"]]
         tests = ", ".join(Path(t).name for t in m.tests)
@@ -356,11 +386,15 @@ def main(argv=None):
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
     rows = []
     with tempfile.TemporaryDirectory(prefix="mutation-pycache-") as cache:
+        files = sorted({t for m in chosen for t in m.tests})
+        deselected = baseline_failures(files, cache) if files else []
+        for node in deselected:
+            print(f"failing with no mutant, deselected: {node}")
         for m in chosen:
-            row = check(m, cache)
+            row = check(m, cache, deselected)
             rows.append(row)
             print(f"{m.name:34} {row['outcome']:9} {row['seconds']:6.0f} s  {row['detail']}")
-    args.out.write_text(table(chosen, rows, args.without))
+    args.out.write_text(table(chosen, rows, args.without, deselected))
     print(f"wrote {args.out}")
     return 0 if all(r["outcome"] == "killed" for r in rows) else 1
 
