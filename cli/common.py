@@ -1,9 +1,10 @@
 """What several subcommands share: the ``--out`` check, removing a run's files, the
-``[setup]`` flags of ``tune`` and ``montecarlo``, and the lines that describe a
-``[scenarios]`` table and the plant's actuator."""
+``[setup]`` flags of ``tune`` and ``montecarlo``, the ``--seed`` type, and the lines that
+describe a ``[scenarios]`` table and the plant's actuator."""
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import shutil
@@ -39,11 +40,32 @@ def remove(out, files):
             path.unlink(missing_ok=True)
 
 
+def seed(text):
+    """The ``argparse`` type of a ``--seed``: an integer in ``[0, 2³² − 1]`` (the config
+    files' range), so that a huge one is a usage error, not an overflow deep in JAX."""
+    from diffwmr.schema import SEED_LIMIT
+
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be an integer, got {text!r:.40}") from None
+    if not 0 <= value < SEED_LIMIT:
+        raise argparse.ArgumentTypeError(
+            f"must be an integer in [0, {SEED_LIMIT - 1}], got {text:.40}"
+        )
+    return value
+
+
 def describe_conditions(conditions, sources=None):
-    """One line of a ``[scenarios]`` table: the entries that are set (the counts left out),
-    each followed by where it came from when ``sources`` (key → "model", "given") says."""
+    """One line of a ``[scenarios]`` table: the entries that are set (the counts and unset
+    sub-table entries left out), each followed by where it came from when ``sources`` (key →
+    "model", "given") says."""
     sources = sources or {}
     shown = {k: v for k, v in conditions.items() if v is not None and not k.startswith("n_")}
+    shown = {  # a sub-table's unset entries (the set-up's: see the plant line) left out
+        k: {i: x for i, x in v.items() if x is not None} if isinstance(v, dict) else v
+        for k, v in shown.items()
+    }
     return ", ".join(
         f"{k} = {json.dumps(v)}" + (f" ({sources[k]})" if k in sources else "")
         for k, v in shown.items()

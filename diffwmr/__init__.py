@@ -45,6 +45,7 @@ SUBMODULES = (
     "config",
     "controllers",
     "distributed",
+    "falsify",
     "feasibility",
     "files",
     "identified",

@@ -70,7 +70,11 @@ def build_controller(name, options, setup, where):
     check_options(name, options, where)
     if "dt" in inspect.signature(REGISTRY[name]).parameters and "dt" not in options:
         options["dt"] = setup.dt
-    controller = make(name, **options)
+    try:
+        controller = make(name, **options)
+    except (ValueError, TypeError) as err:  # the factory's own check, named as a config key
+        kind = TypeError if isinstance(err, TypeError) else ValueError
+        raise kind(f"config key {where} of {name}: {err}") from None
     if controller.dt is not None and not math.isclose(controller.dt, setup.dt):
         raise ValueError(
             f"config key {where}.dt must be the sampling time {setup.dt} s of example "
@@ -90,7 +94,7 @@ def build_controller(name, options, setup, where):
 
 STANDARD_CRITERIA = {"tolerance": 0.02, "settle_time": 5.0, "heading_tolerance": 0.5, "bound": 2.0}
 """Success: within 2 cm and 0.5 rad of the reference from 5 s on (so tracking the path in
-reverse fails); diverged: ever 2 m off (or non-finite)."""
+reverse fails); diverged: ever 2 m further off than at the start (or non-finite)."""
 
 CRITERIA = {
     "tolerance": number(STANDARD_CRITERIA["tolerance"], 0, strict=True, unit="m"),
@@ -231,7 +235,7 @@ def build_setup(
     dt = table.get("dt") or setup.dt
     reference, q0, span, source = setup.reference, setup.q0, setup.steps * setup.dt, None
     if table.get("reference") is not None:
-        nominal = setup.options.get("controller_model", setup.model)
+        nominal = model.nominal if model is not None else setup.model
         rim = _rim_speed(nominal, wheel_speed_max)
         ref = user_reference.load(
             table["reference"],
@@ -330,7 +334,7 @@ def model_conditions(scenarios, model, dt, k=3.0, integrator=DEFAULT_INTEGRATOR,
     """``(scenarios, sources)``: the resolved ``[scenarios]`` table with the identified
     ``model``'s conditions (:func:`diffwmr.identified.conditions`, ±``k`` σ) in the keys the
     user did not give (``explicit``, which win: ``delay`` and ``delay_time`` as one), and
-    ``{key: "model (±k σ)" | "model (identified)" | "given"}`` saying where each came from."""
+    ``{key: "model ±k σ" | "model" | "given"}`` saying where each came from."""
     from diffwmr import identified
 
     given = set(explicit)
@@ -342,5 +346,5 @@ def model_conditions(scenarios, model, dt, k=3.0, integrator=DEFAULT_INTEGRATOR,
             sources[key] = "given"
         else:
             scenarios[key] = value
-            sources[key] = f"model (±{k:g} σ)" if key == "mismatch" else "model (identified)"
+            sources[key] = f"model ±{k:g} σ" if key == "mismatch" else "model"
     return scenarios, sources

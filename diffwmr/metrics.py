@@ -16,6 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from diffwmr.running import Running, Totals, is_late  # noqa: F401 (metrics.Running as before)
+from diffwmr.running import margin as _margin
 from diffwmr.running import sample_errors as _sample_errors
 from diffwmr.validation import check_at_most, check_option_nonnegative, check_option_positive
 
@@ -107,17 +108,18 @@ class Criteria(NamedTuple):
     """When a scenario succeeds, and when it diverges (plain numbers, not traced).
 
     The defaults mean "the robot converged and stayed there, facing the way the reference
-    goes": within 2 cm and 0.5 rad of the reference from 5 s on, and never 2 m off. The
-    heading test tells a run that tracks the path *in reverse* (``|e_φ| ≈ π``, e.g. feedback
-    linearisation's other equilibrium) from one that tracks it.
+    goes": within 2 cm and 0.5 rad of the reference from 5 s on, and never 2 m further off
+    than it started. The heading test tells a run that tracks the path *in reverse*
+    (``|e_φ| ≈ π``, e.g. feedback linearisation's other equilibrium) from one that tracks it.
 
     Attributes:
         tolerance: success needs the position error ``≤ tolerance`` (m) …
         settle_time: … at every sample from ``settle_time`` (s) to the end.
         heading_tolerance: … and ``|e_φ| ≤ heading_tolerance`` (rad) from then on;
             ``inf`` or ``None``: the heading is not judged.
-        bound: a run whose position error ever exceeds ``bound`` (m), or whose poses or
-            commands are ever non-finite, has diverged; a diverged run is a failure.
+        bound: a run whose position error ever exceeds its start's own error plus
+            ``bound`` (m), or whose poses or commands are ever non-finite, has diverged
+            (:func:`divergence`); a diverged run is a failure.
         u_max: (2,) saturation levels for :func:`saturation_time`, or ``None`` (not counted).
     """
 
@@ -157,7 +159,9 @@ class ScenarioMetrics(NamedTuple):
     ``late_max_error`` and ``late_rms_error`` are the largest and the root-mean-square
     position error from the criteria's settle time on (m): what success judges, and the
     headline error of a study (the whole-run ``max_error`` mostly measures the start
-    offset)."""
+    offset). ``margin`` is the run's robustness margin (:func:`diffwmr.running.margin`:
+    the smallest normalised distance to the criterion's limits, ``≥ 0`` exactly when it
+    succeeds)."""
 
     rms_error: jax.Array
     max_error: jax.Array
@@ -167,6 +171,7 @@ class ScenarioMetrics(NamedTuple):
     final_heading_error: jax.Array
     settling_time: jax.Array
     saturation_time: jax.Array
+    margin: jax.Array
     success: jax.Array
     diverged: jax.Array
 
@@ -183,21 +188,25 @@ def column_dtype(field):
     return np.bool_ if field in FLAGS else np.float64
 
 
-def divergence(max_error, finite, bound):
-    """Whether a run diverged — the one definition every module uses: a pose or command was
-    ever non-finite (``finite`` False), or the position error ever exceeded ``bound`` (m),
-    its largest value being ``max_error`` (NaN, from a NaN pose, counts as exceeded)."""
-    return ~finite | ~(max_error <= bound)
+def divergence(max_error, finite, bound, start_error):
+    """Whether a run diverged — the one definition every module uses (a study, the tuner's
+    score and its goals): a pose or command was ever non-finite (``finite`` False), or the
+    position error ever exceeded ``start_error + bound`` (m), its largest value being
+    ``max_error`` (NaN, from a NaN pose, counts as exceeded). The bound is measured from the
+    start's own error ``e_pos(0)``: a run that starts 5 m from its goal and converges has
+    not diverged under a 2 m bound; one that ends up 2 m further off than it started has."""
+    return ~finite | ~(max_error <= start_error + bound)
 
 
 def diverged(rollout, reference, bound):
-    """Whether the run left ``bound`` (position error, m) or went non-finite anywhere."""
+    """Whether the run went ``bound`` (m) beyond its start's position error, or non-finite,
+    anywhere (:func:`divergence`)."""
     return _diverged(rollout, errors(rollout, reference).position, bound)
 
 
 def _diverged(rollout, position, bound):
     finite = jnp.all(jnp.isfinite(rollout.q)) & jnp.all(jnp.isfinite(rollout.u))
-    return divergence(jnp.max(position), finite, bound)
+    return divergence(jnp.max(position), finite, bound, position[0])
 
 
 def tail_count(n, alpha):
@@ -308,6 +317,11 @@ def scenario_metrics(rollout, reference, criteria=None):
     else:
         sat = saturation_time(rollout, criteria.u_max)
     late_position = jnp.where(late, e.position, 0.0)
+    finite = jnp.all(jnp.isfinite(rollout.q)) & jnp.all(jnp.isfinite(rollout.u))
+    late_heading = jnp.max(jnp.where(late, jnp.abs(e.heading), 0.0))
+    margin = _margin(
+        jnp.max(late_position), late_heading, jnp.max(e.position), finite, *criteria_scales(criteria)
+    )
     return ScenarioMetrics(
         rms_error=jnp.sqrt(jnp.mean(e.position**2)),
         max_error=jnp.max(e.position),
@@ -317,13 +331,21 @@ def scenario_metrics(rollout, reference, criteria=None):
         final_heading_error=jnp.abs(e.heading[-1]),
         settling_time=_settling(e.position, criteria.tolerance, _dt(rollout)),
         saturation_time=sat,
+        margin=margin,
         success=~gone & jnp.all(inside | ~late),
         diverged=gone,
     )
 
 
-_TOTALS = ("ise_position", "final_position", "final_heading", "max_error", "finite")
+_TOTALS = ("ise_position", "final_position", "final_heading", "max_error", "start_error", "finite")
 _LATE = ("late_error", "late_heading", "late_rms")
+
+
+def criteria_scales(criteria):
+    """``(tolerance, heading_tolerance or None, bound)`` of ``criteria``: the scales of
+    :func:`~diffwmr.running.margin` (the heading ``None`` when it is not judged)."""
+    heading = criteria.heading_tolerance if criteria.judges_heading else None
+    return criteria.tolerance, heading, criteria.bound
 
 
 class RunningMetrics(NamedTuple):
@@ -366,7 +388,7 @@ class RunningMetrics(NamedTuple):
     def result(self, acc, dt):
         c = self.criteria
         totals = self._totals.result(acc["totals"], dt)
-        gone = divergence(totals.max_error, totals.finite, c.bound)
+        gone = divergence(totals.max_error, totals.finite, c.bound, totals.start_error)
         inside = totals.late_error <= c.tolerance
         if c.judges_heading:
             inside = inside & (totals.late_heading <= c.heading_tolerance)
@@ -381,6 +403,13 @@ class RunningMetrics(NamedTuple):
             final_heading_error=totals.final_heading,
             settling_time=jnp.where(outside_at_end, jnp.inf, acc["settled"] * dt),
             saturation_time=sat,
+            margin=_margin(
+                totals.late_error,
+                totals.late_heading,
+                totals.max_error,
+                totals.finite,
+                *criteria_scales(c),
+            ),
             success=~gone & inside,
             diverged=gone,
         )

@@ -18,11 +18,14 @@ from ..common import (
     describe_actuator,
     describe_conditions,
     given_scenario_keys,
+    remove,
     setup_flags,
 )
 
 HELP = "tune a controller's gains over many scenarios: swarm and/or gradient"
-FILES = ("result.json", "checkpoint.npz", "config.json")
+FILES = ("result.json", "convergence.png", "trajectories.png", "checkpoint.npz", "config.json")
+"""A run's files, the result first: ``--force`` removes them in this order (as montecarlo's
+do), so that no file of an older run outlives an interrupted new one."""
 
 
 def configure(p):
@@ -156,6 +159,8 @@ def _results_dir(args):
 
     if jax.process_index() == 0:
         with lock(args.out):
+            if args.force and not args.resume:
+                remove(args.out, FILES)
             yield args.out
         return
     with tempfile.TemporaryDirectory(prefix="diffwmr-tune-") as scratch:

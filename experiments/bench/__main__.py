@@ -23,6 +23,10 @@ BENCHMARKS = {
     # the forward pass against a C kernel (a line saying so where there is no C compiler)
     "anchor_c": ("anchor_c", (), "anchor_c.md"),
     "anchor_c_float64": ("anchor_c", ("--dtype", "float64"), "anchor_c_float64.md"),
+    # the study under the standard conditions (noise) against its noise-free runs and C
+    "noise": ("noise", (), "noise.md"),
+    # simulate's tiled batch against vmap(simulate), on 1 and 2 devices
+    "tiles": ("tiles", ("--repeats", "15"), "tiles.md"),
 }
 
 
