@@ -145,3 +145,34 @@ def given_scenario_keys(*raws):
         if isinstance(table, dict):
             keys |= set(table)
     return keys
+
+
+def law_to_study(config, raw, args, tuned):
+    """The resolved study ``config`` with the law and set-up to study: ``--controller`` and
+    ``--example`` where given, else the config's own (``raw``: as written), else those the
+    ``tuned`` results (``{path: result.json}``) were tuned for, with their law's options
+    (``montecarlo`` and ``falsify`` both)."""
+    from diffwmr import montecarlo as mc
+
+    study = dict(config["study"])
+    written = raw.get("study") if isinstance(raw.get("study"), dict) else {}
+    for key in ("controller", "example"):
+        if getattr(args, key) is not None:
+            study[key] = getattr(args, key)
+        elif key not in written and any(key in r for r in tuned.values()):
+            for path, result in tuned.items():
+                if not isinstance(result.get(key), str):
+                    raise ValueError(f"{path}: {key} must be a string, got {result.get(key)!r}")
+            values = {r[key] for r in tuned.values()}
+            if len(values) > 1:
+                raise ValueError(
+                    f"the --gains results were tuned for different {key}s "
+                    f"({', '.join(sorted(values))}); choose one with --{key}"
+                )
+            path, result = next(iter(tuned.items()))
+            study[key] = result[key]
+            if key == "controller" and "controller_options" not in written:
+                tuning = result.get("config")
+                options = tuning.get("controller_options") if isinstance(tuning, dict) else None
+                study["controller_options"] = options if isinstance(options, dict) else None
+    return mc.config.resolve({**config, "study": study})

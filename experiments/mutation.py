@@ -197,8 +197,8 @@ MUTANTS = (
     Mutant(
         "divergence_nan",
         "diffwmr/metrics.py",
-        "return ~finite | ~(max_error <= bound)",
-        "return ~finite | (max_error > bound)",
+        "return ~finite | ~(max_error <= start_error + bound)",
+        "return ~finite | (max_error > start_error + bound)",
         (ANSWERS, "tests/test_metrics.py"),
         "a run whose error is NaN is not counted as diverged",
     ),

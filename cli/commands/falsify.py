@@ -6,7 +6,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from ..common import check_out, describe_conditions, remove
+from ..common import check_out, describe_conditions, law_to_study, remove
 
 HELP = "search the conditions' box for the scenarios where gains come closest to failing"
 FILES = ("worst.json", "worst.png")
@@ -54,9 +54,8 @@ def study_of(args):
     from diffwmr.files import read_json
 
     tuned = {args.gains: read_json(args.gains, "tuning result")} if args.gains else {}
-    from .montecarlo import _law_to_study
 
-    config = _law_to_study(mc.config.resolve({}), {}, args, tuned)
+    config = law_to_study(mc.config.resolve({}), {}, args, tuned)
     if args.scenarios:
         config.update(cfg.scenarios_file(args.scenarios))
     study = mc.study_from_config(config)

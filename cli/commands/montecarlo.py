@@ -14,6 +14,7 @@ from ..common import (
     describe_actuator,
     describe_conditions,
     given_scenario_keys,
+    law_to_study,
     remove,
     seed,
     setup_flags,
@@ -144,7 +145,7 @@ def run(args):
     else:
         raw = mc.PRESETS[args.preset or "default"]
     raw = {**raw, "setup": {**(raw.get("setup") or {}), **setup_flags(args)}}
-    config = _law_to_study(mc.config.resolve(raw), raw, args, tuned)
+    config = law_to_study(mc.config.resolve(raw), raw, args, tuned)
     tables = cfg.scenarios_file(args.scenarios) if args.scenarios else None
     scenarios_file = cfg.load_toml(args.scenarios) if tables else None
     explicit = _explicit_keys(raw, tuned if not args.config else {}, scenarios_file)
@@ -278,36 +279,6 @@ def _check_tuned_for(study, tuned, other_setup):
         if not other_setup:
             raise ValueError(message + "; drop the flags that change it, or pass --other-setup")
         print(f"warning: {message}", file=sys.stderr)
-
-
-def _law_to_study(config, raw, args, tuned):
-    """The resolved study ``config`` with the law and set-up to study: ``--controller`` and
-    ``--example`` where given, else the config's own (``raw``: as written), else those the
-    ``tuned`` results (``{path: result.json}``) were tuned for, with their law's options."""
-    from diffwmr import montecarlo as mc
-
-    study = dict(config["study"])
-    written = raw.get("study") if isinstance(raw.get("study"), dict) else {}
-    for key in ("controller", "example"):
-        if getattr(args, key) is not None:
-            study[key] = getattr(args, key)
-        elif key not in written and any(key in r for r in tuned.values()):
-            for path, result in tuned.items():
-                if not isinstance(result.get(key), str):
-                    raise ValueError(f"{path}: {key} must be a string, got {result.get(key)!r}")
-            values = {r[key] for r in tuned.values()}
-            if len(values) > 1:
-                raise ValueError(
-                    f"the --gains results were tuned for different {key}s "
-                    f"({', '.join(sorted(values))}); choose one with --{key}"
-                )
-            path, result = next(iter(tuned.items()))
-            study[key] = result[key]
-            if key == "controller" and "controller_options" not in written:
-                tuning = result.get("config")
-                options = tuning.get("controller_options") if isinstance(tuning, dict) else None
-                study["controller_options"] = options if isinstance(options, dict) else None
-    return mc.config.resolve({**config, "study": study})
 
 
 def _write_study(args, study, engine, identity, gains, results, out):
