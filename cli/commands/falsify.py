@@ -6,7 +6,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from ..common import check_out, describe_conditions, remove
+from ..common import check_out, describe_conditions, law_to_study, remove
 
 HELP = "search the conditions' box for the scenarios where gains come closest to failing"
 FILES = ("worst.json", "worst.png")
@@ -57,15 +57,8 @@ def study_of(args):
     from diffwmr import montecarlo as mc
     from diffwmr.files import read_json
 
-    result = read_json(args.gains, "tuning result") if args.gains else {}
-    tuning = result.get("config") if isinstance(result.get("config"), dict) else {}
-    study = {
-        "example": args.example or result.get("example") or "3.9",
-        "controller": args.controller or result.get("controller"),
-    }
-    if args.controller is None and tuning.get("controller_options") is not None:
-        study["controller_options"] = tuning["controller_options"]
-    config = mc.config.resolve({"study": study})
+    tuned = {args.gains: read_json(args.gains, "tuning result")} if args.gains else {}
+    config = law_to_study(mc.config.resolve({}), {}, args, tuned)
     if args.scenarios:
         config.update(cfg.scenarios_file(args.scenarios))
     built = mc.study_from_config(config)
