@@ -34,115 +34,28 @@ import jax.numpy as jnp
 import numpy as np
 from jax.flatten_util import ravel_pytree
 
-from diffwmr import actuators, identified
+from diffwmr import identified
 from diffwmr._math import wrap_angle
-from diffwmr.actuators import Delay
 from diffwmr.bounded import Free, parametrize
 from diffwmr.identified import LAGS
-from diffwmr.integrators import rk4
 
-from . import residuals
+from . import diagnose, openloop, residuals, solver, windows
 from .logs import COMMANDS, MIN_SAMPLES, POSE, Log, read_log  # noqa: F401 - re-exported
+from .openloop import replay  # noqa: F401 - re-exported
 
 BOUNDS = {  # each parameter's bounds (diffwmr.bounded): positive, or unbounded (None)
     **dict.fromkeys(("r_right", "r_left", "L", "d", "speed_scale", "tau"), Free(lo=0.0)),
     **dict.fromkeys(("steer_gain", "steer_offset", "pose"), None),
 }
+"""(The delay, ``delay_s``, is bounded by ``[0, max_delay]`` samples in seconds.)"""
 _FLOOR = 1e-9  # least noise σ used as a weight (m, rad): noiseless logs stay well-posed
-
-
-def replay(model, actuator, q0, u, dt, substeps=4, lag="continuous"):
-    """Poses (n+1, 3) of the plant driven open-loop from ``q0`` by the commands ``u`` (n, 2),
-    each held over ``dt`` (n,) s (a zero ``dt`` holds the state: padding), from rest.
-
-    The actuator's delay acts once per interval. Its lag ``τ u̇* + u* = u`` (book 3.2.2),
-    ``lag`` one of :data:`~diffwmr.identified.LAGS`: ``"continuous"``, its exact response
-    inside each interval — for the delayed command ``c`` held over ``[t_k, t_k + h)`` the
-    applied command is ``u*(t) = c + (u*_k − c) exp(−(t − t_k)/τ)``, evaluated by each of the
-    ``substeps`` RK4 sub-steps at its stage times, so ``τ`` is the physical time constant;
-    ``"discrete"``, the simulator's actuator (:func:`diffwmr.actuators.apply`), the filter's
-    output updated once per interval and held over it (the ``τ`` it fits to a continuous
-    robot is about ``τ + h/2``)."""
-    if lag not in LAGS:
-        raise ValueError(f"lag must be one of {LAGS}, got {lag!r}")
-    if lag == "discrete" or actuator is None or actuator.tau is None:
-        return _replay_held(model, actuator, q0, u, dt, substeps)
-    if actuator.u_max is not None or actuator.rate_max is not None:
-        raise ValueError("the continuous-lag replay models an actuator's delay and lag only")
-    tau = jnp.broadcast_to(jnp.asarray(actuator.tau, q0.dtype), (2,))
-    active = tau > 0
-    rate = jnp.where(active, 1 / jnp.where(active, tau, 1.0), 0.0)  # 1/τ, 0: pass-through
-    delay_only = actuator._replace(tau=None)
-    state0 = (actuators.init(delay_only, jnp.zeros(2, q0.dtype)), jnp.zeros(2, q0.dtype))
-
-    def step(carry, inputs):
-        q, (state, start) = carry
-        command, h = inputs
-        held, state = actuators.apply(delay_only, state, command, h)
-        sub = h / substeps
-        half = jnp.where(active, jnp.exp(-0.5 * sub * rate), 0.0)  # decay over half a sub-step
-        at = lambda decay: model.limit(held + (start - held) * decay)
-
-        def rk4(_, carry):  # one sub-step; decay: exp(−(s − t_k)/τ) at its start s
-            q, decay = carry
-            mid, end = decay * half, decay * half * half
-            k1 = model.derivative(q, at(decay))
-            k2 = model.derivative(q + 0.5 * sub * k1, at(mid))
-            k3 = model.derivative(q + 0.5 * sub * k2, at(mid))
-            k4 = model.derivative(q + sub * k3, at(end))
-            return q + sub / 6 * (k1 + 2 * k2 + 2 * k3 + k4), end
-
-        q, decay = jax.lax.fori_loop(0, substeps, rk4, (q, active.astype(q0.dtype)))
-        return (q, (state, held + (start - held) * decay)), q
-
-    _, poses = jax.lax.scan(step, (q0, state0), (u, dt))
-    return jnp.concatenate([q0[None], poses])
-
-
-def _replay_held(model, actuator, q0, u, dt, substeps):
-    """:func:`replay` with the actuator's output held over each interval (``"discrete"``)."""
-    state0 = actuators.init(actuator, jnp.zeros(2, q0.dtype))
-
-    def step(carry, inputs):
-        q, state = carry
-        command, h = inputs
-        applied, state = actuators.apply(actuator, state, command, h)
-        applied = model.limit(applied)
-        q = jax.lax.fori_loop(
-            0, substeps, lambda _, q: rk4(model.derivative, q, applied, h / substeps), q
-        )
-        return (q, state), q
-
-    _, poses = jax.lax.scan(step, (q0, state0), (u, dt))
-    return jnp.concatenate([q0[None], poses])
-
-
-class Batch(NamedTuple):
-    """Logs padded to one length: ``q`` (m, n, 3), ``u`` (m, n, 2), ``dt`` (m, n−1) with
-    zeros past a log's end, ``mask`` (m, n) of its samples."""
-
-    q: Any
-    u: Any
-    dt: Any
-    mask: Any
-
-
-def batch(logs):
-    """Stack ``logs`` into a :class:`Batch`."""
-    n = max(len(log.t) for log in logs)
-
-    def pad(x, length):
-        return np.concatenate([x, np.repeat(x[-1:], length - len(x), axis=0)])
-
-    q = np.stack([pad(log.q, n) for log in logs])
-    u = np.stack([pad(log.u, n) for log in logs])
-    dt = np.stack([np.pad(np.diff(log.t), (0, n - len(log.t))) for log in logs])
-    mask = np.stack([np.arange(n) < len(log.t) for log in logs])
-    return Batch(*(jnp.asarray(x) for x in (q, u[:, :-1], dt)), jnp.asarray(mask, float))
+SCREEN_SAMPLES = 3000
+"""The starts are screened on the first windows up to this many samples (all of a short
+log); the best is then fitted on every window."""
 
 
 def free_names(model, free):
-    """The free parameters (validated); ``"pose"``: the logs' initial poses."""
+    """The free parameters (validated); ``"pose"``: the windows' start poses."""
     allowed = identified.PARAMETERS[model] + ("pose",)
     free = tuple(dict.fromkeys(free))
     unknown = [f for f in free if f not in allowed]
@@ -151,17 +64,25 @@ def free_names(model, free):
     return free
 
 
+def sample_time(logs):
+    """The logs' mean sample time (s): their durations over their intervals (the unit of
+    ``params["delay"]``, as :func:`diffwmr.identified.load_model` reads it back)."""
+    return sum(float(g.t[-1] - g.t[0]) for g in logs) / sum(len(g.t) - 1 for g in logs)
+
+
 class Fit(NamedTuple):
-    """An identification: ``params`` (every parameter), ``std`` (σ of the free ones: the
-    Laplace σ, or where the residual tests fail the larger of it and the sandwich σ),
-    ``q0``/``q0_std`` (m, 3) initial poses, ``predicted`` (m, n, 3) replayed poses,
-    ``rms_position``/``rms_heading`` and per log, ``sigma`` the noise σ (position m,
-    heading rad) used as weights, ``delay_cost`` delay → least weighted cost, ``lag`` the
-    lag model (:data:`LAGS`), ``std_laplace`` and ``std_hac`` (sandwich, over
-    ``hac_bandwidth`` samples) the two σ, ``tests`` the residual tests
-    (:func:`.residuals.tests`; None: residuals at the logs' resolution), ``log_noise``
-    the noise σ the logs show (:func:`.residuals.log_noise`), ``warnings`` (the
-    model's structure does not fit) and ``failures`` (the fit is wrong), in plain words."""
+    """An identification: ``params`` (every parameter; ``delay`` in samples of
+    :func:`sample_time`, fractional), ``std`` (σ of the free ones: the Laplace σ, or where
+    the residual tests fail the larger of it and the sandwich σ), ``q0``/``q0_std`` (m, 3)
+    each log's initial pose, ``predicted`` (m, n, 3) replayed poses (NaN where no window
+    fitted), ``rms_position``/``rms_heading`` and per log, ``sigma`` the noise σ (position
+    m, heading rad) used as weights, ``delay_cost`` delay start (samples) → least weighted
+    cost, ``lag`` the lag model (:data:`LAGS`), ``std_laplace`` and ``std_hac`` (sandwich,
+    over ``hac_bandwidth`` samples) the two σ, ``tests`` the residual tests
+    (:func:`.residuals.tests`, pooled over the windows, and ``per_window``; None:
+    residuals at the logs' resolution), ``log_noise`` the noise σ the logs show,
+    ``warnings`` and ``failures`` in plain words, ``extra``: model.json's further entries
+    (``delay_s``, ``delay_s_std``, ``sample_time``, ``windows``, ``explained_motion``)."""
 
     model: str
     nominal: Any
@@ -184,58 +105,58 @@ class Fit(NamedTuple):
     log_noise: tuple
     warnings: list
     failures: list
+    extra: dict = {}
 
 
-def _residuals(model, nominal, data, unknowns, fixed, delay, max_delay, weights, substeps, lag):
-    """Weighted residuals (m·n·3,) of the unknowns (a NamedTuple) with delay ``delay``."""
-    values = {**fixed, **{k: v for k, v in unknowns._asdict().items() if k != "pose"}}
-    values["delay"] = Delay(delay, max_delay)
-    plant, actuator = identified.plant(model, values, nominal)
-    pose = unknowns.pose if "pose" in unknowns._fields else fixed["pose"]
-    predicted = jax.vmap(lambda q0, u, dt: replay(plant, actuator, q0, u, dt, substeps, lag))(
-        pose, data.u, data.dt
-    )
+def _residual(model, shared, pose, series, fixed, weights, nominal, substeps, lag):
+    """Huber residuals (k,) of one window (weighted, masked) and its replayed poses."""
+    q, t, mask, frozen, t_cmd, u_cmd = series
+    values = {**fixed, **shared}
+    physical = {k: v for k, v in values.items() if k != "delay_s"}
+    plant, actuator = identified.plant(model, physical, nominal)
+    inputs = openloop.delayed_inputs(t, t_cmd, u_cmd, values["delay_s"], substeps)
+    predicted = openloop.replay_inputs(plant, actuator.tau, pose, inputs, jnp.diff(t), frozen, lag)
     error = jnp.concatenate(
-        [predicted[..., :2] - data.q[..., :2], wrap_angle(predicted[..., 2:] - data.q[..., 2:])],
-        axis=-1,
+        [predicted[:, :2] - q[:, :2], wrap_angle(predicted[:, 2:] - q[:, 2:])], axis=-1
     )
-    weighted = error * data.mask[..., None] / jnp.asarray(weights)
-    return jnp.ravel(weighted), predicted
+    weighted = error * mask[:, None] / jnp.asarray(weights)
+    return jnp.ravel(solver.huber(weighted)), predicted
 
 
-def _levenberg_marquardt(residual, theta, iterations):
-    """``iterations`` Levenberg–Marquardt steps (Marquardt's diagonal scaling) from
-    ``theta``. Each iteration evaluates the residuals and their ``jacfwd`` Jacobian once, at
-    the trial point; a trial whose cost is not lower (or not finite) is refused (λ × 4) and
-    the next step taken from the best point (λ / 3 on success)."""
+class _Program(NamedTuple):
+    shared: Any
+    param: Any
+    solve: Any
+    evaluate: Any
 
-    def step(state, _):
-        trial, best, lam, best_cost, best_jac, best_r = state
-        jac, r = jax.jacfwd(lambda th: (residual(th),) * 2, has_aux=True)(trial)
-        cost = 0.5 * jnp.sum(r * r)
-        ok = jnp.isfinite(cost) & jnp.all(jnp.isfinite(jac)) & (cost < best_cost)
-        best = jnp.where(ok, trial, best)
-        best_cost = jnp.where(ok, cost, best_cost)
-        best_jac = jnp.where(ok, jac, best_jac)
-        best_r = jnp.where(ok, r, best_r)
-        lam = jnp.where(ok, lam / 3, lam * 4)
-        h = best_jac.T @ best_jac
-        damped = h + lam * jnp.diag(jnp.diag(h) + 1e-30)
-        trial = best - jnp.linalg.solve(damped, best_jac.T @ best_r)
-        return (trial, best, lam, best_cost, best_jac, best_r), None
 
-    m = jax.eval_shape(residual, theta).shape[0]
-    inf = jnp.asarray(jnp.inf, theta.dtype)
-    init = (
-        theta,
-        theta,
-        jnp.asarray(1e-3, theta.dtype),
-        inf,
-        jnp.zeros((m, theta.size), theta.dtype),
-        jnp.zeros(m, theta.dtype),
-    )
-    (_, best, _, cost, _, _), _ = jax.lax.scan(step, init, None, length=iterations)
-    return best, cost
+@functools.lru_cache(maxsize=16)
+def _program(model, names, pose_free, max_delay_s, substeps, iterations, lag):
+    """The jitted steps of :func:`fit` for one problem structure (shared between fits)."""
+    shared = NamedTuple("Shared", [(f, Any) for f in names])
+    bounds = {f: Free(0.0, max_delay_s) if f == "delay_s" else BOUNDS[f] for f in names}
+    param = parametrize(shared(*(np.zeros(()) for _ in names)), bounds)
+
+    def residual(values, pose, series, weights, nominal, fixed):
+        args = (fixed, weights, nominal, substeps, lag)
+        return _residual(model, values._asdict(), pose, series, *args)
+
+    def one(theta, pose, weights, nominal, fixed, series):
+        res = lambda th, pw, sw: residual(param.gains(th), pw, sw, weights, nominal, fixed)[0]
+        return solver.levenberg_marquardt(res, theta, pose, series, iterations, pose_free)
+
+    def evaluate(theta, pose, weights, nominal, fixed, series):
+        """The shared values, replayed poses and the per-window Jacobians of the residuals
+        with respect to the values (not ``theta``) and the poses."""
+        values = param.gains(theta)
+        flat, unravel = ravel_pytree(values)
+        res = lambda x, pw, sw: residual(unravel(x), pw, sw, weights, nominal, fixed)[0]
+        js, jp, r = solver.jacobians(res, flat, pose, series, pose_free)
+        replayed = jax.vmap(lambda pw, sw: residual(values, pw, sw, weights, nominal, fixed)[1])
+        return values, replayed(pose, series), js, jp, r
+
+    starts = jax.vmap(one, (0, 0, None, None, None, None))
+    return _Program(shared, param, jax.jit(starts), jax.jit(evaluate))
 
 
 def fit(
@@ -249,6 +170,8 @@ def fit(
     starts=None,
     known=None,
     lag="continuous",
+    window=windows.DEFAULT_WINDOW,
+    wheel_speed_max=None,
 ):
     """Identify the plant from ``logs`` (:class:`Log`, e.g. from :func:`read_log`).
 
@@ -257,22 +180,30 @@ def fit(
             commands were computed with; default ``DiffDrive()``/``Ackermann()``).
         free: the parameters to fit (default: all of :data:`identified.PARAMETERS` and
             ``"pose"``); the others keep their nominal values (``tau = 0``, ``delay = 0``).
-        max_delay: the delay is searched over ``0 … max_delay`` steps.
+        max_delay: the delay (s, continuous) is searched over ``0 … max_delay`` samples of
+            :func:`sample_time`, from a start at every whole sample.
         substeps: RK4 sub-steps per sample interval.
-        iterations: Levenberg–Marquardt iterations per pass (two passes).
+        iterations: Levenberg–Marquardt iterations per pass.
         starts: list of ``{name: value}`` start points (default: a grid over ``tau`` and
             ``L``/``d``).
         known: ``{name: value}`` of fixed parameters other than nominal (e.g. a measured
-            ``tau``); ``"pose"``: (m, 3) known initial poses (default: the first samples).
+            ``tau``; ``delay`` in samples); ``"pose"``: (W, 3) known start poses of the
+            windows (default: their first samples).
         lag: the lag model of the replay (:data:`LAGS`).
+        window: the windows' length (s; :mod:`.windows`), None: one window a log.
+        wheel_speed_max: the wheels' top speed (rad/s), if known: commands beyond it are
+            reported (:mod:`.diagnose`) and it is kept in ``extra``.
 
     Raises:
-        ValueError: bad arguments, or free parameters these logs cannot tell apart.
+        ValueError: bad arguments, a log that interleaves pose sources, or free parameters
+        these logs cannot tell apart.
     """
     if not logs:
         raise ValueError("fit needs at least one log")
     if lag not in LAGS:
         raise ValueError(f"lag must be one of {LAGS}, got {lag!r}")
+    if window is not None and not (isinstance(window, (int, float)) and window > 0):
+        raise ValueError(f"window must be a duration > 0 (s) or None, got {window!r}")
     nominal = identified.nominal_model(model, {}) if nominal is None else nominal
     free = free_names(model, identified.PARAMETERS[model] + ("pose",) if free is None else free)
     if not (isinstance(max_delay, int) and max_delay >= 0):
@@ -281,94 +212,135 @@ def fit(
     unknown = sorted(set(known) - set(identified.PARAMETERS[model]) - {"pose"})
     if unknown:
         raise ValueError(f"known names no parameters {unknown} of {model}")
-    continuous = [f for f in free if f != "delay"]
-    if not continuous:
+    if not [f for f in free if f not in ("delay", "pose")]:
         raise ValueError("free must name a continuous parameter besides delay")
-    data = batch(logs)
+    ts = sample_time(logs)
+    noise = [residuals.log_noise([g]) for g in logs]
+    for g, sd in zip(logs, noise):
+        windows.check_single_source(f"log {g.name}", g, sd, model)
+    spans = [(i, a, b) for i, g in enumerate(logs) for a, b in windows.spans(g, noise[i], model, window)]
+    if not spans:
+        raise ValueError(f"no piece of {MIN_SAMPLES} samples between the logs' frame jumps")
+    max_delay_s = (max_delay if "delay" in free else float(known.get("delay", 0))) * ts
+    data = windows.batch(logs, spans, ts, max_delay_s)
+    series = (data.q, data.t, data.mask, data.frozen, data.t_cmd, data.u_cmd)
     dtype = data.q.dtype
-    fixed = {"pose": data.q[:, 0], **identified.defaults(model, nominal), **known}
-    fixed = {k: jnp.asarray(v, dtype) for k, v in fixed.items() if k != "delay"}
-    names = tuple(f for f in (*identified.PARAMETERS[model], "pose") if f in continuous)
-    if "delay" in free:
-        delays = jnp.arange(max_delay + 1)
-    else:
-        max_delay = int(known.get("delay", 0))
-        delays = jnp.asarray([max_delay])
-    prog = _program(model, names, len(logs), max_delay, substeps, iterations, lag)
+    fixed = {**identified.defaults(model, nominal), **known}
+    fixed["delay_s"] = float(fixed.pop("delay")) * ts
+    pose0 = jnp.asarray(fixed.pop("pose", data.q[:, 0]), dtype)
+    fixed = {k: jnp.asarray(v, dtype) for k, v in fixed.items()}
+    names = tuple(f for f in identified.PARAMETERS[model] if f in free and f != "delay")
+    names += ("delay_s",) if "delay" in free else ()
+    pose_free = "pose" in free
+    prog = _program(model, names, pose_free, max_delay_s, substeps, iterations, lag)
     size = "L" if model == "diff_drive" else "d"
     grid = starts or [
-        {"tau": tau, size: scale * float(fixed[size])}
-        for tau in (0.03, 0.3)
-        for scale in (0.95, 1.05)
+        {"tau": tau, size: scale * float(fixed[size])} for tau in (0.03, 0.3) for scale in (0.95, 1.05)
     ]
     grid = list({tuple((k, float(v)) for k, v in s.items() if k in names): None for s in grid})
-    points = [{**{f: fixed[f] for f in names}, **dict(s)} for s in grid]
-    stacked = prog.unknowns(*(jnp.stack([jnp.asarray(p[f], dtype) for p in points]) for f in names))
-    thetas = jnp.broadcast_to(prog.to_theta(stacked), (len(delays), len(grid), prog.size))
-    args = (nominal, fixed, data)
+    delays = np.arange(max_delay + 1) if "delay" in free else np.zeros(1)
+    points = [{**{f: fixed[f] for f in names}, **dict(s), **({"delay_s": d * ts} if "delay" in free else {})} for d in delays for s in grid]
+    thetas = jax.vmap(prog.param.theta)(
+        prog.shared(*(jnp.stack([jnp.asarray(p[f], dtype) for p in points]) for f in names))
+    )
+    lengths = np.cumsum(np.asarray(data.mask).sum(1))
+    screen = max(1, int(np.searchsorted(lengths, SCREEN_SAMPLES, side="right")))
+    part = lambda x: jax.tree_util.tree_map(lambda a: a[:screen], x)
+    poses = jnp.broadcast_to(pose0[:screen], (len(points), screen, 3))
     weights = jnp.full(3, 0.01, dtype)  # first pass: 1 cm ≙ 0.01 rad
     for _ in range(2):  # then weights from the first pass's noise σ
-        thetas, cost = prog.solve(thetas, delays, weights, *args)
+        thetas, poses, cost = prog.solve(thetas, poses, weights, nominal, fixed, part(series))
         best = _best(cost)
-        unknowns, predicted, noise, jac, r = prog.evaluate(
-            thetas[best], delays[best[0]], weights, *args
-        )
-        sigma = tuple(max(float(x), _FLOOR) for x in noise)
+        _, predicted, *_ = prog.evaluate(thetas[best], poses[best], weights, nominal, fixed, part(series))
+        sigma = _noise(predicted, part(series))
         weights = jnp.asarray([sigma[0], sigma[0], sigma[1]], dtype)
-    delay = int(delays[best[0]])
-    delay_cost = {int(d): float(c) for d, c in zip(delays, jnp.min(cost, axis=1))}
-    err = np.array(predicted - data.q)
-    err[..., 2] = np.asarray(wrap_angle(err[..., 2]))
-    mask = np.asarray(data.mask, bool)
-    errors = [err[i][mask[i]] for i in range(len(logs))]
-    total = _rms(err[mask])
-    at_resolution = all(x <= f for x, f in zip(total, residuals.RESOLUTION))
-    tested = (
-        None if at_resolution else residuals.tests(errors, [g.u for g in logs], COMMANDS[model][0])
+    delay_cost = {}
+    for d, c in zip(np.repeat(delays, len(grid)), np.asarray(cost)):
+        delay_cost[int(d)] = min(float(c), delay_cost.get(int(d), np.inf))
+    theta, pose = thetas[best], jnp.concatenate([poses[best], pose0[screen:]])
+    if screen < len(spans):  # the best start, on every window
+        theta, pose, cost = prog.solve(theta[None], pose[None], weights, nominal, fixed, series)
+        theta, pose = theta[0], pose[0]
+    values, predicted, js, jp, r = prog.evaluate(theta, pose, weights, nominal, fixed, series)
+    sigma = _noise(predicted, series)
+    return _assemble(
+        logs, model, nominal, free, names, fixed, data, values, pose, predicted, (js, jp), r,
+        sigma, delay_cost, lag, ts, max_delay, wheel_speed_max,
     )
-    noise = residuals.log_noise(logs)
-    warnings, failures = residuals.assess(tested, total, noise, delay, max_delay, "delay" in free)
+
+
+def _assemble(logs, model, nominal, free, names, fixed, data, values, pose, predicted, jac, r, sigma, delay_cost, lag, ts, max_delay, wheel_speed_max):
+    """The :class:`Fit` of the fitted ``values`` and window ``pose`` (σ, tests, warnings)."""
+    js, jp = jac
+    pose_free = "pose" in free
+    predicted, mask = np.asarray(predicted), np.asarray(data.mask, bool)
+    err = predicted - np.asarray(data.q)
+    err[..., 2] = np.asarray(wrap_angle(err[..., 2]))
+    errors = [err[w][mask[w]] for w in range(len(mask))]
+    total = _rms(np.concatenate(errors))
+    replayed = windows.per_log(predicted, data, logs)
+    t_cmd, u_cmd = np.asarray(data.t_cmd), np.asarray(data.u_cmd)
+    inputs = []
+    for w in range(len(mask)):
+        k = np.searchsorted(t_cmd[w], np.asarray(data.t)[w][mask[w]], side="right") - 1
+        inputs.append(u_cmd[w][np.maximum(k, 0)])
+    at_resolution = all(x <= f for x, f in zip(total, residuals.RESOLUTION))
+    names_in = COMMANDS[model][0]
+    tested = None if at_resolution else residuals.tests(errors, inputs, names_in)
+    if tested is not None and len(errors) > 1:
+        tested["per_window"] = [
+            {"log": logs[i].name, "t_start": float(logs[i].t[data.index[w][mask[w]][0]]),
+             "failed": residuals.tests([errors[w]], [inputs[w]], names_in)["failed"]}
+            for w, i in enumerate(data.log)
+        ]
+    pooled_noise = residuals.log_noise(logs)
+    delay = float(values.delay_s) / ts if "delay_s" in names else float(fixed["delay_s"]) / ts
+    warnings, failures = residuals.assess(tested, total, pooled_noise, delay, max_delay, "delay" in free)
+    labels = ["delay" if n == "delay_s" else n for n in names]
+    jac_s, b, hpp_inv = solver.profiled(js, jp, pose_free)
     try:
-        inverse = residuals.inverse_hessian(jac, _labels(unknowns, len(logs)))
+        inverse = residuals.inverse_hessian(jac_s, labels)
     except ValueError as err:  # a failed fit's own reason comes first
         raise ValueError("; ".join([*failures, str(err)])) from None
-    dof = 3 * float(jnp.sum(data.mask)) - jac.shape[1]
-    laplace = float(jnp.sum(r * r)) / max(dof, 1.0) * inverse
-    hac, bandwidth = residuals.hac_covariance(jac, r, inverse, len(logs))
-    unravel = ravel_pytree(unknowns)[1]
-    sd_laplace = unravel(jnp.sqrt(jnp.diag(jnp.asarray(laplace))))
-    sd_hac = unravel(jnp.sqrt(jnp.diag(jnp.asarray(hac))))
+    r = np.asarray(r).ravel()
+    dof = 3 * float(mask.sum()) - len(names) - (3 * len(mask) if pose_free else 0)
+    s2 = float(r @ r) / max(dof, 1.0)
+    laplace = s2 * inverse
+    hac, bandwidth = residuals.hac_covariance(jac_s, r, inverse, len(mask))
+    sd_laplace, sd_hac = np.sqrt(np.diag(laplace)), np.sqrt(np.diag(hac))
     widen = tested is not None and not tested["passed"]
-    std = jax.tree_util.tree_map(jnp.maximum, sd_laplace, sd_hac) if widen else sd_laplace
-    params = {k: float(v) for k, v in fixed.items() if k != "pose"}
-    params.update({k: float(v) for k, v in unknowns._asdict().items() if k != "pose"})
+    sd = np.maximum(sd_laplace, sd_hac) if widen else sd_laplace
+    scale = lambda n: 1 / ts if n == "delay_s" else 1.0
+    named = lambda s: {lab: float(x * scale(n)) for lab, n, x in zip(labels, names, s)}
+    params = {k: float(v) for k, v in fixed.items() if k != "delay_s"}
+    params.update({n: float(v) for n, v in values._asdict().items() if n != "delay_s"})
     params["delay"] = delay
-    named = lambda sd: {k: float(v) for k, v in sd._asdict().items() if k != "pose"}
-    sd = {**named(std), **({"delay": None} if "delay" in free else {})}
-    q0 = np.asarray(unknowns.pose if "pose" in names else fixed["pose"])
-    q0_std = np.asarray(std.pose) if "pose" in names else np.zeros_like(q0)
-    return Fit(
-        model,
-        nominal,
-        free,
-        params,
-        sd,
-        q0,
-        q0_std,
-        np.asarray(predicted),
-        *total,
-        [_rms(e) for e in errors],
-        sigma,
-        delay_cost,
-        lag,
-        named(sd_laplace),
-        named(sd_hac),
-        bandwidth,
-        tested,
-        noise,
-        warnings,
-        failures,
-    )
+    pose_cov = s2 * (hpp_inv + b @ inverse @ np.swapaxes(b, 1, 2))
+    first = [int(np.flatnonzero(data.log == i)[0]) if i in data.log else -1 for i in range(len(logs))]
+    q0 = np.array([np.asarray(pose)[w] if w >= 0 else logs[i].q[0] for i, w in enumerate(first)])
+    q0_std = np.array([np.sqrt(np.diag(pose_cov[w])) if w >= 0 and pose_free else np.zeros(3) for w in first])
+    fit = Fit(model, nominal, free, params, named(sd), q0, q0_std, _padded(replayed), *total,
+              [_rms(_wrapped(p - g.q)) for p, g in zip(replayed, logs)], sigma, delay_cost, lag,
+              named(sd_laplace), named(sd_hac), bandwidth, tested, pooled_noise, warnings, failures)
+    spans = [(logs[i].name, data.index[w][mask[w]][[0, -1]]) for w, i in enumerate(data.log)]
+    extra = {
+        "delay_s": delay * ts,
+        "delay_s_std": float(sd[names.index("delay_s")]) if "delay_s" in names else None,
+        "sample_time": ts,
+        "windows": [{"log": n, "first": int(a), "last": int(b)} for n, (a, b) in spans],
+    }
+    return diagnose.review(fit._replace(extra=extra), logs, data, wheel_speed_max)
+
+
+def _wrapped(e):
+    e = np.array(e, float)
+    e[..., 2] = np.asarray(wrap_angle(e[..., 2]))
+    return e[np.all(np.isfinite(e), axis=-1)]
+
+
+def _padded(per_log):
+    n = max(len(p) for p in per_log)
+    return np.stack([np.concatenate([p, np.full((n - len(p), 3), np.nan)]) for p in per_log])
 
 
 def _rms(e):
@@ -378,70 +350,19 @@ def _rms(e):
     )
 
 
-class _Program(NamedTuple):
-    unknowns: Any
-    size: int
-    to_theta: Any
-    solve: Any
-    evaluate: Any
-
-
-@functools.lru_cache(maxsize=16)
-def _program(model, names, n_logs, max_delay, substeps, iterations, lag):
-    """The jitted steps of :func:`fit` for one problem structure (shared between fits)."""
-    unknowns = NamedTuple("Unknowns", [(f, Any) for f in names])
-    shapes = {f: (n_logs, 3) if f == "pose" else () for f in names}
-    template = unknowns(*(np.zeros(shapes[f]) for f in names))
-    param = parametrize(template, {f: BOUNDS[f] for f in names})
-
-    def residual(values, delay, weights, nominal, fixed, data):
-        return _residuals(
-            model, nominal, data, values, fixed, delay, max_delay, weights, substeps, lag
-        )
-
-    def one(theta, delay, weights, *args):
-        return _levenberg_marquardt(
-            lambda th: residual(param.gains(th), delay, weights, *args)[0], theta, iterations
-        )
-
-    def evaluate(theta, delay, weights, *args):
-        """The unknowns, replayed poses, noise σ and the Jacobian of the residuals with
-        respect to the unknowns' values (not ``theta``) at ``theta``."""
-        values = param.gains(theta)
-        flat, unravel = ravel_pytree(values)
-        jac, (r, predicted) = jax.jacfwd(
-            lambda x: (lambda out: (out[0], out))(residual(unravel(x), delay, weights, *args)),
-            has_aux=True,
-        )(flat)
-        return values, predicted, _noise(predicted, args[2]), jac, r
-
-    nested = jax.vmap(jax.vmap(one, (0, None, None, None, None, None)), (0, 0) + (None,) * 4)
-    return _Program(
-        unknowns, param.size, jax.jit(jax.vmap(param.theta)), jax.jit(nested), jax.jit(evaluate)
-    )
-
-
-def _labels(unknowns, n_logs):
-    out = []
-    for name in unknowns._fields:
-        if name == "pose":
-            out += [f"{c}0[{i}]" for i in range(n_logs) for c in ("x", "y", "phi")]
-        else:
-            out.append(name)
-    return out
-
-
 def _best(cost):
     flat = jnp.where(jnp.isfinite(cost), cost, jnp.inf)
-    index = np.unravel_index(int(jnp.argmin(flat)), cost.shape)
+    index = int(jnp.argmin(flat))
     if not np.isfinite(float(flat[index])):
         raise ValueError("every replay of the logs diverged: check the logs' units and model")
     return index
 
 
-def _noise(predicted, data):
-    """Noise σ of the residuals: position per axis (m), heading (rad)."""
-    n = jnp.sum(data.mask)
-    e = predicted - data.q
-    pos = jnp.sqrt(jnp.sum((e[..., :2] ** 2) * data.mask[..., None]) / (2 * n))
-    return pos, jnp.sqrt(jnp.sum(wrap_angle(e[..., 2]) ** 2 * data.mask) / n)
+def _noise(predicted, series):
+    """Robust noise σ of the residuals (1.4826 × median absolute residual): position per
+    axis (m), heading (rad); isolated outliers do not inflate it."""
+    q, mask = np.asarray(series[0]), np.asarray(series[2], bool)
+    e = np.asarray(predicted) - q
+    pos = np.abs(e[..., :2][mask]).ravel()
+    head = np.abs(np.asarray(wrap_angle(e[..., 2]))[mask])
+    return tuple(max(1.4826 * float(np.median(x)), _FLOOR) for x in (pos, head))

@@ -25,14 +25,16 @@ POSE = ("t", "x", "y", "phi")
 
 
 class Log(NamedTuple):
-    """One run: ``t`` (n,) s, measured poses ``q`` (n, 3), commands ``u`` (n, 2) in the
-    plant's nominal input (``(v, ω)`` for a differential drive, ``(v, α)`` for a car); the
-    command at ``t[k]`` acts over ``[t[k], t[k+1])``."""
+    """One run: ``t`` (n,) s, measured poses ``q`` (n, 3), commands ``u`` (m, 2) in the
+    plant's nominal input (``(v, ω)`` for a differential drive, ``(v, α)`` for a car), each
+    held from its time to the next: ``t_u`` (m,) s (a bag's commands, on their own clock;
+    ``None``: at the pose times, the command at ``t[k]`` acting over ``[t[k], t[k+1])``)."""
 
     name: str
     t: Any
     q: Any
     u: Any
+    t_u: Any = None
 
 
 MAX_SAMPLES = 100_000

@@ -204,7 +204,8 @@ def assess(tested, rms, noise, delay, max_delay, delay_free):
         warnings.append(
             f"the residuals are not white noise (failed: {', '.join(tested['failed'])}; "
             f"{worst[0]} p = {worst[1]['p']:.2g}): the model's structure does not fit these "
-            "logs (an unmodelled lag, delay or slip, or the wrong lag model --lag). σ (std) "
+            "logs (an unmodelled lag, delay, slip or wheel saturation, or the wrong lag model "
+            "--lag). σ (std) "
             "is widened to the sandwich σ, which allows for correlated residuals but not for "
             "the bias a wrong model gives: the estimates may be off by more than any σ"
         )
@@ -219,9 +220,9 @@ def assess(tested, rms, noise, delay, max_delay, delay_free):
                 "reproduce the logs (check that t is in seconds, the units of the poses and "
                 "commands, and the nominal model)"
             )
-    if delay_free and max_delay > 0 and delay == max_delay:
+    if delay_free and max_delay > 0 and delay > max_delay - 0.25:
         failures.append(
-            f"the fitted delay {delay} sits at its search bound (max delay {max_delay} steps): "
+            f"the fitted delay {delay:.3g} samples sits at its search bound (max delay {max_delay} steps): "
             "the delay is not found; raise --max-delay or check the logs' time stamps"
         )
     return warnings, failures
