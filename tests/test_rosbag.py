@@ -18,7 +18,7 @@ from diffwmr_cli.commands import identify as identify_command
 
 import diffwmr as dw
 from diffwmr import actuators, files, identified
-from diffwmr.identify import bags
+from diffwmr.identify import bags, windows
 from diffwmr.identify import fitting as identify
 from tuning import export
 
@@ -265,13 +265,16 @@ def test_a_command_gap_splits_the_bag_into_logs(tmp_path, csv_log):
     # poses 0..29: commands 0..19, then command 19 (at 0.95 s) held to 1.45 s = pose 29;
     # then poses 32..59 from the first command after the gap (1.6 s)
     np.testing.assert_allclose(first.q, csv_log.q[:30], atol=1e-12)
-    np.testing.assert_array_equal(first.u, csv_log.u[np.minimum(np.arange(30), 19)])
+    np.testing.assert_array_equal(first.u, csv_log.u[:20])  # the commands, at their times
+    np.testing.assert_array_equal(first.t_u, csv_log.t[:20])
+    held = windows.held_commands(first)
+    np.testing.assert_array_equal(held, csv_log.u[np.minimum(np.arange(30), 19)])
     np.testing.assert_allclose(second.q, csv_log.q[32:], atol=1e-12)
     np.testing.assert_allclose(second.t, csv_log.t[32:], atol=1e-15)
     with pytest.raises(ValueError, match="split the run into 2 pieces"):
         identify.read_log(path)
     (whole,) = bags.read_bag(path, cmd_timeout=0.7)  # the gap is within the hold
-    assert len(whole.t) == 60 and np.all(whole.u[20:32] == csv_log.u[19])
+    assert len(whole.t) == 60 and np.all(windows.held_commands(whole)[20:32] == csv_log.u[19])
     for bad in (0.0, float("nan"), float("inf")):
         with pytest.raises(ValueError, match="cmd_timeout must be a finite number > 0 .s."):
             bags.read_bag(path, cmd_timeout=bad)
@@ -413,22 +416,26 @@ def test_mixed_stamps_nan_and_backwards_times_are_refused(tmp_path):
             c = writer.add_connection("/odom", "geometry_msgs/msg/PoseStamped", typestore=store)
             d = writer.add_connection("/cmd_vel", "geometry_msgs/msg/Twist", typestore=store)
             v3 = T["geometry_msgs/msg/Vector3"](x=0.0, y=0.0, z=0.0)
+            ahead = T["geometry_msgs/msg/Vector3"](x=1.0, y=0.0, z=0.0)  # 1 m/s: x moves 1 m/s
             twist = store.serialize_cdr(
-                T["geometry_msgs/msg/Twist"](linear=v3, angular=v3), "geometry_msgs/msg/Twist"
+                T["geometry_msgs/msg/Twist"](linear=ahead, angular=v3), "geometry_msgs/msg/Twist"
             )
             for i, (sec, x, scale) in enumerate(zip(secs, xs, w)):
                 writer.write(c, (i + 1) * 10**9, odom(sec, x, float(scale)))
                 writer.write(d, (i + 1) * 10**9, twist)
         return tmp_path / name
 
-    with pytest.raises(ValueError, match=r"/odom: 1 of 6 header stamps are unset"):
-        bags.read_bag(bag("mixed", [1, 2, 0, 4, 5, 6], [0.0] * 6))
+    mixed = bag("mixed", [1, 2, 0, 4, 5, 6], [0.0] * 6)
+    with pytest.raises(ValueError, match=r"/odom: 1 of 6 header stamps are unset \(0\): --clock h"):
+        bags.read_bag(mixed, clock="header")
+    with pytest.warns(UserWarning, match=r"/odom: 1 of 6 header stamps are unset \(0\): using rec"):
+        bags.read_bag(mixed, cmd_timeout=1)  # auto: the receive times
     with pytest.raises(ValueError, match=r"/odom: a pose is NaN or infinite, or a zero quater"):
         bags.read_bag(bag("nan", range(1, 7), [0, 0, 0, np.nan, 0, 0]))
     with pytest.raises(ValueError, match=r"a zero quaternion \(message 4, from 0\)"):
         bags.read_bag(bag("unset", range(1, 7), [0.0] * 6, w=[1, 1, 1, 1, 0, 1]))
-    with pytest.raises(ValueError, match=r"/odom: times must increase strictly \(message 2,"):
-        bags.read_bag(bag("back", [1, 2, 2, 4, 5, 6], [0.0] * 6))
+    with pytest.raises(ValueError, match=r"/odom: header stamps repeat or go back in 1 of 6 m"):
+        bags.read_bag(bag("back", [1, 2, 2, 4, 5, 6], [0.0] * 6), clock="header")
     (log,) = bags.read_bag(bag("fine", range(1, 7), range(6)), model="ackermann", cmd_timeout=1)
     np.testing.assert_allclose(log.t, np.arange(6.0))  # odometry's stamps, from its first
     np.testing.assert_allclose(log.q[:, 0], np.arange(6.0))

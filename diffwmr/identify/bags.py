@@ -4,13 +4,23 @@ directory of sqlite3 or MCAP storage, or a bare ``.mcap`` / ``.db3`` file) or a 
 
 The pose comes from an odometry topic (x, y and the yaw of the quaternion, unwrapped); the
 input from a body-velocity topic (``linear.x``, ``angular.z`` of a ``Twist`` or
-``TwistStamped``) or from the wheel joints of a ``JointState`` (``velocity``, rad/s). A
-topic's times are its messages' header stamps when every message carries one (non-zero),
-else the bag's receive times. The input is held from each message to the next (zero-order
-hold) and sampled at the pose times; a message is held for at most ``cmd_timeout`` seconds
-(the 0.5 s default is ``diff_drive_controller``'s ``cmd_vel_timeout``, after which the robot
-stops): poses beyond that, or before the first message, have no known input and are
-dropped, and a gap inside the run splits it into pieces, fitted as separate logs.
+``TwistStamped``) or from the wheel joints of a ``JointState`` (``velocity``, rad/s).
+
+Times (``clock``, :data:`CLOCKS`): ``"header"``, the messages' header stamps; ``"receive"``,
+the bag's receive times; ``"auto"`` (default), the header stamps when every message has one
+that increases strictly and stays within :data:`CLOCK_TOLERANCE` of its receive time (up to
+a constant latency), else the receive times of both topics, with a warning saying why
+(e.g. stamps of whole-second resolution that repeat). A topic without headers (a ``Twist``)
+has its receive times.
+
+The input is held from each message's own time to the next (zero-order hold: a command
+that arrives just after a pose acts from its arrival, not a sample later); a message is held
+for at most ``cmd_timeout`` seconds (the 0.5 s default is ``diff_drive_controller``'s
+``cmd_vel_timeout``, after which the robot stops): poses beyond that, or before the first
+message, have no known input and are dropped, and a gap inside the run splits it into
+pieces, fitted as separate logs, each with the commands of the :data:`HISTORY` s before it.
+A pose topic whose messages name several frames is refused (two sources on one topic), and
+a bag's message counts are read from its index before anything is deserialised.
 """
 
 from __future__ import annotations
@@ -24,10 +34,20 @@ import numpy as np
 from diffwmr import identified
 from diffwmr.validation import check_option_positive
 
-from .logs import COMMANDS, MIN_SAMPLES, Log
+from . import residuals, windows
+from .logs import COMMANDS, MAX_SAMPLES, MIN_SAMPLES, Log
 
 SUFFIXES = (".mcap", ".db3", ".bag")
 CMD_TIMEOUT = 0.5  # s
+CLOCKS = ("auto", "header", "receive")
+CLOCK_TOLERANCE = 1.0
+"""How far (s) header stamps may wander from their receive times (beyond a constant
+latency) for ``--clock auto`` to trust them."""
+HISTORY = 2.0
+"""The commands of this many seconds before a piece's first pose are kept (its actuator's
+history: the delay and lag at its start)."""
+MAX_INPUTS = 10 * MAX_SAMPLES
+"""The most input messages read (commands may come faster than poses)."""
 POSES = {
     "nav_msgs/msg/Odometry": lambda m: m.pose.pose,
     "geometry_msgs/msg/PoseStamped": lambda m: m.pose,
@@ -44,6 +64,7 @@ FLAGS = {
     "wheels": None,
     "joints": None,
     "cmd_timeout": CMD_TIMEOUT,
+    "clock": "auto",
 }
 """The bag flags of ``diffwmr identify`` and their defaults."""
 INSTALL = 'reading a ROS bag needs the rosbags package: pip install "diffwmr[ros]"'
@@ -64,6 +85,7 @@ def read_bag(
     wheels=None,
     joints=None,
     cmd_timeout=CMD_TIMEOUT,
+    clock="auto",
 ):
     """The run of a bag as logs, one per piece the command gaps leave (module docstring).
 
@@ -78,6 +100,8 @@ def read_bag(
         wheels, joints: a ``JointState`` topic and the names ``(left, right)`` of the wheel
             joints, whose velocities (rad/s) are the input instead (differential drive).
         cmd_timeout: how long one input message is held at most (s).
+        clock: the times' source (:data:`CLOCKS`; module docstring); a fallback of
+            ``"auto"`` to receive times is a ``UserWarning`` saying why.
 
     Raises:
         ValueError naming the bag: rosbags missing, an unreadable or truncated bag, a missing
@@ -92,15 +116,19 @@ def read_bag(
     if wheels is not None and (joints is None or len(joints) != 2):
         raise ValueError(f"--wheels {wheels} needs --joints LEFT,RIGHT (two joint names)")
     cmd_timeout = check_option_positive("cmd_timeout", cmd_timeout, "s")
+    if clock not in CLOCKS:
+        raise ValueError(f"clock must be one of {list(CLOCKS)}, got {clock!r}")
     source = wheels if wheels is not None else cmd
     if source == odom:
         raise ValueError(f"--odom and the input topic are both {odom}")
     nominal = identified.nominal_model(model, {}) if nominal is None else nominal
     messages = _read(path, {odom: POSES, source: JOINTS if wheels is not None else TWISTS})
-    t_pose, poses, pose_clock = _times(path, odom, messages[odom])
+    _check_frames(path, odom, messages[odom])
+    clock = _clock(path, {odom: messages[odom], source: messages[source]}, clock)
+    t_pose, poses, pose_clock = _times(path, odom, messages[odom], clock)
     q = np.array([_pose(POSES[kind](m)) for kind, m in poses], float).reshape(-1, 3)
     q[:, 2] = np.unwrap(q[:, 2])
-    t_in, inputs, input_clock = _times(path, source, messages[source])
+    t_in, inputs, input_clock = _times(path, source, messages[source], clock)
     if wheels is not None:
         u = np.array([_joint_rates(path, wheels, m, joints) for _, m in inputs], float)
     else:
@@ -120,15 +148,26 @@ def read_bag(
     name = os.path.basename(os.path.normpath(str(path)))
     start = t_pose[pieces[0][0][0]]
     logs = []
+    segment = np.r_[0, np.cumsum(np.diff(t_in) > round(min(cmd_timeout, 1e9) * 1e9))]
     for i, (keep, held) in enumerate(pieces):
-        a, b = u[held, 0], u[held, 1]
+        first = held[0]
+        lo = max(
+            int(np.searchsorted(segment, segment[first])),
+            min(int(np.searchsorted(t_in, t_pose[keep[0]] - round(HISTORY * 1e9))), first),
+        )
+        rows = np.arange(lo, held[-1] + 1)  # the piece's commands, with their history
+        a, b = u[rows, 0], u[rows, 1]
         if wheels is not None:
             a, b = nominal.from_wheel_rates(b, a)  # the joints are (left, right)
         elif model == "ackermann":
             b = np.asarray(jax.vmap(nominal.steering)(a, b))
         label = name if len(pieces) == 1 else f"{name}#{i + 1}"
         t = 1e-9 * (t_pose[keep] - start)  # integer ns first: epoch stamps keep their digits
-        logs.append(Log(label, t, q[keep], np.stack([np.asarray(a), np.asarray(b)], axis=1)))
+        t_u = 1e-9 * (t_in[rows] - start)
+        log = Log(label, t, q[keep], np.stack([np.asarray(a), np.asarray(b)], 1), t_u)
+        noise = residuals.log_noise([log])
+        windows.check_single_source(f"{path}: topic {odom}", log, noise, model)
+        logs.append(log)
     return logs
 
 
@@ -162,6 +201,13 @@ def add_flags(parser):
         metavar="S",
         help=f"longest an input is held; a longer gap splits the run (default: {CMD_TIMEOUT})",
     )
+    group.add_argument(
+        "--clock",
+        default="auto",
+        choices=CLOCKS,
+        help="the times: header stamps, receive times, or auto (header stamps when they "
+        "increase strictly and agree with the receive times, else receive times; default)",
+    )
 
 
 def read_logs(paths, model, nominal, args):
@@ -179,7 +225,9 @@ def read_logs(paths, model, nominal, args):
         wheels=args.wheels,
         joints=joints,
         cmd_timeout=args.cmd_timeout,
+        clock=args.clock,
     )
+    check_distinct(paths)
     return [
         log
         for path in paths
@@ -210,7 +258,7 @@ def _read(path, wanted):
         with AnyReader([path], default_typestore=store) as reader:
             found = {t: info.msgtype or "several types" for t, info in reader.topics.items()}
             listing = ", ".join(f"{t} ({k})" for t, k in sorted(found.items())) or "no topics"
-            for topic, kinds in wanted.items():
+            for (topic, kinds), most in zip(wanted.items(), (MAX_SAMPLES, MAX_INPUTS)):
                 connections = [c for c in reader.connections if c.topic == topic]
                 if not connections:
                     raise ValueError(f"{path}: no topic {topic}; the bag has {listing}")
@@ -219,6 +267,12 @@ def _read(path, wanted):
                     raise ValueError(
                         f"{path}: topic {topic} is {', '.join(bad)}, not one of "
                         f"{', '.join(kinds)}; the bag has {listing}"
+                    )
+                count = sum(c.msgcount for c in connections)  # the index's count
+                if count > most:
+                    raise ValueError(
+                        f"{path}: topic {topic} holds {count} messages; a log holds at most "
+                        f"{most}: split the bag or down-sample it"
                     )
                 out[topic] = [
                     (stamp, c.msgtype, reader.deserialize(raw, c.msgtype))
@@ -231,27 +285,123 @@ def _read(path, wanted):
     return out
 
 
-def _times(path, topic, messages):
+def _header_times(messages):
+    """The header stamps (int ns) of a topic's messages; None without headers."""
+    stamps = [_stamp(m) for _, _, m in messages]
+    if any(s is None for s in stamps):
+        return None
+    return np.array([s.sec * 1_000_000_000 + s.nanosec for s in stamps], np.int64)
+
+
+def _has_stamps(messages):
+    stamps = _header_times(messages)
+    return stamps is not None and bool(np.any(stamps != 0))
+
+
+def _stamp_problem(messages):
+    """Why a topic's header stamps cannot be its times (None: they can)."""
+    stamps = _header_times(messages)
+    n = len(messages)
+    unset = int(np.sum(stamps == 0))
+    if unset:
+        return f"{unset} of {n} header stamps are unset (0)"
+    repeat = int(np.sum(np.diff(stamps) <= 0))
+    if repeat:
+        return f"header stamps repeat or go back in {repeat} of {n} messages"
+    latency = 1e-9 * (np.array([r for r, _, _ in messages], np.int64) - stamps)
+    if np.ptp(latency) > CLOCK_TOLERANCE:
+        return (
+            f"header stamps and receive times drift apart by {np.ptp(latency):.3g} s "
+            f"(more than {CLOCK_TOLERANCE:g} s)"
+        )
+    return None
+
+
+def _clock(path, topics, clock):
+    """``"header"`` or ``"receive"``: the times of the bag's ``topics`` ({topic: messages})
+    under ``clock`` (module docstring); ``"auto"`` warns when it falls back."""
+    for topic, messages in topics.items():
+        if len(messages) < MIN_SAMPLES:
+            raise ValueError(
+                f"{path}: topic {topic} has {len(messages)} messages; a log needs at least "
+                f"{MIN_SAMPLES}"
+            )
+    if clock == "receive":
+        return clock
+    stamped = {t: m for t, m in topics.items() if _has_stamps(m)}
+    problems = {t: p for t, m in stamped.items() if (p := _stamp_problem(m)) is not None}
+    if not problems:
+        return "header"
+    topic, problem = next(iter(problems.items()))
+    if clock == "header":
+        raise ValueError(
+            f"{path}: topic {topic}: {problem}: --clock header cannot time it; --clock "
+            "receive (or auto) uses the receive times"
+        )
+    import warnings
+
+    warnings.warn(f"{path}: topic {topic}: {problem}: using receive times", stacklevel=3)
+    return "receive"
+
+
+def _times(path, topic, messages, clock="header"):
     """Times (int ns), ``(type, message)`` of one topic's messages and the times' source:
-    every header stamp when all are set, else the receive times."""
-    if len(messages) < MIN_SAMPLES:
+    the header stamps (``clock`` ``"header"``, a topic with headers), else the receive
+    times."""
+    stamps = _header_times(messages) if clock == "header" else None
+    if stamps is not None and 0 < int(np.sum(stamps == 0)) < len(stamps):
         raise ValueError(
-            f"{path}: topic {topic} has {len(messages)} messages; a log needs at least "
-            f"{MIN_SAMPLES}"
+            f"{path}: topic {topic}: {int(np.sum(stamps == 0))} of {len(stamps)} header "
+            "stamps are unset (0); its times would mix header stamps and receive times"
         )
-    stamps = [
-        s.sec * 1_000_000_000 + s.nanosec if (s := _stamp(m)) is not None else 0
-        for _, _, m in messages
-    ]
-    unset = sum(s == 0 for s in stamps)
-    if 0 < unset < len(stamps):
-        raise ValueError(
-            f"{path}: topic {topic}: {unset} of {len(stamps)} header stamps are unset (0); "
-            "its times would mix header stamps and receive times"
-        )
-    times = [r for r, _, _ in messages] if unset else stamps
-    clock = "receive times" if unset else "header stamps"
+    if stamps is not None and np.all(stamps == 0):
+        stamps = None
+    times = [r for r, _, _ in messages] if stamps is None else stamps
+    clock = "receive times" if stamps is None else "header stamps"
     return np.array(times, np.int64), [(kind, m) for _, kind, m in messages], clock
+
+
+def _check_frames(path, topic, messages):
+    """Refuse a pose topic whose messages name several frames (two sources on one topic)."""
+    frames = {}
+    for _, _, m in messages:
+        header = getattr(m, "header", None)
+        if header is not None:
+            frames[header.frame_id] = frames.get(header.frame_id, 0) + 1
+    if len(frames) > 1:
+        listing = ", ".join(f"{f or '(none)'} ({n})" for f, n in sorted(frames.items()))
+        raise ValueError(
+            f"{path}: topic {topic}: its poses come in {len(frames)} frames, {listing}: two "
+            "sources on one topic; give a topic of one frame"
+        )
+
+
+def check_distinct(paths):
+    """Refuse a log given twice, by its resolved path or by its content (a bag directory
+    and its storage file): it would count twice and shrink every σ by √2."""
+    import hashlib
+
+    seen = {}
+    for path in paths:
+        real = os.path.realpath(path)
+        parts = (
+            sorted(str(p) for p in Path(real).iterdir() if p.suffix in SUFFIXES)
+            if os.path.isdir(real)
+            else [real]
+        )
+        for part in filter(os.path.isfile, parts):
+            digest = hashlib.sha256()
+            with open(part, "rb") as f:
+                for block in iter(lambda: f.read(2**20), b""):
+                    digest.update(block)
+            key = digest.hexdigest()
+            if key in seen and seen[key] != path:
+                raise ValueError(
+                    f"--log {seen[key]} and --log {path} are the same log (the same content): "
+                    "a log given twice counts twice and shrinks every σ by √2; give it once"
+                )
+            seen[key] = path
+    return paths
 
 
 def _stamp(message):
@@ -301,7 +451,9 @@ def _check(path, topic, bad_value, values, times, strict):
     if back.any():
         raise ValueError(
             f"{path}: topic {topic}: times must increase{' strictly' if strict else ''} "
-            f"(message {int(np.argmax(back)) + 1}, from 0)"
+            f"(message {int(np.argmax(back)) + 1}, from 0; {int(back.sum())} of "
+            f"{len(times)} messages): the bag's times are out of order (--clock header: "
+            "--clock receive or auto uses the receive times)"
         )
 
 
