@@ -4,18 +4,21 @@ write ``model.json`` and ``fit.png``; ``--demo`` simulates its own logs and fits
 from __future__ import annotations
 
 import sys
+import warnings
 
 import jax
 
 from diffwmr import identified
 from diffwmr.files import lock
-from diffwmr.identify import bags, demo, fitting, report
+from diffwmr.identify import bags, demo, fitting, report, windows
 
-from ..common import check_out
+from ..common import check_out, remove
 
 HELP = "fit the plant to logged runs: wheel radii, track width, actuator lag and delay"
 POOR_FIT_EXIT = 3  # the exit status of a failed fit (bad input: 2)
-FILES = ("model.json", "fit.png", "logs")  # what identify writes into --out
+FILES = ("model.json", "fit.png", "logs")
+"""What identify writes into --out: ``--force`` removes them before a new fit (a failed fit
+then leaves no earlier model.json behind to be mistaken for its result)."""
 MAX_DELAY = 20
 """The longest ``--max-delay`` (steps: a second at 20 Hz). Every delay searched is a fit: the
 demo's three logs take 21 s with the default 5 and 94 s with 20 on two shared cores."""
@@ -39,7 +42,24 @@ def configure(parser):
         default="",
         help="nominal model fields, e.g. L=0.2,r=0.03 (default: the model's)",
     )
-    parser.add_argument("--max-delay", type=int, default=5, help="delays searched (steps)")
+    parser.add_argument(
+        "--max-delay", type=int, default=5, help="longest delay searched (samples; default 5)"
+    )
+    parser.add_argument(
+        "--window",
+        type=float,
+        default=windows.DEFAULT_WINDOW,
+        metavar="S",
+        help="fit long logs in windows of about S seconds, each from its own start pose "
+        f"(default {windows.DEFAULT_WINDOW:g}; 0: one window a log)",
+    )
+    parser.add_argument(
+        "--wheel-speed-max",
+        type=float,
+        default=None,
+        metavar="W",
+        help="the wheels' top speed (rad/s): commands beyond it are reported; kept in model.json",
+    )
     parser.add_argument(
         "--lag",
         default="continuous",
@@ -78,8 +98,15 @@ def run(args):
     ``--out`` locked, before any work."""
     if not 0 <= args.max_delay <= MAX_DELAY:
         raise ValueError(f"--max-delay must be in [0, {MAX_DELAY}] steps, got {args.max_delay}")
+    if not (args.window >= 0 and args.window < float("inf")):
+        raise ValueError(f"--window must be a duration ≥ 0 (s; 0: no windows), got {args.window}")
+    w = args.wheel_speed_max
+    if w is not None and not (0 < w < float("inf")):
+        raise ValueError(f"--wheel-speed-max must be a finite speed > 0 (rad/s), got {w}")
     check_out(args.out, FILES, args.force)
     with lock(args.out):
+        if args.force:
+            remove(args.out, FILES)
         return _main(args)
 
 
@@ -92,10 +119,28 @@ def _main(args):
         return 0
     if not args.log:
         raise ValueError("give at least one --log FILE (or --demo)")
-    nominal = identified.nominal_model(args.model, _pairs(args.nominal, "--nominal"))
+    given = _pairs(args.nominal, "--nominal")
+    nominal = identified.nominal_model(args.model, given)
+    fields = [(k, getattr(nominal, k)) for k in nominal._fields]
+    shown = ", ".join(f"{k}={v:g}" for k, v in fields if isinstance(v, (int, float)))
+    origin = "--nominal" if given else "the model's default: --nominal L=…,r=… gives yours"
+    print(f"nominal {args.model}: {shown} ({origin})")
     free = None if args.free is None else tuple(s.strip() for s in args.free.split(",") if s)
-    logs = bags.read_logs(args.log, args.model, nominal, args)
-    fit = fitting.fit(logs, args.model, nominal, free, max_delay=args.max_delay, lag=args.lag)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        logs = bags.read_logs(args.log, args.model, nominal, args)
+    read = [str(w.message) for w in caught]
+    fit = fitting.fit(
+        logs,
+        args.model,
+        nominal,
+        free,
+        max_delay=args.max_delay,
+        lag=args.lag,
+        window=args.window or None,
+        wheel_speed_max=args.wheel_speed_max,
+    )
+    fit = fit._replace(warnings=[*read, *fit.warnings])
     print(report.format_table(fit))
     for warning in fit.warnings:
         print(f"warning: {warning}")

@@ -221,7 +221,8 @@ def fit(
     spans = [(i, a, b) for i, g in enumerate(logs) for a, b in windows.spans(g, noise[i], model, window)]
     if not spans:
         raise ValueError(f"no piece of {MIN_SAMPLES} samples between the logs' frame jumps")
-    max_delay_s = (max_delay if "delay" in free else float(known.get("delay", 0))) * ts
+    searched = "delay" in free and max_delay > 0
+    max_delay_s = (max_delay if searched else float(known.get("delay", 0))) * ts
     data = windows.batch(logs, spans, ts, max_delay_s)
     series = (data.q, data.t, data.mask, data.frozen, data.t_cmd, data.u_cmd)
     dtype = data.q.dtype
@@ -230,7 +231,7 @@ def fit(
     pose0 = jnp.asarray(fixed.pop("pose", data.q[:, 0]), dtype)
     fixed = {k: jnp.asarray(v, dtype) for k, v in fixed.items()}
     names = tuple(f for f in identified.PARAMETERS[model] if f in free and f != "delay")
-    names += ("delay_s",) if "delay" in free else ()
+    names += ("delay_s",) if searched else ()
     pose_free = "pose" in free
     prog = _program(model, names, pose_free, max_delay_s, substeps, iterations, lag)
     size = "L" if model == "diff_drive" else "d"
@@ -238,8 +239,13 @@ def fit(
         {"tau": tau, size: scale * float(fixed[size])} for tau in (0.03, 0.3) for scale in (0.95, 1.05)
     ]
     grid = list({tuple((k, float(v)) for k, v in s.items() if k in names): None for s in grid})
-    delays = np.arange(max_delay + 1) if "delay" in free else np.zeros(1)
-    points = [{**{f: fixed[f] for f in names}, **dict(s), **({"delay_s": d * ts} if "delay" in free else {})} for d in delays for s in grid]
+    delays = np.arange(max_delay + 1) if searched else np.zeros(1)
+    inside = np.clip(delays, 0.25, max_delay - 0.25) * ts  # starts off the bounds
+    points = [
+        {**{f: fixed[f] for f in names}, **dict(s), **({"delay_s": d} if searched else {})}
+        for d in inside
+        for s in grid
+    ]
     thetas = jax.vmap(prog.param.theta)(
         prog.shared(*(jnp.stack([jnp.asarray(p[f], dtype) for p in points]) for f in names))
     )

@@ -2,10 +2,11 @@
 delayed by a transport delay in seconds, pass through the actuator's first-order lag and
 drive the plant (RK4 over sub-steps of each pose interval).
 
-:func:`delayed_inputs` turns a log's commands into the input held over each sub-step: the
-mean of the zero-order-held command signal ``u(s − D)`` over the sub-step, from the
-signal's running integral (piecewise linear, so exact, and continuous in the delay ``D``:
-the fit differentiates through a fractional delay). :func:`replay_inputs` integrates those
+:func:`delayed_inputs` turns a log's commands into the inputs of each sub-step: the
+zero-order-held command signal ``u(s − D)``, split at its first switch inside the sub-step
+(one switch a sub-step is exact; more are averaged, from the signal's running integral),
+continuous in the delay ``D``, so the fit differentiates through a fractional delay.
+:func:`replay_inputs` integrates those
 inputs; :func:`replay` is the same replay of commands given at the pose times with an
 integer delay of samples (the simulator's actuator), which makes truth logs.
 """
@@ -25,78 +26,96 @@ FAR = 1e9
 
 
 def delayed_inputs(t, t_cmd, u_cmd, delay, substeps):
-    """Inputs (n−1, substeps, 2): the mean over each of the ``substeps`` equal sub-steps of
-    the pose intervals ``[t_k, t_{k+1})`` (``t`` (n,) s) of the commands ``u_cmd`` (m, 2),
-    each held from its time ``t_cmd`` (m,) s to the next (the last one for ever, none before
-    the first: a robot at rest), delayed by ``delay`` s. A zero-length sub-step (padding)
-    takes the held command at its instant."""
+    """The delayed command over each of the ``substeps`` equal sub-steps of the pose
+    intervals ``[t_k, t_{k+1})`` (``t`` (n,) s): the commands ``u_cmd`` (m, 2), each held
+    from its time ``t_cmd`` (m,) s to the next (the last one for ever, none before the
+    first: a robot at rest), delayed by ``delay`` s.
+
+    Returns ``(before, after, split)``: the command held at each sub-step's start (n−1, S,
+    2), the mean of the command over the rest of the sub-step after its first switch
+    (n−1, S, 2; the held command itself when the sub-step has one switch at most), and the
+    fraction (n−1, S) of the sub-step before that switch (1: none) — continuous in
+    ``delay``, so a fractional delay differentiates."""
     dtype = jnp.result_type(t, u_cmd)
     knots = jnp.concatenate([t_cmd, t_cmd[-1:] + FAR])
     u = jnp.concatenate([u_cmd, u_cmd[-1:]])
     area = jnp.concatenate(
         [jnp.zeros((1, 2), dtype), jnp.cumsum(u[:-1] * jnp.diff(knots)[:, None], axis=0)]
     )
+    running = lambda s: jnp.stack([jnp.interp(s, knots, area[:, c]) for c in range(2)], -1)
     fraction = jnp.arange(substeps + 1, dtype=dtype) / substeps
-    edges = t[:-1, None] + jnp.diff(t)[:, None] * fraction - delay  # (n−1, substeps+1)
-    integral = jnp.stack([jnp.interp(edges, knots, area[:, c]) for c in range(2)], -1)
-    width = jnp.diff(edges, axis=1)[..., None]
-    index = jnp.clip(jnp.searchsorted(knots, edges[:, :-1], side="right") - 1, 0, len(u) - 1)
-    at = jnp.where((edges[:, :-1] >= knots[0])[..., None], u[index], 0.0)
-    mean = jnp.diff(integral, axis=1) / jnp.where(width > 0, width, 1.0)
-    return jnp.where(width > 0, mean, at)
+    edges = t[:-1, None] + jnp.diff(t)[:, None] * fraction - delay  # (n−1, S+1)
+    start, end = edges[:, :-1], edges[:, 1:]
+    width = end - start
+    following = jnp.searchsorted(knots, start, side="right")  # the first knot after start
+    before = jnp.where((following > 0)[..., None], u[jnp.maximum(following - 1, 0)], 0.0)
+    switch = knots[jnp.minimum(following, len(knots) - 1)]
+    safe = jnp.where(width > 0, width, 1.0)
+    split = jnp.where(width > 0, jnp.clip((switch - start) / safe, 0.0, 1.0), 1.0)
+    rest = ((1 - split) * width)[..., None]
+    mean = (running(end) - running(start + split * width)) / jnp.where(rest > 0, rest, 1.0)
+    return before, jnp.where(rest > 0, mean, before), split
 
 
-def replay_inputs(model, tau, q0, c, h, frozen=None, lag="continuous", lagged0=None):
-    """Poses (n+1, 3) of the plant from ``q0`` driven by the inputs ``c`` (n, S, 2) — each
-    held over one of the S equal sub-steps of an interval of ``h`` (n,) s — through the lag
+def replay_inputs(model, tau, q0, inputs, h, frozen=None, lag="continuous", lagged0=None):
+    """Poses (n+1, 3) of the plant from ``q0`` driven by ``inputs`` of
+    :func:`delayed_inputs` over intervals of ``h`` (n,) s — in each of the S equal sub-steps
+    the command ``before`` up to the fraction ``split``, then ``after`` — through the lag
     ``τ u̇* + u* = u`` (book 3.2.2; ``tau`` s per channel, 0 or None: none), from the lag's
     state ``lagged0`` (2,) (default: at rest). ``frozen`` (n,) marks intervals over which the
     actuator runs and the pose holds (a window's warm-up on its command history).
 
     ``lag`` (:data:`~diffwmr.identified.LAGS`): ``"continuous"``, the lag's exact response
-    inside each sub-step, ``u*(s) = c + (u*_0 − c) exp(−(s − s_0)/τ)``, evaluated at the RK4
-    stage times (``τ`` is the physical time constant); ``"discrete"``, the simulator's filter
-    (:func:`diffwmr.actuators.apply`) of the interval's mean input, updated once per interval
-    and held over it (its ``τ`` fitted to a continuous robot is about ``τ + h/2``)."""
+    to each held piece, ``u*(s) = c + (u*_0 − c) exp(−(s − s_0)/τ)``, evaluated at the RK4
+    stage times of one step per piece (``τ`` is the physical time constant);
+    ``"discrete"``, the simulator's filter (:func:`diffwmr.actuators.apply`) of the
+    interval's mean input, updated once per interval and held over it (its ``τ`` fitted to
+    a continuous robot is about ``τ + h/2``)."""
     if lag not in LAGS:
         raise ValueError(f"lag must be one of {LAGS}, got {lag!r}")
     dtype = q0.dtype
-    substeps = c.shape[1]
+    before, after, split = inputs
+    substeps = before.shape[1]
     tau = jnp.broadcast_to(jnp.asarray(0.0 if tau is None else tau, dtype), (2,))
     frozen = jnp.zeros(h.shape, bool) if frozen is None else frozen
     lagged0 = jnp.zeros(2, dtype) if lagged0 is None else lagged0
     if lag == "discrete":
-        return _replay_filtered(model, tau, q0, c, h, frozen, lagged0)
+        mean = split[..., None] * before + (1 - split[..., None]) * after
+        return _replay_filtered(model, tau, q0, mean, h, frozen, lagged0)
     active = tau > 0
     rate = jnp.where(active, 1 / jnp.where(active, tau, 1.0), 0.0)  # 1/τ, 0: pass-through
     one = active.astype(dtype)
 
-    def step(carry, inputs):
+    def piece(q, start, held, length):
+        """One RK4 step of ``length`` s with ``held`` commanded, the lag from ``start``."""
+        half = jnp.exp(-0.5 * length * rate) * one  # the lag's decay over half the piece
+        at = lambda decay: model.limit(held + (start - held) * decay)
+        k1 = model.derivative(q, at(one))
+        k2 = model.derivative(q + 0.5 * length * k1, at(half))
+        k3 = model.derivative(q + 0.5 * length * k2, at(half))
+        k4 = model.derivative(q + length * k3, at(half * half))
+        return q + length / 6 * (k1 + 2 * k2 + 2 * k3 + k4), held + (start - held) * half * half
+
+    def step(carry, interval):
         q, lagged = carry
-        held_inputs, hk, still = inputs
+        first, rest, fraction, hk, still = interval
         sub = hk / substeps
-        half = jnp.exp(-0.5 * sub * rate) * one  # the lag's decay over half a sub-step
 
         def sub_step(j, carry):
-            q, start = carry
-            held = held_inputs[j]
-            at = lambda decay: model.limit(held + (start - held) * decay)
-            k1 = model.derivative(q, at(one))
-            k2 = model.derivative(q + 0.5 * sub * k1, at(half))
-            k3 = model.derivative(q + 0.5 * sub * k2, at(half))
-            k4 = model.derivative(q + sub * k3, at(half * half))
-            return q + sub / 6 * (k1 + 2 * k2 + 2 * k3 + k4), held + (start - held) * half * half
+            q, start = piece(*carry, first[j], fraction[j] * sub)
+            return piece(q, start, rest[j], (1 - fraction[j]) * sub)
 
         moved, lagged = jax.lax.fori_loop(0, substeps, sub_step, (q, lagged))
         q = jnp.where(still, q, moved)
         return (q, lagged), q
 
-    _, poses = jax.lax.scan(step, (q0, lagged0), (c, h, frozen))
+    _, poses = jax.lax.scan(step, (q0, lagged0), (before, after, split, h, frozen))
     return jnp.concatenate([q0[None], poses])
 
 
 def _replay_filtered(model, tau, q0, c, h, frozen, lagged0):
-    """:func:`replay_inputs` with the simulator's discrete filter (``"discrete"``)."""
+    """:func:`replay_inputs` with the simulator's discrete filter (``"discrete"``) of the
+    sub-steps' mean inputs ``c`` (n, S, 2)."""
     filtered = actuators.Actuator(tau=tau)
     substeps = c.shape[1]
 
@@ -139,7 +158,7 @@ def replay(model, actuator, q0, u, dt, substeps=4, lag="continuous"):
 
     _, held = jax.lax.scan(hold, state0, u)
     c = jnp.broadcast_to(held[:, None], (len(u), substeps, 2))
-    return replay_inputs(model, actuator.tau, q0, c, dt)
+    return replay_inputs(model, actuator.tau, q0, (c, c, jnp.ones(c.shape[:2], c.dtype)), dt)
 
 
 def _replay_held(model, actuator, q0, u, dt, substeps):

@@ -41,6 +41,7 @@ def write(fit, logs, out):
         noise_std={"position": fit.sigma[0], "heading": fit.sigma[1]},
         delay_cost={str(k): v for k, v in fit.delay_cost.items()},
         **quality(fit),
+        **getattr(fit, "extra", {}),  # delay_s, windows, explained_motion, wheel_speed_max
     )
     plot(fit, logs, os.path.join(out, "fit.png"))
 
@@ -100,11 +101,9 @@ def format_table(fit, truth=None, umbmark=None):
     rows = []
     for name, value in fit.params.items():
         sd = fit.std.get(name)
-        est = (
-            f"{value:.6g}"
-            if name not in fit.std
-            else (f"{value:d} (searched)" if sd is None else f"{value:.6g} ± {sd:.2g}")
-        )
+        est = f"{value:.6g}" if sd is None else f"{value:.6g} ± {sd:.2g}"
+        if name == "delay":
+            est += " samples"
         if name not in fit.std:
             est += " (fixed)"
         row = [name] + ([f"{truth[name]:.6g}"] if truth else []) + [est]
@@ -114,6 +113,15 @@ def format_table(fit, truth=None, umbmark=None):
     widths = [max(len(r[i]) for r in [cols] + rows) for i in range(len(cols))]
     line = lambda r: "  ".join(c.ljust(w) for c, w in zip(r, widths))
     out = [line(cols), line(["-" * w for w in widths])] + [line(r) for r in rows]
+    extra = getattr(fit, "extra", {})
+    if extra.get("delay_s") is not None:
+        sd = extra.get("delay_s_std")
+        out.append(
+            f"delay {1e3 * extra['delay_s']:.4g}"
+            + ("" if sd is None else f" ± {1e3 * sd:.2g}")
+            + f" ms (samples of {1e3 * extra['sample_time']:.4g} ms); "
+            + f"{len(extra['windows'])} windows"
+        )
     out.append(
         f"rms position {1e3 * fit.rms_position:.3g} mm, rms heading "
         f"{1e3 * fit.rms_heading:.3g} mrad"

@@ -106,15 +106,17 @@ def check_single_source(where, log, noise, model="diff_drive"):
 
 def spans(log, noise, model, window):
     """``[(first, last)]`` sample indices of the windows of ``log`` (module docstring):
-    cut at its jumps, then into ``max(1, round(duration / window))`` equal parts; pieces
-    with fewer than :data:`~.logs.MIN_SAMPLES` samples are left out."""
+    cut at its jumps, then into ``round(duration / window)`` equal parts (at least one, of
+    at least ``2 MIN_SAMPLES`` samples each); pieces with fewer than
+    :data:`~.logs.MIN_SAMPLES` samples are left out."""
     t = np.asarray(log.t, float)
     cuts = np.r_[0, jumps(log, noise, model) + 1, len(t)]
     out = []
     for a, b in zip(cuts[:-1], cuts[1:]):
         if b - a < MIN_SAMPLES:
             continue
-        parts = 1 if window is None else max(1, int(round((t[b - 1] - t[a]) / window)))
+        parts = 1 if window is None else int(round((t[b - 1] - t[a]) / window))
+        parts = max(1, min(parts, (b - a) // (2 * MIN_SAMPLES)))  # windows of ≥ 10 samples
         edges = np.searchsorted(t[a:b], np.linspace(t[a], t[b - 1], parts + 1)[1:-1]) + a
         bounds = np.r_[a, edges, b]
         out += [(int(i), int(j) - 1) for i, j in zip(bounds[:-1], bounds[1:]) if j - i >= 2]

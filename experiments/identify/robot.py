@@ -27,19 +27,27 @@ def commands(n, seed, dt=0.05, jitter=0.0):
     return t, np.stack([v, omega], 1)
 
 
-def simulate(t, u, truth, nominal, q0=(0.0, 0.0, 0.0), substeps=10):
+def simulate(t, u, truth, nominal, q0=(0.0, 0.0, 0.0), substeps=10, t_u=None, wheel_max=None):
     """Poses (n, 3) at the sample times ``t`` (n,) of the robot ``truth`` (``r_right``,
-    ``r_left``, ``L``, ``tau`` s, ``delay`` samples) driven by ``u`` (n, 2) ``(v, ω)``.
+    ``r_left``, ``L``, ``tau`` s, and ``delay_s`` s or ``delay`` samples of the first
+    interval) driven by ``u`` (m, 2) ``(v, ω)`` sent at the times ``t_u`` (m,) (default
+    ``t``).
 
-    The command of sample k, turned into wheel rates with the ``nominal`` ``L`` and ``r``,
-    is applied from sample ``k + delay`` (zero before) and held over the sample interval;
-    the robot starts at rest at ``q0``.
+    Each command, turned into wheel rates with the ``nominal`` ``L`` and ``r`` (and clipped
+    to ``±wheel_max`` rad/s, a saturating motor, if given), is applied from its time plus
+    the delay until the next one's (zero before the first); the robot starts at rest at
+    ``q0``. Every interval is split where the applied command switches, and each piece
+    integrated by ``substeps`` RK4 steps per sample interval's length (at least one).
     """
+    t = np.asarray(t, float)
+    t_u = t if t_u is None else np.asarray(t_u, float)
     r_r, r_l, track, tau = (truth[k] for k in ("r_right", "r_left", "L", "tau"))
-    delay = int(truth["delay"])
+    delay = truth["delay_s"] if "delay_s" in truth else truth["delay"] * (t[1] - t[0])
     half = 0.5 * nominal["L"] * u[:, 1]
     wheel = np.stack([u[:, 0] + half, u[:, 0] - half], 1) / nominal["r"]
-    wheel = np.concatenate([np.zeros((delay, 2)), wheel])[: len(t)]
+    if wheel_max is not None:
+        wheel = np.clip(wheel, -wheel_max, wheel_max)
+    starts = t_u + delay  # when each command reaches the wheels
 
     def f(s, w_cmd):
         x, y, phi, w_r, w_l = s
@@ -57,15 +65,39 @@ def simulate(t, u, truth, nominal, q0=(0.0, 0.0, 0.0), substeps=10):
     s = np.r_[np.asarray(q0, float), 0.0, 0.0]
     out = [s[:3].copy()]
     for k in range(len(t) - 1):
-        h = (t[k + 1] - t[k]) / substeps
-        for _ in range(substeps):
-            k1 = f(s, wheel[k])
-            k2 = f(s + 0.5 * h * k1, wheel[k])
-            k3 = f(s + 0.5 * h * k2, wheel[k])
-            k4 = f(s + h * k3, wheel[k])
-            s = s + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        inside = starts[(starts > t[k]) & (starts < t[k + 1])]
+        edges = np.r_[t[k], inside, t[k + 1]]
+        for a, b in zip(edges[:-1], edges[1:]):
+            j = np.searchsorted(starts, a, side="right") - 1
+            w_cmd = wheel[j] if j >= 0 else np.zeros(2)
+            steps = max(1, int(np.ceil(substeps * (b - a) / (t[k + 1] - t[k]))))
+            h = (b - a) / steps
+            for _ in range(steps):
+                k1 = f(s, w_cmd)
+                k2 = f(s + 0.5 * h * k1, w_cmd)
+                k3 = f(s + 0.5 * h * k2, w_cmd)
+                k4 = f(s + h * k3, w_cmd)
+                s = s + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
         out.append(s[:3].copy())
     return np.array(out)
+
+
+def shifted(q, t, every, seed, size=(0.3, 0.05)):
+    """``q`` (n, 3) as map-frame localisation logs it: every ``every`` s its frame is
+    corrected by a random rigid shift (rotation about the origin up to ``size[1]`` rad,
+    translation up to ``size[0]`` m), which holds until the next correction."""
+    rng = np.random.default_rng(seed)
+    out = np.array(q, float)
+    for start in np.arange(every, t[-1], every):
+        angle = rng.uniform(-size[1], size[1])
+        move = rng.uniform(-size[0], size[0], 2)
+        later = t >= start
+        c, s_ = np.cos(angle), np.sin(angle)
+        x, y = out[later, 0], out[later, 1]
+        out[later, 0] = c * x - s_ * y + move[0]
+        out[later, 1] = s_ * x + c * y + move[1]
+        out[later, 2] += angle
+    return out
 
 
 def noisy(q, sigma, seed):
