@@ -186,8 +186,8 @@ def from_dict(data, path="model"):
     for key, value in params.items():
         if not _finite(value):
             raise ValueError(f"{path}: params[{key!r}] must be a finite number, got {value!r}")
-        try:  # a fitted delay is fractional (samples; model.json's delay_s in seconds)
-            check_parameter(f"params[{key!r}]", key, round(value) if key == "delay" else value)
+        try:
+            check_parameter(f"params[{key!r}]", key, value)
         except ValueError as err:
             raise ValueError(f"{path}: {err}") from None
     lag = data.get("lag", "discrete")
@@ -198,7 +198,7 @@ def from_dict(data, path="model"):
         if key not in params or not _finite(value) or value < 0:
             raise ValueError(f"{path}: std[{key!r}] must be a finite σ ≥ 0 of a parameter")
     params = {**defaults(name, nominal), **params}
-    model, actuator = plant(name, {**params, "delay": round(params["delay"])}, nominal)
+    model, actuator = plant(name, params, nominal)
     return Identified(name, model, actuator, nominal, params, std, _sample_time(data, path), lag)
 
 
@@ -223,7 +223,7 @@ def delay_steps(identified, dt):
     (samples of the logs' sample time) rounded to the nearest step."""
     delay = identified.params["delay"]
     if identified.sample_time is None or delay == 0:
-        return int(round(delay))
+        return int(delay)
     return int(round(delay * identified.sample_time / dt))
 
 

@@ -3,8 +3,11 @@ width or wheelbase and steering, actuator lag and delay, initial poses) to a rob
 runs, and keep the fit as ``model.json`` (:mod:`diffwmr.identified` loads it as a plant).
 
 Modules: :mod:`~diffwmr.identify.logs` (CSV and NPZ logs), :mod:`~diffwmr.identify.bags`
-(ROS 1 and 2 bags), :mod:`~diffwmr.identify.fitting` (the open-loop replay and the fit),
-:mod:`~diffwmr.identify.residuals` (σ and the residual tests),
+(ROS 1 and 2 bags: clocks, frames), :mod:`~diffwmr.identify.windows` (frame jumps, windows),
+:mod:`~diffwmr.identify.openloop` (the replay: commands held from their times, a delay in
+seconds, the lag), :mod:`~diffwmr.identify.solver` (Levenberg–Marquardt over the windows),
+:mod:`~diffwmr.identify.fitting` (the fit), :mod:`~diffwmr.identify.residuals` (σ and the
+residual tests), :mod:`~diffwmr.identify.diagnose` (explained motion, nominal, saturation),
 :mod:`~diffwmr.identify.report` (model.json, fit.png, the table) and
 :mod:`~diffwmr.identify.demo` (simulated logs from a known truth, against UMBmark).
 

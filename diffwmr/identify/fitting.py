@@ -1,22 +1,25 @@
 """System identification: fit the plant (wheel radii, track width or wheelbase and steering,
-actuator lag and delay, initial poses) to a robot's logged runs.
+actuator lag and delay, the windows' start poses) to a robot's logged runs.
 
-Every log is replayed open-loop (:func:`replay`): its commands pass through the actuator's
-delay and first-order lag — by default the lag's exact continuous-time response inside each
-sample, so ``tau`` is the physical time constant — and drive the identified plant
+Every log is cut into windows (:mod:`.windows`: at frame jumps, and every ``window`` s),
+each replayed open-loop from its own start pose (:mod:`.openloop`): its commands, held from
+their own times and delayed by the input delay in seconds (continuous: a fractional sample),
+pass through the actuator's first-order lag — by default the lag's exact continuous-time
+response, so ``tau`` is the physical time constant — and drive the identified plant
 (:func:`diffwmr.identified.plant`), integrated by RK4 over ``substeps`` sub-steps of each
-(possibly uneven) sample interval. The estimate minimises the
-weighted squared pose residuals (heading wrapped) of all logs at once — runs padded to one
-length with zero-length steps and masked, vmapped — by Levenberg–Marquardt on ``jacfwd``
-Jacobians, from a small grid of starts. The integer delay is searched over ``0 … max_delay``
-(every candidate fitted, vmapped alongside the starts; the least cost wins). Each channel's
-noise σ (position, heading) is estimated from the first fit's residuals and the fit repeated
-with those weights; σ of the parameters is the Laplace approximation
-``cov = s² (JᵀJ)⁻¹`` at the optimum (``s²`` the residual variance per degree of freedom),
-beside the sandwich σ that holds under misfit; the residuals are tested for whiteness and
-for correlation with the commands, and where they fail the larger σ is reported, with a
-warning (:mod:`diffwmr.identify.residuals`). A fit that does not reproduce the logs, or whose delay
-sits at its search bound, is a failure (:attr:`Fit.failures`).
+(possibly uneven) sample interval. The estimate minimises the Huber loss of the weighted
+pose residuals (heading wrapped) of all windows at once — padded to one length and masked,
+vmapped — by Levenberg–Marquardt on ``jacfwd`` Jacobians (:mod:`.solver`: the start poses
+eliminated block by block), from a small grid of starts over ``tau``, the track width and
+every whole sample of delay (screened on the first windows, the best then fitted on all).
+Each channel's noise σ (position, heading) is estimated robustly from the first pass's
+residuals and the fit repeated with those weights; σ of the shared parameters is the
+Laplace approximation ``cov = s² (J̃ᵀJ̃)⁻¹`` of the profiled Jacobian (the poses projected
+out), beside the sandwich σ that holds under misfit; the residuals are tested for
+whiteness and for correlation with the commands, pooled and per window, and where they
+fail the larger σ is reported, with a warning (:mod:`.residuals`); :mod:`.diagnose` adds
+the explained motion, a nominal moved far, saturation. A fit that does not reproduce the
+logs, or whose delay sits at its search bound, is a failure (:attr:`Fit.failures`).
 
 Command scales per channel (slip): a differential drive's per-wheel scales are its effective
 rolling radii ``r_right``, ``r_left`` (slip included), and a ``(v, ω)`` scale would be the
@@ -47,7 +50,8 @@ BOUNDS = {  # each parameter's bounds (diffwmr.bounded): positive, or unbounded 
     **dict.fromkeys(("r_right", "r_left", "L", "d", "speed_scale", "tau"), Free(lo=0.0)),
     **dict.fromkeys(("steer_gain", "steer_offset", "pose"), None),
 }
-"""(The delay, ``delay_s``, is bounded by ``[0, max_delay]`` samples in seconds.)"""
+"""(The delay in seconds, ``delay_s``, is positive: its search bound ``max_delay`` is a
+failure to reach, not a wall the fit could stick to.)"""
 _FLOOR = 1e-9  # least noise σ used as a weight (m, rad): noiseless logs stay well-posed
 SCREEN_SAMPLES = 3000
 """The starts are screened on the first windows up to this many samples (all of a short
@@ -131,10 +135,10 @@ class _Program(NamedTuple):
 
 
 @functools.lru_cache(maxsize=16)
-def _program(model, names, pose_free, max_delay_s, substeps, iterations, lag):
+def _program(model, names, pose_free, substeps, iterations, lag):
     """The jitted steps of :func:`fit` for one problem structure (shared between fits)."""
     shared = NamedTuple("Shared", [(f, Any) for f in names])
-    bounds = {f: Free(0.0, max_delay_s) if f == "delay_s" else BOUNDS[f] for f in names}
+    bounds = {f: Free(lo=0.0) if f == "delay_s" else BOUNDS[f] for f in names}
     param = parametrize(shared(*(np.zeros(()) for _ in names)), bounds)
 
     def residual(values, pose, series, weights, nominal, fixed):
@@ -223,7 +227,7 @@ def fit(
         raise ValueError(f"no piece of {MIN_SAMPLES} samples between the logs' frame jumps")
     searched = "delay" in free and max_delay > 0
     max_delay_s = (max_delay if searched else float(known.get("delay", 0))) * ts
-    data = windows.batch(logs, spans, ts, max_delay_s)
+    data = windows.batch(logs, spans, ts, max_delay_s + windows.WARMUP)
     series = (data.q, data.t, data.mask, data.frozen, data.t_cmd, data.u_cmd)
     dtype = data.q.dtype
     fixed = {**identified.defaults(model, nominal), **known}
@@ -233,7 +237,7 @@ def fit(
     names = tuple(f for f in identified.PARAMETERS[model] if f in free and f != "delay")
     names += ("delay_s",) if searched else ()
     pose_free = "pose" in free
-    prog = _program(model, names, pose_free, max_delay_s, substeps, iterations, lag)
+    prog = _program(model, names, pose_free, substeps, iterations, lag)
     size = "L" if model == "diff_drive" else "d"
     grid = starts or [
         {"tau": tau, size: scale * float(fixed[size])} for tau in (0.03, 0.3) for scale in (0.95, 1.05)

@@ -103,3 +103,13 @@ def shifted(q, t, every, seed, size=(0.3, 0.05)):
 def noisy(q, sigma, seed):
     """``q`` (n, 3) plus white Gaussian noise of σ ``sigma`` (3,) (m, m, rad)."""
     return q + np.asarray(sigma) * np.random.default_rng(seed).standard_normal(q.shape)
+
+
+def map_frame_run(seconds, seed=0, dt=0.05, every=30.0, noise=(1e-3, 1e-3, 2e-3)):
+    """``(t, q, u)`` of :data:`ISSUE_ROBOT` (its delay one sample of ``dt``, in seconds)
+    driven for ``seconds`` by :func:`commands`, its poses logged as map-frame localisation
+    does (:func:`shifted` every ``every`` s) with white noise ``noise``."""
+    t, u = commands(int(round(seconds / dt)) + 1, seed, dt)
+    truth = {**ISSUE_ROBOT, "delay_s": ISSUE_ROBOT["delay"] * dt}
+    q = shifted(simulate(t, u, truth, ISSUE_NOMINAL), t, every, seed)
+    return t, noisy(q, noise, 50 + seed), u
