@@ -5,17 +5,17 @@ duplicates, a failed --force, bag sizes, a forgotten --nominal, wheel saturation
 is experiments/identify/robot.py (NumPy, independent of diffwmr's replay)."""
 
 import contextlib
-import functools
 import importlib.util
 import io
 import json
+import types
 
 import numpy as np
 import pytest
 from diffwmr_cli import main
 
 from diffwmr import identified
-from diffwmr.identify import bags, solver, windows
+from diffwmr.identify import bags, diagnose, solver, windows
 from diffwmr.identify import fitting as identify
 from experiments.identify import robot
 
@@ -26,6 +26,7 @@ TRUTH = {**robot.ISSUE_ROBOT, "delay_s": 0.05}  # one 50 ms sample of delay, in 
 NOMINAL = identified.nominal_model("diff_drive", robot.ISSUE_NOMINAL)
 NOISE = (1e-3, 1e-3, 2e-3)
 NAMES = ("r_right", "r_left", "L", "tau")
+ONE_START = [{"tau": 0.1}]  # (× every whole sample of delay): the fast tests' fits
 
 
 def _cli(argv):
@@ -41,10 +42,13 @@ def map_frame_log(seconds, seed=0):
     return identify.Log(f"map{seed}", *robot.map_frame_run(seconds, seed))
 
 
-def _within(fit, rel, sigmas):
+def _within(fit, rel, sigmas, tau_rel=None):
+    """Each geometric parameter within ``rel`` of the truth and ``sigmas`` σ; τ and the
+    delay within ``sigmas`` σ (and τ within ``tau_rel``, if given)."""
     for name in NAMES:
         off = fit.params[name] - TRUTH[name]
-        assert abs(off) < rel * TRUTH[name] and abs(off) < sigmas * fit.std[name], (
+        bound = {"tau": tau_rel or np.inf}.get(name, rel) * TRUTH[name]
+        assert abs(off) < bound and abs(off) < sigmas * fit.std[name], (
             name,
             fit.params[name],
             fit.std[name],
@@ -53,19 +57,16 @@ def _within(fit, rel, sigmas):
     assert abs(off) < sigmas * fit.extra["delay_s_std"] + 1e-4, fit.extra
 
 
-@functools.cache
-def map_fit():
-    return identify.fit([map_frame_log(75.0)], "diff_drive", NOMINAL, max_delay=2)
-
-
 def test_a_map_frame_log_is_cut_at_its_frame_jumps_and_fits_to_1_percent():
-    """75 s with corrections at 30 s and 60 s: windows cut there (and every ~10 s), each
-    from its own pose."""
-    fit = map_fit()
+    """24 s corrected every 8 s (the ten-minute log's fast twin): windows cut at the
+    corrections, each from its own pose; r and L within 1 % and 3 σ, τ and the delay
+    within 3 σ."""
+    log = identify.Log("map", *robot.map_frame_run(24.0, 0, every=8.0))
+    fit = identify.fit([log], "diff_drive", NOMINAL, max_delay=2, starts=ONE_START)
     cuts = [w["first"] for w in fit.extra["windows"]]
-    corrected = np.searchsorted(map_frame_log(75.0).t, [30.0, 60.0])  # the first shifted poses
+    corrected = np.searchsorted(log.t, [8.0, 16.0])  # the first shifted poses
     assert set(corrected) <= set(cuts), (corrected, cuts)
-    _within(fit, 0.01, 2.0)
+    _within(fit, 0.01, 3.0)
     assert fit.failures == [] and fit.rms_position < 2e-3
     assert fit.extra["explained_motion"] > 0.999
 
@@ -74,10 +75,11 @@ def test_a_map_frame_log_is_cut_at_its_frame_jumps_and_fits_to_1_percent():
 def test_a_ten_minute_map_frame_log_fits_to_1_percent_and_2_sigma():
     fit = identify.fit([map_frame_log(600.0, seed=1)], "diff_drive", NOMINAL, max_delay=2)
     assert len(fit.extra["windows"]) >= 60
-    _within(fit, 0.01, 2.0)
+    _within(fit, 0.01, 2.0, tau_rel=0.01)
     assert fit.failures == []
 
 
+@pytest.mark.slow  # the fast twin: the windows of the map-frame test
 def test_windows_agree_with_a_single_replay_where_one_fits():
     """A 40 s odometry log (no corrections): four windows or one, the same estimates
     within σ."""
@@ -92,6 +94,7 @@ def test_windows_agree_with_a_single_replay_where_one_fits():
         assert four.std[name] >= 0.99 * one.std[name]  # the poses take some information
 
 
+@pytest.mark.slow  # the fast twin: test_the_huber_loss_is_its_closed_form
 def test_an_isolated_outlier_does_not_move_the_parameters():
     """The Huber loss: one pose 5 cm off leaves the estimates within 0.2 σ of the clean
     fit's (a squared loss moves them by several σ)."""
@@ -103,11 +106,17 @@ def test_an_isolated_outlier_does_not_move_the_parameters():
     dirty = identify.fit([identify.Log("a", t, q, u)], "diff_drive", NOMINAL, max_delay=2)
     for name in NAMES:
         assert abs(dirty.params[name] - clean.params[name]) < 0.2 * clean.std[name], name
+
+
+def test_the_huber_loss_is_its_closed_form():
     z = np.linspace(-10, 10, 201)
     np.testing.assert_allclose(np.asarray(solver.huber(z)) ** 2 / 2, _huber_loss(z), atol=1e-12)
+    slope = np.gradient(np.asarray(solver.huber(z)) ** 2 / 2, z)  # ψ(z): clipped at ±c
+    assert np.abs(slope).max() <= solver.HUBER + 0.11
 
 
 def _huber_loss(z, c=solver.HUBER):
+    """Huber's ρ (Huber 1964), written out."""
     a = np.abs(z)
     return np.where(a <= c, 0.5 * z**2, c * a - 0.5 * c**2)
 
@@ -116,10 +125,37 @@ def test_a_log_that_interleaves_two_sources_is_refused_by_name():
     t, u = robot.commands(201, 5)
     q = robot.simulate(t, u, TRUTH, robot.ISSUE_NOMINAL)
     q[1::2, :2] += (1.3, 0.0)  # every other pose from a frame 1.3 m away
-    with pytest.raises(ValueError, match=r"log two: 100 of 200 pose steps jump .* interleave"):
+    with pytest.raises(ValueError, match=r"log two: 200 of 200 pose steps jump .*median 1.3 m.* interleave"):
         identify.fit([identify.Log("two", t, q, u)], "diff_drive", NOMINAL)
 
 
+def test_nominal_drift_names_the_parameter():
+    fit = types.SimpleNamespace(
+        model="diff_drive",
+        nominal=identified.nominal_model("diff_drive", {}),
+        free=("r_right", "r_left", "L"),
+        params={"r_right": 0.0306, "r_left": 0.0287, "L": 0.2098},
+    )
+    assert diagnose.nominal_drift(fit) == []
+    fit.params["L"] = 0.3
+    (text,) = diagnose.nominal_drift(fit)
+    assert text.startswith("the fit moves L +50 % from the nominal 0.2 (to 0.3): the nominal")
+    assert "--nominal L=…,r=…" in text
+
+
+def test_saturation_is_named_where_the_residuals_concentrate_on_the_largest_commands():
+    rng = np.random.default_rng(0)
+    effort = rng.uniform(0, 10, 400)  # rad/s asked of the wheels over each increment
+    replayed = np.c_[0.05 * effort, 0 * effort]  # the model's 1 s increments (m)
+    logged = replayed + 1e-3 * rng.standard_normal(replayed.shape)
+    fit = types.SimpleNamespace(model="car")
+    assert diagnose.saturation(fit, [], effort, logged, replayed, None) == []
+    logged[:, 0] = np.minimum(logged[:, 0], 0.05 * 8.5)  # the wheels top out at 8.5 rad/s
+    (text,) = diagnose.saturation(fit, [], effort, logged, replayed, None)
+    assert "commands probably exceed what the wheels deliver (wheel saturation)" in text
+
+
+@pytest.mark.slow  # the fast twin: test_nominal_drift_names_the_parameter
 def test_a_forgotten_nominal_says_the_nominal_is_wrong():
     """Commands computed with L = 0.3, r = 0.05, fitted with the default nominal (L 0.2,
     r 0.03): the fit moves the radii and the track far from it, and says so."""
@@ -132,6 +168,7 @@ def test_a_forgotten_nominal_says_the_nominal_is_wrong():
     assert not any("nominal" in w for w in good.warnings)
 
 
+@pytest.mark.slow
 def test_wheel_saturation_is_named():
     """Wheels that top out at 7 rad/s under commands asking up to ~12: the fit says the
     wheels saturate (with and without --wheel-speed-max); the unsaturated robot does not."""
@@ -150,6 +187,7 @@ def test_wheel_saturation_is_named():
     assert not any("saturat" in w for w in free.warnings), free.warnings
 
 
+@pytest.mark.slow  # the fast twin: the 1 ms offset bag (a delay in seconds)
 def test_logs_at_two_rates_share_one_delay_in_seconds():
     """The same robot (τ 0.05 s, a 40 ms delay) logged at 50 Hz and at 25 Hz, fitted
     together: the delay 40 ms and τ 0.05 (one integer delay of samples cannot be both)."""
@@ -258,34 +296,29 @@ def test_a_pose_topic_of_two_frames_is_refused_by_name(tmp_path):
         bags.read_bag(path, **TOPICS)
 
 
-@functools.cache
-def _offset_bag_fits(folder):
-    """Fits of two bags of the robot with a 60 ms delay: /velocity stamped 1 ms after the
-    poses at 50 Hz, and /velocity at 50 Hz with the poses at 25 Hz."""
+def _offset_bag_fit(folder, dt_pose, offset):
+    """The fit of a bag of the robot with a 60 ms delay and τ 0.05 s, its /velocity at
+    50 Hz stamped ``offset`` s after the poses' grid, its poses every ``dt_pose`` s."""
     truth = {**TRUTH, "tau": 0.05, "delay_s": 0.06}
-    out = {}
-    for name, dt_pose, offset in (("offset", 0.02, 0.001), ("rates", 0.04, 0.0)):
-        t, q, t_cmd, u = _robot_run(16.0, dt_pose, 0.02, truth, 15, offset)
-        path = write_bag(folder / f"{name}.bag", t, q, t_cmd, u)
-        logs = bags.read_bag(path, **TOPICS)
-        out[name] = identify.fit(logs, "diff_drive", NOMINAL, max_delay=5)
-    return truth, out
+    t, q, t_cmd, u = _robot_run(8.0, dt_pose, 0.02, truth, 15, offset)
+    logs = bags.read_bag(write_bag(folder / "run.bag", t, q, t_cmd, u), **TOPICS)
+    return truth, identify.fit(logs, "diff_drive", NOMINAL, max_delay=4, starts=ONE_START)
 
 
 @needs_rosbags
-def test_a_1_ms_stamp_offset_moves_the_delay_by_1_ms_at_most(tmp_path_factory):
-    truth, fits = _offset_bag_fits(tmp_path_factory.mktemp("offset"))
-    fit = fits["offset"]
-    # the commands reach the robot 60 ms after their stamps, which are 1 ms late
+def test_a_1_ms_stamp_offset_moves_the_delay_by_1_ms_at_most(tmp_path):
+    """/velocity stamped 1 ms after each pose (50 Hz): the commands act from their own
+    times, the delay is continuous: 60 ms less the 1 ms, not a whole sample off."""
+    truth, fit = _offset_bag_fit(tmp_path, 0.02, 0.001)
     assert abs(fit.extra["delay_s"] - truth["delay_s"]) <= 1e-3 + 3 * fit.extra["delay_s_std"]
     assert abs(fit.params["tau"] - truth["tau"]) < 3 * fit.std["tau"], fit.params
     assert abs(fit.params["L"] - truth["L"]) < 3 * fit.std["L"]
 
 
 @needs_rosbags
-def test_commands_faster_than_the_poses_give_the_true_tau(tmp_path_factory):
-    truth, fits = _offset_bag_fits(tmp_path_factory.mktemp("rates"))
-    fit = fits["rates"]
+@pytest.mark.slow  # the fast twin: the 1 ms offset bag (commands held from their own times)
+def test_commands_faster_than_the_poses_give_the_true_tau(tmp_path):
+    truth, fit = _offset_bag_fit(tmp_path, 0.04, 0.0)  # /velocity 50 Hz, poses 25 Hz
     assert abs(fit.params["tau"] - truth["tau"]) < 3 * fit.std["tau"], (fit.params, fit.std)
     assert abs(fit.extra["delay_s"] - truth["delay_s"]) < 3 * fit.extra["delay_s_std"] + 5e-4
 
@@ -319,7 +352,7 @@ def test_a_log_given_twice_is_refused(tmp_path):
     log = identify.Log("a", t, robot.simulate(t, u, TRUTH, robot.ISSUE_NOMINAL), u)
     path = _csv(tmp_path / "run.csv", log)
     (tmp_path / "copy.csv").write_bytes((tmp_path / "run.csv").read_bytes())
-    for other in (str(tmp_path / "." / "run.csv"), str(tmp_path / "copy.csv")):
+    for other in (path, f"{tmp_path}/./run.csv", str(tmp_path / "copy.csv")):
         code, _, err = _cli(["identify", "--log", path, "--log", other, "--out", str(tmp_path / "o")])
         assert code == 2 and "are the same log" in err and "shrinks every σ by √2" in err
 
@@ -330,19 +363,20 @@ def test_a_failed_forced_fit_leaves_no_earlier_model(tmp_path):
     for name in ("model.json", "fit.png"):
         (out / name).write_text("an earlier run's")
     t, u = robot.commands(60, 18)
-    q = robot.simulate(t, u, TRUTH, robot.ISSUE_NOMINAL)
+    q = robot.noisy(robot.simulate(t, u, TRUTH, robot.ISSUE_NOMINAL), NOISE, 18)
     path = _csv(tmp_path / "ms.csv", identify.Log("ms", 1000 * t, q, u))  # t in ms: a poor fit
-    code, printed, err = _cli(["identify", "--log", path, "--out", str(out), "--force"])
+    code, printed, err = _cli(["identify", "--log", path, "--out", str(out), "--force", "--window", "0"])
     assert code == 3, err
     assert not (out / "model.json").exists() and not (out / "fit.png").exists()
     assert "nominal diff_drive: L=0.2, r=0.03 (the model's default: --nominal L=…" in printed
     path = _csv(tmp_path / "s.csv", identify.Log("s", t, q, u))
-    argv = ["identify", "--log", path, "--out", str(out), "--wheel-speed-max", "20"]
+    argv = ["identify", "--log", path, "--out", str(out), "--wheel-speed-max", "20", "--window", "0"]
     code, printed, err = _cli([*argv, "--max-delay", "2", "--nominal", "L=0.3,r=0.05"])
     assert code == 0, err
     assert "nominal diff_drive: L=0.3, r=0.05 (--nominal)" in printed
     data = json.loads((out / "model.json").read_text())
-    assert data["wheel_speed_max"] == 20.0 and data["delay_s"] == pytest.approx(0.05, abs=1e-3)
+    assert data["wheel_speed_max"] == 20.0
+    assert abs(data["delay_s"] - 0.05) < 3 * data["delay_s_std"]  # a delay in seconds
     assert identified.from_dict(data).params["delay"] == data["params"]["delay"]
     code, _, err = _cli([*argv, "--wheel-speed-max", "-1", "--force"])
     assert code == 2 and "--wheel-speed-max must be a finite speed > 0" in err

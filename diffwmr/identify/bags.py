@@ -395,7 +395,7 @@ def check_distinct(paths):
                 for block in iter(lambda: f.read(2**20), b""):
                     digest.update(block)
             key = digest.hexdigest()
-            if key in seen and seen[key] != path:
+            if key in seen:
                 raise ValueError(
                     f"--log {seen[key]} and --log {path} are the same log (the same content): "
                     "a log given twice counts twice and shrinks every σ by √2; give it once"
