@@ -310,8 +310,11 @@ def _assemble(logs, model, nominal, free, names, fixed, data, values, pose, pred
     jac_s, b, hpp_inv = solver.profiled(js, jp, pose_free)
     try:
         inverse = residuals.inverse_hessian(jac_s, labels)
-    except ValueError as err:  # a failed fit's own reason comes first
-        raise ValueError("; ".join([*failures, str(err)])) from None
+    except ValueError as err:
+        if not failures:
+            raise
+        failures.append(str(err))  # a failed fit's own reasons first; σ of the pseudo-inverse
+        inverse = np.linalg.pinv(jac_s.T @ jac_s)
     r = np.asarray(r).ravel()
     dof = 3 * float(mask.sum()) - len(names) - (3 * len(mask) if pose_free else 0)
     s2 = float(r @ r) / max(dof, 1.0)
