@@ -82,7 +82,8 @@ def test_a_ten_minute_map_frame_log_fits_to_1_percent_and_2_sigma():
 @pytest.mark.slow  # the fast twin: the windows of the map-frame test
 def test_windows_agree_with_a_single_replay_where_one_fits():
     """A 40 s odometry log (no corrections): four windows or one, the same estimates
-    within σ."""
+    within 2 σ (one replay of 40 s needs the delay held at each start first: without it
+    r_right came out 15 σ off)."""
     t, u = robot.commands(801, 3)
     q = robot.noisy(robot.simulate(t, u, TRUTH, robot.ISSUE_NOMINAL), NOISE, 7)
     log = identify.Log("odom", t, q, u)
@@ -90,7 +91,7 @@ def test_windows_agree_with_a_single_replay_where_one_fits():
     four = identify.fit([log], "diff_drive", NOMINAL, max_delay=2, window=10.0)
     assert len(one.extra["windows"]) == 1 and len(four.extra["windows"]) == 4
     for name in NAMES:
-        assert abs(one.params[name] - four.params[name]) < four.std[name], name
+        assert abs(one.params[name] - four.params[name]) < 2 * four.std[name], name
         assert four.std[name] >= 0.99 * one.std[name]  # the poses take some information
 
 

@@ -145,9 +145,10 @@ def _program(model, names, pose_free, substeps, iterations, lag):
         args = (fixed, weights, nominal, substeps, lag)
         return _residual(model, values._asdict(), pose, series, *args)
 
-    def one(theta, pose, weights, nominal, fixed, series):
+    def one(theta, pose, weights, nominal, fixed, series, held):
         res = lambda th, pw, sw: residual(param.gains(th), pw, sw, weights, nominal, fixed)[0]
-        return solver.levenberg_marquardt(res, theta, pose, series, iterations, pose_free)
+        args = (res, theta, pose, series, iterations, pose_free, held)
+        return solver.levenberg_marquardt(*args)
 
     def evaluate(theta, pose, weights, nominal, fixed, series):
         """The shared values, replayed poses and the per-window Jacobians of the residuals
@@ -159,7 +160,7 @@ def _program(model, names, pose_free, substeps, iterations, lag):
         replayed = jax.vmap(lambda pw, sw: residual(values, pw, sw, weights, nominal, fixed)[1])
         return values, replayed(pose, series), js, jp, r
 
-    starts = jax.vmap(one, (0, 0, None, None, None, None))
+    starts = jax.vmap(one, (0, 0, None, None, None, None, None))
     return _Program(shared, param, jax.jit(starts), jax.jit(evaluate))
 
 
@@ -258,8 +259,10 @@ def fit(
     part = lambda x: jax.tree_util.tree_map(lambda a: a[:screen], x)
     poses = jnp.broadcast_to(pose0[:screen], (len(points), screen, 3))
     weights = jnp.full(3, 0.01, dtype)  # first pass: 1 cm ≙ 0.01 rad
-    for _ in range(2):  # then weights from the first pass's noise σ
-        thetas, poses, cost = prog.solve(thetas, poses, weights, nominal, fixed, part(series))
+    delay = np.asarray([f == "delay_s" for f in names])  # θ: one entry per name
+    for held in (delay, ~delay & delay):  # then weights from the first pass's noise σ
+        args = (weights, nominal, fixed, part(series), held)
+        thetas, poses, cost = prog.solve(thetas, poses, *args)
         best = _best(cost)
         _, predicted, *_ = prog.evaluate(thetas[best], poses[best], weights, nominal, fixed, part(series))
         sigma = _noise(predicted, part(series))
@@ -269,7 +272,8 @@ def fit(
         delay_cost[int(d)] = min(float(c), delay_cost.get(int(d), np.inf))
     theta, pose = thetas[best], jnp.concatenate([poses[best], pose0[screen:]])
     if screen < len(spans):  # the best start, on every window
-        theta, pose, cost = prog.solve(theta[None], pose[None], weights, nominal, fixed, series)
+        args = (weights, nominal, fixed, series, ~delay & delay)
+        theta, pose, cost = prog.solve(theta[None], pose[None], *args)
         theta, pose = theta[0], pose[0]
     values, predicted, js, jp, r = prog.evaluate(theta, pose, weights, nominal, fixed, series)
     sigma = _noise(predicted, series)

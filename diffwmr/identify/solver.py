@@ -59,9 +59,13 @@ def _blocks(js, jp, r, pose_free):
     return hss, hsp, hpp, jnp.einsum("wkp,wk->p", js, r), jnp.einsum("wkp,wk->wp", jp, r)
 
 
-def _step(blocks, lam):
-    """The damped Gauss–Newton step ``(δ_s, δ_p)`` (Marquardt's diagonal scaling)."""
+def _step(blocks, lam, held):
+    """The damped Gauss–Newton step ``(δ_s, δ_p)`` (Marquardt's diagonal scaling), the
+    shared parameters ``held`` (p,) bool kept where they are."""
     hss, hsp, hpp, gs, gp = blocks
+    keep = ~held
+    hss = jnp.where(keep[:, None] & keep[None, :], hss, jnp.diag(held.astype(hss.dtype)))
+    hsp, gs = hsp * keep[None, :, None], gs * keep
     hss = hss + lam * jnp.diag(jnp.diag(hss) + 1e-30)
     hpp = hpp + lam * (jnp.diagonal(hpp, axis1=1, axis2=2) + 1e-30)[..., None] * jnp.eye(3)
     a_sp = jnp.linalg.solve(hpp, jnp.swapaxes(hsp, 1, 2))  # H_pp⁻¹ H_ps (W, 3, p)
@@ -71,13 +75,17 @@ def _step(blocks, lam):
     return delta_s, a_g - jnp.einsum("wkp,p->wk", a_sp, delta_s)
 
 
-def levenberg_marquardt(residual, theta, pose, series, iterations, pose_free=True):
+def levenberg_marquardt(residual, theta, pose, series, iterations, pose_free=True, held=None):
     """``iterations`` Levenberg–Marquardt steps from ``(theta, pose)``; returns the best
     ``(theta, pose, cost)``. Each iteration evaluates the residuals and their Jacobians
     once, at the trial point; a trial whose cost is not lower (or not finite) is refused
-    (λ × 4) and the next step taken from the best point (λ / 3 on success)."""
+    (λ × 4) and the next step taken from the best point (λ / 3 on success). ``held`` (p,)
+    bool: shared parameters kept at their start over the first half of the iterations (the
+    fit's first pass holds the delay at each start's whole sample while the lag settles, as
+    a search over delays would: a long replay otherwise trades the one for the other)."""
+    held = jnp.zeros(theta.shape[0], bool) if held is None else jnp.asarray(held)
 
-    def step(state, _):
+    def step(state, k):
         trial, trial_pose, best, best_pose, lam, best_cost, best_blocks = state
         js, jp, r = jacobians(residual, trial, trial_pose, series, pose_free)
         cost = 0.5 * jnp.sum(r * r)
@@ -89,7 +97,7 @@ def levenberg_marquardt(residual, theta, pose, series, iterations, pose_free=Tru
         )
         best_blocks = jax.tree_util.tree_map(pick, _blocks(js, jp, r, pose_free), best_blocks)
         lam = jnp.where(ok, lam / 3, lam * 4)
-        delta_s, delta_p = _step(best_blocks, lam)
+        delta_s, delta_p = _step(best_blocks, lam, held & (k < iterations // 2))
         trial_pose = best_pose - delta_p if pose_free else best_pose
         return (best - delta_s, trial_pose, best, best_pose, lam, best_cost, best_blocks), None
 
@@ -98,7 +106,7 @@ def levenberg_marquardt(residual, theta, pose, series, iterations, pose_free=Tru
     blocks = (zeros(p, p), zeros(w, p, 3), zeros(w, 3, 3) + jnp.eye(3), zeros(p), zeros(w, 3))
     inf = jnp.asarray(jnp.inf, theta.dtype)
     init = (theta, pose, theta, pose, jnp.asarray(1e-3, theta.dtype), inf, blocks)
-    (_, _, best, best_pose, _, cost, _), _ = jax.lax.scan(step, init, None, length=iterations)
+    (_, _, best, best_pose, _, cost, _), _ = jax.lax.scan(step, init, jnp.arange(iterations))
     return best, best_pose, cost
 
 
