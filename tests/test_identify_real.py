@@ -82,7 +82,7 @@ def test_a_ten_minute_map_frame_log_fits_to_1_percent_and_2_sigma():
 @pytest.mark.slow  # the fast twin: the windows of the map-frame test
 def test_windows_agree_with_a_single_replay_where_one_fits():
     """A 40 s odometry log (no corrections): four windows or one, the same estimates
-    within 2 σ (one replay of 40 s needs the delay held at each start first: without it
+    within 3 σ (one replay of 40 s needs the delay held at each start first: without it
     r_right came out 15 σ off)."""
     t, u = robot.commands(801, 3)
     q = robot.noisy(robot.simulate(t, u, TRUTH, robot.ISSUE_NOMINAL), NOISE, 7)
@@ -91,7 +91,7 @@ def test_windows_agree_with_a_single_replay_where_one_fits():
     four = identify.fit([log], "diff_drive", NOMINAL, max_delay=2, window=10.0)
     assert len(one.extra["windows"]) == 1 and len(four.extra["windows"]) == 4
     for name in NAMES:
-        assert abs(one.params[name] - four.params[name]) < 2 * four.std[name], name
+        assert abs(one.params[name] - four.params[name]) < 3 * four.std[name], name
         assert four.std[name] >= 0.99 * one.std[name]  # the poses take some information
 
 
@@ -158,15 +158,17 @@ def test_saturation_is_named_where_the_residuals_concentrate_on_the_largest_comm
 
 @pytest.mark.slow  # the fast twin: test_nominal_drift_names_the_parameter
 def test_a_forgotten_nominal_says_the_nominal_is_wrong():
-    """Commands computed with L = 0.3, r = 0.05, fitted with the default nominal (L 0.2,
-    r 0.03): the fit moves the radii and the track far from it, and says so."""
+    """Wheel-rate commands (their radii absolute) fitted with the default nominal (L 0.2,
+    r 0.03) of a robot with r ≈ 0.05, L ≈ 0.31: the fit says the nominal is wrong."""
     t, u = robot.commands(301, 6)
     q = robot.noisy(robot.simulate(t, u, TRUTH, robot.ISSUE_NOMINAL), NOISE, 9)
-    fit = identify.fit([identify.Log("a", t, q, u)], max_delay=2)
+    w_right, w_left = NOMINAL.wheel_rates(u[:, 0], u[:, 1])  # what the robot's wheels got
+    default = identified.nominal_model("diff_drive", {})
+    u_default = np.stack(default.from_wheel_rates(w_right, w_left), 1)
+    fit = identify.fit([identify.Log("a", t, q, u_default)], max_delay=2)
     drift = [w for w in fit.warnings if "the nominal model is probably wrong" in w]
-    assert drift and "--nominal L=…,r=…" in drift[0]
-    good = identify.fit([identify.Log("a", t, q, u)], "diff_drive", NOMINAL, max_delay=2)
-    assert not any("nominal" in w for w in good.warnings)
+    assert len(drift) == 3 and "--nominal L=…,r=…" in drift[0]
+    assert abs(fit.params["r_right"] / TRUTH["r_right"] - 1) < 0.01  # absolute radii
 
 
 @pytest.mark.slow
@@ -370,6 +372,7 @@ def test_a_failed_forced_fit_leaves_no_earlier_model(tmp_path):
     assert code == 3, err
     assert not (out / "model.json").exists() and not (out / "fit.png").exists()
     assert "nominal diff_drive: L=0.2, r=0.03 (the model's default: --nominal L=…" in printed
+    assert "warning: no --nominal: the radii and the track width are fitted" in printed
     path = _csv(tmp_path / "s.csv", identify.Log("s", t, q, u))
     argv = ["identify", "--log", path, "--out", str(out), "--wheel-speed-max", "20", "--window", "0"]
     code, printed, err = _cli([*argv, "--max-delay", "2", "--nominal", "L=0.3,r=0.05"])

@@ -140,6 +140,13 @@ def _main(args):
         window=args.window or None,
         wheel_speed_max=args.wheel_speed_max,
     )
+    if not given and args.model == "diff_drive":
+        read.append(
+            "no --nominal: the radii and the track width are fitted relative to the nominal "
+            f"model the (v, ω) commands are turned into wheel speeds with, here the default "
+            f"({shown}); with another robot's they come out as these defaults, physically "
+            "wrong, with a small σ: give --nominal L=…,r=… (your controller's model)"
+        )
     fit = fit._replace(warnings=[*read, *fit.warnings])
     print(report.format_table(fit))
     for warning in fit.warnings:
