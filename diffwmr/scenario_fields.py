@@ -123,7 +123,8 @@ def _spread(name, n, unit, doc, standard=None, default=None, draw=None, noise=No
         return scenario._replace(noise=scenario.noise._replace(**sigma))
 
     schema = cfg.vector(n, standard, 0, unit=unit)
-    resolve = lambda value, setup: _floats(value)
+    # a noise σ of zeros is an absent stage: the rollout draws nothing (diffwmr._noise)
+    resolve = lambda value, setup: _floats(value) if not noise or np.any(value) else None
     return Field(name, (n,), unit, doc, default, schema, check, resolve, place if noise else draw)
 
 
@@ -334,8 +335,8 @@ DELAY_TIME = Field(
     (2,),
     "",
     "``(lo, hi)`` (s): the actuator delay uniform on the interval ``lo … hi``, in fractions of "
-    "a control step (needs the set-up's integrator ``exact``); it replaces the standard "
-    "``delay`` range, another is refused",
+    "a control step (needs the set-up's integrator ``exact``); it replaces a ``delay`` range "
+    "that is the standard one or ``[0, 0]``, another is refused",
     None,
     cfg.vector(2, None, 0, unit="s, lo <= hi"),
     act.check_delay_time,

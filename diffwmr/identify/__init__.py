@@ -3,7 +3,8 @@ width or wheelbase and steering, actuator lag and delay, initial poses) to a rob
 runs, and keep the fit as ``model.json`` (:mod:`diffwmr.identified` loads it as a plant).
 
 Modules: :mod:`~diffwmr.identify.logs` (CSV and NPZ logs), :mod:`~diffwmr.identify.bags`
-(ROS 1 and 2 bags: clocks, frames), :mod:`~diffwmr.identify.windows` (frame jumps, windows),
+(ROS 1 and 2 bags: clocks, frames), :mod:`~diffwmr.identify.reading` (either),
+:mod:`~diffwmr.identify.windows` (frame jumps, windows),
 :mod:`~diffwmr.identify.openloop` (the replay: commands held from their times, a delay in
 seconds, the lag), :mod:`~diffwmr.identify.solver` (Levenberg–Marquardt over the windows),
 :mod:`~diffwmr.identify.fitting` (the fit), :mod:`~diffwmr.identify.residuals` (σ and the
@@ -18,7 +19,8 @@ Example:
 """
 
 from .fitting import Fit, fit, replay
-from .logs import Log, read_log
+from .logs import Log
+from .reading import read_log
 from .report import format_table, write
 
 __all__ = ["Fit", "Log", "fit", "format_table", "read_log", "replay", "write"]

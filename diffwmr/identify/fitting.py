@@ -43,8 +43,9 @@ from diffwmr.bounded import Free, parametrize
 from diffwmr.identified import LAGS
 
 from . import diagnose, openloop, residuals, solver, windows
-from .logs import COMMANDS, MIN_SAMPLES, POSE, Log, read_log  # noqa: F401 - re-exported
+from .logs import COMMANDS, MIN_SAMPLES, POSE, Log  # noqa: F401 - re-exported
 from .openloop import replay  # noqa: F401 - re-exported
+from .reading import read_log  # noqa: F401 - re-exported
 
 BOUNDS = {  # each parameter's bounds (diffwmr.bounded): positive, or unbounded (None)
     **dict.fromkeys(("r_right", "r_left", "L", "d", "speed_scale", "tau"), Free(lo=0.0)),
