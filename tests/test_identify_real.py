@@ -126,7 +126,8 @@ def test_a_log_that_interleaves_two_sources_is_refused_by_name():
     t, u = robot.commands(201, 5)
     q = robot.simulate(t, u, TRUTH, robot.ISSUE_NOMINAL)
     q[1::2, :2] += (1.3, 0.0)  # every other pose from a frame 1.3 m away
-    with pytest.raises(ValueError, match=r"log two: 200 of 200 pose steps jump .*median 1.3 m.* interleave"):
+    message = r"log two: 200 of 200 pose steps jump .*median 1.3 m.* interleave"
+    with pytest.raises(ValueError, match=message):
         identify.fit([identify.Log("two", t, q, u)], "diff_drive", NOMINAL)
 
 
@@ -356,7 +357,8 @@ def test_a_log_given_twice_is_refused(tmp_path):
     path = _csv(tmp_path / "run.csv", log)
     (tmp_path / "copy.csv").write_bytes((tmp_path / "run.csv").read_bytes())
     for other in (path, f"{tmp_path}/./run.csv", str(tmp_path / "copy.csv")):
-        code, _, err = _cli(["identify", "--log", path, "--log", other, "--out", str(tmp_path / "o")])
+        argv = ["identify", "--log", path, "--log", other, "--out", str(tmp_path / "o")]
+        code, _, err = _cli(argv)
         assert code == 2 and "are the same log" in err and "shrinks every σ by √2" in err
 
 
@@ -368,13 +370,15 @@ def test_a_failed_forced_fit_leaves_no_earlier_model(tmp_path):
     t, u = robot.commands(60, 18)
     q = robot.noisy(robot.simulate(t, u, TRUTH, robot.ISSUE_NOMINAL), NOISE, 18)
     path = _csv(tmp_path / "ms.csv", identify.Log("ms", 1000 * t, q, u))  # t in ms: a poor fit
-    code, printed, err = _cli(["identify", "--log", path, "--out", str(out), "--force", "--window", "0"])
+    argv = ["identify", "--log", path, "--out", str(out), "--force", "--window", "0"]
+    code, printed, err = _cli(argv)
     assert code == 3, err
     assert not (out / "model.json").exists() and not (out / "fit.png").exists()
     assert "nominal diff_drive: L=0.2, r=0.03 (the model's default: --nominal L=…" in printed
     assert "warning: no --nominal: the radii and the track width are fitted" in printed
     path = _csv(tmp_path / "s.csv", identify.Log("s", t, q, u))
-    argv = ["identify", "--log", path, "--out", str(out), "--wheel-speed-max", "20", "--window", "0"]
+    argv = ["identify", "--log", path, "--out", str(out), "--window", "0"]
+    argv += ["--wheel-speed-max", "20"]
     code, printed, err = _cli([*argv, "--max-delay", "2", "--nominal", "L=0.3,r=0.05"])
     assert code == 0, err
     assert "nominal diff_drive: L=0.3, r=0.05 (--nominal)" in printed

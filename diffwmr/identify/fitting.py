@@ -224,7 +224,9 @@ def fit(
     noise = [residuals.log_noise([g]) for g in logs]
     for g, sd in zip(logs, noise):
         windows.check_single_source(f"log {g.name}", g, sd, model)
-    spans = [(i, a, b) for i, g in enumerate(logs) for a, b in windows.spans(g, noise[i], model, window)]
+    spans = [
+        (i, a, b) for i, g in enumerate(logs) for a, b in windows.spans(g, noise[i], model, window)
+    ]
     if not spans:
         raise ValueError(f"no piece of {MIN_SAMPLES} samples between the logs' frame jumps")
     searched = "delay" in free and max_delay > 0
@@ -242,7 +244,9 @@ def fit(
     prog = _program(model, names, pose_free, substeps, iterations, lag)
     size = "L" if model == "diff_drive" else "d"
     grid = starts or [
-        {"tau": tau, size: scale * float(fixed[size])} for tau in (0.03, 0.3) for scale in (0.95, 1.05)
+        {"tau": tau, size: scale * float(fixed[size])}
+        for tau in (0.03, 0.3)
+        for scale in (0.95, 1.05)
     ]
     grid = list({tuple((k, float(v)) for k, v in s.items() if k in names): None for s in grid})
     delays = np.arange(max_delay + 1) if searched else np.zeros(1)
@@ -265,7 +269,8 @@ def fit(
         args = (weights, nominal, fixed, part(series), held)
         thetas, poses, cost = prog.solve(thetas, poses, *args)
         best = _best(cost)
-        _, predicted, *_ = prog.evaluate(thetas[best], poses[best], weights, nominal, fixed, part(series))
+        args = (weights, nominal, fixed, part(series))
+        _, predicted, *_ = prog.evaluate(thetas[best], poses[best], *args)
         sigma = _noise(predicted, part(series))
         weights = jnp.asarray([sigma[0], sigma[0], sigma[1]], dtype)
     delay_cost = {}
@@ -284,7 +289,26 @@ def fit(
     )
 
 
-def _assemble(logs, model, nominal, free, names, fixed, data, values, pose, predicted, jac, r, sigma, delay_cost, lag, ts, max_delay, wheel_speed_max):
+def _assemble(
+    logs,
+    model,
+    nominal,
+    free,
+    names,
+    fixed,
+    data,
+    values,
+    pose,
+    predicted,
+    jac,
+    r,
+    sigma,
+    delay_cost,
+    lag,
+    ts,
+    max_delay,
+    wheel_speed_max,
+):
     """The :class:`Fit` of the fitted ``values`` and window ``pose`` (σ, tests, warnings)."""
     js, jp = jac
     pose_free = "pose" in free
@@ -310,7 +334,8 @@ def _assemble(logs, model, nominal, free, names, fixed, data, values, pose, pred
         ]
     pooled_noise = residuals.log_noise(logs)
     delay = float(values.delay_s) / ts if "delay_s" in names else float(fixed["delay_s"]) / ts
-    warnings, failures = residuals.assess(tested, total, pooled_noise, delay, max_delay, "delay" in free)
+    args = (tested, total, pooled_noise, delay, max_delay, "delay" in free)
+    warnings, failures = residuals.assess(*args)
     labels = ["delay" if n == "delay_s" else n for n in names]
     jac_s, b, hpp_inv = solver.profiled(js, jp, pose_free)
     try:
@@ -334,9 +359,14 @@ def _assemble(logs, model, nominal, free, names, fixed, data, values, pose, pred
     params.update({n: float(v) for n, v in values._asdict().items() if n != "delay_s"})
     params["delay"] = delay
     pose_cov = s2 * (hpp_inv + b @ inverse @ np.swapaxes(b, 1, 2))
-    first = [int(np.flatnonzero(data.log == i)[0]) if i in data.log else -1 for i in range(len(logs))]
+    first = [
+        int(np.flatnonzero(data.log == i)[0]) if i in data.log else -1
+        for i in range(len(logs))
+    ]
     q0 = np.array([np.asarray(pose)[w] if w >= 0 else logs[i].q[0] for i, w in enumerate(first)])
-    q0_std = np.array([np.sqrt(np.diag(pose_cov[w])) if w >= 0 and pose_free else np.zeros(3) for w in first])
+    q0_std = np.array(
+        [np.sqrt(np.diag(pose_cov[w])) if w >= 0 and pose_free else np.zeros(3) for w in first]
+    )
     fit = Fit(model, nominal, free, params, named(sd), q0, q0_std, _padded(replayed), *total,
               [_rms(_wrapped(p - g.q)) for p, g in zip(replayed, logs)], sigma, delay_cost, lag,
               named(sd_laplace), named(sd_hac), bandwidth, tested, pooled_noise, warnings, failures)

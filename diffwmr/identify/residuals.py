@@ -222,7 +222,8 @@ def assess(tested, rms, noise, delay, max_delay, delay_free):
             )
     if delay_free and max_delay > 0 and delay > max_delay - 0.25:
         failures.append(
-            f"the fitted delay {delay:.3g} samples sits at its search bound (max delay {max_delay} steps): "
+            f"the fitted delay {delay:.3g} samples sits at its search bound (max delay "
+            f"{max_delay} steps): "
             "the delay is not found; raise --max-delay or check the logs' time stamps"
         )
     return warnings, failures
