@@ -118,14 +118,16 @@ TINY = {
     "controller": "residual",
     "controller_options": {"hidden": [8, 8]},
     "example": "3.9",
-    "scenarios": {"n_train": 16, "n_validation": 16},
+    # 32 of each, lr 0.005: with 16 and 0.002 the held-out cost's fall was within the draw's
+    # luck (the exact plant and the new noise stream each flipped it)
+    "scenarios": {"n_train": 32, "n_validation": 32},
     "goals": {"success": "none", "soft": ["cost"]},
     "objective": {"aggregate": "mean"},
     "validation": {"n_scenarios": 0},
     "tuner": {
         "method": "adam",  # the gradient phase, by its optimiser's name
         "checkpoint_every": 2,
-        "gradient": {"steps": 6, "chunk": 2, "learning_rate": 0.002, "window": 100, "patience": 0},
+        "gradient": {"steps": 6, "chunk": 2, "learning_rate": 0.005, "window": 100, "patience": 0},
     },
 }
 
