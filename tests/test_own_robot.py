@@ -46,7 +46,8 @@ def test_identify_tune_study_of_a_hidden_robot_is_no_worse_than_the_book(tmp_pat
     for name in ("r_right", "r_left", "L", "tau"):  # the truth within 3 σ, or a warning
         off = abs(model["params"][name] - robot.ISSUE_ROBOT[name]) / model["std"][name]
         assert off < 3 or model["warnings"], (name, off)
-    assert model["params"]["delay"] == robot.ISSUE_ROBOT["delay"]
+    # the delay is continuous now: one 50 ms sample, to a millisecond
+    assert abs(model["delay_s"] - robot.ISSUE_ROBOT["delay"] * 0.05) < 1e-3, model["delay_s"]
 
     (tmp_path / "tiny.toml").write_text(tiny_tuning.TOML)
     model_path = str(tmp_path / "id" / "model.json")
