@@ -85,7 +85,8 @@ def jumps(log, noise, model="diff_drive", span=1.0):
     step = np.hypot(*np.diff(q[:, :2], axis=0).T)
     out = step > JUMP_SPEED_FACTOR * reach[:, 0] * dt + JUMP_NOISE * sigma[0] + 1e-6
     if model == "diff_drive":
-        turn = np.abs(np.diff(q[:, 2]))
+        # headings compared modulo 2π: odometry's yaw wraps at ±π, which is no jump
+        turn = np.abs(np.remainder(np.diff(q[:, 2]) + np.pi, 2 * np.pi) - np.pi)
         out |= turn > JUMP_SPEED_FACTOR * reach[:, 1] * dt + JUMP_NOISE * sigma[1] + 1e-6
     return np.flatnonzero(out)
 
