@@ -317,9 +317,11 @@ FREE = ("r_right", "r_left", "L")
 
 
 def _log(name, n, seed):
-    """A noisy log of the true robot under an exciting command (uneven sample times)."""
+    """A noisy log of the true robot under an exciting command, sampled every 50 ms (the data
+    are made with a delay of one sample, which on uneven samples is no fixed time, while the
+    fit's delay is one, in seconds)."""
     rng = np.random.default_rng(seed)
-    t = np.cumsum(np.r_[0.0, 0.05 * (1 + 0.3 * rng.uniform(-1, 1, n - 1))])
+    t = 0.05 * np.arange(n)
     u = np.stack([0.25 + 0.1 * np.sin(0.9 * t + seed), 1.5 * np.sin(1.3 * t + 2 * seed)], 1)
     plant, act = identified.plant("diff_drive", TRUTH, dw.DiffDrive())
     q0 = jnp.asarray([0.1 * seed, -0.2, 0.3 + 2.6 * seed])
