@@ -5,7 +5,6 @@ fix; none runs a study longer than a few dozen scenarios of 40 steps."""
 
 import contextlib
 import errno
-import io
 import json
 import os
 import shutil
@@ -16,7 +15,6 @@ import time
 import types
 import zipfile
 
-import diffwmr_cli as cli
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -27,25 +25,13 @@ from diffwmr.identify import demo, logs, report
 from diffwmr.metrics import Criteria
 from diffwmr.montecarlo import resume
 from diffwmr.scenarios import ScenarioSpec
+from tests.cli_run import one_line_error
+from tests.cli_run import run as run_cli
 from tuning.parametrize import parametrize
 
 SETUP = book.example("3.9")._replace(steps=40)
 CRIT = Criteria(tolerance=0.05, settle_time=1.0, bound=2.0)
 STUDY = "[study]\nn_scenarios = 6\nchunk_size = 8\n[criteria]\nsettle_time = 1.0\n"
-
-
-def _cli(argv):
-    out, err = io.StringIO(), io.StringIO()
-    with contextlib.redirect_stderr(err), contextlib.redirect_stdout(out):
-        code = cli.main(argv)
-    return code, out.getvalue(), err.getvalue()
-
-
-def _one_line_error(argv, match):
-    code, _, err = _cli(argv)
-    assert code == 2 and err.count("\n") == 1, err
-    assert match in err, err
-    return err
 
 
 @pytest.fixture
@@ -72,7 +58,7 @@ def _study(tmp_path, *flags):
     config = tmp_path / "mc.toml"
     config.write_text(STUDY)
     out = tmp_path / "out"
-    code, stdout, err = _cli(
+    code, stdout, err = run_cli(
         [
             "montecarlo",
             "--config",
@@ -133,7 +119,7 @@ def test_a_result_is_studied_with_the_law_and_set_up_it_was_tuned_for(tmp_path, 
     summary = json.loads((out / "summary.json").read_text())
     assert summary["controller"] == "nonlinear_tracking" and summary["gains"]["g"] == 20.0
     # told otherwise: the given law, and a result of another law is refused
-    _one_line_error(
+    one_line_error(
         [
             "montecarlo",
             "--config",
@@ -358,21 +344,21 @@ DEEP = "[" * 100_000 + "]" * 100_000
 def test_deeply_nested_json_gives_one_line(tmp_path):
     deep = tmp_path / "deep.json"
     deep.write_text(DEEP)
-    _one_line_error(
+    one_line_error(
         ["montecarlo", "--preset", "quick", "--model", str(deep), "--out", str(tmp_path / "a")],
         "deep.json: nested too deeply",
     )
-    _one_line_error(
+    one_line_error(
         ["montecarlo", "--preset", "quick", "--gains", str(deep), "--out", str(tmp_path / "b")],
         "deep.json: nested too deeply",
     )
-    _one_line_error(
+    one_line_error(
         ["tune", "--preset", "quick", "--model", str(deep), "--out", str(tmp_path / "c")],
         "deep.json: nested too deeply",
     )
     (tmp_path / "d").mkdir()
     (tmp_path / "d" / "config.json").write_text(DEEP)
-    _one_line_error(["tune", "--resume", "--out", str(tmp_path / "d")], "nested too deeply")
+    one_line_error(["tune", "--resume", "--out", str(tmp_path / "d")], "nested too deeply")
 
 
 # --- 7. writers: atomic, locked, checked first ----------------------------------------------
@@ -442,15 +428,15 @@ def test_identify_checks_its_out_before_any_work(tmp_path, monkeypatch):
     out = tmp_path / "out"
     out.mkdir()
     (out / "model.json").write_text("{}")
-    _one_line_error(["identify", "--log", log, "--out", str(out)], "holds another run's files")
-    _one_line_error(["identify", "--demo", "--out", str(out)], "holds another run's files")
+    one_line_error(["identify", "--log", log, "--out", str(out)], "holds another run's files")
+    one_line_error(["identify", "--demo", "--out", str(out)], "holds another run's files")
     (out / "model.json").unlink()
     with files.lock(out):
-        _one_line_error(["identify", "--log", log, "--out", str(out)], "in use by another run")
-    _one_line_error(
+        one_line_error(["identify", "--log", log, "--out", str(out)], "in use by another run")
+    one_line_error(
         ["identify", "--log", log, "--out", str(tmp_path / "run.csv")], "is a file, not a directory"
     )
-    _one_line_error(
+    one_line_error(
         ["identify", "--log", log, "--out", str(out), "--max-delay", "100000"],
         "--max-delay must be",
     )
@@ -460,7 +446,7 @@ def test_example_writes_through_no_link(tmp_path):
     victim = _victim(tmp_path)
     for suffix in ("npz", "png"):
         (tmp_path / f"example_3.4.{suffix}").symlink_to(victim)
-    code, _, err = _cli(["example", "3.4", "--out", str(tmp_path)])
+    code, _, err = run_cli(["example", "3.4", "--out", str(tmp_path)])
     assert code == 0, err
     assert victim.read_text() == "precious"
     with np.load(tmp_path / "example_3.4.npz") as data:
@@ -486,7 +472,7 @@ def test_the_disk_estimate_counts_checkpoint_and_metrics(tmp_path, monkeypatch):
     monkeypatch.setattr(shutil, "disk_usage", lambda path: usage)
     need = mc.study.disk_need(n, 8)
     assert need >= n * (3 * mc.study.BYTES_PER_SCENARIO + 8)  # results, checkpoint, metrics
-    _one_line_error(
+    one_line_error(
         ["montecarlo", "--preset", "quick", "--n", str(n), "--out", str(tmp_path / "o")], "of disk"
     )
 
@@ -606,7 +592,7 @@ def test_a_fifo_planted_as_a_tuning_checkpoint_is_refused(tmp_path):
 
 def test_a_lone_process_0_exits_2_with_one_line(tmp_path):
     port = _free_port()
-    _one_line_error(
+    one_line_error(
         [
             "montecarlo",
             "--preset",

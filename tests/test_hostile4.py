@@ -4,8 +4,6 @@ collide and say the period they hold for, bounds within the float precision, no 
 of an older run, files readable under the umask, bounded laws, one-line refusals, SIGTERM
 as Ctrl-C. Each test failed before its fix; none compiles more than a few short rollouts."""
 
-import contextlib
-import io
 import json
 import os
 import signal
@@ -28,23 +26,11 @@ from diffwmr import book, controllers, files, metrics, validation
 from diffwmr import montecarlo as mc
 from diffwmr.controllers import base as laws
 from diffwmr.metrics import Criteria
+from tests.cli_run import one_line_error
+from tests.cli_run import run as run_cli
 from tuning import goals, objectives, problem, run
 
 ROOT = Path(__file__).resolve().parents[1]
-
-
-def _cli(argv):
-    out, err = io.StringIO(), io.StringIO()
-    with contextlib.redirect_stderr(err), contextlib.redirect_stdout(out):
-        code = cli.main(argv)
-    return code, out.getvalue(), err.getvalue()
-
-
-def _one_line_error(argv, match):
-    code, _, err = _cli(argv)
-    assert code == 2 and err.count("\n") == 1, err
-    assert match in err, err
-    return err
 
 
 # --- 1. a hard goal on a continuous quantity is judged against its own threshold ----------
@@ -150,14 +136,14 @@ def _result(tmp_path, data, name="result.json"):
 def test_export_refuses_two_values_of_one_parameter_name(tmp_path, gains, match):
     result = {"controller": "linear_tracking", "example": "3.9", "all_gains": gains}
     path = _result(tmp_path, result)
-    _one_line_error(["export", "--gains", path, "--ros-params", str(tmp_path / "g.yaml")], match)
+    one_line_error(["export", "--gains", path, "--ros-params", str(tmp_path / "g.yaml")], match)
     assert not (tmp_path / "g.yaml").exists()
 
 
 def test_export_refuses_an_integer_beyond_any_float_in_one_line(tmp_path):
     text = '{"controller": "linear_tracking", "example": "3.9", "all_gains": {"g": 1%s}}'
     path = _result(tmp_path, text % ("0" * 400))
-    _one_line_error(
+    one_line_error(
         ["export", "--gains", path, "--ros-params", str(tmp_path / "g.yaml")],
         "gain g must be a finite number",
     )
@@ -166,7 +152,7 @@ def test_export_refuses_an_integer_beyond_any_float_in_one_line(tmp_path):
 def _export(tmp_path, result, *flags):
     path = _result(tmp_path, result)
     target = tmp_path / "g.yaml"
-    code, out, err = _cli(["export", "--gains", path, "--ros-params", str(target), *flags])
+    code, out, err = run_cli(["export", "--gains", path, "--ros-params", str(target), *flags])
     assert code == 0, err
     return target.read_text(), out
 
@@ -184,12 +170,12 @@ def test_export_writes_the_law_and_the_control_period_that_load_back(tmp_path):
         assert "# law: Linear tracking law (book Example 3.9)" in text
     # a result that records no period and no example cannot say what the gains hold for
     path = _result(tmp_path, {"controller": "linear_tracking", "all_gains": gains})
-    _one_line_error(
+    one_line_error(
         ["export", "--gains", path, "--ros-params", str(tmp_path / "h.yaml")],
         "records neither setup.dt nor a book example",
     )
     bad = {"controller": "x", "example": "3.9", "setup": {"dt": -1}, "all_gains": gains}
-    _one_line_error(
+    one_line_error(
         ["export", "--gains", _result(tmp_path, bad), "--ros-params", str(tmp_path / "h.yaml")],
         "setup.dt must be a positive number (s), got -1",
     )
@@ -204,7 +190,7 @@ def test_export_does_not_replace_a_dangling_link_without_force(tmp_path):
     result = {"controller": "linear_tracking", "example": "3.9", "all_gains": {"g": 40.0}}
     path = _result(tmp_path, result)
     argv = ["export", "--gains", path, "--ros-params", str(target)]
-    _one_line_error(argv, "exists; pass --force")
+    one_line_error(argv, "exists; pass --force")
     assert target.is_symlink() and not (tmp_path / "nowhere.yaml").exists()
 
 
@@ -321,7 +307,7 @@ def test_an_interrupted_tune_force_leaves_no_file_of_the_older_run(tmp_path, mon
     monkeypatch.setattr(run, "tune", interrupted)
     code = None
     with pytest.raises(SystemExit) as stop:
-        _cli(["tune", "--preset", "quick", "--out", str(out), "--force", "--no-progress"])
+        run_cli(["tune", "--preset", "quick", "--out", str(out), "--force", "--no-progress"])
     code = stop.value.code
     assert code == 130
     assert sorted(p.name for p in out.iterdir()) == ["config.json"]  # B's only
@@ -371,7 +357,7 @@ def test_sigterm_takes_the_ctrl_c_path_of_a_command(tmp_path):
 @pytest.mark.slow
 def test_sigterm_checkpoints_a_study_then_resume_ends_as_a_whole_one(tmp_path):
     """The fast twin above: SIGTERM is Ctrl-C; this one sends it to a real study."""
-    from tests.test_montecarlo_resume import CHUNK, DRIVER, N, SEED, _assert_same_outputs
+    from tests.test_montecarlo_resume import CHUNK, DRIVER, SEED, N, _assert_same_outputs
 
     script, config = tmp_path / "driver.py", tmp_path / "study.toml"
     script.write_text(DRIVER)

@@ -4,20 +4,18 @@ interleaved pose sources in bags, commands on their own clock and rate, delays i
 duplicates, a failed --force, bag sizes, a forgotten --nominal, wheel saturation. The robot
 is experiments/identify/robot.py (NumPy, independent of diffwmr's replay)."""
 
-import contextlib
 import importlib.util
-import io
 import json
 import types
 
 import numpy as np
 import pytest
-from diffwmr_cli import main
 
 from diffwmr import identified
 from diffwmr.identify import bags, diagnose, solver, windows
 from diffwmr.identify import fitting as identify
 from experiments.identify import robot
+from tests.cli_run import run as run_cli
 
 needs_rosbags = pytest.mark.skipif(
     importlib.util.find_spec("rosbags") is None, reason="rosbags is not installed"
@@ -27,13 +25,6 @@ NOMINAL = identified.nominal_model("diff_drive", robot.ISSUE_NOMINAL)
 NOISE = (1e-3, 1e-3, 2e-3)
 NAMES = ("r_right", "r_left", "L", "tau")
 ONE_START = [{"tau": 0.1}]  # (× every whole sample of delay): the fast tests' fits
-
-
-def _cli(argv):
-    out, err = io.StringIO(), io.StringIO()
-    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-        code = main(argv)
-    return code, out.getvalue(), err.getvalue()
 
 
 def map_frame_log(seconds, seed=0):
@@ -358,7 +349,7 @@ def test_a_log_given_twice_is_refused(tmp_path):
     (tmp_path / "copy.csv").write_bytes((tmp_path / "run.csv").read_bytes())
     for other in (path, f"{tmp_path}/./run.csv", str(tmp_path / "copy.csv")):
         argv = ["identify", "--log", path, "--log", other, "--out", str(tmp_path / "o")]
-        code, _, err = _cli(argv)
+        code, _, err = run_cli(argv)
         assert code == 2 and "are the same log" in err and "shrinks every σ by √2" in err
 
 
@@ -371,7 +362,7 @@ def test_a_failed_forced_fit_leaves_no_earlier_model(tmp_path):
     q = robot.noisy(robot.simulate(t, u, TRUTH, robot.ISSUE_NOMINAL), NOISE, 18)
     path = _csv(tmp_path / "ms.csv", identify.Log("ms", 1000 * t, q, u))  # t in ms: a poor fit
     argv = ["identify", "--log", path, "--out", str(out), "--force", "--window", "0"]
-    code, printed, err = _cli(argv)
+    code, printed, err = run_cli(argv)
     assert code == 3, err
     assert not (out / "model.json").exists() and not (out / "fit.png").exists()
     assert "nominal diff_drive: L=0.2, r=0.03 (the model's default: --nominal L=…" in printed
@@ -379,14 +370,14 @@ def test_a_failed_forced_fit_leaves_no_earlier_model(tmp_path):
     path = _csv(tmp_path / "s.csv", identify.Log("s", t, q, u))
     argv = ["identify", "--log", path, "--out", str(out), "--window", "0"]
     argv += ["--wheel-speed-max", "20"]
-    code, printed, err = _cli([*argv, "--max-delay", "2", "--nominal", "L=0.3,r=0.05"])
+    code, printed, err = run_cli([*argv, "--max-delay", "2", "--nominal", "L=0.3,r=0.05"])
     assert code == 0, err
     assert "nominal diff_drive: L=0.3, r=0.05 (--nominal)" in printed
     data = json.loads((out / "model.json").read_text())
     assert data["wheel_speed_max"] == 20.0
     assert abs(data["delay_s"] - 0.05) < 3 * data["delay_s_std"]  # a delay in seconds
     assert identified.from_dict(data).params["delay"] == data["params"]["delay"]
-    code, _, err = _cli([*argv, "--wheel-speed-max", "-1", "--force"])
+    code, _, err = run_cli([*argv, "--wheel-speed-max", "-1", "--force"])
     assert code == 2 and "--wheel-speed-max must be a finite speed > 0" in err
 
 
