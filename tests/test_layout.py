@@ -4,10 +4,7 @@ modules, modules small enough to read in one sitting, and docstrings that cite w
 the repository."""
 
 import ast
-import os
 import re
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest

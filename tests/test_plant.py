@@ -15,7 +15,7 @@ from diffwmr import actuators, book, plant
 from diffwmr import config as cfg
 from diffwmr.layout import Posture
 from diffwmr.models import WheelMismatch
-from diffwmr.scenarios import ScenarioSpec, sample
+from diffwmr.scenarios import sample
 
 SETUP = book.example("3.9")  # linear tracking law (book 3.9), figure eight, Ts = 0.033 s
 NOMINAL = dw.DiffDrive(L=0.2, r=0.03)

@@ -11,11 +11,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from diffwmr import feasibility, identified, scenarios
 from diffwmr import config as cfg
+from diffwmr import feasibility, identified, scenarios
 from diffwmr._memo import memoised
-from diffwmr.montecarlo.study import criteria_for
 from diffwmr.controllers.base import step_bytes
+from diffwmr.montecarlo.study import criteria_for
 from diffwmr.validation import check_float_range, check_memory
 
 from . import goals, gradient, objectives, parametrize

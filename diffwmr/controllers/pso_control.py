@@ -43,7 +43,6 @@ from diffwmr.layout import command_like
 from diffwmr.schema import SEED_LIMIT
 from diffwmr.validation import check_vector
 
-
 LIMITS = {"horizon": 100, "particles": 1024, "iterations": 1000}
 """The largest swarm a control step searches (40 times the book's 25 particles and 20
 iterations; the horizon in steps): every scenario of a batch holds its own swarm."""

@@ -88,7 +88,7 @@ class NumpyObjective:
         ise_h = np.zeros_like(x)
         rough = np.zeros_like(x)
         worst = np.zeros_like(x)
-        u_prev = None
+        u_prev, start = None, None
         for k in range(self.steps + 1):
             dx, dy = r["x"][k] - x, r["y"][k] - y
             ep = (r["phi"][k] - phi + np.pi) % (2 * np.pi) - np.pi
