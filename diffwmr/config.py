@@ -201,6 +201,7 @@ SETUP = {
     "profile": {  # timing waypoints: the optimal velocity profile (book 3.4)
         "v_max": number(None, 0, strict=True, unit="m/s"),
         "a_max": number(None, 0, strict=True, unit="m/s², radial and tangential"),
+        "omega_max": number(None, 0, strict=True, unit="rad/s, the yaw rate; absent: none"),
     },
 }
 """The ``[setup]`` table of ``tune`` and ``montecarlo``: the user's control period,

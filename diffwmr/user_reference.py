@@ -163,11 +163,14 @@ def _start(reference, t):
     return [float(s.x), float(s.y), float(s.phi)]
 
 
-def waypoints(path, points, v_max, a_max, wheel_rim_speed=None, track_width=None, lines=None):
+def waypoints(
+    path, points, v_max, a_max, wheel_rim_speed=None, track_width=None, lines=None, omega_max=None
+):
     """The :class:`ReferenceFile` of waypoints ``points`` (n, 2) (m) timed by the optimal
     velocity profile from rest to rest (``v_max`` m/s, ``a_max`` m/s² radial and tangential,
-    optionally a differential drive's rim speed ``wheel_rim_speed`` (m/s) with its
-    ``track_width`` (m)); ``path`` and ``lines`` name the source in errors."""
+    optionally a yaw rate ``omega_max`` (rad/s) and a differential drive's rim speed
+    ``wheel_rim_speed`` (m/s) with its ``track_width`` (m)); ``path`` and ``lines`` name the
+    source in errors."""
     from scipy.interpolate import CubicSpline
 
     from diffwmr.velocity_profile import optimal_velocity_profile
@@ -197,10 +200,13 @@ def waypoints(path, points, v_max, a_max, wheel_rim_speed=None, track_width=None
         wheel_speed_max=wheel_rim_speed,
         track_width=track_width if wheel_rim_speed is not None else None,
         params=params,
+        omega_max=omega_max,
     )
     tangent = spline(0.0, 1)
     start = [float(points[0, 0]), float(points[0, 1]), float(np.arctan2(tangent[1], tangent[0]))]
     record = {"kind": "waypoints", "rows": len(points), "v_max": v_max, "a_max": a_max}
+    if omega_max is not None:
+        record["omega_max"] = omega_max
     return ReferenceFile(profile, float(profile.total_time), start, record)
 
 
@@ -220,7 +226,7 @@ def path_poses(bag, topic):
 def load(path, smoothing=0.0, profile=None, path_topic=None, rim_speed=None, track_width=None):
     """The :class:`ReferenceFile` of ``path``: a CSV trajectory (a ``t`` column), CSV
     waypoints (``x, y`` only) or, with ``path_topic``, a ROS bag's ``nav_msgs/Path``;
-    ``profile``: ``{"v_max", "a_max"}`` timing waypoints."""
+    ``profile``: ``{"v_max", "a_max"}`` (and optionally ``"omega_max"``) timing waypoints."""
     if path_topic is not None:
         points = path_poses(path, path_topic)
         if len(points) < MIN_ROWS:
@@ -245,7 +251,8 @@ def load(path, smoothing=0.0, profile=None, path_topic=None, rim_speed=None, tra
             "[setup.profile] v_max (m/s) and a_max (m/s²)"
         )
     ref = waypoints(
-        path, points, profile["v_max"], profile["a_max"], rim_speed, track_width, lines
+        path, points, profile["v_max"], profile["a_max"], rim_speed, track_width, lines,
+        profile.get("omega_max"),
     )
     return ref._replace(record=source | ref.record)
 

@@ -220,6 +220,7 @@ def optimal_velocity_profile(
     wheel_speed_max: float | None = None,
     track_width: float | None = None,
     params: Any = None,
+    omega_max: float | None = None,
 ) -> VelocityProfile:
     """The fastest speed profile along a path within the acceleration ellipse (book 3.4).
 
@@ -235,6 +236,7 @@ def optimal_velocity_profile(
         wheel_speed_max: optional rim-speed limit of a differential drive (m/s), with
             ``track_width`` its ``L`` (m): ``|v| (1 + |κ| L/2) ≤ wheel_speed_max``.
         params: parameters passed to ``path``.
+        omega_max: optional yaw-rate limit (rad/s): ``|v κ| ≤ omega_max``.
     Returns:
         :class:`VelocityProfile`.
     Raises:
@@ -249,6 +251,8 @@ def optimal_velocity_profile(
     for name, value in (("v_max", v_max), ("wheel_speed_max", wheel_speed_max)):
         if value is not None:
             check_range(name, value, 0.0, open_low=True, unit="m/s")
+    if omega_max is not None:
+        check_range("omega_max", omega_max, 0.0, open_low=True, unit="rad/s")
     for name, value in (("v_start", v_start), ("v_end", v_end)):
         if value is not None:
             check_range(name, value, 0.0, unit="m/s")
@@ -272,6 +276,9 @@ def optimal_velocity_profile(
         v_cap = np.minimum(v_cap, v_max)
     if wheel_speed_max is not None:
         v_cap = np.minimum(v_cap, wheel_speed_max / (1.0 + 0.5 * abs_k * track_width))
+    if omega_max is not None:
+        with np.errstate(divide="ignore"):
+            v_cap = np.minimum(v_cap, omega_max / abs_k)
     w_cap = v_cap**2 / s2
     dot = dx * ddx + dy * ddy
     if np.any(2.0 * du * np.abs(dot) / s2 >= 0.5):

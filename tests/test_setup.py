@@ -105,6 +105,24 @@ def test_waypoints_are_timed_within_the_profiles_limits(tmp_path):
     np.testing.assert_allclose([float(s.x[-1]), float(s.y[-1])], [0.0, -1.0], atol=1e-6)
 
 
+def test_waypoints_timed_under_a_yaw_rate_limit_never_turn_faster(tmp_path):
+    """``[setup.profile] omega_max``: on a unit circle |ω| = |v| / 1 m, so the profile's speed
+    is held to omega_max where v_max alone would allow more (away from the spline's ends)."""
+    theta = np.linspace(0, 1.5 * np.pi, 12)
+    path = _write_csv(tmp_path / "wp.csv", "xy", np.stack([np.cos(theta), np.sin(theta)], 1))
+    free = user_reference.load(path, profile={"v_max": 0.3, "a_max": 0.5})
+    held = user_reference.load(path, profile={"v_max": 0.3, "a_max": 0.5, "omega_max": 0.15})
+    assert held.record["omega_max"] == 0.15 and held.span > free.span
+    s = sampled(held.reference, np.linspace(0.0, held.span, 400))
+    assert np.max(np.abs(np.asarray(s.omega))) <= 0.15 * (1 + 1e-3)
+    s_free = sampled(free.reference, np.linspace(0.0, free.span, 400))
+    assert np.max(np.abs(np.asarray(s_free.omega))) > 0.25
+    table = cfg.resolve({"profile": {"v_max": 0.3, "a_max": 0.5, "omega_max": 0.15}}, cfg.SETUP)
+    assert table["profile"]["omega_max"] == 0.15
+    with pytest.raises(ValueError, match="omega_max"):
+        user_reference.load(path, profile={"v_max": 0.3, "a_max": 0.5, "omega_max": -1.0})
+
+
 def test_a_too_short_reference_file_is_refused(tmp_path):
     path = _write_csv(tmp_path / "short.csv", "txy", _eight_rows()[:3])
     with pytest.raises(ValueError, match=r"3 rows; a reference needs at least 4"):
