@@ -65,8 +65,10 @@ def test_identify_tune_study_of_a_hidden_robot_is_no_worse_than_the_book(tmp_pat
     )
     assert code == 0, err
     result = json.loads((tmp_path / "tuned" / "result.json").read_text())
-    # one 50 ms sample, in seconds under the exact integrator (tune's default)
-    assert result["conditions"]["delay_time"] == pytest.approx([0.05, 0.05])
+    # the identified delay (one 50 ms sample, continuous), in seconds under the exact
+    # integrator (tune's default)
+    assert result["conditions"]["delay_time"] == pytest.approx([model["delay_s"]] * 2)
+    assert result["conditions"]["delay_time"][0] == pytest.approx(0.05, abs=1e-3)
     study_n = str(tiny_tuning.CONFIG["validation"]["n_scenarios"])
     code, study_out, err = _cli(
         [
