@@ -227,6 +227,12 @@ def load(path, smoothing=0.0, profile=None, path_topic=None, rim_speed=None, tra
     """The :class:`ReferenceFile` of ``path``: a CSV trajectory (a ``t`` column), CSV
     waypoints (``x, y`` only) or, with ``path_topic``, a ROS bag's ``nav_msgs/Path``;
     ``profile``: ``{"v_max", "a_max"}`` (and optionally ``"omega_max"``) timing waypoints."""
+    from pathlib import Path
+
+    if not Path(path).exists():
+        raise ValueError(
+            f"reference {str(path)!r}: no such file (a CSV file, or a bag with --path-topic)"
+        )
     if path_topic is not None:
         points = path_poses(path, path_topic)
         if len(points) < MIN_ROWS:

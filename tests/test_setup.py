@@ -123,6 +123,12 @@ def test_waypoints_timed_under_a_yaw_rate_limit_never_turn_faster(tmp_path):
         user_reference.load(path, profile={"v_max": 0.3, "a_max": 0.5, "omega_max": -1.0})
 
 
+def test_a_missing_reference_file_is_a_value_error_naming_it(tmp_path):
+    """Not a FileNotFoundError from deep inside the reader (the config fuzzer found it)."""
+    with pytest.raises(ValueError, match=r"reference '.*nowhere.csv': no such file"):
+        user_reference.load(tmp_path / "nowhere.csv")
+
+
 def test_a_too_short_reference_file_is_refused(tmp_path):
     path = _write_csv(tmp_path / "short.csv", "txy", _eight_rows()[:3])
     with pytest.raises(ValueError, match=r"3 rows; a reference needs at least 4"):
