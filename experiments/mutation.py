@@ -85,8 +85,8 @@ MUTANTS = (
     Mutant(
         "laplace_degrees_of_freedom",
         "diffwmr/identify/fitting.py",
-        "dof = 3 * float(jnp.sum(data.mask)) - jac.shape[1]",
-        "dof = float(jnp.sum(data.mask)) - jac.shape[1]",
+        "dof = 3 * float(mask.sum()) - len(names)",
+        "dof = float(mask.sum()) - len(names)",
         (ANSWERS,),
         "the Laplace σ about √3 too wide",
     ),
@@ -245,8 +245,8 @@ MUTANTS = (
     Mutant(
         "fit_heading_unwrapped",
         "diffwmr/identify/fitting.py",
-        "wrap_angle(predicted[..., 2:] - data.q[..., 2:])",
-        "(predicted[..., 2:] - data.q[..., 2:])",
+        "wrap_angle(predicted[:, 2:] - q[:, 2:])",
+        "(predicted[:, 2:] - q[:, 2:])",
         (ANSWERS,),
         "a log whose yaw is reported in (−π, π] is fitted wrong",
     ),
