@@ -341,14 +341,22 @@ def falsify(setup, gains, spec, criteria=None, budget=10_000, restarts=16, noise
         r.update(margin=float(mi), late_error=float(ei), success=bool(mi >= 0))
     order = sorted(range(restarts), key=lambda i: (records[i]["margin"], i))
     shown = None if box_.delay is None else delays
-    worst_first, seen_points = [], set()
-    for i in order:  # restarts that met at one point (a corner of the box) listed once
-        point = repr([records[i][k] for k in ("start_offset", "factors", "reference_offsets",
-                                              "delay", "noise_seed")])  # fmt: skip
-        if point not in seen_points:
-            seen_points.add(point)
+    worst_first, kept = [], []
+    for i in order:  # restarts that met at one point listed once (the worst of them)
+        if not any(_same_point(best_u[i], best_u[j], d[i], d[j], s[i], s[j]) for j in kept):
+            kept.append(i)
             worst_first.append(records[i])
     return Found(worst_first, seen.used, float(np.min(m)), n_sample, seen.first, shown)
+
+
+SAME_POINT = 1e-3
+"""Two points of the box closer than this in every unit coordinate (its width is 1), of one
+delay and noise seed, are one scenario: restarts that climbed into one basin."""
+
+
+def _same_point(u, v, delay_u, delay_v, seed_u, seed_v):
+    close = np.max(np.abs(np.asarray(u) - np.asarray(v)), initial=0.0) < SAME_POINT
+    return bool(close and delay_u == delay_v and seed_u == seed_v)
 
 
 class _Seen:

@@ -207,3 +207,16 @@ def test_a_far_start_is_judged_from_its_own_error(setup, offset):
     assert bool(running.success) == (float(running.margin) >= 0)
     assert bool(stored.success) == (float(stored.margin) >= 0)
     assert float(_soft(setup, setup.gains, q0, 0.001)) <= float(running.margin) + 1e-12
+
+
+def test_restarts_that_climbed_into_one_basin_are_listed_once():
+    """Points of the box within falsify.SAME_POINT of each other (unit coordinates), of one
+    delay and seed, are one scenario; a delay or a coordinate apart, two (the figure of the
+    small box listed one basin four times)."""
+    from diffwmr import falsify as fz
+
+    u = np.array([0.2, 0.7, 1.0])
+    assert fz._same_point(u, u + 0.5 * fz.SAME_POINT, 6, 6, None, None)
+    assert not fz._same_point(u, u + 0.5 * fz.SAME_POINT, 6, 5, None, None)
+    assert not fz._same_point(u, u + [0.0, 2 * fz.SAME_POINT, 0.0], 6, 6, None, None)
+    assert not fz._same_point(u, u, 6, 6, 0, 1)
