@@ -349,9 +349,11 @@ def falsify(setup, gains, spec, criteria=None, budget=10_000, restarts=16, noise
     return Found(worst_first, seen.used, float(np.min(m)), n_sample, seen.first, shown)
 
 
-SAME_POINT = 1e-3
-"""Two points of the box closer than this in every unit coordinate (its width is 1), of one
-delay and noise seed, are one scenario: restarts that climbed into one basin."""
+SAME_POINT = 1e-2
+"""Two points of the box closer than this in every unit coordinate (its width is 1: 1 % of
+each range), of one delay and noise seed, are one scenario: restarts that climbed into one
+basin (3.10's small box: three restarts 1.3e-3 apart in the radius factor, margins equal to
+4e-6)."""
 
 
 def _same_point(u, v, delay_u, delay_v, seed_u, seed_v):
